@@ -1,0 +1,50 @@
+"""`gbev`: the command line of gaussianbev. Each verb lives in its own module and registers here."""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+
+from gaussianbev import __version__
+from gaussianbev.runtime.errors import UserError
+
+from . import synth_cmd
+
+app = typer.Typer(
+    name="gbev",
+    help="GaussianBeV: multi-camera bird's-eye-view segmentation. Train in torch, export to ONNX, "
+    "run torch-free.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"gbev (gaussianbev) {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
+) -> None:
+    """GaussianBeV: multi-camera bird's-eye-view segmentation."""
+
+
+for _module in (synth_cmd,):
+    _module.register(app)
+
+
+def main() -> None:
+    """Console entry point: user mistakes become one line on stderr and exit code 2."""
+    try:
+        app()
+    except UserError as e:
+        typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        typer.secho("interrupted", err=True)
+        sys.exit(130)

@@ -1,0 +1,7 @@
+"""`gbev synth`: write procedurally generated scene dirs (filled in by the synthetic-world work)."""
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    pass

@@ -1,0 +1,1 @@
+"""ONNX export of trained GaussianBeV checkpoints into runtime model directories."""

@@ -1,0 +1,95 @@
+"""Model presets as plain dataclasses: saved in checkpoints and manifests as dicts (no pickles)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+
+from .runtime.bev_grid import CLASSES, BevGrid
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    name: str = "tiny"
+    backbone: str = "resnet18"  # efficientnet_b0..b4, resnet18/34/50
+    input_h: int = 224
+    input_w: int = 480
+    neck_channels: int = 128  # C_F
+    embed_dim: int = 128  # C, channels of each gaussian's feature and of the BeV map
+    head_hidden: int = 64  # width of the light gaussian heads
+    # f in eq. 1, in pixels of the network input. z = (f_n / f)(1/d - 1): chosen so that d = 0.5
+    # decodes to ~10 m for the preset's typical focal f_n, a sensible start for a sigmoid head.
+    ref_focal: float = 36.0
+    disparity_eps: float = 1e-3  # d is clamped to [eps, 1 - eps] so z stays finite
+    bev: BevGrid = field(default_factory=BevGrid)
+    bev_backbone: bool = True  # Table 4 ablation: False = heads straight on the rasterized map
+    rotation_head: bool = True  # False = identity allocentric rotation
+    offset_head: bool = True  # False = zero 3D offset
+    depth_supervision: bool = True
+    early_supervision: bool = True
+    lambda_depth: float = 1.0
+    classes: tuple[str, ...] = CLASSES
+    scale_init: float = 0.5  # metres; bias of the scale head so initial gaussians cover a few cells
+
+    @property
+    def feature_hw(self) -> tuple[int, int]:
+        return self.input_h // 8, self.input_w // 8
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["bev"] = self.bev.to_dict()
+        d["classes"] = list(self.classes)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown model config key '{unknown[0]}'")
+        d = dict(d)
+        if "bev" in d:
+            d["bev"] = BevGrid.from_dict(d["bev"])
+        if "classes" in d:
+            d["classes"] = tuple(d["classes"])
+        return cls(**d)
+
+    def with_(self, **kw) -> "ModelConfig":
+        return replace(self, **kw)
+
+
+PRESETS: dict[str, ModelConfig] = {
+    # The paper's low-resolution setting: EfficientNet-B4, 224x480 -> 28x60 features, C = 128,
+    # 200x200 BeV over 100 m at 0.5 m.
+    "paper": ModelConfig(
+        name="paper",
+        backbone="efficientnet_b4",
+        input_h=224,
+        input_w=480,
+        neck_channels=128,
+        embed_dim=128,
+        head_hidden=128,
+        ref_focal=36.0,  # nuScenes / synthetic rig at 480 px wide: f_n ~ 360 px
+        bev=BevGrid(-50.0, 50.0, -50.0, 50.0, 0.5),
+    ),
+    # Small enough to train to a useful IoU on 2 CPU cores within an hour: 112x240 input,
+    # 14x30 features per camera (2,520 gaussians), C = 32, 100x100 BeV covering +-25 m at 0.5 m
+    # (an exact crop of the synthetic world's default 200x200 ground truth).
+    "tiny": ModelConfig(
+        name="tiny",
+        backbone="resnet18",
+        input_h=112,
+        input_w=240,
+        neck_channels=64,
+        embed_dim=32,
+        head_hidden=32,
+        ref_focal=18.0,  # synthetic rig at 240 px wide: f_n ~ 180 px
+        bev=BevGrid(-25.0, 25.0, -25.0, 25.0, 0.5),
+    ),
+}
+
+
+def get_preset(name: str) -> ModelConfig:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown preset '{name}' (choose from {', '.join(PRESETS)})") from None

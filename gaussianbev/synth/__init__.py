@@ -1,0 +1,1 @@
+"""Procedural multi-camera driving world: the project's training, test and demo data (torch-free)."""

@@ -1,0 +1,87 @@
+"""The BeV grid: which ego-frame rectangle the BeV map covers and how it is laid out.
+
+Layout (the contract for ground truth, the rasterizer, the splatter and the PNGs):
+row 0 is the far-forward edge (x = x_max), rows go backwards (decreasing x); column 0 is the far-left
+edge (y = y_max), columns go right (decreasing y). Cell (i, j) covers
+x in [x_max - (i+1) res, x_max - i res), y in [y_max - (j+1) res, y_max - j res).
+Continuous BeV pixel coordinates are (u, v) = ((y_max - y) / res, (x_max - x) / res), so a cell's
+centre sits at (j + 0.5, i + 0.5) as in 3DGS.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class BevGrid:
+    x_min: float = -50.0
+    x_max: float = 50.0
+    y_min: float = -50.0
+    y_max: float = 50.0
+    resolution: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not (self.x_max > self.x_min and self.y_max > self.y_min and self.resolution > 0):
+            raise ValueError(f"invalid BeV grid {self}")
+        for extent in (self.x_max - self.x_min, self.y_max - self.y_min):
+            if abs(extent / self.resolution - round(extent / self.resolution)) > 1e-6:
+                raise ValueError(f"BeV extent {extent} m is not a multiple of the resolution {self.resolution} m")
+
+    @property
+    def height(self) -> int:
+        return int(round((self.x_max - self.x_min) / self.resolution))
+
+    @property
+    def width(self) -> int:
+        return int(round((self.y_max - self.y_min) / self.resolution))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.height, self.width
+
+    def to_pixels(self, xy: np.ndarray) -> np.ndarray:
+        """Continuous (u, v) = (column, row) BeV pixel coordinates of ego (x, y) points (..., 2)."""
+        xy = np.asarray(xy, dtype=np.float64)
+        return np.stack([(self.y_max - xy[..., 1]), (self.x_max - xy[..., 0])], axis=-1) / self.resolution
+
+    def cell_centers(self) -> tuple[np.ndarray, np.ndarray]:
+        """Ego x (H,) of each row centre and ego y (W,) of each column centre."""
+        xs = self.x_max - (np.arange(self.height) + 0.5) * self.resolution
+        ys = self.y_max - (np.arange(self.width) + 0.5) * self.resolution
+        return xs, ys
+
+    def crop_of(self, other: "BevGrid") -> tuple[slice, slice] | None:
+        """Rows/columns of `other` (a finer or equal grid) that this grid covers, when it is an exact crop."""
+        if abs(other.resolution - self.resolution) > 1e-9:
+            return None
+        r0 = (other.x_max - self.x_max) / self.resolution
+        c0 = (other.y_max - self.y_max) / self.resolution
+        if abs(r0 - round(r0)) > 1e-6 or abs(c0 - round(c0)) > 1e-6:
+            return None
+        r0, c0 = int(round(r0)), int(round(c0))
+        if r0 < 0 or c0 < 0 or r0 + self.height > other.height or c0 + self.width > other.width:
+            return None
+        return slice(r0, r0 + self.height), slice(c0, c0 + self.width)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "BevGrid":
+        return cls(**{k: float(d[k]) for k in ("x_min", "x_max", "y_min", "y_max", "resolution")})
+
+    def as_array(self) -> np.ndarray:
+        return np.array([self.x_min, self.x_max, self.y_min, self.y_max, self.resolution], dtype=np.float64)
+
+    @classmethod
+    def from_array(cls, a: np.ndarray) -> "BevGrid":
+        a = [float(v) for v in np.asarray(a).ravel()]
+        return cls(*a)
+
+
+# Class order of every BeV mask stack in the project (GT, logits, PNG legend).
+CLASSES = ("vehicle", "pedestrian", "drivable_area", "lane_boundary")
+OBJECT_CLASSES = ("vehicle", "pedestrian")
