@@ -1,0 +1,7 @@
+"""`gbev eval` (being written)."""
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    pass

@@ -1,0 +1,7 @@
+"""`gbev export` (being written)."""
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    pass

@@ -1,0 +1,64 @@
+"""Checkpoints: config + weights in a plain dict that `torch.load(weights_only=True)` accepts.
+
+Nothing is ever unpickled beyond tensors and primitive containers, so a checkpoint from an
+untrusted source cannot run code.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+from .config import ModelConfig
+from .runtime.errors import UserError
+
+CHECKPOINT_FORMAT = "gaussianbev-checkpoint/1"
+
+
+class CheckpointError(UserError):
+    pass
+
+
+def save_checkpoint(path: str | os.PathLike, model_state: dict, cfg: ModelConfig, **extra) -> None:
+    """Write atomically: {'format', 'config', 'model', **extra} (extra: step, optimizer, ...)."""
+    import torch
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"format": CHECKPOINT_FORMAT, "config": cfg.to_dict(), "model": model_state, **extra}
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> tuple[ModelConfig, dict, dict]:
+    """(config, model state dict, the rest of the payload); CheckpointError for any unusable file."""
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint not found")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - torch raises many types for corrupt or foreign files
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"{path}: not a readable checkpoint ({first[:200]})") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        got = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise CheckpointError(f"{path}: not a gaussianbev checkpoint (format {got!r}, expected {CHECKPOINT_FORMAT!r})")
+    try:
+        cfg = ModelConfig.from_dict(payload["config"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: checkpoint config is invalid ({e})") from None
+    state = payload.get("model")
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: checkpoint has no model weights")
+    rest = {k: v for k, v in payload.items() if k not in ("format", "config", "model")}
+    return cfg, state, rest
