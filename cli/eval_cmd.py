@@ -1,7 +1,83 @@
-"""`gbev eval` (being written)."""
+"""`gbev eval`: per-class IoU of a checkpoint on a scene dir (intersection / union over the split)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Optional
 
 import typer
 
+from gaussianbev.runtime.errors import UserError
+
+TORCH_MISSING = "gbev eval --ckpt needs torch: pip install 'gaussianbev[train]'"
+
+
+def print_iou_table(res: dict, title: str) -> None:
+    """A rich table of IoU per class plus the counts behind each number (shared by eval paths)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title)
+    for col, justify in (("class", "left"), ("IoU %", "right"), ("intersection", "right"), ("union", "right"),
+                         ("GT pixels", "right")):
+        table.add_column(col, justify=justify)
+    for name, iou in res["iou"].items():
+        c = res["counts"][name]
+        table.add_row(name, "-" if math.isnan(iou) else f"{iou:.2f}", str(c["intersection"]), str(c["union"]),
+                      str(c["gt_pixels"]))
+    mean = res["mean_iou"]
+    table.add_row("[bold]mean", "-" if math.isnan(mean) else f"[bold]{mean:.2f}", "", "", "")
+    Console().print(table)
+
+
+def _json_safe(x):
+    if isinstance(x, float) and math.isnan(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    return x
+
+
+def eval_(
+    ckpt: Path = typer.Option(..., "--ckpt", help="Training checkpoint (.pt) written by `gbev train`."),
+    data: Path = typer.Option(..., "--data", help="Scene dir (or folder of scene dirs) with gt/."),
+    min_visibility: int = typer.Option(0, "--min-visibility", help="Ignore pixels of objects whose visibility token is below this (2 = 'visibility > 40 %')."),
+    threshold: float = typer.Option(0.5, "--threshold", help="Probability above which a pixel is positive."),
+    batch_size: int = typer.Option(4, "--batch-size", help="Frames per forward pass."),
+    workers: int = typer.Option(0, "--workers", help="DataLoader worker processes."),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda [default: cuda when available]."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the result (IoU, counts, settings) to this JSON file."),
+) -> None:
+    """IoU per class at the threshold, the PointBeV / Simple-BEV protocol."""
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise UserError(TORCH_MISSING) from None
+    if not 0.0 < threshold < 1.0:
+        raise UserError(f"--threshold must be in (0, 1), got {threshold}")
+    if batch_size < 1:
+        raise UserError(f"--batch-size must be at least 1, got {batch_size}")
+    from contextlib import contextmanager
+
+    from rich.progress import Progress
+
+    from gaussianbev.evaluate import evaluate_checkpoint
+    from gaussianbev.runtime.fileio import atomic_write_bytes
+
+    @contextmanager
+    def bar(total: int):
+        with Progress(transient=True) as p:
+            task = p.add_task("evaluating", total=total)
+            yield lambda n: p.advance(task, n)
+
+    res = evaluate_checkpoint(ckpt, data, min_visibility, threshold, batch_size, workers, device, progress_factory=bar)
+    vis = f", visibility >= {min_visibility}" if min_visibility > 1 else ""
+    print_iou_table(res, f"{ckpt.name} on {data} ({res['frames']} frames, threshold {threshold}{vis})")
+    if json_out is not None:
+        atomic_write_bytes(json_out, (json.dumps(_json_safe(res), indent=2) + "\n").encode())
+
 
 def register(app: typer.Typer) -> None:
-    pass
+    app.command("eval")(eval_)

@@ -1,7 +1,51 @@
-"""`gbev export` (being written)."""
+"""`gbev export`: a training checkpoint -> a verified ONNX model directory for the torch-free runtime."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
 
 import typer
 
+from gaussianbev.runtime.errors import UserError
+
+DEFAULT_OPSET = 18  # mirrors export.onnx_export.DEFAULT_OPSET (not imported: that module loads torch)
+TORCH_MISSING = "gbev export needs torch: pip install 'gaussianbev[train]'"
+
+
+def export(
+    ckpt: Path = typer.Option(..., "--ckpt", help="Training checkpoint (.pt) written by `gbev train`."),
+    out: Optional[Path] = typer.Option(
+        None, "--out", help="Model directory to write [default: <ckpt stem>_onnx/ next to the checkpoint]."
+    ),
+    opset: int = typer.Option(DEFAULT_OPSET, "--opset", help="ONNX opset of both graphs (18..23)."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing model directory."),
+) -> None:
+    """Export generator.onnx + head.onnx + manifest.json, checked against torch with ONNX Runtime."""
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise UserError(TORCH_MISSING) from None
+    try:
+        import onnx  # noqa: F401
+        import onnxscript  # noqa: F401
+    except ImportError as e:
+        raise UserError(f"gbev export needs {e.name}: pip install 'gaussianbev[train]'") from None
+    from rich.console import Console
+
+    from gaussianbev.export.onnx_export import export_checkpoint
+
+    console = Console(stderr=True)
+    with console.status("exporting") as status:
+        report = export_checkpoint(ckpt, out, opset=opset, force=force, log=lambda msg: status.update(msg))
+    worst_gen = max(d["max_abs_diff"] for per_n in report.parity["generator"].values() for d in per_n.values())
+    worst_head = max(d["max_abs_diff"] for d in report.parity["head"].values())
+    mb = sum(report.sizes.values()) / 1e6
+    typer.echo(
+        f"wrote {report.out_dir} ({mb:.1f} MB, opset {opset}) in {report.seconds:.1f} s; ONNX Runtime vs torch "
+        f"max abs diff: gaussians {worst_gen:.2e} ({', '.join(report.parity['generator'])}), head {worst_head:.2e}"
+    )
+
 
 def register(app: typer.Typer) -> None:
-    pass
+    app.command("export")(export)

@@ -14,6 +14,7 @@ class ModelConfig:
     input_h: int = 224
     input_w: int = 480
     neck_channels: int = 128  # C_F
+    neck_hidden: int = 512  # width of the Simple-BEV neck's two 3x3 convs (Simple-BEV: 512)
     embed_dim: int = 128  # C, channels of each gaussian's feature and of the BeV map
     head_hidden: int = 64  # width of the light gaussian heads
     # f in eq. 1, in pixels of the network input. z = (f_n / f)(1/d - 1): chosen so that d = 0.5
@@ -22,6 +23,7 @@ class ModelConfig:
     disparity_eps: float = 1e-3  # d is clamped to [eps, 1 - eps] so z stays finite
     bev: BevGrid = field(default_factory=BevGrid)
     bev_backbone: bool = True  # Table 4 ablation: False = heads straight on the rasterized map
+    bev_width: int = 64  # LSS BevEncode stem width (layers w, 2w, 4w; up-stages 4w, 2w); LSS: 64
     rotation_head: bool = True  # False = identity allocentric rotation
     offset_head: bool = True  # False = zero 3D offset
     depth_supervision: bool = True
@@ -80,8 +82,10 @@ PRESETS: dict[str, ModelConfig] = {
         input_h=112,
         input_w=240,
         neck_channels=64,
+        neck_hidden=128,
         embed_dim=32,
         head_hidden=32,
+        bev_width=32,  # half of LSS's BevEncode: ~0.45 s per training step (B = 1) on 2 CPU cores
         ref_focal=18.0,  # synthetic rig at 240 px wide: f_n ~ 180 px
         bev=BevGrid(-25.0, 25.0, -25.0, 25.0, 0.5),
     ),

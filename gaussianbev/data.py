@@ -1,0 +1,249 @@
+"""Training / evaluation samples from scene dirs: images, cameras and ground truth on the model grid.
+
+Everything here is NumPy + OpenCV (torch only in `collate`), so DataLoader workers stay light and
+the geometry is testable on its own. Augmentation (the paper's sec. 4: random scale, crop, flip of
+the images and random translation / rotation of the BeV) is applied so that every camera pose,
+intrinsic matrix, depth target and BeV raster of a sample describe the same, moved world:
+
+- image resize + crop: each camera gets its own `plan_resize_crop`, K follows exactly;
+- flip: mirrors the whole rig at once (images, K, cam2ego) and the BeV ground truth (y -> -y);
+- BeV motion: a rigid ego-frame motion M left-multiplies every cam2ego and warps the ground truth.
+Randomness comes from one RNG per sample seeded with (seed, epoch, index): reproducible and
+independent of worker count and order.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .runtime.bev_grid import CLASSES, BevGrid
+from .runtime.errors import UserError
+from .runtime.gt_utils import check_grid_compatible, ego_motion_2d, ego_motion_4x4, gt_grid, warp_gt
+from .runtime.metrics import visibility_ignore_mask
+from .runtime.preprocess import ResizeCrop, apply_resize_crop, normalize_bgr, plan_resize_crop
+from .runtime.scene_format import SceneDir
+
+# Camera-frame mirror of x: with the image flipped horizontally the camera's x axis points left.
+_FLIP_CAM_X = np.diag([-1.0, 1.0, 1.0, 1.0])
+
+
+@dataclass(frozen=True)
+class Augmentation:
+    """Ranges of the random augmentation (uniform); `none()` gives the deterministic validation path."""
+
+    scale: tuple[float, float] = (0.9, 1.1)  # times the cover-resize factor
+    crop_x: tuple[float, float] = (0.0, 1.0)  # horizontal crop placement (0.5 = centred)
+    crop_y: tuple[float, float] = (0.5, 1.0)  # vertical placement (1 = keep the bottom rows)
+    yaw_deg: float = 5.0  # BeV rotation in [-yaw, yaw]
+    translate_m: float = 1.5  # BeV translation in [-t, t] along x and y
+    flip_prob: float = 0.5  # mirror the rig and the BeV left <-> right
+
+    @classmethod
+    def none(cls) -> "Augmentation":
+        return cls(scale=(1.0, 1.0), crop_x=(0.5, 0.5), crop_y=(1.0, 1.0), yaw_deg=0.0, translate_m=0.0, flip_prob=0.0)
+
+    @property
+    def is_identity(self) -> bool:
+        return self == Augmentation.none()
+
+
+@dataclass(frozen=True)
+class RigAugment:
+    """One sample's drawn augmentation: a resize/crop plan per camera, the flip and the BeV motion."""
+
+    plans: tuple[ResizeCrop, ...]
+    flip: bool
+    motion: np.ndarray  # 3x3 ego (x, y) -> augmented ego, including the flip's mirror
+
+    def cam2ego(self, cam2ego: np.ndarray) -> np.ndarray:
+        """Augmented poses (N, 4, 4): M c2e (F_cam when flipped); det stays +1 (two mirrors)."""
+        out = ego_motion_4x4(self.motion)[None] @ cam2ego
+        return out @ _FLIP_CAM_X if self.flip else out
+
+
+def draw_augment(rng: np.random.Generator, src_sizes: list[tuple[int, int]], out_hw: tuple[int, int],
+                 aug: Augmentation) -> RigAugment:
+    """Draw one sample's augmentation; src_sizes are the cameras' (width, height)."""
+    def u(lo_hi):
+        lo, hi = lo_hi
+        return float(lo) if lo == hi else float(rng.uniform(lo, hi))
+
+    plans = tuple(
+        plan_resize_crop(wh, out_hw, scale=u(aug.scale), crop_x=u(aug.crop_x), crop_y=u(aug.crop_y)) for wh in src_sizes
+    )
+    flip = bool(aug.flip_prob > 0 and rng.random() < aug.flip_prob)
+    yaw = np.deg2rad(u((-aug.yaw_deg, aug.yaw_deg)))
+    tx, ty = u((-aug.translate_m, aug.translate_m)), u((-aug.translate_m, aug.translate_m))
+    return RigAugment(plans, flip, ego_motion_2d(yaw, tx, ty, flip_y=flip))
+
+
+def flip_image_k(image: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mirror an image left-right; K' describes the camera with its x axis mirrored (u' = W - u)."""
+    w = image.shape[1]
+    k = np.array(k, dtype=np.float64)
+    k[0, 1] = -k[0, 1]
+    k[0, 2] = w - k[0, 2]
+    return np.ascontiguousarray(image[:, ::-1]), k
+
+
+def sample_depth(depth: np.ndarray, plan: ResizeCrop, flip: bool, feature_hw: tuple[int, int],
+                 stride: int) -> np.ndarray:
+    """Ground-truth depth (H_F, W_F) at each feature pixel, 0 where unknown.
+
+    A feature pixel (r, c) sees the ray through input pixel centre (stride c + stride/2, stride r +
+    stride/2); that point is mapped back through the flip and the resize/crop plan into the depth
+    map (nearest, so metric depth is never blended across edges). Sparse (LiDAR-like) maps rarely
+    have a value exactly there, so feature pixels left empty take the nearest surface (minimum
+    depth) among the known depth pixels that fall inside them, as BEVDepth pools LiDAR depth.
+    """
+    hf, wf = feature_hw
+    dh, dw = depth.shape
+    sx, sy = dw / plan.src_w, dh / plan.src_h  # depth-map pixels per source-image pixel
+    u_in = stride * np.arange(wf) + stride / 2.0
+    v_in = stride * np.arange(hf) + stride / 2.0
+    if flip:
+        u_in = plan.out_w - u_in
+    u_src = (u_in + plan.crop_left) / plan.scale_x
+    v_src = (v_in + plan.crop_top) / plan.scale_y
+    cols, rows = np.floor(u_src * sx).astype(np.int64), np.floor(v_src * sy).astype(np.int64)
+    ok_c, ok_r = (cols >= 0) & (cols < dw), (rows >= 0) & (rows < dh)
+    out = depth[np.clip(rows, 0, dh - 1)][:, np.clip(cols, 0, dw - 1)].astype(np.float32)
+    out[~ok_r] = 0.0
+    out[:, ~ok_c] = 0.0
+    out[~np.isfinite(out) | (out < 0)] = 0.0
+    known = depth > 0
+    if known.mean() < 0.5:  # sparse: pool the known pixels into the feature cells
+        r_d, c_d = np.nonzero(known)
+        z = depth[r_d, c_d].astype(np.float32)
+        u = (c_d + 0.5) / sx * plan.scale_x - plan.crop_left
+        v = (r_d + 0.5) / sy * plan.scale_y - plan.crop_top
+        if flip:
+            u = plan.out_w - u
+        fc, fr = np.floor(u / stride).astype(np.int64), np.floor(v / stride).astype(np.int64)
+        keep = (fc >= 0) & (fc < wf) & (fr >= 0) & (fr < hf) & np.isfinite(z)
+        pooled = np.full(hf * wf, np.inf, dtype=np.float32)
+        np.minimum.at(pooled, fr[keep] * wf + fc[keep], z[keep])
+        pooled = pooled.reshape(hf, wf)
+        fill = (out <= 0) & np.isfinite(pooled)
+        out[fill] = pooled[fill]
+    return out
+
+
+def find_scene_dirs(path: str | os.PathLike) -> list[Path]:
+    """A scene dir, or a folder of scene dirs (each with calib.json), sorted."""
+    path = Path(path)
+    if not path.is_dir():
+        raise UserError(f"{path}: data directory not found")
+    if (path / "calib.json").is_file():
+        return [path]
+    subs = sorted(p for p in path.iterdir() if p.is_dir() and (p / "calib.json").is_file())
+    if not subs:
+        raise UserError(f"{path}: neither a scene dir (no calib.json) nor a folder of scene dirs")
+    return subs
+
+
+class SceneDataset:
+    """Frames with ground truth from one or more scene dirs, as NumPy sample dicts.
+
+    Sample keys: images (N,3,H,W) float32 normalised; intrinsics (N,3,3) and cam2ego (N,4,4) float32;
+    masks and valid (4,Hb,Wb) float32 (valid = 0 where a pixel is ignored: outside the ground truth,
+    or a low-visibility object under `min_visibility`); center (1,Hb,Wb); offset (2,Hb,Wb);
+    has_instance (scalar: centre / offset targets exist); depth (N,H_F,W_F) metres, 0 = unknown;
+    index (the frame's position in the dataset).
+    """
+
+    def __init__(self, path: str | os.PathLike, input_hw: tuple[int, int], grid: BevGrid,
+                 augment: Augmentation | None = None, min_visibility: int = 0, seed: int = 0, stride: int = 8):
+        self.scenes = [SceneDir(p) for p in find_scene_dirs(path)]
+        self.input_hw = (int(input_hw[0]), int(input_hw[1]))
+        self.grid = grid
+        self.augment = augment or Augmentation.none()
+        self.min_visibility = int(min_visibility)
+        self.seed = int(seed)
+        self.epoch = 0
+        self.stride = int(stride)
+        if self.input_hw[0] % stride or self.input_hw[1] % stride:
+            raise UserError(f"input size {self.input_hw} is not a multiple of the feature stride {stride}")
+        self.feature_hw = (self.input_hw[0] // stride, self.input_hw[1] // stride)
+        n_cams = {len(s.cameras) for s in self.scenes}
+        if len(n_cams) > 1:
+            raise UserError(f"{path}: scene dirs have different camera counts {sorted(n_cams)}; they cannot be batched")
+        self.num_cameras = n_cams.pop()
+        self.frames = [(i, f) for i, s in enumerate(self.scenes) for f in s.frame_ids if s.has_gt(f)]
+        if not self.frames:
+            raise UserError(f"{path}: no frames with ground truth (gt/<frame>.npz)")
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def frame_name(self, index: int) -> str:
+        s, f = self.frames[index]
+        return f"{self.scenes[s].root.name}/{f}"
+
+    def rng(self, index: int) -> np.random.Generator:
+        return np.random.default_rng([self.seed, self.epoch, int(index)])
+
+    def __getitem__(self, index: int) -> dict[str, np.ndarray]:
+        s, frame_id = self.frames[index]
+        scene = self.scenes[s]
+        gt_file = scene.gt_path(frame_id)
+        gt = scene.load_gt(frame_id)
+        images = scene.load_images(frame_id)
+        cams = scene.cameras
+        aug = draw_augment(self.rng(index), [(c.width, c.height) for c in cams], self.input_hw, self.augment)
+
+        out_imgs = np.empty((len(cams), 3) + self.input_hw, dtype=np.float32)
+        ks = np.empty((len(cams), 3, 3), dtype=np.float64)
+        for n, (img, cam, plan) in enumerate(zip(images, cams, aug.plans)):
+            img, k = apply_resize_crop(img, cam.K, plan)
+            if aug.flip:
+                img, k = flip_image_k(img, k)
+            out_imgs[n], ks[n] = normalize_bgr(img), k
+        cam2ego = aug.cam2ego(scene.calib.cam2ego())
+
+        depth = np.zeros((len(cams),) + self.feature_hw, dtype=np.float32)
+        if "depth" in gt:
+            if gt["depth"].ndim != 3 or gt["depth"].shape[0] != len(cams):
+                raise UserError(f"{gt_file}: depth has shape {gt['depth'].shape}, expected ({len(cams)}, h, w)")
+            for n, plan in enumerate(aug.plans):
+                depth[n] = sample_depth(gt["depth"][n], plan, aug.flip, self.feature_hw, self.stride)
+
+        bev = warp_gt(gt, self.grid, aug.motion, where=str(gt_file))
+        hb, wb = self.grid.shape
+        valid = np.broadcast_to(bev["inside"][None], (len(CLASSES), hb, wb)).copy()
+        if self.min_visibility > 1:
+            if "visibility" not in bev:
+                raise UserError(f"{gt_file}: no 'visibility' map, needed for min_visibility={self.min_visibility}")
+            valid &= ~visibility_ignore_mask(bev["visibility"], self.min_visibility)
+        has_instance = "center" in bev and "offset" in bev
+        return {
+            "images": out_imgs,
+            "intrinsics": ks.astype(np.float32),
+            "cam2ego": cam2ego.astype(np.float32),
+            "masks": (bev["masks"] > 0).astype(np.float32),
+            "valid": valid.astype(np.float32),
+            "center": (bev["center"][None] if has_instance else np.zeros((1, hb, wb))).astype(np.float32),
+            "offset": (bev["offset"] if has_instance else np.zeros((2, hb, wb))).astype(np.float32),
+            "has_instance": np.float32(has_instance),
+            "depth": depth,
+            "index": np.int64(index),
+        }
+
+    def check_grid(self) -> None:
+        """Fail early (naming the file) if the first frame's ground truth cannot feed the model grid."""
+        s, f = self.frames[0]
+        check_grid_compatible(gt_grid(self.scenes[s].load_gt(f)), self.grid, str(self.scenes[s].gt_path(f)))
+
+
+def collate(samples: list[dict[str, np.ndarray]]) -> dict:
+    """Stack sample dicts into a batch of torch tensors."""
+    import torch
+
+    return {k: torch.from_numpy(np.stack([s[k] for s in samples])) for k in samples[0]}

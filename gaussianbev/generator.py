@@ -1,0 +1,184 @@
+"""The 3D gaussian generator (paper Sec. 3.2): one gaussian per feature-map pixel of every camera.
+
+Image backbone + Simple-BEV neck give F (N, C_F, H/8, W/8); six light heads (two Conv-BN-ReLU and an
+output conv each) predict disparity, 3D offset, allocentric rotation, scale, opacity and embedding;
+`decode_gaussians` turns them into ego-frame gaussians with each camera's K and cam2ego, which are
+inputs (never baked in), so one exported generator serves any rig.
+
+Conventions: K maps camera points onto the continuous pixel coordinates of the network input
+(pixel j spans [j, j+1)); feature pixel (r, c) sits at input pixel (8c + 4, 8r + 4). The camera's
+focal f_n in eq. 1 is the mean of fx and fy. Quaternions are (w, x, y, z).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .backbones import build_backbone
+from .config import ModelConfig
+from .neck import SimpleBevNeck
+from .quaternion import matrix_to_quat, quat_from_z_to, quat_multiply, quat_normalize
+
+FEATURE_STRIDE = 8  # input pixels per feature pixel (backbone stride-8 output, Simple-BEV neck)
+
+
+class Gaussians(NamedTuple):
+    """M = N * H_F * W_F gaussians in (camera, row, column) order, ego frame."""
+
+    positions: torch.Tensor  # (M, 3) metres
+    scales: torch.Tensor  # (M, 3) metres, along the gaussian's own axes
+    rotations: torch.Tensor  # (M, 4) unit quaternions w, x, y, z (gaussian axes -> ego)
+    opacities: torch.Tensor  # (M, 1) in (0, 1)
+    features: torch.Tensor  # (M, C)
+
+
+def inverse_3x3(m: torch.Tensor) -> torch.Tensor:
+    """Inverse of (..., 3, 3) matrices by the adjugate: branch-free and exportable (no linalg op)."""
+    a, b, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    d, e, f = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    g, h, i = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    adj = torch.stack(
+        [
+            e * i - f * h, c * h - b * i, b * f - c * e,
+            f * g - d * i, a * i - c * g, c * d - a * f,
+            d * h - e * g, b * g - a * h, a * e - b * d,
+        ],
+        dim=-1,
+    ).reshape(m.shape)
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    return adj / det[..., None, None]
+
+
+def pixel_rays(k: torch.Tensor, h_f: int, w_f: int, stride: int = FEATURE_STRIDE) -> torch.Tensor:
+    """K^-1 [u, v, 1] (N, H_F, W_F, 3) at every feature pixel's centre in input-image coordinates."""
+    dtype, device = k.dtype, k.device
+    v = torch.arange(h_f, dtype=dtype, device=device) * stride + stride / 2
+    u = torch.arange(w_f, dtype=dtype, device=device) * stride + stride / 2
+    vv, uu = torch.meshgrid(v, u, indexing="ij")
+    uv1 = torch.stack([uu, vv, torch.ones_like(uu)], dim=-1)  # (H_F, W_F, 3)
+    k_inv = inverse_3x3(k)  # (N, 3, 3)
+    return torch.einsum("nij,hwj->nhwi", k_inv, uv1)
+
+
+def decode_gaussians(
+    disparity: torch.Tensor,
+    offset: torch.Tensor | None,
+    allo_rotation: torch.Tensor | None,
+    scale: torch.Tensor,
+    opacity: torch.Tensor,
+    embedding: torch.Tensor,
+    k: torch.Tensor,
+    cam2ego: torch.Tensor,
+    ref_focal: float,
+    disparity_eps: float,
+) -> tuple[Gaussians, torch.Tensor]:
+    """Activated head outputs (N, *, H_F, W_F) + calibration -> (ego-frame Gaussians, depth (N, H_F, W_F)).
+
+    disparity in (0, 1) (post-sigmoid), offset metres in the camera frame (None = zero), allocentric
+    rotation (N, 4, ...) unit quaternions (None = identity), scale > 0, opacity in (0, 1).
+    """
+    n, _, h_f, w_f = disparity.shape
+    d = disparity[:, 0].clamp(disparity_eps, 1.0 - disparity_eps)
+    f_n = 0.5 * (k[:, 0, 0] + k[:, 1, 1])  # (N,)
+    z = (f_n[:, None, None] / ref_focal) * (1.0 / d - 1.0)  # eq. 1
+
+    rays = pixel_rays(k, h_f, w_f)  # (N, H_F, W_F, 3)
+    p_cam = z[..., None] * rays  # eq. 2: K^-1 [z u, z v, z]
+    if offset is not None:
+        p_cam = p_cam + offset.permute(0, 2, 3, 1)  # eq. 3
+    rot, trans = cam2ego[:, :3, :3], cam2ego[:, :3, 3]
+    p_ego = torch.einsum("nij,nhwj->nhwi", rot, p_cam) + trans[:, None, None, :]  # eq. 4
+
+    q_ray = quat_from_z_to(rays)  # rotates [0, 0, 1] onto the pixel's optical ray
+    if allo_rotation is not None:
+        q_cam = quat_multiply(q_ray, allo_rotation.permute(0, 2, 3, 1))  # eq. 5: q_e = q_ray q_a
+    else:
+        q_cam = q_ray  # Table 4 ablation: identity allocentric rotation
+    q_r = matrix_to_quat(rot)  # (N, 4) camera-to-ego rotation
+    q_ego = quat_normalize(quat_multiply(q_r[:, None, None, :], q_cam))  # eq. 6: q_w = q_R q_e
+
+    def flat(t: torch.Tensor) -> torch.Tensor:  # (N, H, W, k) -> (N*H*W, k) in camera, row, column order
+        return t.reshape(n * h_f * w_f, t.shape[-1])
+
+    def flat_chw(t: torch.Tensor) -> torch.Tensor:
+        return flat(t.permute(0, 2, 3, 1))
+
+    g = Gaussians(flat(p_ego), flat_chw(scale), flat(q_ego), flat_chw(opacity), flat_chw(embedding))
+    return g, z
+
+
+def _conv_bn_relu(cin: int, cout: int) -> list[nn.Module]:
+    return [nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
+
+
+class GaussianHead(nn.Sequential):
+    """Two Conv-BN-ReLU blocks and a 1x1 output conv (paper Sec. 4.1, "light" prediction heads)."""
+
+    def __init__(self, cin: int, hidden: int, cout: int, bias: tuple[float, ...] | None = None,
+                 weight_gain: float = 1.0) -> None:
+        out = nn.Conv2d(hidden, cout, 1)
+        super().__init__(*_conv_bn_relu(cin, hidden), *_conv_bn_relu(hidden, hidden), out)
+        with torch.no_grad():
+            out.weight.mul_(weight_gain)
+            if bias is not None:
+                out.bias.copy_(torch.tensor(bias, dtype=out.bias.dtype))
+
+
+class GaussianGenerator(nn.Module):
+    """images (N, 3, H, W) ImageNet-normalised, K (N, 3, 3), cam2ego (N, 4, 4) -> (Gaussians, depth)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.ref_focal = float(cfg.ref_focal)
+        self.disparity_eps = float(cfg.disparity_eps)
+        self.backbone = build_backbone(cfg.backbone)
+        self.neck = SimpleBevNeck(self.backbone.channels_s8, self.backbone.channels_s16, cfg.neck_hidden,
+                                  cfg.neck_channels)
+        c_f, hid = cfg.neck_channels, cfg.head_hidden
+        # Initial state: d = 0.5 (z = f_n / f, ~10 m for the presets' ref_focal), opacity 0.5,
+        # scales ~ scale_init, identity allocentric rotation, ~zero offset (small output weights).
+        self.disparity_head = GaussianHead(c_f, hid, 1, bias=(0.0,))
+        self.offset_head = GaussianHead(c_f, hid, 3, bias=(0.0,) * 3, weight_gain=0.1) if cfg.offset_head else None
+        self.rotation_head = (
+            GaussianHead(c_f, hid, 4, bias=(1.0, 0.0, 0.0, 0.0), weight_gain=0.1) if cfg.rotation_head else None
+        )
+        self.scale_head = GaussianHead(c_f, hid, 3, bias=(cfg.scale_init,) * 3, weight_gain=0.1)
+        self.opacity_head = GaussianHead(c_f, hid, 1, bias=(0.0,))
+        self.embedding_head = GaussianHead(c_f, hid, cfg.embed_dim)
+
+    def image_features(self, images: torch.Tensor) -> torch.Tensor:
+        """F (N, C_F, H/8, W/8)."""
+        return self.neck(*self.backbone(images))
+
+    def forward(self, images: torch.Tensor, k: torch.Tensor, cam2ego: torch.Tensor) -> tuple[Gaussians, torch.Tensor]:
+        feats = self.image_features(images)
+        offset = self.offset_head(feats) if self.offset_head is not None else None
+        allo = F.normalize(self.rotation_head(feats), dim=1) if self.rotation_head is not None else None
+        return decode_gaussians(
+            disparity=torch.sigmoid(self.disparity_head(feats)),
+            offset=offset,
+            allo_rotation=allo,
+            scale=self.scale_head(feats).abs(),
+            opacity=torch.sigmoid(self.opacity_head(feats)),
+            embedding=self.embedding_head(feats),
+            k=k,
+            cam2ego=cam2ego,
+            ref_focal=self.ref_focal,
+            disparity_eps=self.disparity_eps,
+        )
+
+
+class GeneratorExport(nn.Module):
+    """Export face of the generator: returns exactly (positions, scales, rotations, opacities, features)."""
+
+    def __init__(self, generator: GaussianGenerator) -> None:
+        super().__init__()
+        self.generator = generator
+
+    def forward(self, images: torch.Tensor, k: torch.Tensor, cam2ego: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        gaussians, _ = self.generator(images, k, cam2ego)
+        return tuple(gaussians)

@@ -1,0 +1,117 @@
+"""Training losses: L = L_sem + L_sem^early + lambda_depth L_depth (paper eq. 9).
+
+L_sem (eq. 7) is Simple-BEV's / FIERY's: BCE on the segmentation logits (pos_weight 2.13),
+balanced MSE on sigmoid(centerness) and L1 on offsets over object pixels, balanced by learned
+uncertainty weights (Kendall et al.) as in Simple-BEV:
+  10 e^-w_seg L_bce + 0.5 w_seg + 0.5 e^-w_ctr L_ctr + 0.5 w_ctr + 0.5 e^-w_off L_off + 0.5 w_off.
+The weights are parameters of this module: they go to the optimizer and into the checkpoint.
+L_depth (eq. 8) = |log z - log z*| over feature pixels with known ground-truth depth.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+POS_WEIGHT = 2.13  # Simple-BEV's BCE positive weight
+BCE_FACTOR = 10.0  # Simple-BEV scales the (uncertainty-weighted) segmentation loss by 10
+MIN_DEPTH = 1e-3  # metres; predictions are clamped before the log
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of x over mask > 0 (weighted by mask); 0 (with a gradient path) when the mask is empty."""
+    mask = mask.to(x.dtype)
+    return (x * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+def bce_loss(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, pos_weight: float = POS_WEIGHT) -> torch.Tensor:
+    """Per-pixel BCE over all classes, averaged over valid pixels (ignored pixels weigh 0)."""
+    pw = torch.tensor(pos_weight, dtype=logits.dtype, device=logits.device)
+    per_pixel = F.binary_cross_entropy_with_logits(logits, target, reduction="none", pos_weight=pw)
+    return masked_mean(per_pixel, valid)
+
+
+def balanced_mse_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Simple-BEV's centerness loss: mean of the MSE over positives (> 0.5) and over negatives."""
+    mse = (pred - target) ** 2
+    pos = (target > 0.5).to(mse.dtype) * valid
+    neg = (target < 0.5).to(mse.dtype) * valid
+    return 0.5 * (masked_mean(mse, pos) + masked_mean(mse, neg))
+
+
+def offset_loss(pred: torch.Tensor, target: torch.Tensor, object_mask: torch.Tensor) -> torch.Tensor:
+    """L1 over the two offset components, averaged over object pixels."""
+    return masked_mean((pred - target).abs().sum(dim=1, keepdim=True), object_mask)
+
+
+def depth_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Eq. 8: |log z - log z*| averaged over pixels whose ground-truth depth is known (> 0)."""
+    known = target > 0
+    diff = (torch.log(pred.clamp_min(MIN_DEPTH)) - torch.log(target.clamp_min(MIN_DEPTH))).abs()
+    return masked_mean(diff, known)
+
+
+class UncertaintyWeights(nn.Module):
+    """Kendall et al.'s learned log-variances for one set of heads (seg, centerness, offset)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seg = nn.Parameter(torch.zeros(()))
+        self.center = nn.Parameter(torch.zeros(()))
+        self.offset = nn.Parameter(torch.zeros(()))
+
+    def forward(self, l_bce: torch.Tensor, l_ctr: torch.Tensor, l_off: torch.Tensor) -> torch.Tensor:
+        # Eq. 7 with lambda = the learned uncertainty factors (Simple-BEV's constants).
+        return (BCE_FACTOR * torch.exp(-self.seg) * l_bce + 0.5 * self.seg
+                + 0.5 * torch.exp(-self.center) * l_ctr + 0.5 * self.center
+                + 0.5 * torch.exp(-self.offset) * l_off + 0.5 * self.offset)
+
+
+class GaussianBeVLoss(nn.Module):
+    """The training objective for a model output dict and a batch from `gaussianbev.data.collate`."""
+
+    def __init__(self, early_supervision: bool = True, depth_supervision: bool = True, lambda_depth: float = 1.0,
+                 object_channels: tuple[int, ...] = (0, 1)) -> None:
+        super().__init__()
+        self.main = UncertaintyWeights()
+        self.early = UncertaintyWeights() if early_supervision else None
+        self.depth_supervision = depth_supervision
+        self.lambda_depth = float(lambda_depth)
+        self.object_channels = list(object_channels)
+
+    @classmethod
+    def from_config(cls, cfg) -> "GaussianBeVLoss":
+        return cls(cfg.early_supervision, cfg.depth_supervision, cfg.lambda_depth)
+
+    def semantic(self, seg, center, offset, batch, weights: UncertaintyWeights) -> tuple[torch.Tensor, dict]:
+        """Eq. 7 for one set of heads; components returned detached for logging."""
+        masks, valid = batch["masks"], batch["valid"]
+        inst = batch["has_instance"].to(masks.dtype).view(-1, 1, 1, 1)
+        valid_all = valid.amin(dim=1, keepdim=True)  # cells valid for every class
+        objects = masks[:, self.object_channels].amax(dim=1, keepdim=True) * valid[:, self.object_channels].amin(
+            dim=1, keepdim=True)
+        l_bce = bce_loss(seg, masks, valid)
+        l_ctr = balanced_mse_loss(torch.sigmoid(center), batch["center"], valid_all * inst)
+        l_off = offset_loss(offset, batch["offset"], objects * inst)
+        total = weights(l_bce, l_ctr, l_off)
+        return total, {"bce": l_bce.detach(), "center": l_ctr.detach(), "offset": l_off.detach()}
+
+    def forward(self, out: dict, batch: dict) -> tuple[torch.Tensor, dict[str, float]]:
+        """(total loss, {component: float}) for logging."""
+        total, parts = self.semantic(out["seg"], out["center"], out["offset"], batch, self.main)
+        logs = {f"sem_{k}": v for k, v in parts.items()}
+        logs["sem"] = total.detach()
+        if self.early is not None:
+            if "early_seg" not in out:
+                raise ValueError("early supervision is enabled but the model returned no early_seg")
+            early, parts = self.semantic(out["early_seg"], out["early_center"], out["early_offset"], batch, self.early)
+            total = total + early
+            logs.update({f"early_{k}": v for k, v in parts.items()})
+            logs["early"] = early.detach()
+        if self.depth_supervision:
+            l_depth = depth_loss(out["depth"], batch["depth"].to(out["depth"].dtype))
+            total = total + self.lambda_depth * l_depth  # eq. 9
+            logs["depth"] = l_depth.detach()
+        logs["total"] = total.detach()
+        return total, {k: float(v) for k, v in logs.items()}

@@ -1,0 +1,149 @@
+"""Seeded scene-dir generation: `generate_scene_dir(out, frames, seed)` is what `gbev synth` runs.
+
+Frame i is a pure function of (seed, i, parameters): its random stream is SeedSequence([seed, i]),
+so output is byte-identical for a seed whatever the number of worker processes. The dir is built
+next to `out` under a temporary name and renamed into place at the end: an interrupted run never
+leaves a half-written scene dir.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import shutil
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from gaussianbev.runtime.bev_grid import BevGrid
+from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.scene_format import Calib, write_calib, write_frame
+
+from .ground_truth import bev_ground_truth
+from .renderer import Frame, Renderer
+from .rig import DEFAULT_HEIGHT, DEFAULT_WIDTH, make_rig
+from .world import World, random_world
+
+SYNTH_VERSION = "1"
+
+
+@dataclass(frozen=True)
+class SynthParams:
+    width: int = DEFAULT_WIDTH
+    height: int = DEFAULT_HEIGHT
+    grid: BevGrid = field(default_factory=BevGrid)
+    jpeg_quality: int = 92
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["grid"] = self.grid.to_dict()
+        return d
+
+
+def frame_id(index: int) -> str:
+    return f"{index:06d}"
+
+
+def frame_rng(seed: int, index: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(index)]))
+
+
+_RENDERERS: dict[tuple[int, int], Renderer] = {}
+
+
+def renderer_for(width: int, height: int) -> Renderer:
+    """The per-process renderer of the synthetic rig at this image size (its ray tables are cached)."""
+    key = (width, height)
+    if key not in _RENDERERS:
+        _RENDERERS[key] = Renderer(make_rig(width, height))
+    return _RENDERERS[key]
+
+
+def synthesize(world: World, renderer: Renderer, grid: BevGrid, rng: np.random.Generator) -> tuple[Frame, dict]:
+    """Render a world and compute its ground truth."""
+    frame = renderer.render(world, rng)
+    return frame, bev_ground_truth(world, grid, frame.visibility, frame.depth)
+
+
+def make_frame(seed: int, index: int, params: SynthParams = SynthParams()) -> tuple[World, Frame, dict]:
+    """Frame `index` of the scene generated from `seed`: its world, rendering and ground truth."""
+    rng = frame_rng(seed, index)
+    renderer = renderer_for(params.width, params.height)
+    world = random_world(rng, len(renderer.cameras))
+    frame, gt = synthesize(world, renderer, params.grid, rng)
+    return world, frame, gt
+
+
+def calib_for(params: SynthParams, seed: int, frames: int) -> Calib:
+    meta = {"generator": "gaussianbev.synth", "version": SYNTH_VERSION, "seed": int(seed), "frames": int(frames),
+            "params": params.to_dict()}
+    return Calib(cameras=make_rig(params.width, params.height), bev_grid=params.grid, meta=meta)
+
+
+def _write_one(args) -> int:
+    root, seed, index, params = args
+    cv2.setNumThreads(1)
+    _, frame, gt = make_frame(seed, index, params)
+    calib = calib_for(params, seed, 0)
+    write_frame(root, calib, frame_id(index), frame.images, gt, jpeg_quality=params.jpeg_quality)
+    return index
+
+
+def _prepare_out(out: Path, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            raise UserError(f"{out}: directory exists and is not empty (pass --overwrite to replace it)")
+        if not (out / "calib.json").is_file():
+            raise UserError(f"{out}: not a scene dir (no calib.json); refusing to overwrite it")
+
+
+def generate_scene_dir(
+    out: str | os.PathLike,
+    frames: int,
+    seed: int = 0,
+    params: SynthParams = SynthParams(),
+    workers: int = 1,
+    overwrite: bool = False,
+    on_frame: Callable[[int], None] | None = None,
+) -> dict:
+    """Write a scene dir of `frames` synthetic frames; returns {frames, seconds, fps, out}."""
+    out = Path(out)
+    if frames < 1:
+        raise UserError(f"--frames must be at least 1, got {frames}")
+    if workers < 1:
+        raise UserError(f"--workers must be at least 1, got {workers}")
+    _prepare_out(out, overwrite)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    os.chmod(tmp, 0o755)
+    t0 = time.perf_counter()
+    try:
+        write_calib(tmp / "calib.json", calib_for(params, seed, frames))
+        jobs = [(str(tmp), seed, i, params) for i in range(frames)]
+        if workers == 1 or frames == 1:
+            for job in jobs:
+                _write_one(job)
+                if on_frame:
+                    on_frame(job[2])
+        else:
+            ctx = mp.get_context("spawn")  # no fork: the caller may hold torch / OpenMP threads
+            with ProcessPoolExecutor(max_workers=min(workers, frames), mp_context=ctx) as pool:
+                for i in pool.map(_write_one, jobs, chunksize=1):
+                    if on_frame:
+                        on_frame(i)
+        if out.exists():
+            shutil.rmtree(out) if any(out.iterdir()) else out.rmdir()
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    seconds = time.perf_counter() - t0
+    return {"frames": frames, "seconds": seconds, "fps": frames / seconds, "out": str(out)}

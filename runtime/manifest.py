@@ -1,0 +1,241 @@
+"""The model directory's `manifest.json`: what the runtime needs to run an export, and nothing torch-specific.
+
+A model directory holds `generator.onnx`, `head.onnx` and this manifest. The manifest pins the input
+rule (size, resize/crop, normalisation), the BeV grid, the classes, the rasterizer constants, the ONNX
+graphs' input/output names and a sha256 of every file, so a runtime can refuse a directory that was
+edited, truncated or written by another version instead of producing silently wrong masks.
+Pure Python (json + hashlib): `gbev export` writes it, `Pipeline` reads it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import inspect
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from . import splat_constants
+from .bev_grid import CLASSES, BevGrid
+from .errors import UserError
+from .fileio import atomic_write_bytes
+from .preprocess import IMAGENET_MEAN_RGB, IMAGENET_STD_RGB, plan_resize_crop
+
+MANIFEST_FORMAT = "gaussianbev-model/1"
+MANIFEST_NAME = "manifest.json"
+GENERATOR_FILE = "generator.onnx"
+HEAD_FILE = "head.onnx"
+
+# Graph interfaces (names are part of the format: the runtime feeds and reads them by name).
+GENERATOR_INPUTS = ("images", "K", "cam2ego")
+GENERATOR_OUTPUTS = ("positions", "scales", "rotations", "opacities", "features")
+HEAD_INPUTS = ("bev",)
+HEAD_OUTPUTS = ("seg", "center", "offset")
+
+# The one resize/crop rule the runtime implements (`preprocess.prepare_frame`): scale so the output
+# is covered, centre horizontally, keep the bottom rows. Read from plan_resize_crop's defaults so the
+# manifest cannot drift from the code that applies it.
+RESIZE_RULE = "cover"
+_PLAN_DEFAULTS = inspect.signature(plan_resize_crop).parameters
+CROP_X = float(_PLAN_DEFAULTS["crop_x"].default)
+CROP_Y = float(_PLAN_DEFAULTS["crop_y"].default)
+
+_REQUIRED = (
+    "format", "input", "bev_grid", "classes", "embed_dim", "feature_hw", "num_gaussians_per_camera",
+    "rasterizer", "opset", "versions", "files", "config", "graphs",
+)
+
+
+def rasterizer_constants() -> dict[str, float]:
+    """The splatting contract's constants (`splat_constants`), as the manifest records them."""
+    return {k: float(v) for k, v in sorted(vars(splat_constants).items()) if k.isupper() and isinstance(v, (int, float))}
+
+
+class ModelDirError(UserError):
+    """A model directory that is missing, incomplete, corrupt or of an unknown format."""
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    """How camera images become network input: the training-time validation rule."""
+
+    height: int
+    width: int
+    resize: str = RESIZE_RULE
+    crop_x: float = CROP_X
+    crop_y: float = CROP_Y
+    mean: tuple[float, float, float] = IMAGENET_MEAN_RGB
+    std: tuple[float, float, float] = IMAGENET_STD_RGB
+    channel_order: str = "RGB"
+    layout: str = "NCHW"
+    dtype: str = "float32"
+
+    def to_dict(self) -> dict:
+        return {
+            "height": self.height, "width": self.width, "resize": self.resize, "crop_x": self.crop_x,
+            "crop_y": self.crop_y, "mean": list(self.mean), "std": list(self.std),
+            "channel_order": self.channel_order, "layout": self.layout, "dtype": self.dtype,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "InputSpec":
+        return cls(
+            height=int(d["height"]), width=int(d["width"]), resize=str(d["resize"]),
+            crop_x=float(d["crop_x"]), crop_y=float(d["crop_y"]),
+            mean=tuple(float(v) for v in d["mean"]), std=tuple(float(v) for v in d["std"]),
+            channel_order=str(d["channel_order"]), layout=str(d["layout"]), dtype=str(d["dtype"]),
+        )
+
+    def runtime_mismatch(self) -> str | None:
+        """Why `prepare_frame` cannot reproduce this rule, or None when it does exactly."""
+        ours = InputSpec(self.height, self.width)
+        for key in ("resize", "crop_x", "crop_y", "channel_order", "layout", "dtype"):
+            if getattr(self, key) != getattr(ours, key):
+                return f"input {key} {getattr(self, key)!r} (this runtime implements {getattr(ours, key)!r})"
+        for key in ("mean", "std"):
+            if any(abs(a - b) > 1e-9 for a, b in zip(getattr(self, key), getattr(ours, key))):
+                return f"input {key} {list(getattr(self, key))} (this runtime implements {list(getattr(ours, key))})"
+        return None
+
+
+@dataclass
+class Manifest:
+    input: InputSpec
+    bev_grid: BevGrid
+    embed_dim: int
+    feature_hw: tuple[int, int]
+    rasterizer: dict
+    opset: int
+    versions: dict
+    files: dict[str, str]
+    config: dict
+    classes: tuple[str, ...] = CLASSES
+    graphs: dict = field(
+        default_factory=lambda: {
+            "generator": {"file": GENERATOR_FILE, "inputs": list(GENERATOR_INPUTS), "outputs": list(GENERATOR_OUTPUTS)},
+            "head": {"file": HEAD_FILE, "inputs": list(HEAD_INPUTS), "outputs": list(HEAD_OUTPUTS)},
+        }
+    )
+    parity: dict = field(default_factory=dict)
+    format: str = MANIFEST_FORMAT
+
+    @property
+    def num_gaussians_per_camera(self) -> int:
+        return self.feature_hw[0] * self.feature_hw[1]
+
+    def to_dict(self) -> dict:
+        return {
+            "format": self.format,
+            "input": self.input.to_dict(),
+            "bev_grid": self.bev_grid.to_dict(),
+            "classes": list(self.classes),
+            "embed_dim": self.embed_dim,
+            "feature_hw": list(self.feature_hw),
+            "num_gaussians_per_camera": self.num_gaussians_per_camera,
+            "rasterizer": self.rasterizer,
+            "opset": self.opset,
+            "graphs": self.graphs,
+            "versions": self.versions,
+            "files": dict(sorted(self.files.items())),
+            "config": self.config,
+            "parity": self.parity,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict, path: Path) -> "Manifest":
+        if not isinstance(d, dict):
+            raise ModelDirError(f"{path}: top level must be a JSON object")
+        if d.get("format") != MANIFEST_FORMAT:
+            raise ModelDirError(
+                f"{path}: unknown model format {d.get('format')!r} (this runtime reads {MANIFEST_FORMAT!r}; "
+                "re-export the checkpoint with this version's `gbev export`)"
+            )
+        missing = [k for k in _REQUIRED if k not in d]
+        if missing:
+            raise ModelDirError(f"{path}: manifest lacks key '{missing[0]}'")
+        try:
+            m = cls(
+                input=InputSpec.from_dict(d["input"]),
+                bev_grid=BevGrid.from_dict(d["bev_grid"]),
+                embed_dim=int(d["embed_dim"]),
+                feature_hw=(int(d["feature_hw"][0]), int(d["feature_hw"][1])),
+                rasterizer={str(k): float(v) for k, v in d["rasterizer"].items()},
+                opset=int(d["opset"]),
+                versions=dict(d["versions"]),
+                files={str(k): str(v) for k, v in d["files"].items()},
+                config=dict(d["config"]),
+                classes=tuple(str(c) for c in d["classes"]),
+                graphs=dict(d["graphs"]),
+                parity=dict(d.get("parity", {})),
+            )
+        except (KeyError, TypeError, ValueError, IndexError) as e:
+            raise ModelDirError(f"{path}: malformed manifest ({type(e).__name__}: {e})") from None
+        if m.num_gaussians_per_camera != d["num_gaussians_per_camera"]:
+            raise ModelDirError(f"{path}: num_gaussians_per_camera does not match feature_hw {list(m.feature_hw)}")
+        if m.classes != CLASSES:
+            raise ModelDirError(f"{path}: classes {list(m.classes)} differ from this runtime's {list(CLASSES)}")
+        ours = rasterizer_constants()
+        if set(m.rasterizer) != set(ours) or any(abs(m.rasterizer[k] - ours[k]) > 1e-12 for k in ours):
+            raise ModelDirError(
+                f"{path}: rasterizer constants {m.rasterizer} differ from this runtime's splatter {ours}; "
+                "the model was trained for another splatting contract"
+            )
+        why = m.input.runtime_mismatch()
+        if why:
+            raise ModelDirError(f"{path}: unsupported {why}")
+        expected = {
+            "generator": (GENERATOR_FILE, GENERATOR_INPUTS, GENERATOR_OUTPUTS),
+            "head": (HEAD_FILE, HEAD_INPUTS, HEAD_OUTPUTS),
+        }
+        for name in m.files:
+            if Path(name).name != name or name in (".", "..", MANIFEST_NAME):
+                raise ModelDirError(f"{path}: 'files' entry {name!r} is not a plain file name of the model directory")
+        for name, (file, inputs, outputs) in expected.items():
+            g = m.graphs.get(name)
+            if not isinstance(g, dict) or g.get("file") != file or tuple(g.get("inputs", ())) != inputs \
+                    or tuple(g.get("outputs", ())) != outputs:
+                raise ModelDirError(f"{path}: graph '{name}' interface differs from {file} {list(inputs)} -> {list(outputs)}")
+            if file not in m.files:
+                raise ModelDirError(f"{path}: 'files' has no sha256 for {file}")
+        return m
+
+
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_manifest(model_dir: str | os.PathLike, manifest: Manifest) -> Path:
+    """Hash every listed file as it is now on disk, then write manifest.json atomically."""
+    model_dir = Path(model_dir)
+    manifest.files = {name: sha256_file(model_dir / name) for name in sorted(manifest.files)}
+    path = model_dir / MANIFEST_NAME
+    atomic_write_bytes(path, (json.dumps(manifest.to_dict(), indent=2) + "\n").encode())
+    return path
+
+
+def read_manifest(model_dir: str | os.PathLike, verify: bool = True) -> Manifest:
+    """Parse and check a model directory; with `verify`, every file must exist with its recorded sha256."""
+    model_dir = Path(model_dir)
+    if not model_dir.is_dir():
+        raise ModelDirError(f"{model_dir}: model directory not found")
+    path = model_dir / MANIFEST_NAME
+    if not path.is_file():
+        raise ModelDirError(f"{path}: not found (is {model_dir} a directory written by `gbev export`?)")
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ModelDirError(f"{path}: not valid JSON ({e})") from None
+    m = Manifest.from_dict(d, path)
+    if verify:
+        for name, digest in sorted(m.files.items()):
+            f = model_dir / name
+            if not f.is_file():
+                raise ModelDirError(f"{f}: listed in {MANIFEST_NAME} but missing")
+            if sha256_file(f) != digest:
+                raise ModelDirError(f"{f}: sha256 does not match {MANIFEST_NAME} (file modified or corrupt)")
+    return m

@@ -1,0 +1,153 @@
+"""`gbev infer`: single frame and batch outputs, a corrupt image in a batch, reruns, and user errors."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from exported_model import exported, write_scene
+from gaussianbev.cli.infer_cmd import parse_frames
+from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.pipeline import Pipeline
+from gaussianbev.runtime.scene_format import SceneDir
+from gaussianbev.runtime.visualize import CLASS_COLORS
+
+
+def run_cli(args, capsys):
+    from gaussianbev.cli.main import main
+
+    old = sys.argv
+    sys.argv = ["gbev", *map(str, args)]
+    try:
+        main()
+        code = 0
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    finally:
+        sys.argv = old
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scene")
+    write_scene(root, 4)
+    return root
+
+
+@pytest.fixture(scope="module")
+def model_dir():
+    return exported().model_dir
+
+
+def test_single_frame_png_and_npz_match_the_pipeline(scene, model_dir, tmp_path, capsys):
+    out = tmp_path / "bev.png"
+    code, stdout, err = run_cli(["infer", "--scene-dir", scene, "--out", out, "--model", model_dir, "--frames", "1:2",
+                                 "--save-npz", "--splat", "numpy"], capsys)
+    assert code == 0, err
+    assert stdout.startswith("1 frames in ") and "frames/s" in stdout
+    img = cv2.imread(str(out))
+    assert img is not None and img.shape[1] > img.shape[0] > 400  # BeV panel plus the camera mosaic
+    with np.load(tmp_path / "bev.npz") as z:
+        probs, masks, grid = z["probs"], z["masks"], z["grid"]
+    sd = SceneDir(scene)
+    ref = Pipeline(model_dir, splat="numpy").run(sd.load_images("000001"), sd.calib)
+    np.testing.assert_array_equal(probs, ref.probs)
+    np.testing.assert_array_equal(masks, ref.masks.astype(np.uint8))
+    np.testing.assert_array_equal(grid, ref.grid.as_array())
+    # the PNG shows the predicted classes: the vehicle colour appears iff some vehicle cell is on
+    bev = img[:, :400]
+    has_vehicle_px = bool((np.abs(bev.astype(int) - CLASS_COLORS["vehicle"]).sum(-1) < 10).any())
+    assert has_vehicle_px == bool(ref.masks[0].any())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bev.npz", "bev.png"]  # no temp files left
+
+
+def test_no_mosaic_is_the_bev_panel_alone(scene, model_dir, tmp_path, capsys):
+    out = tmp_path / "bev.png"
+    code, _, err = run_cli(["infer", "--scene-dir", scene, "--out", out, "--model", model_dir, "--frames", "0",
+                            "--no-mosaic", "--splat", "numpy", "--threads", "1"], capsys)
+    assert code == 0, err
+    img = cv2.imread(str(out))
+    assert img.shape[1] == 400  # 20 cells x 20 px, no mosaic beside it
+
+
+def test_batch_with_a_corrupt_image_reruns_and_overwrite(model_dir, tmp_path, capsys):
+    scene = tmp_path / "scene"
+    write_scene(scene, 4, ext=".jpg")
+    bad = scene / "CAM_BACK" / "000002.jpg"
+    bad.write_bytes(b"\xff\xd8 this is not a jpeg")
+    out = tmp_path / "out"
+    args = ["infer", "--scene-dir", scene, "--out", out, "--model", model_dir, "--save-npz", "--splat", "numpy"]
+    code, stdout, err = run_cli(args, capsys)
+    assert code == 1
+    assert f"frame 000002: {bad}: not a decodable image (corrupt or unsupported)" in err
+    assert sorted(p.name for p in out.iterdir()) == [f"00000{i}.{e}" for i in (0, 1, 3) for e in ("npz", "png")]
+    assert stdout.startswith("3 frames in ") and "1 failed: 000002" in stdout
+    stamp = os.stat(out / "000000.png").st_mtime_ns
+
+    code, stdout, err = run_cli(args, capsys)  # rerun: done frames are skipped, the bad one fails again
+    assert code == 1 and stdout.startswith("0 frames in ") and "3 skipped" in stdout
+    assert os.stat(out / "000000.png").st_mtime_ns == stamp
+
+    bad.unlink()  # fix the scene: a frame missing a camera image is reported, not fatal
+    code, stdout, err = run_cli(args + ["--overwrite", "--frames", "1:"], capsys)
+    assert code == 1
+    assert "frame 000002: " in err and "frame 000002 has no CAM_BACK image" in err
+    assert stdout.startswith("2 frames in ")
+    assert os.stat(out / "000000.png").st_mtime_ns == stamp  # outside --frames 1:
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+
+
+@pytest.mark.parametrize("case", ["no_scene", "no_calib", "frames_syntax", "frames_empty", "png_many", "no_model",
+                                  "bad_model", "provider", "splat"])
+def test_user_errors(case, scene, model_dir, tmp_path, capsys):
+    args = {"--scene-dir": scene, "--out": tmp_path / "out", "--model": model_dir}
+    if case == "no_scene":
+        args["--scene-dir"] = tmp_path / "nope"
+        expect = f"{tmp_path / 'nope'}: scene dir not found"
+    elif case == "no_calib":
+        (tmp_path / "empty").mkdir()
+        args["--scene-dir"] = tmp_path / "empty"
+        expect = f"{tmp_path / 'empty' / 'calib.json'}: calibration file not found"
+    elif case == "frames_syntax":
+        args["--frames"] = "1-3"
+        expect = "--frames '1-3': expected A:B, A:, :B or A"
+    elif case == "frames_empty":
+        args["--frames"] = "10:20"
+        expect = "--frames 10:20: selects no frame of the 4 in"
+    elif case == "png_many":
+        args["--out"] = tmp_path / "x.png"
+        expect = f"{tmp_path / 'x.png'}: --out is a .png file but 4 frames are selected; give a directory"
+    elif case == "no_model":
+        del args["--model"]
+        expect = "--model is required"
+    elif case == "bad_model":
+        args["--model"] = tmp_path
+        expect = f"{tmp_path / 'manifest.json'}: not found"
+    elif case == "provider":
+        args["--provider"] = "tpu"
+        expect = "--provider 'tpu': choose from cpu, cuda, tensorrt, auto"
+    else:
+        args["--splat"] = "gpu"
+        expect = "--splat 'gpu': choose from numpy, numba, auto"
+    code, stdout, err = run_cli(["infer", *[x for kv in args.items() for x in kv]], capsys)
+    assert code == 2
+    assert err.startswith("error: ") and expect in err, err
+    assert len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_parse_frames():
+    assert parse_frames(None, 5) == slice(None)
+    assert list(range(10))[parse_frames("2:4", 10)] == [2, 3]
+    assert list(range(10))[parse_frames(":2", 10)] == [0, 1]
+    assert list(range(10))[parse_frames("-2:", 10)] == [8, 9]
+    assert list(range(10))[parse_frames("-1", 10)] == [9]
+    assert list(range(10))[parse_frames("12", 10)] == []
+    with pytest.raises(UserError):
+        parse_frames("a:b", 10)

@@ -1,0 +1,95 @@
+"""Loss values against hand computations; masks, empty masks and the uncertainty weighting."""
+
+import math
+
+import pytest
+import torch
+
+from gaussianbev.losses import (
+    BCE_FACTOR,
+    POS_WEIGHT,
+    GaussianBeVLoss,
+    balanced_mse_loss,
+    bce_loss,
+    depth_loss,
+    offset_loss,
+)
+
+
+def test_bce_pos_weight_and_ignored_pixels():
+    logits = torch.tensor([[[[0.0, 2.0], [-1.0, 5.0]]]])
+    target = torch.tensor([[[[1.0, 0.0], [1.0, 0.0]]]])
+    valid = torch.tensor([[[[1.0, 1.0], [1.0, 0.0]]]])  # the last pixel is ignored
+    sp = lambda x: math.log1p(math.exp(x))  # noqa: E731 softplus
+    expect = (POS_WEIGHT * sp(-0.0) + sp(2.0) + POS_WEIGHT * sp(1.0)) / 3
+    assert bce_loss(logits, target, valid).item() == pytest.approx(expect, rel=1e-6)
+    # changing the ignored pixel changes nothing
+    logits2 = logits.clone(); logits2[0, 0, 1, 1] = -50
+    assert bce_loss(logits2, target, valid).item() == pytest.approx(expect, rel=1e-6)
+
+
+def test_balanced_mse_and_offset():
+    pred = torch.tensor([[[[0.9, 0.2, 0.1, 0.0]]]])
+    gt = torch.tensor([[[[1.0, 0.0, 0.0, 0.0]]]])
+    valid = torch.ones_like(gt)
+    # positives: (0.1)^2; negatives: mean(0.04, 0.01, 0) -> 0.5 * (0.01 + 0.05/3)
+    assert balanced_mse_loss(pred, gt, valid).item() == pytest.approx(0.5 * (0.01 + 0.05 / 3), rel=1e-6)
+    off_p = torch.tensor([[[[1.0, 5.0]], [[-1.0, 5.0]]]])  # (1, 2, 1, 2)
+    off_g = torch.tensor([[[[0.5, 0.0]], [[0.0, 0.0]]]])
+    objects = torch.tensor([[[[1.0, 0.0]]]])
+    assert offset_loss(off_p, off_g, objects).item() == pytest.approx(1.5)
+    assert offset_loss(off_p, off_g, torch.zeros_like(objects)).item() == 0.0  # empty: 0, not NaN
+
+
+def test_depth_loss_log_ratio_ignores_unknown():
+    pred = torch.tensor([[[[10.0, 5.0], [3.0, 7.0]]]])
+    gt = torch.tensor([[[[5.0, 0.0], [3.0, 0.0]]]])  # sparse: two known pixels
+    assert depth_loss(pred, gt).item() == pytest.approx((math.log(2.0) + 0.0) / 2, rel=1e-6)
+    assert depth_loss(pred, torch.zeros_like(gt)).item() == 0.0
+
+
+def _batch(b=2, h=6, w=6, n=2):
+    torch.manual_seed(0)
+    masks = (torch.rand(b, 4, h, w) > 0.7).float()
+    return {
+        "masks": masks, "valid": torch.ones(b, 4, h, w), "center": torch.rand(b, 1, h, w),
+        "offset": torch.randn(b, 2, h, w), "has_instance": torch.ones(b), "depth": torch.rand(b, n, 3, 3) * 20,
+    }
+
+
+def _out(b=2, h=6, w=6, n=2, early=True):
+    out = {"seg": torch.randn(b, 4, h, w, requires_grad=True), "center": torch.randn(b, 1, h, w, requires_grad=True),
+           "offset": torch.randn(b, 2, h, w, requires_grad=True),
+           "depth": (torch.rand(b, n, 3, 3) * 20 + 0.5).requires_grad_()}
+    if early:
+        out.update({f"early_{k}": torch.randn_like(out[k], requires_grad=True) for k in ("seg", "center", "offset")})
+    return out
+
+
+def test_total_is_eq9_with_uncertainty_weights_and_gradients_reach_them():
+    batch, out = _batch(), _out()
+    crit = GaussianBeVLoss(early_supervision=True, depth_supervision=True, lambda_depth=0.7)
+    total, logs = crit(out, batch)
+    # zero log-variances: sem = 10 bce + 0.5 ctr + 0.5 off
+    assert logs["sem"] == pytest.approx(BCE_FACTOR * logs["sem_bce"] + 0.5 * logs["sem_center"] + 0.5 * logs["sem_offset"],
+                                        rel=1e-5)
+    assert logs["total"] == pytest.approx(logs["sem"] + logs["early"] + 0.7 * logs["depth"], rel=1e-5)
+    total.backward()
+    params = dict(crit.named_parameters())
+    assert set(params) == {f"{h}.{t}" for h in ("main", "early") for t in ("seg", "center", "offset")}
+    # d/dw (10 e^-w L + 0.5 w) at w = 0 is 0.5 - 10 L
+    assert params["main.seg"].grad.item() == pytest.approx(0.5 - BCE_FACTOR * logs["sem_bce"], rel=1e-4)
+    assert out["depth"].grad is not None and out["early_seg"].grad is not None
+
+
+def test_ablations_and_missing_instance_targets():
+    batch, out = _batch(), _out(early=False)
+    crit = GaussianBeVLoss(early_supervision=False, depth_supervision=False)
+    total, logs = crit(out, batch)
+    assert "early" not in logs and "depth" not in logs
+    assert logs["total"] == pytest.approx(logs["sem"], rel=1e-6)
+    batch["has_instance"] = torch.zeros(2)
+    _, logs = crit(out, batch)
+    assert logs["sem_center"] == 0.0 and logs["sem_offset"] == 0.0
+    with pytest.raises(ValueError, match="early_seg"):
+        GaussianBeVLoss(early_supervision=True)(out, batch)

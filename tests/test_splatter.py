@@ -1,0 +1,183 @@
+"""NumPy and numba splatters vs the torch rasterizer: parity, input hygiene, backend selection."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from gaussianbev.rasterizer import rasterize_bev
+from gaussianbev.runtime.bev_grid import BevGrid
+from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.splat_workload import bound_seconds, canonical_workload, matmul_rate
+from gaussianbev.runtime.splatter import get_splatter, splat_bev
+
+HAS_NUMBA = importlib.util.find_spec("numba") is not None
+needs_numba = pytest.mark.skipif(not HAS_NUMBA, reason="numba not installed (gaussianbev[fast])")
+
+SMALL = BevGrid(-10.0, 10.0, -12.0, 12.0, 0.5)  # 40 x 48, not a multiple of the 16-cell tile
+
+
+def random_scene(seed, m=300, c=8, grid=SMALL, margin=3.0):
+    rng = np.random.default_rng(seed)
+    pos = np.stack([rng.uniform(grid.x_min - margin, grid.x_max + margin, m),
+                    rng.uniform(grid.y_min - margin, grid.y_max + margin, m), rng.uniform(-2, 3, m)], -1)
+    sca = np.abs(rng.normal(size=(m, 3))) + 0.1
+    rot = rng.normal(size=(m, 4))
+    opa = rng.uniform(0, 1, (m, 1))
+    fea = rng.normal(size=(m, c))
+    return [a.astype(np.float32) for a in (pos, sca, rot, opa, fea)]
+
+
+def torch_bev(arrays, grid, dtype=torch.float32):
+    with torch.no_grad():
+        return rasterize_bev(*[torch.tensor(a, dtype=dtype) for a in arrays], grid).float().numpy()
+
+
+def backends():
+    return ["numpy"] + (["numba"] if HAS_NUMBA else [])
+
+
+@pytest.mark.parametrize("backend", backends())
+@pytest.mark.parametrize("seed", [0, 1])
+def test_matches_torch_on_random_scenes(backend, seed):
+    scene = random_scene(seed)
+    ref = torch_bev(scene, SMALL)
+    bev, stats = get_splatter(backend)(*scene, SMALL)
+    assert bev.dtype == np.float32 and bev.shape == ref.shape == (8, 40, 48)
+    assert np.abs(bev - ref).max() < 1e-4 * max(1.0, np.abs(ref).max())
+    assert stats.n_input == 300 and stats.n_dropped == 0
+    assert 0 < stats.n_culled_outside < 100  # the margin puts some squares off the grid
+    assert stats.pairs_composited > 10_000
+
+
+def test_matches_torch_on_generator_output():
+    from gaussianbev.config import get_preset
+    from gaussianbev.generator import GaussianGenerator
+    from gaussianbev.synth.rig import make_rig
+
+    torch.manual_seed(0)
+    cfg = get_preset("tiny")
+    gen = GaussianGenerator(cfg).eval()
+    cams = make_rig(cfg.input_w, cfg.input_h)
+    k = torch.tensor(np.stack([c.K for c in cams]), dtype=torch.float32)
+    t = torch.tensor(np.stack([c.cam2ego for c in cams]), dtype=torch.float32)
+    with torch.no_grad():
+        g, _ = gen(torch.randn(len(cams), 3, cfg.input_h, cfg.input_w), k, t)
+        ref = rasterize_bev(*g, cfg.bev).numpy()
+    arrays = [x.numpy() for x in g]
+    assert np.abs(ref).max() > 0.1
+    for name in backends():
+        bev, stats = get_splatter(name)(*arrays, cfg.bev)
+        assert np.abs(bev - ref).max() < 1e-4 * max(1.0, np.abs(ref).max()), name
+        assert stats.n_dropped == 0 and stats.pairs_composited > 1000
+
+
+@pytest.mark.parametrize("backend", backends())
+def test_empty_input(backend):
+    bev, stats = get_splatter(backend)(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)),
+                                       np.zeros((0, 1)), np.zeros((0, 5), np.float32), SMALL)
+    assert bev.shape == (5, 40, 48) and not bev.any()
+    assert stats.n_input == 0 and stats.pairs_composited == 0
+
+
+@pytest.mark.parametrize("backend", backends())
+def test_bad_gaussians_are_dropped_counted_and_never_propagated(backend):
+    scene = random_scene(2, m=60)
+    clean = [a[:50] for a in scene]
+    pos, sca, rot, opa, fea = (a.copy() for a in scene)
+    pos[50:] = pos[:10]
+    sca[50:] = sca[:10]
+    pos[50, 0], sca[51, 1], rot[52, 2], opa[53, 0], fea[54, 3] = np.nan, np.inf, np.nan, np.nan, -np.inf
+    rot[55] = 0.0  # zero quaternion: finite, but no rotation (degenerate)
+    opa[56, 0], opa[57, 0] = 0.0, -0.5  # non-positive opacity
+    pos[58, 1] = 1e30  # far outside
+    pos[59, 0] = -np.inf
+    bev, stats = get_splatter(backend)(pos, sca, rot, opa, fea, SMALL)
+    assert np.isfinite(bev).all()
+    ref, ref_stats = splat_bev(*clean, SMALL)
+    assert np.abs(bev - ref).max() < 1e-5
+    assert stats.n_dropped_nonfinite == 6
+    assert stats.n_dropped_degenerate == 3
+    assert stats.n_culled_outside == ref_stats.n_culled_outside + 1
+    assert stats.pairs_composited == ref_stats.pairs_composited
+
+
+@pytest.mark.parametrize("backend", backends())
+def test_zero_and_huge_scales(backend):
+    grid = BevGrid(-4.0, 4.0, -4.0, 4.0, 0.5)
+    pos = np.array([[1.25, -1.25, 1.0], [0.0, 0.0, 0.0], [10.0, 3.0, -1.0]], np.float32)
+    sca = np.array([[0.0, 0.0, 0.0], [1e12, 1e12, 1e12], [1e15, 1.0, 1.0]], np.float32)
+    rot = np.array([[1, 0, 0, 0]] * 3, np.float32)
+    opa = np.array([[0.9], [0.5], [0.3]], np.float32)
+    fea = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 0.0]], np.float32)
+    bev, stats = get_splatter(backend)(pos, sca, rot, opa, fea, grid)
+    ref = torch_bev([pos, sca, rot, opa, fea], grid, torch.float64)  # float32 torch overflows det
+    assert np.abs(bev - ref).max() < 1e-5
+    # zero scale: the 0.3 px^2 low-pass still renders it at its cell, alpha = 0.9 at the centre
+    assert bev[0, 5, 10] == pytest.approx(0.9, abs=1e-6)
+    assert bev[0, 5, 11] == pytest.approx(0.9 * np.exp(-0.5 / 0.3), abs=1e-6)
+    # huge scales flood the whole grid with their opacity, behind the higher ones
+    assert bev[1, 0, 0] == pytest.approx(0.5, abs=1e-6)
+    assert bev[1, 5, 10] == pytest.approx(0.5 * 0.1, abs=1e-6)
+    # a needle 1e15 m long in x from outside the grid still covers its columns, bounded by the grid
+    assert bev[0, 0, 3] > 0.1 and bev[0, 15, 3] > 0.1
+    assert stats.n_dropped == 0 and stats.n_culled_outside == 0
+
+
+def test_backend_selection():
+    assert get_splatter("numpy") is splat_bev
+    auto = get_splatter("auto")
+    assert auto.__name__ == ("splat_bev_numba" if HAS_NUMBA else "splat_bev")
+    with pytest.raises(UserError, match="unknown splatter backend 'cuda'"):
+        get_splatter("cuda")
+
+
+def test_numba_missing_gives_install_hint():
+    # A fresh interpreter where importing numba fails, as on an install without gaussianbev[fast].
+    code = (
+        "import sys; sys.modules['numba'] = None\n"
+        "from gaussianbev.runtime.splatter import get_splatter\n"
+        "from gaussianbev.runtime.errors import UserError\n"
+        "assert get_splatter('auto').__name__ == 'splat_bev'\n"
+        "try:\n    get_splatter('numba')\nexcept UserError as e:\n    print(e)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "splatter backend 'numba' needs numba: install it with pip install 'gaussianbev[fast]'"
+
+
+@needs_numba
+def test_numba_matches_numpy_on_canonical_workload():
+    wl = canonical_workload(seed=0)
+    ref, ref_stats = splat_bev(*wl.arrays(), wl.grid)
+    bev, stats = get_splatter("numba")(*wl.arrays(), wl.grid)
+    assert np.abs(bev - ref).max() < 1e-4
+    assert stats == ref_stats
+    assert abs(stats.pairs_composited - 1_295_784) < 100  # P of the seed-0 workload
+
+
+@needs_numba
+def test_numba_cache_dir_is_a_user_cache(tmp_path):
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path))
+    env.pop("NUMBA_CACHE_DIR", None)
+    code = "import gaussianbev.runtime.splat_numba, os; print(os.environ['NUMBA_CACHE_DIR'])"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    assert out.stdout.strip() == str(tmp_path / "gaussianbev" / "numba")
+
+
+def test_workload_and_bound():
+    wl = canonical_workload(seed=0)
+    assert wl.features.shape == (10_080, 128) and wl.grid.shape == (200, 200)
+    assert all(a.dtype == np.float32 for a in wl.arrays())
+    np.testing.assert_allclose(np.linalg.norm(wl.rotations, axis=1), 1.0, atol=1e-6)
+    assert wl.scales.min() >= 0.2 and -2 <= wl.positions[:, 2].min() and wl.positions[:, 2].max() <= 3
+    again = canonical_workload(seed=0)
+    assert all(np.array_equal(a, b) for a, b in zip(wl.arrays(), again.arrays()))
+    rate = matmul_rate(seconds=0.05, n=128)
+    assert 1e8 < rate < 1e14
+    assert bound_seconds(1000, 128, 256e9) == pytest.approx(1e-6)

@@ -1,0 +1,213 @@
+"""The synthetic world: determinism, exact geometry, ground truth that matches the scene, CLI errors."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gaussianbev.runtime.bev_grid import CLASSES, BevGrid
+from gaussianbev.runtime.geometry import invert_pose, project_points
+from gaussianbev.runtime.scene_format import GT_KEYS, SceneDir, read_calib, write_calib
+from gaussianbev.synth import SynthParams, generate_scene_dir, make_frame, synthesize
+from gaussianbev.synth.generate import calib_for
+from gaussianbev.synth.renderer import GROUND, SKY, Renderer
+from gaussianbev.synth.rig import CAMERA_NAMES, make_rig
+from gaussianbev.synth.world import box_corners_2d, box_corners_3d, empty_world, make_vehicle
+
+SMALL = SynthParams(width=200, height=113)
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _calib_roundtrip(tmp_path: Path, params: SynthParams = SMALL):
+    path = tmp_path / "calib.json"
+    write_calib(path, calib_for(params, 0, 1))
+    return read_calib(path)
+
+
+def _car(x: float, y: float, yaw: float = 0.0, size=(4.5, 1.9, 1.5)):
+    return make_vehicle("car", x, y, yaw, size, (0.2, 0.2, 0.8))
+
+
+def test_same_seed_same_bytes_any_worker_count(tmp_path):
+    a = generate_scene_dir(tmp_path / "a", 2, seed=7, params=SMALL)
+    generate_scene_dir(tmp_path / "b", 2, seed=7, params=SMALL, workers=2)
+    generate_scene_dir(tmp_path / "c", 2, seed=8, params=SMALL)
+    fa, fb, fc = _files(tmp_path / "a"), _files(tmp_path / "b"), _files(tmp_path / "c")
+    assert a["frames"] == 2 and len(fa) == 1 + 2 * (len(CAMERA_NAMES) + 1)
+    assert fa == fb
+    assert fa.keys() == fc.keys()
+    differing = [k for k in fa if k.endswith(".jpg") and fa[k] != fc[k]]
+    assert len(differing) == 2 * len(CAMERA_NAMES)
+    assert not list(tmp_path.glob(".*partial*")), "temporary dir left behind"
+
+
+def test_scene_dir_is_readable_with_every_gt_array(tmp_path):
+    generate_scene_dir(tmp_path / "s", 1, seed=1, params=SynthParams(width=96, height=54, grid=BevGrid(-20, 20, -20, 20, 0.5)))
+    scene = SceneDir(tmp_path / "s")
+    assert scene.calib.names == list(CAMERA_NAMES)
+    assert scene.frame_ids == ["000000"]
+    assert scene.calib.meta["seed"] == 1 and scene.calib.meta["generator"] == "gaussianbev.synth"
+    gt = scene.load_gt("000000")
+    assert set(gt) == set(GT_KEYS)
+    k = len(gt["obj_class"])
+    assert gt["masks"].shape == (4, 80, 80) and gt["masks"].dtype == np.uint8
+    assert gt["depth"].shape == (6, 54, 96) and gt["depth"].dtype == np.float16
+    assert gt["offset"].shape == (2, 80, 80) and gt["center"].dtype == np.float32
+    assert gt["obj_box"].shape == (k, 7) and gt["obj_vis_token"].shape == (k,)
+    assert [img.shape for img in scene.load_images("000000")] == [(54, 96, 3)] * 6
+
+
+def test_rig_matches_the_brief():
+    cams = make_rig()
+    assert [c.name for c in cams] == list(CAMERA_NAMES)
+    for cam, yaw in zip(cams, (0, -55, -110, 180, 110, 55)):
+        axis = cam.rotation_matrix[:, 2]  # optical axis in the ego frame
+        assert np.degrees(np.arctan2(axis[1], axis[0])) % 360 == pytest.approx(yaw % 360, abs=1e-6)
+        assert -6 < np.degrees(np.arcsin(axis[2])) < 0  # a slight downward pitch
+        assert 1.5 <= cam.translation[2] <= 1.9
+        hfov = 2 * np.degrees(np.arctan(cam.width / 2 / cam.K[0, 0]))
+        assert (105 <= hfov <= 115) if cam.name == "CAM_BACK" else (64 <= hfov <= 70)
+        assert (cam.width, cam.height) == (400, 225) and cam.K[0, 2] == 200 and cam.K[1, 2] == 112.5
+
+
+def test_box_corner_projects_onto_its_silhouette(tmp_path):
+    calib = _calib_roundtrip(tmp_path)
+    world = empty_world()
+    car = _car(9.0, -3.0, yaw=0.4, size=(4.5, 1.9, 1.45))
+    world.objects = [car]
+    frame = Renderer(make_rig(SMALL.width, SMALL.height)).render(world, np.random.default_rng(0))
+    centre = car.box[:3] + np.array([0, 0, car.box[5] * 0.25])
+    hits = misses = 0
+    for ci, cam in enumerate(calib.cameras):
+        ego2cam = invert_pose(cam.cam2ego)
+        corners = box_corners_3d(car.box)[:4]  # the bottom corners lie on the (full-size) body
+        inside = corners + 0.1 * (centre - corners) / np.linalg.norm(centre - corners, axis=1, keepdims=True)
+        # 2 m above the corners: every ray there rises above the car (cameras sit higher than its roof)
+        outside = corners + np.array([0.0, 0.0, 2.0])
+        for pts, want in ((inside, True), (outside, False)):
+            uv, z = project_points(cam.K, ego2cam, pts)
+            for (u, v), zz in zip(uv, z):
+                if zz > 0.5 and 0 <= u < cam.width and 0 <= v < cam.height:
+                    got = frame.object_ids[ci, int(v), int(u)] == 1
+                    assert got == want, (cam.name, u, v, want)
+                    hits += want
+                    misses += not want
+    assert hits >= 4 and misses >= 4  # seen by at least one camera, both ways
+
+
+def test_depth_at_ground_pixels_is_the_ray_plane_distance(tmp_path):
+    calib = _calib_roundtrip(tmp_path)
+    world, frame, gt = make_frame(11, 0, SMALL)
+    depth = gt["depth"].astype(np.float64)
+    assert (frame.surface == GROUND).mean() > 0.2
+    for ci, cam in enumerate(calib.cameras):
+        ground = frame.surface[ci] == GROUND
+        ii, jj = np.nonzero(ground)
+        rays = np.linalg.inv(cam.K) @ np.stack([jj + 0.5, ii + 0.5, np.ones_like(ii)])  # camera z = 1
+        ez = (cam.rotation_matrix @ rays)[2]
+        expected = -cam.translation[2] / ez  # the z = 0 plane, in camera-z metres
+        np.testing.assert_allclose(depth[ci][ground], expected, rtol=2e-3)
+        assert np.all(depth[ci][frame.surface[ci] == SKY] == 0)
+        objects = frame.object_ids[ci] > 0
+        if objects.any():  # objects stand in front of the ground behind them
+            ii, jj = np.nonzero(objects)
+            rays = np.linalg.inv(cam.K) @ np.stack([jj + 0.5, ii + 0.5, np.ones_like(ii)])
+            behind = -cam.translation[2] / np.minimum((cam.rotation_matrix @ rays)[2], -1e-9)
+            assert np.all(depth[ci][objects] <= behind * 1.002)
+
+
+def test_gt_masks_agree_with_object_footprints():
+    grid = BevGrid()
+    world, frame, gt = make_frame(5, 0, SynthParams(width=120, height=68, grid=grid))
+    xs, ys = grid.cell_centers()
+    px, py = np.meshgrid(xs, ys, indexing="ij")
+    expect = {0: np.zeros(grid.shape, bool), 1: np.zeros(grid.shape, bool)}
+    n_vehicles = 0
+    for obj in world.objects:
+        if obj.kind == "vehicle":
+            n_vehicles += 1
+            c = box_corners_2d(obj.box)
+            inside = np.ones(grid.shape, bool)
+            for a, b in zip(c, np.roll(c, -1, axis=0)):  # counter-clockwise: left of every edge
+                inside &= (b[0] - a[0]) * (py - a[1]) - (b[1] - a[1]) * (px - a[0]) >= -1e-9
+            expect[0] |= inside
+    assert n_vehicles >= 5
+    masks = gt["masks"]
+    assert np.array_equal(masks[CLASSES.index("vehicle")] > 0, expect[0])
+    assert np.array_equal(gt["instance"] > 0, (masks[0] > 0) | (masks[1] > 0))
+    # every pedestrian inside the grid owns at least the cell under its centre
+    for i, obj in enumerate(world.objects):
+        u, v = grid.to_pixels(obj.box[:2])
+        if obj.kind == "pedestrian" and 0 <= u < grid.width and 0 <= v < grid.height:
+            assert masks[1, int(v), int(u)] == 1 and gt["instance"][int(v), int(u)] == i + 1
+    # offsets point from each object cell to its object's centre; the heatmap peaks there
+    rr, cc = np.nonzero(gt["instance"])
+    centres = grid.to_pixels(gt["obj_box"][gt["instance"][rr, cc] - 1, :2].astype(np.float64))
+    np.testing.assert_allclose(rr + 0.5 + gt["offset"][0, rr, cc], centres[:, 1], atol=1e-4)
+    np.testing.assert_allclose(cc + 0.5 + gt["offset"][1, rr, cc], centres[:, 0], atol=1e-4)
+    for box in gt["obj_box"]:
+        u, v = grid.to_pixels(box[:2].astype(np.float64))
+        if 0 <= u < grid.width and 0 <= v < grid.height:  # within half a cell of the peak: sigma 1.5 cells
+            assert gt["center"][int(v), int(u)] >= np.exp(-0.5 / (2 * 1.5**2)) - 1e-6
+    assert gt["center"].max() <= 1.0 and (gt["center"] > 0.5).sum() < 20 * len(gt["obj_box"])
+    assert gt["visibility"][rr, cc].min() >= 1
+    # map layers: the ego stands on a road; lane boundaries lie on the drivable area
+    drivable, lanes = masks[2] > 0, masks[3] > 0
+    assert drivable[99:101, 99:101].all()
+    assert lanes.sum() > 100 and not (lanes & ~drivable).any()
+
+
+def test_visibility_drops_behind_another_object():
+    renderer = Renderer(make_rig(SMALL.width, SMALL.height))
+    grid = BevGrid(-30, 30, -30, 30, 0.5)
+    front, hidden = _car(10.0, 0.0), _car(17.0, 0.1, size=(4.5, 1.8, 1.4))
+    world = empty_world()
+    world.objects = [front, hidden]
+    frame, gt = synthesize(world, renderer, grid, np.random.default_rng(0))
+    alone = empty_world()
+    alone.objects = [hidden]
+    vis_alone = renderer.render(alone, np.random.default_rng(0)).visibility[0]
+    v = gt["obj_visibility"]
+    assert v[0] > 0.98 and vis_alone > 0.98
+    assert v[1] < 0.4
+    assert list(gt["obj_vis_token"]) == [4, 1]
+    u, r = grid.to_pixels(np.array(hidden.box[:2])).astype(int)
+    assert gt["visibility"][r, u] == 1 and gt["instance"][r, u] == 2
+
+
+def test_cli_refuses_a_non_empty_out_dir(tmp_path, monkeypatch, capsys):
+    from gaussianbev.cli.main import main
+
+    out = tmp_path / "busy"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+
+    def run(*args):
+        monkeypatch.setattr(sys, "argv", ["gbev", "synth", *args])
+        with pytest.raises(SystemExit) as e:
+            main()
+        return e.value.code, capsys.readouterr()
+
+    tiny = ["--frames", "1", "--width", "64", "--height", "36", "--grid-extent", "10"]
+    code, io = run("--out", str(out), *tiny)
+    assert code == 2
+    assert io.err.strip() == f"error: {out}: directory exists and is not empty (pass --overwrite to replace it)"
+    code, io = run("--out", str(out), *tiny, "--overwrite")
+    assert code == 2 and "not a scene dir (no calib.json); refusing to overwrite it" in io.err
+    assert (out / "notes.txt").read_text() == "mine"
+
+    scene = tmp_path / "scene"
+    code, io = run("--out", str(scene), *tiny, "--preview")
+    assert code == 0 and "frames/s" in io.out and (scene / "preview.png").is_file()
+    code, io = run("--out", str(scene), *tiny)
+    assert code == 2 and "directory exists and is not empty" in io.err
+    code, io = run("--out", str(scene), *tiny, "--overwrite", "--seed", "3")
+    assert code == 0 and SceneDir(scene).calib.meta["seed"] == 3 and not (scene / "preview.png").exists()
+    code, io = run("--out", str(tmp_path / "x"), "--frames", "0")
+    assert code == 2 and "--frames must be at least 1" in io.err

@@ -1,0 +1,162 @@
+"""Training: the loss falls, checkpoints are weights-only and resume exactly, DDP keeps replicas
+identical, `gbev eval` reports the split's IoU; one slow run reaches a real vehicle IoU."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from gaussianbev.cli.main import app
+from gaussianbev.runtime.errors import UserError
+from gaussianbev.train import TrainOptions, train
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_data import MODEL_GRID, write_toy_scene  # noqa: E402
+
+# A small but real GaussianBeV: 48x96 input (6x12 features per camera), 24x24 BeV, narrow widths.
+SMALL = dict(input_h=48, input_w=96, bev=MODEL_GRID.to_dict(), embed_dim=16, bev_width=16, neck_channels=32,
+             head_hidden=16)
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    root = tmp_path_factory.mktemp("trainsets")
+    return write_toy_scene(root / "train", frames=8, seed=0), write_toy_scene(root / "val", frames=4, seed=99)
+
+
+def _opts(toy, out, **kw) -> TrainOptions:
+    base = dict(data=str(toy[0]), val_data=str(toy[1]), out=str(out), batch_size=2, val_every=10, log_every=1,
+                config_overrides=SMALL, threads=1, progress=False, seed=7)
+    base.update(kw)
+    return TrainOptions(**base)
+
+
+def _log(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_short_run_lowers_loss_and_writes_weights_only_checkpoints(toy, tmp_path):
+    run = tmp_path / "run"
+    summary = train(_opts(toy, run, steps=20))
+    assert summary["step"] == 20
+    steps = [r for r in _log(run) if "total" in r]
+    assert [r["step"] for r in steps] == list(range(1, 21))
+    first = np.mean([r["sem_bce"] for r in steps[:4]])
+    last = np.mean([r["sem_bce"] for r in steps[-4:]])
+    assert last < 0.9 * first, (first, last)
+    assert np.mean([r["total"] for r in steps[-4:]]) < np.mean([r["total"] for r in steps[:4]])
+    assert steps[-1]["lr"] < steps[1]["lr"]  # the one-cycle schedule anneals
+    assert any("val" in r for r in _log(run))
+    for name in ("last.pt", "best.pt", "config.json"):
+        assert (run / name).is_file()
+    payload = torch.load(run / "last.pt", weights_only=True)  # nothing but tensors and containers
+    assert payload["step"] == 20 and payload["config"]["input_h"] == 48
+    assert set(payload) >= {"model", "optimizer", "scheduler", "loss", "rng", "train_options"}
+    with pytest.raises(UserError, match="already holds a checkpoint"):
+        train(_opts(toy, run, steps=20))
+
+
+def test_resume_continues_exactly_like_an_uninterrupted_run(toy, tmp_path):
+    # 8 frames, batch 2: 4 steps per epoch, so the interruption at step 3 and the run cross an epoch
+    straight = tmp_path / "straight"
+    train(_opts(toy, straight, steps=6, val_data=None))
+    split = tmp_path / "split"
+    assert train(_opts(toy, split, steps=6, val_data=None, stop_after=3))["step"] == 3
+    assert torch.load(split / "last.pt", weights_only=True)["step"] == 3
+    train(_opts(toy, split, steps=999, lr=1.0, val_data=None, resume=True))  # schedule comes from the checkpoint
+    a = torch.load(straight / "last.pt", weights_only=True)
+    b = torch.load(split / "last.pt", weights_only=True)
+    assert b["step"] == 6
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
+    for k, v in a["loss"].items():
+        assert torch.equal(v, b["loss"][k]), k
+    assert a["scheduler"]["last_epoch"] == b["scheduler"]["last_epoch"]
+    with pytest.raises(UserError, match="no checkpoint to resume from"):
+        train(_opts(toy, tmp_path / "fresh", steps=2, resume=True))
+
+
+DDP_SCRIPT = textwrap.dedent("""
+    import json, os, sys
+    from gaussianbev.train import TrainOptions, train
+    summary = train(TrainOptions(**json.loads(sys.argv[1])))
+    print("SUMMARY", os.environ["RANK"], json.dumps(summary))
+""")
+
+
+def test_ddp_two_processes_keep_replicas_identical(toy, tmp_path):
+    script = tmp_path / "ddp_run.py"
+    script.write_text(DDP_SCRIPT)
+    opts = _opts(toy, tmp_path / "ddp", steps=3, val_every=3, batch_size=1).to_dict()
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", str(script),
+         json.dumps(opts)], capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summaries = {int(line.split()[1]): json.loads(line.split(" ", 2)[2])
+                 for line in proc.stdout.splitlines() if line.startswith("SUMMARY")}
+    assert set(summaries) == {0, 1}
+    for s in summaries.values():
+        assert s["world_size"] == 2 and s["step"] == 3
+        assert s["replica_max_abs_diff"] == 0.0
+    assert summaries[0]["val"] == summaries[1]["val"]  # validation counts are summed over both shards
+    final = _log(tmp_path / "ddp")[-1]["final"]
+    assert final["replica_max_abs_diff"] == 0.0
+    # each process hashed its own weights: identical replicas, and they moved away from the initialisation
+    assert summaries[0]["params_sha256"] == summaries[1]["params_sha256"]
+    from gaussianbev.model import build_model
+    from gaussianbev.train import model_config
+
+    torch.manual_seed(7)
+    init = build_model(model_config(TrainOptions(**opts))).state_dict()
+    trained = torch.load(tmp_path / "ddp" / "last.pt", weights_only=True)["model"]
+    assert any(not torch.equal(init[k], trained[k]) for k in init if init[k].is_floating_point())
+    assert json.loads((tmp_path / "ddp" / "config.json").read_text())["world_size"] == 2
+
+
+def test_gbev_eval_cli_reports_split_iou_and_visibility_filter(toy, tmp_path):
+    run = tmp_path / "run"
+    train(_opts(toy, run, steps=2, val_data=None))
+    runner = CliRunner()
+    res = runner.invoke(app, ["eval", "--ckpt", str(run / "last.pt"), "--data", str(toy[1]), "--json",
+                              str(tmp_path / "all.json")])
+    assert res.exit_code == 0, res.output
+    assert "vehicle" in res.output and "IoU" in res.output
+    res2 = runner.invoke(app, ["eval", "--ckpt", str(run / "last.pt"), "--data", str(toy[1]), "--min-visibility",
+                               "2", "--json", str(tmp_path / "vis.json")])
+    assert res2.exit_code == 0, res2.output
+    full, vis = (json.loads((tmp_path / f).read_text()) for f in ("all.json", "vis.json"))
+    assert full["frames"] == vis["frames"] == 4
+    # filtered: fewer vehicle GT pixels (token-1 objects ignored), identical map classes
+    assert vis["counts"]["vehicle"]["gt_pixels"] < full["counts"]["vehicle"]["gt_pixels"]
+    assert vis["counts"]["drivable_area"] == full["counts"]["drivable_area"]
+    c = full["counts"]["drivable_area"]
+    assert full["iou"]["drivable_area"] == pytest.approx(100 * c["intersection"] / c["union"])
+    bad = runner.invoke(app, ["eval", "--ckpt", str(tmp_path / "missing.pt"), "--data", str(toy[1])])
+    assert isinstance(bad.exception, UserError) and "checkpoint not found" in str(bad.exception)
+
+
+@pytest.mark.slow
+def test_tiny_preset_learns_vehicles_on_synthetic_world(tmp_path):
+    """The real tiny preset on a small synthetic split: loss falls, vehicle IoU clearly above 0 (the
+    IoU of an all-negative prediction)."""
+    synth = pytest.importorskip("gaussianbev.synth")
+    if not hasattr(synth, "generate_scene_dir"):
+        pytest.skip("synthetic world generator not available")
+    synth.generate_scene_dir(tmp_path / "train", frames=24, seed=1)
+    synth.generate_scene_dir(tmp_path / "val", frames=6, seed=2)
+    run = tmp_path / "run"
+    summary = train(TrainOptions(data=str(tmp_path / "train"), val_data=str(tmp_path / "val"), out=str(run),
+                                 preset="tiny", steps=150, batch_size=2, val_every=150, log_every=10, progress=False))
+    steps = [r for r in _log(run) if "total" in r]
+    assert steps[-1]["sem_bce"] < 0.8 * steps[0]["sem_bce"]
+    assert summary["val"]["vehicle"] > 5.0

@@ -1,0 +1,102 @@
+"""BeV colouring, camera mosaics and panels: the pictures `synth --preview`, `infer` and `demo` write."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gaussianbev.runtime.bev_grid import CLASSES, BevGrid
+from gaussianbev.runtime.visualize import (
+    BACKGROUND,
+    CLASS_COLORS,
+    EGO_COLOR,
+    camera_mosaic,
+    colorize_bev,
+    side_by_side,
+)
+
+GRID = BevGrid(-10.0, 10.0, -10.0, 10.0, 0.5)  # 40 x 40 cells
+
+
+def _cell(img: np.ndarray, row: int, col: int, scale: int) -> tuple[int, ...]:
+    return tuple(int(v) for v in img[row * scale + scale // 2, col * scale + scale // 2])
+
+
+def test_colorize_bev_colours_classes_in_draw_order():
+    m = np.zeros((4, 40, 40), np.uint8)
+    v, p, d, lane = (CLASSES.index(c) for c in ("vehicle", "pedestrian", "drivable_area", "lane_boundary"))
+    m[d, 2:8, 2:8] = 1
+    m[v, 3, 3] = 1  # a vehicle on the road
+    m[lane, 5, 5] = 1
+    m[v, 6, 6] = m[p, 6, 6] = 1  # pedestrians are drawn over vehicles
+    img = colorize_bev(m, GRID, scale=3)
+    assert img.shape[1:] == (40 * 3, 3) and img.shape[0] > 40 * 3 and img.dtype == np.uint8
+    assert _cell(img, 3, 3, 3) == CLASS_COLORS["vehicle"]
+    assert _cell(img, 6, 6, 3) == CLASS_COLORS["pedestrian"]
+    assert _cell(img, 5, 5, 3) == CLASS_COLORS["lane_boundary"]
+    assert _cell(img, 2, 7, 3) == CLASS_COLORS["drivable_area"]
+    assert _cell(img, 30, 3, 3) == BACKGROUND
+    assert _cell(img, 19, 20, 3) == EGO_COLOR  # ego origin is the grid centre; the body reaches forward
+    assert colorize_bev(m, GRID, scale=3, legend=False).shape == (120, 120, 3)
+    assert colorize_bev(np.zeros((4, 200, 200)), BevGrid(), scale=2).shape == (400 + 22, 400, 3)  # one legend row
+    legend = img[120:]
+    for name in ("vehicle", "pedestrian", "drivable_area", "lane_boundary"):
+        assert np.all(legend == CLASS_COLORS[name], axis=-1).sum() >= 100, name  # an 11x11 swatch
+
+
+def test_colorize_bev_grid_lines_every_10_m():
+    img = colorize_bev(np.zeros((4, 40, 40), np.float32), GRID, scale=2, legend=False, ego=False)
+    assert img.shape == (80, 80, 3)
+    lines = np.nonzero(np.any(img[:, 5] != BACKGROUND, axis=-1))[0]  # rows crossed by horizontal lines
+    assert list(lines) == [0, 40]  # x = +10 m (top edge) and x = 0 m; x = -10 m is the bottom edge
+
+
+def test_colorize_bev_thresholds_or_blends_probabilities():
+    probs = np.zeros((4, 40, 40), np.float32)
+    probs[0, 4, 4], probs[0, 4, 6] = 0.6, 0.4
+    img = colorize_bev(probs, GRID, scale=2)
+    assert _cell(img, 4, 4, 2) == CLASS_COLORS["vehicle"] and _cell(img, 4, 6, 2) == BACKGROUND
+    soft = colorize_bev(probs, GRID, threshold=None, scale=2)
+    expect = 0.4 * np.array(CLASS_COLORS["vehicle"]) + 0.6 * np.array(BACKGROUND)
+    np.testing.assert_allclose(_cell(soft, 4, 6, 2), expect, atol=1)
+    with pytest.raises(ValueError, match="expected a"):
+        colorize_bev(probs[:3], GRID)
+
+
+def _solid(i: int, hw=(45, 80)) -> np.ndarray:
+    return np.full(hw + (3,), (20 * i + 40, 10, 200 - 20 * i), np.uint8)
+
+
+def test_camera_mosaic_places_the_nuscenes_cameras():
+    names = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT"]
+    images = [_solid(i) for i in range(6)]
+    mos = camera_mosaic(images, names)
+    assert mos.shape == (90, 240, 3)
+    where = {"CAM_FRONT_LEFT": (0, 0), "CAM_FRONT": (0, 1), "CAM_FRONT_RIGHT": (0, 2),
+             "CAM_BACK_LEFT": (1, 0), "CAM_BACK": (1, 1), "CAM_BACK_RIGHT": (1, 2)}
+    for i, name in enumerate(names):
+        r, c = where[name]
+        assert tuple(mos[r * 45 + 40, c * 80 + 70]) == tuple(images[i][0, 0]), name
+        label = mos[r * 45 + 4:r * 45 + 20, c * 80 + 4:c * 80 + 60]
+        assert (label == 255).all(axis=-1).any() and (label == 0).all(axis=-1).any()  # white text, dark box
+    five = camera_mosaic(images[:3] + images[4:], names[:3] + names[4:])  # no CAM_BACK
+    assert five.shape == (90, 240, 3) and not five[45:, 80:160].any()
+
+
+def test_camera_mosaic_other_rigs_and_sizes():
+    images = [_solid(i) for i in range(4)] + [_solid(5, (90, 160))]
+    mos = camera_mosaic(images, ["a", "b", "c", "d", "e"])
+    assert mos.shape == (90, 240, 3)
+    assert tuple(mos[80, 120]) == tuple(images[4][0, 0])  # e: 2nd row, 2nd column, resized to the tile
+    assert not mos[45:, 160:].any()
+    with pytest.raises(ValueError):
+        camera_mosaic(images, ["a"])
+
+
+def test_side_by_side_pads_and_titles():
+    a, b = _solid(1, (50, 30)), _solid(2, (20, 40))
+    out = side_by_side([a, b], ["left", "right"], gap=4)
+    assert out.shape == (50 + 24, 30 + 4 + 40, 3)
+    assert np.array_equal(out[24:74, :30], a) and np.array_equal(out[24:44, 34:74], b)
+    assert (out[:24, :30] > 200).any() and (out[:24, 34:] > 200).any()  # title text
+    assert side_by_side([a, b]).shape == (50, 30 + 6 + 40, 3)  # no titles: no title bar
