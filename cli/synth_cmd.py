@@ -21,10 +21,10 @@ def synth(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing scene dir at OUT."),
 ) -> None:
     """Generate synthetic multi-camera driving frames with BeV ground truth."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
     from gaussianbev.runtime.bev_grid import BevGrid
     from gaussianbev.runtime.errors import UserError
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
     from gaussianbev.synth import SynthParams, generate_scene_dir
     from gaussianbev.synth.preview import write_preview
 

@@ -7,15 +7,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from gaussianbev.runtime.bev_grid import CLASSES, BevGrid
 from gaussianbev.runtime.geometry import invert_pose, project_points
 from gaussianbev.runtime.scene_format import GT_KEYS, SceneDir, read_calib, write_calib
+
 from gaussianbev.synth import SynthParams, generate_scene_dir, make_frame, synthesize
 from gaussianbev.synth.generate import calib_for
 from gaussianbev.synth.renderer import GROUND, SKY, Renderer
 from gaussianbev.synth.rig import CAMERA_NAMES, make_rig
-from gaussianbev.synth.world import box_corners_2d, box_corners_3d, empty_world, make_vehicle
+from gaussianbev.synth.roads import Road, straight_points
+from gaussianbev.synth.world import Look, box_corners_2d, box_corners_3d, empty_world, make_vehicle
 
 SMALL = SynthParams(width=200, height=113)
 
@@ -103,7 +104,7 @@ def test_box_corner_projects_onto_its_silhouette(tmp_path):
 
 def test_depth_at_ground_pixels_is_the_ray_plane_distance(tmp_path):
     calib = _calib_roundtrip(tmp_path)
-    world, frame, gt = make_frame(11, 0, SMALL)
+    _, frame, gt = make_frame(11, 0, SMALL)
     depth = gt["depth"].astype(np.float64)
     assert (frame.surface == GROUND).mean() > 0.2
     for ci, cam in enumerate(calib.cameras):
@@ -122,9 +123,33 @@ def test_depth_at_ground_pixels_is_the_ray_plane_distance(tmp_path):
             assert np.all(depth[ci][objects] <= behind * 1.002)
 
 
+def test_ground_texture_lines_up_with_the_road_polygon(tmp_path):
+    """Dark asphalt exactly where the calibrated ray meets the road polygon, bright verge elsewhere."""
+    calib = _calib_roundtrip(tmp_path)
+    road = Road(straight_points(np.array([0.0, 1.75]), np.array([1.0, 0.0]), -200.0, 200.0), 1, 1, 3.5,
+                center_line="none", edge_lines=False)
+    world = empty_world([road])
+    world.look = Look(sun_strength=0.0, ambient=1.0, asphalt=np.full(3, 0.1), grass=np.full(3, 0.8),
+                      fog_distance=1e9, noise=0.0)
+    frame = Renderer(make_rig(SMALL.width, SMALL.height)).render(world, np.random.default_rng(0))
+    checked = np.zeros(2, int)
+    for ci, cam in enumerate(calib.cameras):
+        ii, jj = np.nonzero(frame.surface[ci] == GROUND)
+        rays = cam.rotation_matrix @ (np.linalg.inv(cam.K) @ np.stack([jj + 0.5, ii + 0.5, np.ones_like(ii)]))
+        t = -cam.translation[2] / rays[2]
+        gx, gy = cam.translation[0] + t * rays[0], cam.translation[1] + t * rays[1]
+        near = np.hypot(gx, gy) < 25
+        lum = frame.images[ci][ii, jj].mean(axis=1)
+        on_road = near & (np.abs(gy - 1.75) < 3.5 - 0.25)
+        off_road = near & (np.abs(gy - 1.75) > 3.5 + 0.25)
+        assert np.all(lum[on_road] < 80) and np.all(lum[off_road] > 120), cam.name
+        checked += np.array([on_road.sum(), off_road.sum()])
+    assert checked.min() > 5000
+
+
 def test_gt_masks_agree_with_object_footprints():
     grid = BevGrid()
-    world, frame, gt = make_frame(5, 0, SynthParams(width=120, height=68, grid=grid))
+    world, _, gt = make_frame(5, 0, SynthParams(width=120, height=68, grid=grid))
     xs, ys = grid.cell_centers()
     px, py = np.meshgrid(xs, ys, indexing="ij")
     expect = {0: np.zeros(grid.shape, bool), 1: np.zeros(grid.shape, bool)}
@@ -169,7 +194,7 @@ def test_visibility_drops_behind_another_object():
     front, hidden = _car(10.0, 0.0), _car(17.0, 0.1, size=(4.5, 1.8, 1.4))
     world = empty_world()
     world.objects = [front, hidden]
-    frame, gt = synthesize(world, renderer, grid, np.random.default_rng(0))
+    _, gt = synthesize(world, renderer, grid, np.random.default_rng(0))
     alone = empty_world()
     alone.objects = [hidden]
     vis_alone = renderer.render(alone, np.random.default_rng(0)).visibility[0]

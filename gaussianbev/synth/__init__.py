@@ -4,6 +4,14 @@
 world, rendering and ground truth in memory. See docs/synthetic-world.md.
 """
 
-from .generate import SYNTH_VERSION, SynthParams, frame_rng, generate_scene_dir, make_frame, renderer_for, synthesize
+from .generate import (
+    SYNTH_VERSION,
+    SynthParams,
+    frame_rng,
+    generate_scene_dir,
+    make_frame,
+    renderer_for,
+    synthesize,
+)
 
 __all__ = ["SYNTH_VERSION", "SynthParams", "frame_rng", "generate_scene_dir", "make_frame", "renderer_for", "synthesize"]

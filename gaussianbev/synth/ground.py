@@ -24,15 +24,21 @@ LINE_WIDTH = 0.15  # metres of lane paint
 DASH, GAP = 3.0, 6.0
 
 
-@lru_cache(maxsize=4)
-def noise_tile(shape: tuple[int, int], resolution: float) -> np.ndarray:
-    """A fixed multiplicative grain + blotch texture (uint8 3-channel, 128 = x1); same in every process."""
+@lru_cache(maxsize=8)
+def noise_tile(shape: tuple[int, int], resolution: float, flip: int = 0) -> np.ndarray:
+    """A fixed multiplicative grain + blotch texture (uint8 3-channel, 128 = x1); same in every process.
+
+    `flip` (0-3) mirrors it vertically (bit 0) and/or horizontally (bit 1): four ground patterns.
+    """
+    if flip:
+        base = noise_tile(shape, resolution, 0)
+        return np.ascontiguousarray(base[:: -1 if flip & 1 else 1, :: -1 if flip & 2 else 1])
     rng = np.random.default_rng(20250101)
     h, w = shape
     grain = rng.standard_normal((h, w)).astype(np.float32) * 0.05
     blotch = np.zeros((h, w), np.float32)
     for size_m, amp in ((8.0, 0.08), (2.0, 0.06), (0.6, 0.04)):
-        n = max(2, int(round(w * resolution / size_m)))
+        n = max(2, round(w * resolution / size_m))
         small = rng.standard_normal((n, n)).astype(np.float32)
         blotch += cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC) * amp
     v = np.clip(128.0 * (1.0 + grain + blotch), 0, 255).astype(np.uint8)
@@ -100,19 +106,15 @@ def paint_ground(world: World, grid: BevGrid) -> np.ndarray:
         cv2.max(white, cv2.subtract(mw, other), dst=white)
         cv2.max(yellow, cv2.subtract(my, other), dst=yellow)
     for m, color in ((white, look.paint), (yellow, look.yellow)):
-        idx = np.nonzero(m)
-        if idx[0].size:
-            a = m[idx].astype(np.float32)[:, None] / 255.0
-            tex[idx] = (tex[idx] * (1 - a) + np.array(_bgr(color, light), np.float32) * a).astype(np.uint8)
+        if cv2.countNonZero(m):  # tex (1 - a) + color a with a = m / 255, in saturating 8-bit cv2 ops
+            keep = cv2.multiply(tex, cv2.merge([cv2.bitwise_not(m)] * 3), scale=1.0 / 255.0)
+            paint = cv2.multiply(cv2.merge([m] * 3), (*_bgr(color, light), 0.0), scale=1.0 / 255.0)
+            tex = cv2.add(keep, paint)
 
-    flip = look.texture_flip
-    noise = noise_tile(grid.shape, grid.resolution)
-    noise = noise[:: -1 if flip & 1 else 1, :: -1 if flip & 2 else 1]
-    tex = cv2.multiply(tex, np.ascontiguousarray(noise), scale=1.0 / 128.0)
+    tex = cv2.multiply(tex, noise_tile(grid.shape, grid.resolution, look.texture_flip % 4), scale=1.0 / 128.0)
 
     shade = fill_polys(np.zeros(grid.shape, np.uint8), grid, shadow_polygons(world), aa=True)
-    idx = np.nonzero(shade)
-    if idx[0].size:
-        f = 1.0 - look.shadow * shade[idx].astype(np.float32)[:, None] / 255.0
-        tex[idx] = (tex[idx] * f).astype(np.uint8)
+    if cv2.countNonZero(shade):  # tex (1 - shadow a), a = shade / 255
+        factor = cv2.addWeighted(shade, -look.shadow, shade, 0.0, 255.0)
+        tex = cv2.multiply(tex, cv2.merge([factor] * 3), scale=1.0 / 255.0)
     return tex

@@ -70,7 +70,7 @@ class CameraRays:
     dirs: np.ndarray  # (h, w, 3) float32
 
     @classmethod
-    def of(cls, cam: Camera) -> "CameraRays":
+    def of(cls, cam: Camera) -> CameraRays:
         jj, ii = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
         k = np.asarray(cam.K, dtype=np.float64)
         xc = (jj - k[0, 2] - k[0, 1] * (ii - k[1, 2]) / k[1, 1]) / k[0, 0]

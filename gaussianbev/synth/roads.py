@@ -139,7 +139,7 @@ def fill_polys(mask: np.ndarray, grid: BevGrid, polys, value: int = 255, aa: boo
 def draw_lines(mask: np.ndarray, grid: BevGrid, lines, width_m: float, value: int = 255, aa: bool = False) -> np.ndarray:
     """Polylines `width_m` wide (at least one pixel)."""
     if lines:
-        thick = max(1, int(round(width_m / grid.resolution)))
+        thick = max(1, round(width_m / grid.resolution))
         cv2.polylines(mask, [to_cv(grid, p) for p in lines], False, value, thick, cv2.LINE_AA if aa else cv2.LINE_8, SHIFT)
     return mask
 

@@ -243,7 +243,7 @@ def random_roads(rng: np.random.Generator) -> tuple[list[Road], list[Crosswalk]]
         if any(abs(s_j - s) < 40 for s in taken):
             continue
         taken.append(s_j)
-        i = main.nearest(path[int(np.argmin(np.abs(np.arange(-s_max, s_max + 1e-9) - s_j)))])
+        i = int(np.clip(round(s_j + s_max), 0, len(path) - 1))  # path points are 1 m apart from -s_max
         at, t = main.points[i], main.tangents[i]
         alpha = np.radians(rng.uniform(65.0, 115.0))
         d = rot2(alpha) @ t
@@ -428,5 +428,18 @@ def empty_world(roads: list[Road] | None = None) -> World:
     return World(roads=roads)
 
 
-__all__ = ["World", "Thing", "Part", "Look", "random_world", "empty_world", "make_vehicle", "make_pedestrian",
-           "make_building", "make_pole", "make_tree", "box_corners_2d", "box_corners_3d"]
+__all__ = [
+    "Look",
+    "Part",
+    "Thing",
+    "World",
+    "box_corners_2d",
+    "box_corners_3d",
+    "empty_world",
+    "make_building",
+    "make_pedestrian",
+    "make_pole",
+    "make_tree",
+    "make_vehicle",
+    "random_world",
+]
