@@ -16,7 +16,7 @@ TORCH_MISSING = "gbev export needs torch: pip install 'gaussianbev[train]'"
 def export(
     ckpt: Path = typer.Option(..., "--ckpt", help="Training checkpoint (.pt) written by `gbev train`."),
     out: Optional[Path] = typer.Option(
-        None, "--out", help="Model directory to write [default: <ckpt stem>_onnx/ next to the checkpoint]."
+        None, "--out", help="Model directory to write (default: <ckpt stem>_onnx/ next to the checkpoint)."
     ),
     opset: int = typer.Option(DEFAULT_OPSET, "--opset", help="ONNX opset of both graphs (18..23)."),
     force: bool = typer.Option(False, "--force", help="Replace an existing model directory."),

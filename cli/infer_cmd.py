@@ -103,7 +103,7 @@ def infer(
     save_npz: bool = typer.Option(False, "--save-npz", help="Also write probabilities and masks as .npz."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo frames whose outputs already exist."),
     provider: str = typer.Option("cpu", "--provider", help=f"ONNX Runtime execution provider: {', '.join(PROVIDERS)}."),
-    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="ONNX Runtime threads [default: physical cores]."),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="ONNX Runtime threads (default: the physical cores)."),
     splat: str = typer.Option("auto", "--splat", help=f"BeV splatter: {', '.join(SPLATTERS)} (auto = numba when installed)."),
     mosaic: bool = typer.Option(True, "--mosaic/--no-mosaic", help="Put the camera mosaic beside the BeV map."),
     threshold: float = typer.Option(0.5, "--threshold", help="Probability at which a cell counts as the class."),

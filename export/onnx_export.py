@@ -40,7 +40,7 @@ from gaussianbev.generator import GeneratorExport
 from gaussianbev.model import build_model
 from gaussianbev.runtime.errors import UserError
 from gaussianbev.runtime.manifest import (
-    GENERATOR_FILE, GENERATOR_INPUTS, GENERATOR_OUTPUTS, HEAD_FILE, HEAD_INPUTS, HEAD_OUTPUTS, InputSpec, Manifest,
+    GENERATOR_FILE, GENERATOR_INPUTS, GENERATOR_OUTPUTS, HEAD_FILE, HEAD_INPUTS, HEAD_OUTPUTS, MANIFEST_NAME, InputSpec, Manifest,
     rasterizer_constants, read_manifest, write_manifest,
 )
 
@@ -158,6 +158,9 @@ def export_model(model, cfg: ModelConfig, out_dir: str | os.PathLike, opset: int
         raise ExportError(f"{out_dir}: already exists (use --force to replace it)")
     if out_dir.exists() and not out_dir.is_dir():
         raise ExportError(f"{out_dir}: exists and is not a directory")
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / MANIFEST_NAME).is_file():
+        # --force replaces model directories only, never an arbitrary folder given by mistake
+        raise ExportError(f"{out_dir}: not a model directory (no {MANIFEST_NAME}); refusing to replace it")
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
     try:

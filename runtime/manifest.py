@@ -79,7 +79,7 @@ class InputSpec:
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "InputSpec":
+    def from_dict(cls, d: dict) -> InputSpec:
         return cls(
             height=int(d["height"]), width=int(d["width"]), resize=str(d["resize"]),
             crop_x=float(d["crop_x"]), crop_y=float(d["crop_y"]),
@@ -143,7 +143,7 @@ class Manifest:
         }
 
     @classmethod
-    def from_dict(cls, d: dict, path: Path) -> "Manifest":
+    def from_dict(cls, d: dict, path: Path) -> Manifest:
         if not isinstance(d, dict):
             raise ModelDirError(f"{path}: top level must be a JSON object")
         if d.get("format") != MANIFEST_FORMAT:

@@ -107,6 +107,7 @@ def session_options(cfg: SessionConfig) -> ort.SessionOptions:
 
 def _provider_options(name: str, cfg: SessionConfig) -> dict:
     if name == "TensorrtExecutionProvider" and cfg.cache_dir:
+        Path(cfg.cache_dir).mkdir(parents=True, exist_ok=True)
         return {"trt_engine_cache_enable": "True", "trt_engine_cache_path": str(cfg.cache_dir)}
     return {}
 

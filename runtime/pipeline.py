@@ -62,6 +62,12 @@ class BevResult:
     classes: tuple[str, ...] = CLASSES
 
 
+def tensorrt_cache_dir(manifest: Manifest) -> Path:
+    """Per-model TensorRT engine cache in the user's cache dir (a model dir may be read-only)."""
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "gaussianbev" / "tensorrt" / manifest.files[GENERATOR_FILE][:16]
+
+
 def _sigmoid(x: np.ndarray) -> np.ndarray:
     # exp of the negative magnitude only: no overflow warnings for large logits
     e = np.exp(-np.abs(x))
@@ -88,7 +94,7 @@ class Pipeline:
         self.input_hw = (self.manifest.input.height, self.manifest.input.width)
         self.threshold = float(threshold)
         cfg = SessionConfig(provider=provider, threads=threads, allow_spinning=allow_spinning,
-                            cache_dir=str(self.model_dir / ".trt_cache") if provider in ("tensorrt", "auto") else None)
+                            cache_dir=str(tensorrt_cache_dir(self.manifest)))
         self.session_config = cfg
         self.generator = create_session(self.model_dir / GENERATOR_FILE, cfg)
         self.head = create_session(self.model_dir / HEAD_FILE, cfg)

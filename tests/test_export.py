@@ -16,7 +16,7 @@ from exported_model import exported, random_model, tiny_config
 from gaussianbev.checkpoint import CHECKPOINT_FORMAT, save_checkpoint
 from gaussianbev.config import ModelConfig
 from gaussianbev.export import onnx_export
-from gaussianbev.export.onnx_export import ExportError, HeadExport, export_checkpoint, sample_inputs
+from gaussianbev.export.onnx_export import ExportError, HeadExport, sample_inputs
 from gaussianbev.generator import GeneratorExport
 from gaussianbev.runtime.manifest import MANIFEST_FORMAT, read_manifest, sha256_file
 
@@ -121,6 +121,9 @@ def test_export_cli_refuses_existing_dir_then_force_replaces(model_and_dir, caps
     out = tmp_path / "forced"
     out.mkdir()
     (out / "stale.txt").write_text("old")
+    code, _, err = run_cli(["export", "--ckpt", ex.ckpt, "--out", out, "--force"], capsys)
+    assert code == 2 and f"{out}: not a model directory (no manifest.json); refusing to replace it" in err
+    (out / "manifest.json").write_text("{}")  # an older export: replaced
     code, stdout, err = run_cli(["export", "--ckpt", ex.ckpt, "--out", out, "--force", "--opset", "20"], capsys)
     assert code == 0, err
     assert "max abs diff" in stdout

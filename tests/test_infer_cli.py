@@ -104,7 +104,7 @@ def test_batch_with_a_corrupt_image_reruns_and_overwrite(model_dir, tmp_path, ca
 
 
 @pytest.mark.parametrize("case", ["no_scene", "no_calib", "frames_syntax", "frames_empty", "png_many", "no_model",
-                                  "bad_model", "provider", "splat"])
+                                  "bad_model", "provider", "cuda", "splat"])
 def test_user_errors(case, scene, model_dir, tmp_path, capsys):
     args = {"--scene-dir": scene, "--out": tmp_path / "out", "--model": model_dir}
     if case == "no_scene":
@@ -132,10 +132,17 @@ def test_user_errors(case, scene, model_dir, tmp_path, capsys):
     elif case == "provider":
         args["--provider"] = "tpu"
         expect = "--provider 'tpu': choose from cpu, cuda, tensorrt, auto"
+    elif case == "cuda":
+        import onnxruntime as ort
+
+        if "CUDAExecutionProvider" in ort.get_available_providers():
+            pytest.skip("this onnxruntime ships CUDA")
+        args["--provider"] = "cuda"
+        expect = "execution provider 'cuda' (CUDAExecutionProvider) is not available in this onnxruntime"
     else:
         args["--splat"] = "gpu"
         expect = "--splat 'gpu': choose from numpy, numba, auto"
-    code, stdout, err = run_cli(["infer", *[x for kv in args.items() for x in kv]], capsys)
+    code, _, err = run_cli(["infer", *[x for kv in args.items() for x in kv]], capsys)
     assert code == 2
     assert err.startswith("error: ") and expect in err, err
     assert len(err.strip().splitlines()) == 1

@@ -15,7 +15,7 @@ import torch
 from exported_model import exported, random_model, rig, smooth_images, tiny_config
 from gaussianbev.rasterizer import rasterize_bev
 from gaussianbev.runtime.errors import UserError
-from gaussianbev.runtime.manifest import ModelDirError, read_manifest
+from gaussianbev.runtime.manifest import read_manifest
 from gaussianbev.runtime.ort_session import ProviderError, SessionConfig, resolve_providers, session_options
 from gaussianbev.runtime.pipeline import STAGES, Pipeline
 from gaussianbev.runtime.prefetch import prefetch
@@ -23,11 +23,19 @@ from gaussianbev.runtime.preprocess import prepare_frame
 from gaussianbev.runtime.scene_format import Calib
 
 
-@pytest.fixture(scope="module")
-def setup():
+@pytest.fixture(scope="module", params=["numpy", "numba"])
+def setup(request):
     ex = exported()
     cfg = tiny_config()
-    return random_model(cfg), cfg, ex, Pipeline(ex.model_dir, splat="numpy")
+    return random_model(cfg), cfg, ex, Pipeline(ex.model_dir, splat=request.param)
+
+
+def synthetic_world_frame(seed: int):
+    """Frame 0 of the synthetic world for `seed`, rendered at the test rig's size."""
+    from gaussianbev.synth.generate import SynthParams, make_frame
+
+    _, frame, _ = make_frame(seed, 0, SynthParams(width=96, height=54, grid=tiny_config().bev))
+    return frame.images
 
 
 def torch_probs(model, images, calib):
@@ -38,11 +46,11 @@ def torch_probs(model, images, calib):
     return torch.sigmoid(out["seg"][0]).numpy(), out
 
 
-@pytest.mark.parametrize("n_cams,seed", [(6, 1), (5, 2)])
-def test_pipeline_matches_torch_model(setup, n_cams, seed):
-    model, cfg, _, pipe = setup
+@pytest.mark.parametrize("n_cams,source", [(6, "world"), (5, "smooth")])
+def test_pipeline_matches_torch_model(setup, n_cams, source):
+    model, _, _, pipe = setup
     calib = Calib(cameras=rig(n=n_cams))
-    images = smooth_images(n_cams, seed)
+    images = synthetic_world_frame(3) if source == "world" else smooth_images(n_cams, 2)
     ref, _ = torch_probs(model, images, calib)
     res = pipe.run(images, calib)
     assert res.probs.shape == (4, 20, 20) and res.probs.dtype == np.float32
@@ -54,8 +62,8 @@ def test_pipeline_matches_torch_model(setup, n_cams, seed):
     assert res.timings["generator"] > 0 and res.timings["head"] > 0 and res.timings["decode"] == 0
 
 
-def test_numpy_splatter_matches_torch_rasterizer_on_generator_output(setup):
-    model, cfg, _, pipe = setup
+def test_splatter_matches_torch_rasterizer_on_generator_output(setup):
+    _, cfg, _, pipe = setup
     calib = Calib(cameras=rig())
     x, k = prepare_frame(smooth_images(6, 9), calib.intrinsics(), (32, 64))
     g = pipe.gaussians(x, k.astype(np.float32), calib.cam2ego().astype(np.float32))
@@ -73,7 +81,7 @@ def test_numpy_splatter_matches_torch_rasterizer_on_generator_output(setup):
 
 
 def test_run_arrays_gaussians_match_torch_generator(setup):
-    model, cfg, _, pipe = setup
+    model, _, _, pipe = setup
     calib = Calib(cameras=rig())
     x, k = prepare_frame(smooth_images(6, 4), calib.intrinsics(), (32, 64))
     _, out = torch_probs(model, smooth_images(6, 4), calib)
@@ -168,6 +176,8 @@ def test_providers_and_session_options():
     assert session_options(SessionConfig(allow_spinning=True)).get_session_config_entry(
         "session.intra_op.allow_spinning") == "1"
     assert session_options(SessionConfig()).intra_op_num_threads >= 1
+    auto = Pipeline(exported().model_dir, provider="auto", threads=1, splat="numpy")
+    assert auto.providers[-1] == "CPUExecutionProvider" and auto.providers[0] == resolve_providers("auto")[0]
 
 
 def test_prefetch_keeps_order_returns_errors_and_overlaps():

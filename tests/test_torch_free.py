@@ -30,7 +30,7 @@ BLOCK = textwrap.dedent(
 
 def run_blocked(body: str, *argv: str) -> subprocess.CompletedProcess:
     code = BLOCK + textwrap.dedent(body)
-    return subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=300)
+    return subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=300, check=False)
 
 
 def test_infer_runs_without_torch(tmp_path):
@@ -42,7 +42,7 @@ def test_infer_runs_without_torch(tmp_path):
         import sys
         from gaussianbev.cli.main import main
         sys.argv = ["gbev", "infer", "--scene-dir", sys.argv[1], "--out", sys.argv[2], "--model", sys.argv[3],
-                    "--save-npz", "--splat", "numpy"]
+                    "--save-npz"]  # default --splat auto: the numba splatter where installed
         try:
             main()
         except SystemExit as e:
