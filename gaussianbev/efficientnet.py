@@ -117,7 +117,7 @@ class EfficientNet(nn.Module):
         self.variant = variant
         width, depth, dropout = VARIANTS[variant]
         stages = [
-            (e, k, s, make_divisible(ci * width), make_divisible(co * width), int(math.ceil(n * depth)))
+            (e, k, s, make_divisible(ci * width), make_divisible(co * width), math.ceil(n * depth))
             for e, k, s, ci, co, n in _B0_STAGES
         ]
         total_blocks = sum(st[-1] for st in stages)

@@ -7,9 +7,16 @@ import math
 import numpy as np
 import pytest
 import torch
+from gaussianbev.runtime import geometry as geo
 
 from gaussianbev.config import get_preset
-from gaussianbev.generator import GaussianGenerator, GeneratorExport, decode_gaussians, inverse_3x3, pixel_rays
+from gaussianbev.generator import (
+    GaussianGenerator,
+    GeneratorExport,
+    decode_gaussians,
+    inverse_3x3,
+    pixel_rays,
+)
 from gaussianbev.quaternion import (
     matrix_to_quat,
     quat_from_z_to,
@@ -17,7 +24,6 @@ from gaussianbev.quaternion import (
     quat_rotate,
     quat_to_matrix,
 )
-from gaussianbev.runtime import geometry as geo
 
 D = torch.float64
 

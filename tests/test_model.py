@@ -6,15 +6,15 @@ import math
 
 import pytest
 import torch
+from gaussianbev.runtime import geometry as geo
+from gaussianbev.runtime.bev_grid import BevGrid
+from gaussianbev.runtime.errors import UserError
 
 from gaussianbev.bev_head import BevEncode, BevHead
 from gaussianbev.checkpoint import load_checkpoint, save_checkpoint
 from gaussianbev.config import get_preset
 from gaussianbev.model import GaussianBeV, build_model
 from gaussianbev.rasterizer import rasterize_bev
-from gaussianbev.runtime import geometry as geo
-from gaussianbev.runtime.bev_grid import BevGrid
-from gaussianbev.runtime.errors import UserError
 
 GRID = BevGrid(-8.0, 8.0, -8.0, 8.0, 0.5)  # 32 x 32
 H, W = 32, 64
@@ -61,8 +61,8 @@ def test_output_contract_and_per_sample_rasterization():
         g, depth = model.generator(x[1], k[1], t[1])
         torch.testing.assert_close(out["bev"][1], rasterize_bev(*g, GRID), atol=1e-5, rtol=1e-5)
         torch.testing.assert_close(out["depth"][1], depth)
-        seg, center, offset = model.bev_head(out["bev"])
-        torch.testing.assert_close(seg, out["seg"])
+        for got, key in zip(model.bev_head(out["bev"]), ("seg", "center", "offset")):
+            torch.testing.assert_close(got, out[key])
 
 
 def test_training_step_is_end_to_end_differentiable():
