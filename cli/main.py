@@ -9,7 +9,7 @@ import typer
 from gaussianbev import __version__
 from gaussianbev.runtime.errors import UserError
 
-from . import bench_cmd, demo_cmd, eval_cmd, export_cmd, infer_cmd, synth_cmd, train_cmd
+from . import bench_cmd, demo_cmd, eval_cmd, export_cmd, infer_cmd, nuscenes_cmd, synth_cmd, train_cmd
 
 app = typer.Typer(
     name="gbev",
@@ -34,7 +34,7 @@ def _root(
     """GaussianBeV: multi-camera bird's-eye-view segmentation."""
 
 
-for _module in (synth_cmd, train_cmd, eval_cmd, export_cmd, infer_cmd, bench_cmd, demo_cmd):
+for _module in (synth_cmd, train_cmd, eval_cmd, export_cmd, infer_cmd, bench_cmd, demo_cmd, nuscenes_cmd):
     _module.register(app)
 
 

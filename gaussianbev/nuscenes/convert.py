@@ -1,0 +1,82 @@
+"""nuScenes samples -> scene dirs (`gbev nuscenes-to-scene-dir`), so `gbev infer` / `train` / `eval` run on them.
+
+One scene dir per nuScenes scene: calibration is constant within a scene and differs between
+scenes, and a scene dir has one calib.json. Frame ids are the keyframe's position in its scene
+(000000, 000001, ...); calib.json's meta maps them back to sample tokens. Images are copied byte for
+byte at full size, re-encoded when the source scales them. Each scene is written to a hidden
+temporary dir and renamed into place, so an interrupted run never leaves a half-written scene.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+
+from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.fileio import atomic_write_bytes
+from gaussianbev.runtime.scene_format import write_calib, write_frame, write_gt
+
+from .adapter import NuScenesFrames
+
+
+def _target(out: Path, scene: str, overwrite: bool) -> Path:
+    target = out / scene
+    if target.exists():
+        if not overwrite:
+            raise UserError(f"{target}: scene dir exists (pass --overwrite to replace it)")
+        if not (target / "calib.json").is_file():
+            raise UserError(f"{target}: not a scene dir (no calib.json); refusing to overwrite it")
+    return target
+
+
+def convert_to_scene_dirs(frames: NuScenesFrames, out: str | os.PathLike, overwrite: bool = False,
+                          on_frame: Callable[[int], None] | None = None) -> dict:
+    """Write every scene of `frames` as `out/<scene name>/`; returns {scenes, frames, seconds, out}."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    targets = {scene: _target(out, scene, overwrite) for scene in frames.scene_names}
+    n = 0
+    for scene, target in targets.items():
+        idx = frames.scene_indices(scene)
+        first = frames.samples[idx[0]]
+        for i in idx:
+            if frames.samples[i].cam_calib != first.cam_calib:
+                raise UserError(f"{frames.root / frames.version}/sample_data.json: scene {scene} changes calibration "
+                                f"at sample {frames.samples[i].token}; one scene dir needs one calibration")
+        calib = frames.calib(idx[0])
+        meta = dict(calib.meta, samples={f"{frames.samples[i].index:06d}": frames.samples[i].token for i in idx})
+        tmp = Path(tempfile.mkdtemp(prefix=f".{scene}.partial-", dir=out))
+        os.chmod(tmp, 0o755)
+        try:
+            write_calib(tmp / "calib.json", replace(calib, meta=meta))
+            for i in idx:
+                fid = f"{frames.samples[i].index:06d}"
+                if frames.image_scale == 1.0:
+                    for cam, src in zip(calib.cameras, frames.image_paths(i)):
+                        ext = src.suffix.lower() if src.suffix.lower() in (".jpg", ".jpeg", ".png") else ".jpg"
+                        try:
+                            data = src.read_bytes()
+                        except OSError as e:
+                            raise UserError(f"{src}: cannot read image ({e.strerror})") from None
+                        atomic_write_bytes(tmp / cam.name / f"{fid}{ext}", data)
+                    write_gt(tmp / "gt" / f"{fid}.npz", frames.load_gt(i))
+                else:
+                    write_frame(tmp, calib, fid, frames.load_images(i), frames.load_gt(i))
+                n += 1
+                if on_frame:
+                    on_frame(i)
+            if target.exists():
+                shutil.rmtree(target)
+            os.replace(tmp, target)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+    return {"scenes": len(targets), "frames": n, "seconds": time.perf_counter() - t0, "out": str(out)}
