@@ -5,8 +5,9 @@
 docs/rasterizer.md. Vectorized by tiles: gaussians sorted once by decreasing height, per-tile padded
 candidate lists (K = the actual largest count in a chunk of similar tiles, no truncation), alphas for
 all (pixel, candidate) pairs, transmittance by an exclusive cumprod, features composited by one
-batched matmul per chunk. Autograd does the backward; with grad enabled each chunk is checkpointed
-(recomputed in the backward) so memory stays at one chunk's intermediates.
+batched matmul per chunk. Each chunk is a custom autograd Function with the 3DGS backward written out
+(vectorized); it saves only its inputs and recomputes the alphas, so memory stays at one chunk's
+temporaries. Autograd handles the per-gaussian projection and the gathers.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from __future__ import annotations
 import math
 
 import torch
-from torch.utils.checkpoint import checkpoint
+from torch.autograd.function import once_differentiable
 
 from .runtime.bev_grid import BevGrid
 from .runtime.splat_constants import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
@@ -97,26 +98,83 @@ def _tile_lists(u, v, radius, valid, grid: BevGrid, tile: int):
     return order, padded, counts[order], ntx
 
 
-def _composite_tiles(rows, cols, idx, valid, u, v, con_a, con_b, con_c, radius, opac, feats):
-    """BeV features (B, T*T, C) of B tiles from their padded candidate lists idx (B, K)."""
-    dx = cols[:, :, None] - u[idx][:, None, :]  # (B, Tc, K) pixel centre - mean
-    dy = rows[:, :, None] - v[idx][:, None, :]  # (B, Tr, K)
-    rad = torch.where(valid, radius[idx], torch.full_like(radius[idx], -1.0))[:, None, :]
-    neg_inf = torch.tensor(-math.inf, dtype=dx.dtype, device=dx.device)
-    # power = -0.5 (A dx^2 + C dy^2) - B dx dy, separable in rows and columns; the per-pixel square
-    # rule |du|, |dv| <= radius is folded in as -inf (alpha 0, skipped).
-    px = torch.where(dx.abs() <= rad, -0.5 * con_a[idx][:, None, :] * dx * dx, neg_inf)
-    py = torch.where(dy.abs() <= rad, -0.5 * con_c[idx][:, None, :] * dy * dy, neg_inf)
-    bdx = con_b[idx][:, None, :] * dx
-    power = px[:, None, :, :] + py[:, :, None, :] - bdx[:, None, :, :] * dy[:, :, None, :]
-    alpha = torch.clamp(opac[idx][:, None, None, :] * torch.exp(power), max=ALPHA_MAX)
-    alpha = torch.where((alpha >= ALPHA_MIN) & (power <= 0), alpha, torch.zeros_like(alpha))
-    b, tr, tc, k = alpha.shape
-    alpha = alpha.reshape(b, tr * tc, k)
-    t_incl = torch.cumprod(1 - alpha, dim=-1)
-    t_excl = torch.cat([torch.ones_like(t_incl[..., :1]), t_incl[..., :-1]], dim=-1)
-    weight = torch.where(t_incl >= T_MIN, alpha * t_excl, torch.zeros_like(alpha))
-    return torch.bmm(weight, feats[idx])
+def _tile_alphas(rows, cols, rad, u, v, con_a, con_b, con_c, opac):
+    """Alphas (B, K, T*T) of B tiles' padded candidates (B, K) at their T x T cell centres.
+
+    power = -0.5 (A dx^2 + C dy^2) - B dx dy is separable in rows and columns; the per-pixel square
+    rule |du|, |dv| <= radius is folded in as -inf (alpha 0, skipped). Layout (B, K, rows, cols).
+    """
+    dx = cols[:, None, :] - u[:, :, None]  # (B, K, Tc) pixel centre - mean
+    dy = rows[:, None, :] - v[:, :, None]  # (B, K, Tr)
+    inx = dx.abs() <= rad[:, :, None]
+    iny = dy.abs() <= rad[:, :, None]
+    dx = torch.where(inx, dx, torch.zeros_like(dx))
+    dy = torch.where(iny, dy, torch.zeros_like(dy))
+    neg_inf = torch.full_like(dx, -math.inf)
+    px = torch.where(inx, -0.5 * con_a[:, :, None] * dx * dx, neg_inf)
+    py = torch.where(iny, -0.5 * con_c[:, :, None] * dy * dy, neg_inf[:, :, : dy.shape[2]])
+    power = px[:, :, None, :] + py[:, :, :, None] - (con_b[:, :, None] * dx)[:, :, None, :] * dy[:, :, :, None]
+    b, k = u.shape
+    power = power.reshape(b, k, -1)
+    e = torch.exp(power)
+    raw = opac[:, :, None] * e
+    alpha = torch.clamp(raw, max=ALPHA_MAX)
+    keep = (alpha >= ALPHA_MIN) & (power <= 0)
+    alpha = torch.where(keep, alpha, torch.zeros_like(alpha))
+    return dx, dy, e, raw, alpha, keep
+
+
+def _transmittance(alpha):
+    """Exclusive T, weights alpha T masked where the inclusive T < T_MIN (the 3DGS stop), mask."""
+    t_incl = torch.cumprod(1 - alpha, dim=1)
+    t_excl = torch.cat([torch.ones_like(t_incl[:, :1]), t_incl[:, :-1]], dim=1)
+    comp = t_incl >= T_MIN
+    weight = torch.where(comp, alpha * t_excl, torch.zeros_like(alpha))
+    return t_excl, comp, weight
+
+
+class _CompositeTiles(torch.autograd.Function):
+    """Features (B, T*T, C) of B tiles from gathered candidate parameters (B, K) and features (B, K, C).
+
+    Hand-written backward (the 3DGS gradient, vectorized): nothing but the inputs is saved, the
+    alphas are recomputed, so memory stays at one chunk's temporaries.
+    """
+
+    @staticmethod
+    def forward(ctx, rows, cols, rad, u, v, con_a, con_b, con_c, opac, feats):
+        _, _, _, _, alpha, _ = _tile_alphas(rows, cols, rad, u, v, con_a, con_b, con_c, opac)
+        _, _, weight = _transmittance(alpha)
+        ctx.save_for_backward(rows, cols, rad, u, v, con_a, con_b, con_c, opac, feats)
+        return torch.bmm(weight.transpose(1, 2), feats)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):
+        rows, cols, rad, u, v, con_a, con_b, con_c, opac, feats = ctx.saved_tensors
+        dx, dy, e, raw, alpha, keep = _tile_alphas(rows, cols, rad, u, v, con_a, con_b, con_c, opac)
+        t_excl, comp, weight = _transmittance(alpha)
+        d_feats = torch.bmm(weight, grad)  # (B, K, C)
+        gw = torch.bmm(feats, grad.transpose(1, 2))  # dL/dweight (B, K, P)
+        q = gw * weight
+        behind = q.sum(1, keepdim=True) - torch.cumsum(q, dim=1)  # sum over later composited j > k
+        # out = sum_k alpha_k T_k f_k with T_k = prod_{j<k} (1 - alpha_j):
+        # dL/dalpha_k = T_k g.f_k - sum_{j>k} alpha_j T_j g.f_j / (1 - alpha_k)
+        d_alpha = torch.where(comp, gw * t_excl - behind / (1 - alpha), torch.zeros_like(alpha))
+        d_raw = torch.where(keep & (raw <= ALPHA_MAX), d_alpha, torch.zeros_like(alpha))
+        d_opac = (d_raw * e).sum(2)
+        b, k = u.shape
+        tr, tc = rows.shape[1], cols.shape[1]
+        d_pow = (d_raw * raw).reshape(b, k, tr, tc)
+        col_sum = d_pow.sum(2)  # (B, K, Tc)
+        col_dy = (d_pow * dy[:, :, :, None]).sum(2)  # (B, K, Tc)
+        row_sum = d_pow.sum(3)  # (B, K, Tr)
+        dx_rs = (dx * col_sum).sum(-1)
+        d_a = -0.5 * (dx * dx * col_sum).sum(-1)
+        d_c = -0.5 * (dy * dy * row_sum).sum(-1)
+        d_b = -(dx * col_dy).sum(-1)
+        d_u = con_a * dx_rs + con_b * col_dy.sum(-1)  # d power / d u = A dx + B dy
+        d_v = con_c * (dy * row_sum).sum(-1) + con_b * dx_rs  # d power / d v = C dy + B dx
+        return None, None, None, d_u, d_v, d_a, d_b, d_c, d_opac, d_feats
 
 
 def rasterize_bev(
@@ -126,8 +184,8 @@ def rasterize_bev(
     opacities: torch.Tensor,
     features: torch.Tensor,
     grid: BevGrid,
-    tile: int = 16,
-    chunk_elems: int = 1 << 21,
+    tile: int = 8,
+    chunk_elems: int = 1 << 20,
 ) -> torch.Tensor:
     """Splat M gaussians (positions (M,3) ego metres, scales (M,3) metres, rotations (M,4) w,x,y,z,
     opacities (M,1) or (M,), features (M,C)) into the (C, H, W) BeV map of `grid`.
@@ -164,11 +222,9 @@ def rasterize_bev(
         valid_k = torch.arange(k, device=dev)[None, :] < counts[i:j, None]
         rows = (tid // ntx).to(dt)[:, None] * tile + offs
         cols = (tid % ntx).to(dt)[:, None] * tile + offs
-        args = (rows, cols, idx, valid_k, u, v, con_a, con_b, con_c, radius, opac, feats)
-        if torch.is_grad_enabled():
-            res = checkpoint(_composite_tiles, *args, use_reentrant=False)
-        else:
-            res = _composite_tiles(*args)
+        rad = torch.where(valid_k, radius[idx], torch.full_like(radius[idx], -1.0))
+        res = _CompositeTiles.apply(rows, cols, rad, u[idx], v[idx], con_a[idx], con_b[idx], con_c[idx],
+                                    opac[idx], feats[idx])
         results.append(res)
         ids.append(tid)
         i = j

@@ -6,7 +6,7 @@ compositing, parallel over tiles: each tile keeps its pixels' feature accumulato
 in a private buffer, walks its list front to back, visits only the cells inside each gaussian's
 square, and stops once every pixel is done. numba's compile cache goes to a user cache dir
 (~/.cache/gaussianbev/numba or $XDG_CACHE_HOME/gaussianbev/numba), not the install dir, unless
-NUMBA_CACHE_DIR is already set.
+NUMBA_CACHE_DIR is already set; OMP_WAIT_POLICY defaults to PASSIVE (see below).
 """
 
 from __future__ import annotations
@@ -21,14 +21,18 @@ def _default_cache_dir() -> str:
 
 
 os.environ.setdefault("NUMBA_CACHE_DIR", _default_cache_dir())
+# numba's OpenMP workers (libgomp) otherwise spin after each parallel region and steal the cores
+# from whatever runs next (the head's ONNX Runtime threads, BLAS); sleeping costs ~us per region.
+# Takes effect only if this process has not started an OpenMP runtime yet; a user setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-import numba  # noqa: E402
-import numpy as np  # noqa: E402
-from numba import njit, prange  # noqa: E402
+import numba
+import numpy as np
+from numba import njit, prange
 
-from .bev_grid import BevGrid  # noqa: E402
-from .splat_constants import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN  # noqa: E402
-from .splatter import SplatStats, _as_inputs  # noqa: E402
+from .bev_grid import BevGrid
+from .splat_constants import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
+from .splatter import SplatStats, _as_inputs, output_buffer
 
 TILE = 16
 _COORD_CLAMP = 1e7
@@ -121,97 +125,143 @@ def _bin(order, rng, tile, ntx, nty):
 _SLACK = 0.05  # px, and a looser power threshold: the float64 ellipse bounds only prune,
 _TAU_SLACK = 1e-3  # the exact float32 tests decide (float32 power errors are ~1e-5)
 
+# float32 exp for the 16-lane row loop: libm's scalar expf would not vectorize. Cody-Waite reduction
+# x = n ln2 + r, |r| <= ln2/2, then a degree-7 Taylor polynomial (error ~5e-9 relative, well under
+# float32's half ulp, so results differ from NumPy's exp by at most an ulp) and 2^n by exponent bits.
+_LOG2E = np.float32(1.4426950408889634)
+_LN2_HI = np.float32(0.693359375)
+_LN2_LO = np.float32(-2.12194440e-4)
+_EXP_LO = np.float32(-87.0)  # exp below this is < 1e-38: treated as exp(-87), far below ALPHA_MIN
+_C = (np.float32(1.0), np.float32(1.0), np.float32(1 / 2), np.float32(1 / 6), np.float32(1 / 24),
+      np.float32(1 / 120), np.float32(1 / 720), np.float32(1 / 5040))
 
-@njit(parallel=True, cache=True)
-def _composite(starts, lists, geo, opa32, fea, tile, ntx, nty, h, w):
-    """Front-to-back compositing, parallel over tiles; returns the (C, H, W) map and pairs per tile.
 
-    A gaussian can reach ALPHA_MIN only inside its ellipse power >= tau = ln(ALPHA_MIN / o): rows
-    and, per row, columns outside it (plus a slack) are skipped without evaluating exp. Every visited
-    pair is then tested exactly as in the NumPy splatter, in float32 with the same operation order.
+@njit(cache=True)
+def _clip(x):
+    """Keeps a float pixel bound castable to int (huge footprints are clipped to the grid anyway)."""
+    return min(max(x, -_COORD_CLAMP), _COORD_CLAMP)
+
+
+@njit(fastmath=True, cache=True)
+def _axpy(acc, p, a, fea, g):
+    """acc[p] += a fea[g] over the C channels (fastmath lets LLVM vectorize; not the alpha math)."""
+    for c in range(fea.shape[1]):
+        acc[p, c] += a * fea[g, c]
+
+
+@njit(cache=True)
+def _tile(t, acc, out, starts, lists, geo, opa32, fea, ntx, h, w):
+    """Composite tile t front to back into acc (TILE*TILE, C), write it to out; returns its pairs.
+
+    Per gaussian and tile row, the powers and exps of all TILE columns are computed in one
+    branch-free (vectorized) loop; a short sequential loop then composites the columns inside the
+    gaussian's square and its alpha >= ALPHA_MIN ellipse (ln(ALPHA_MIN / o) <= power, bounded in
+    float64 with slack, so it only prunes), with the exact float32 tests of the NumPy splatter.
     """
     c_dim = fea.shape[1]
-    out = np.empty((c_dim, h, w), np.float32)
-    n_tiles = ntx * nty
-    pairs = np.zeros(n_tiles, np.int64)
-    half = np.float32(-0.5)
-    one = np.float32(1.0)
+    half, one, pt5 = np.float32(-0.5), np.float32(1.0), np.float32(0.5)
     amax, amin, tmin = np.float32(ALPHA_MAX), np.float32(ALPHA_MIN), np.float32(T_MIN)
-    for t in prange(n_tiles):
-        ty, tx = t // ntx, t % ntx
-        i0, j0 = ty * tile, tx * tile
-        th, tw = min(tile, h - i0), min(tile, w - j0)
-        acc = np.zeros((th * tw, c_dim), np.float32)
-        trans = np.ones(th * tw, np.float32)
-        done = np.zeros(th * tw, np.bool_)
-        n_done = 0
-        n_pairs = 0
-        for s in range(starts[t], starts[t + 1]):
-            if n_done == th * tw:
-                break
-            g = lists[s]
-            if geo[g, 6] >= 0:  # opacity below ALPHA_MIN: never composited
+    acc[:] = 0
+    ty, tx = t // ntx, t % ntx
+    i0, j0 = ty * TILE, tx * TILE
+    th, tw = min(TILE, h - i0), min(TILE, w - j0)
+    trans = np.ones(TILE * TILE, np.float32)
+    done = np.zeros(TILE * TILE, np.bool_)
+    colc = np.empty(TILE, np.float32)
+    for lj in range(TILE):
+        colc[lj] = np.float32(j0 + lj) + pt5
+    pw = np.empty(TILE, np.float32)
+    adx = np.empty(TILE, np.float32)
+    ex = np.empty(TILE, np.float32)
+    bits = np.empty(TILE, np.int32)
+    scale = bits.view(np.float32)
+    n_done = 0
+    n_pairs = 0
+    for s in range(starts[t], starts[t + 1]):
+        if n_done == th * tw:
+            break
+        g = lists[s]
+        tau = geo[g, 6] - _TAU_SLACK
+        if tau >= 0:  # opacity clearly below ALPHA_MIN: never composited
+            continue
+        u64, v64, a64, b64, c64 = geo[g, 0], geo[g, 1], geo[g, 2], geo[g, 3], geo[g, 4]
+        # rows whose centres can reach alpha >= ALPHA_MIN: dy^2 <= -2 tau Sigma_vv
+        dy_max = min(math.sqrt(-2.0 * tau * geo[g, 7]), geo[g, 5]) + _SLACK
+        li0 = max(0, math.ceil(_clip(v64 - dy_max - 0.5)) - i0)
+        li1 = min(th - 1, math.floor(_clip(v64 + dy_max - 0.5)) - i0)
+        if li0 > li1:
+            continue
+        det = a64 * c64 - b64 * b64
+        u, v = np.float32(u64), np.float32(v64)
+        ca, cb, cc, rad = np.float32(a64), np.float32(b64), np.float32(c64), np.float32(geo[g, 5])
+        op = opa32[g]
+        for li in range(li0, li1 + 1):
+            dy = np.float32(i0 + li) + pt5 - v
+            if abs(dy) > rad:
                 continue
-            tau = geo[g, 6] - _TAU_SLACK
-            u64, v64, a64, b64, c64 = geo[g, 0], geo[g, 1], geo[g, 2], geo[g, 3], geo[g, 4]
-            # rows whose centres can reach alpha >= ALPHA_MIN: dy^2 <= -2 tau Sigma_vv
-            dy_max = min(math.sqrt(-2.0 * tau * geo[g, 7]), geo[g, 5]) + _SLACK
-            li0 = max(0, int(math.ceil(v64 - dy_max - 0.5)) - i0)
-            li1 = min(th - 1, int(math.floor(v64 + dy_max - 0.5)) - i0)
-            if li0 > li1:
+            # columns with power >= tau: 0.5 A dx^2 + B dy dx + 0.5 C dy^2 + tau <= 0
+            dy64 = float(dy)
+            disc = max(-dy64 * dy64 * det - 2.0 * a64 * tau, 0.0)
+            root = math.sqrt(disc) / a64 + _SLACK
+            dxc = -b64 * dy64 / a64
+            lj0 = max(0, math.ceil(_clip(u64 + dxc - root - 0.5)) - j0)
+            lj1 = min(tw - 1, math.floor(_clip(u64 + dxc + root - 0.5)) - j0)
+            if lj0 > lj1:
                 continue
-            det = a64 * c64 - b64 * b64
-            u, v = np.float32(u64), np.float32(v64)
-            ca, cb, cc, rad = np.float32(a64), np.float32(b64), np.float32(c64), np.float32(geo[g, 5])
-            op = opa32[g]
-            for li in range(li0, li1 + 1):
-                dy = np.float32(i0 + li) + np.float32(0.5) - v
-                if abs(dy) > rad:
+            py = half * cc * dy * dy
+            for lj in range(TILE):  # branch-free: vectorizes
+                dx = colc[lj] - u
+                power = half * ca * dx * dx + py
+                power -= cb * dx * dy
+                pw[lj] = power
+                adx[lj] = abs(dx)
+                x = max(power, _EXP_LO)
+                n = np.floor(x * _LOG2E + pt5)
+                r = (x - n * _LN2_HI) - n * _LN2_LO
+                ex[lj] = _C[0] + r * (_C[1] + r * (_C[2] + r * (_C[3] + r * (_C[4] + r * (
+                    _C[5] + r * (_C[6] + r * _C[7]))))))
+                bits[lj] = (np.int32(n) + np.int32(127)) << 23
+            for lj in range(TILE):
+                ex[lj] *= scale[lj]
+            for lj in range(lj0, lj1 + 1):
+                p = li * TILE + lj
+                if done[p] or adx[lj] > rad or pw[lj] > 0:
                     continue
-                # columns with power >= tau: 0.5 A dx^2 + B dy dx + 0.5 C dy^2 + tau <= 0
-                dy64 = float(dy)
-                disc = -dy64 * dy64 * det - 2.0 * a64 * tau
-                if disc < 0:
-                    disc = 0.0
-                root = math.sqrt(disc) / a64 + _SLACK
-                dxc = -b64 * dy64 / a64
-                lj0 = max(0, int(math.ceil(u64 + dxc - root - 0.5)) - j0)
-                lj1 = min(tw - 1, int(math.floor(u64 + dxc + root - 0.5)) - j0)
-                py = half * cc * dy * dy
-                for lj in range(lj0, lj1 + 1):
-                    p = li * tw + lj
-                    if done[p]:
-                        continue
-                    dx = np.float32(j0 + lj) + np.float32(0.5) - u
-                    if abs(dx) > rad:
-                        continue
-                    power = half * ca * dx * dx + py
-                    power -= cb * dx * dy
-                    if power > 0:
-                        continue
-                    alpha = min(op * np.float32(math.exp(power)), amax)
-                    if alpha < amin:
-                        continue
-                    t_new = trans[p] * (one - alpha)
-                    if t_new < tmin:
-                        done[p] = True
-                        n_done += 1
-                        continue
-                    wgt = alpha * trans[p]
-                    for c in range(c_dim):
-                        acc[p, c] += wgt * fea[g, c]
-                    trans[p] = t_new
-                    n_pairs += 1
-        pairs[t] = n_pairs
-        for c in range(c_dim):
-            for li in range(th):
+                alpha = min(op * ex[lj], amax)
+                if alpha < amin:
+                    continue
+                t_new = trans[p] * (one - alpha)
+                if t_new < tmin:
+                    done[p] = True
+                    n_done += 1
+                    continue
+                _axpy(acc, p, alpha * trans[p], fea, g)
+                trans[p] = t_new
+                n_pairs += 1
+    # (pixel, C) -> (C, H, W) in blocks of 16 channels, so the strided reads stay in L1
+    for c0 in range(0, c_dim, 16):
+        for li in range(th):
+            for c in range(c0, min(c0 + 16, c_dim)):
                 for lj in range(tw):
-                    out[c, i0 + li, j0 + lj] = acc[li * tw + lj, c]
-    return out, pairs
+                    out[c, i0 + li, j0 + lj] = acc[li * TILE + lj, c]
+    return n_pairs
 
 
-def splat_bev_numba(positions, scales, rotations, opacities, features, grid: BevGrid, tile: int = TILE):
-    """Same contract and stats as `splatter.splat_bev`, compiled."""
+@njit(parallel=True, cache=True)
+def _composite(starts, lists, geo, opa32, fea, order, ntx, h, w, out, accs):
+    """Fill out (C, H, W); pairs per tile. Tiles go longest list first to whichever thread is free
+    (the caller sets a parallel chunk size of one tile), each thread reusing its accumulator accs[i]."""
+    n_tiles = order.shape[0]
+    pairs = np.zeros(n_tiles, np.int64)
+    for s in prange(n_tiles):
+        t = order[s]
+        pairs[t] = _tile(t, accs[numba.get_thread_id()], out, starts, lists, geo, opa32, fea, ntx, h, w)
+    return pairs
+
+
+def splat_bev_numba(positions, scales, rotations, opacities, features, grid: BevGrid,
+                    out: np.ndarray | None = None):
+    """Same contract and stats as `splatter.splat_bev`, compiled; `out` (C, H, W) float32 is reused."""
     pos, sca, rot, opa, fea = _as_inputs(positions, scales, rotations, opacities, features)
     h, w = grid.shape
     stats = SplatStats(n_input=pos.shape[0])
@@ -221,12 +271,19 @@ def splat_bev_numba(positions, scales, rotations, opacities, features, grid: Bev
     stats.n_culled_outside = int((status == OUTSIDE).sum())
     keep = np.flatnonzero(status == OK)
     order = keep[np.argsort(-pos[keep, 2], kind="stable")]  # decreasing height, ties by index
-    ntx, nty = -(-w // tile), -(-h // tile)
-    starts, lists = _bin(order, rng, tile, ntx, nty)
+    ntx, nty = -(-w // TILE), -(-h // TILE)
+    starts, lists = _bin(order, rng, TILE, ntx, nty)
     fea = np.ascontiguousarray(fea, dtype=np.float32)
-    bev, pairs = _composite(starts, lists, geo, opa.astype(np.float32), fea, tile, ntx, nty, h, w)
+    bev = output_buffer(out, fea.shape[1], grid)
+    order = np.argsort(-np.diff(starts), kind="stable")  # longest tile lists first: balances threads
+    accs = np.empty((numba.config.NUMBA_NUM_THREADS, TILE * TILE, fea.shape[1]), np.float32)
+    previous = numba.set_parallel_chunksize(1)
+    try:
+        pairs = _composite(starts, lists, geo, opa.astype(np.float32), fea, order, ntx, h, w, bev, accs)
+    finally:
+        numba.set_parallel_chunksize(previous)
     stats.pairs_composited = int(pairs.sum())
     return bev, stats
 
 
-__all__ = ["splat_bev_numba", "numba"]
+__all__ = ["splat_bev_numba"]

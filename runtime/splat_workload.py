@@ -51,7 +51,13 @@ def canonical_workload(seed: int = 0, m: int = 10_080, c: int = 128, grid: BevGr
 
 
 def matmul_rate(seconds: float = 0.5, n: int = 512) -> float:
-    """Measured float32 matmul rate of this machine with NumPy, in flop/s (median over repeats)."""
+    """Measured float32 matmul rate of this machine with NumPy, in flop/s (the fastest repeat).
+
+    Not the median: with multi-threaded BLAS on a machine shared with other jobs, a repeat during
+    which another process holds a core runs ~30x slower (threads wait at barriers), so the median
+    flips between ~250 and ~7 GFLOP/s here and would make the bound, and the efficiency figure,
+    meaningless. The fastest repeat is what the hardware does; the bound stays a true lower bound.
+    """
     rng = np.random.default_rng(0)
     a = rng.standard_normal((n, n)).astype(np.float32)
     b = rng.standard_normal((n, n)).astype(np.float32)
@@ -63,9 +69,48 @@ def matmul_rate(seconds: float = 0.5, n: int = 512) -> float:
         t0 = time.perf_counter()
         np.matmul(a, b, out=out)
         times.append(time.perf_counter() - t0)
-    return 2.0 * n**3 / float(np.median(times))
+    return 2.0 * n**3 / float(min(times))
 
 
 def bound_seconds(pairs_composited: int, channels: int, rate: float) -> float:
     """Time a splatter needs at least: 2 P C flops at the matmul rate `rate` (flop/s)."""
     return 2.0 * pairs_composited * channels / rate
+
+
+def benchmark(backend: str = "auto", seed: int = 0, repeats: int = 7, rate_seconds: float = 0.5,
+              rate: float | None = None) -> dict:
+    """Time one splatter backend on the canonical workload: median (and min) of `repeats` runs after
+    a warm-up (numba compiles or loads its cache there), reusing one output buffer as a runtime would.
+
+    R is measured in the same run, first: right after a splat, BLAS threads run slow for a while
+    (their OpenMP / thread-pool neighbours are still spinning or asleep), which would inflate the bound.
+    """
+    from .splatter import get_splatter
+
+    rate = matmul_rate(rate_seconds) if rate is None else rate
+    wl = canonical_workload(seed)
+    splat = get_splatter(backend)
+    out = np.empty((wl.features.shape[1],) + wl.grid.shape, np.float32)
+    _, stats = splat(*wl.arrays(), wl.grid, out=out)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        splat(*wl.arrays(), wl.grid, out=out)
+        times.append(time.perf_counter() - t0)
+    bound = bound_seconds(stats.pairs_composited, wl.features.shape[1], rate)
+    median = float(np.median(times))
+    return {
+        "backend": splat.__name__, "time_s": median, "time_min_s": float(min(times)),
+        "pairs": stats.pairs_composited, "rate_flops": rate, "bound_s": bound, "ratio": median / bound,
+    }
+
+
+if __name__ == "__main__":  # python -m gaussianbev.runtime.splat_workload
+    from .splatter import numba_available
+
+    rate = matmul_rate()
+    for name in ["numpy"] + (["numba"] if numba_available() else []):
+        r = benchmark(name, rate=rate)
+        print(f"{name:6s} median {r['time_s'] * 1e3:7.1f} ms  min {r['time_min_s'] * 1e3:7.1f} ms  "
+              f"P {r['pairs']:,}  R {r['rate_flops'] / 1e9:6.1f} GFLOP/s  bound {r['bound_s'] * 1e3:.2f} ms  "
+              f"time/bound {r['ratio']:.1f}")

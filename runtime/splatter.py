@@ -14,8 +14,17 @@ cumprod along the list, and the features composited by one batched BLAS matmul.
 
 from __future__ import annotations
 
+import ctypes
+import glob
+import importlib.util
+import os
+import sys
+import threading
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
-from typing import Callable
+from functools import lru_cache
 
 import numpy as np
 
@@ -23,7 +32,7 @@ from .bev_grid import BevGrid
 from .errors import UserError
 from .splat_constants import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
 
-TILE = 16
+TILE = 8
 CHUNK_ELEMS = 1 << 18  # (pixel, candidate) pairs per chunk: keeps the temporaries in cache
 _COORD_CLAMP = 1e7
 
@@ -157,90 +166,169 @@ def tile_lists(c0, c1, r0, r1, h, w, tile):
 
 
 def _composite_chunk(p: Projected, tiles, idx, valid) -> tuple[np.ndarray, int]:
-    """Features (B, T*T, C) of B tiles with padded candidate lists idx (B, K); and pairs composited."""
+    """Features (B, C, T*T) of B tiles with padded candidate lists idx (B, K); and pairs composited.
+
+    Layout (B, K, T*T): candidates outermost, so the cumprod along them runs over whole rows of
+    pixels (vectorized); BLAS takes the gathered features as a transposed operand, and the result
+    comes out channel-major, as the (C, H, W) map wants it.
+    """
     t = p.tile
-    offs = np.arange(t, dtype=np.float32) + np.float32(0.5)
-    cols = (tiles % p.ntx).astype(np.float32)[:, None] * t + offs  # (B, T) pixel-centre u
-    rows = (tiles // p.ntx).astype(np.float32)[:, None] * t + offs  # (B, T) pixel-centre v
-    dx = cols[:, :, None] - p.u[idx][:, None, :]  # (B, Tc, K) pixel centre - mean
-    dy = rows[:, :, None] - p.v[idx][:, None, :]
-    rad = np.where(valid, p.radius[idx], -1.0).astype(np.float32)[:, None, :]
+    f32 = np.float32
+    offs = np.arange(t, dtype=f32) + f32(0.5)
+    cols = (tiles % p.ntx).astype(f32)[:, None] * t + offs  # (B, T) pixel-centre u
+    rows = (tiles // p.ntx).astype(f32)[:, None] * t + offs  # (B, T) pixel-centre v
+    if rows[:, -1].max() > p.h or cols[:, -1].max() > p.w:  # edge tiles: no cell past the grid
+        cols = np.where(cols < p.w, cols, f32(np.inf))
+        rows = np.where(rows < p.h, rows, f32(np.inf))
+    dx = cols[:, None, :] - p.u[idx][:, :, None]  # (B, K, Tc) pixel centre - mean
+    dy = rows[:, None, :] - p.v[idx][:, :, None]  # (B, K, Tr)
+    rad = np.where(valid, p.radius[idx], f32(-1.0))[:, :, None]
     # power = -0.5 (A dx^2 + C dy^2) - B dx dy, separable; the square rule folded in as -inf.
-    px = np.where(np.abs(dx) <= rad, np.float32(-0.5) * p.con_a[idx][:, None, :] * dx * dx, -np.inf)
-    py = np.where(np.abs(dy) <= rad, np.float32(-0.5) * p.con_c[idx][:, None, :] * dy * dy, -np.inf)
-    bdx = p.con_b[idx][:, None, :] * dx
-    px, py, bdx = px.astype(np.float32), py.astype(np.float32), bdx.astype(np.float32)
-    power = px[:, None, :, :] + py[:, :, None, :]
-    power -= bdx[:, None, :, :] * dy[:, :, None, :]
-    skip = power > 0
+    with np.errstate(invalid="ignore"):
+        px = np.where(np.abs(dx) <= rad, f32(-0.5) * p.con_a[idx][:, :, None] * dx * dx, f32(-np.inf))
+        py = np.where(np.abs(dy) <= rad, f32(-0.5) * p.con_c[idx][:, :, None] * dy * dy, f32(-np.inf))
+        bdx = np.where(np.abs(dx) <= rad, p.con_b[idx][:, :, None] * dx, f32(0))
+        dy = np.where(np.abs(dy) <= rad, dy, f32(0))
+    b, k = idx.shape
+    power = px[:, :, None, :] + py[:, :, :, None]  # (B, K, Tr, Tc)
+    power -= bdx[:, :, None, :] * dy[:, :, :, None]
     with np.errstate(under="ignore"):
         alpha = np.exp(power)
-    alpha *= p.opacity[idx][:, None, None, :]
-    np.minimum(alpha, np.float32(ALPHA_MAX), out=alpha)
-    skip |= alpha < np.float32(ALPHA_MIN)
-    alpha[skip] = 0
-    b, k = idx.shape
-    alpha = alpha.reshape(b, t * t, k)
-    t_incl = np.cumprod(1 - alpha, axis=-1)
+    alpha *= p.opacity[idx][:, :, None, None]
+    np.minimum(alpha, f32(ALPHA_MAX), out=alpha)
+    keep = alpha >= f32(ALPHA_MIN)
+    keep &= power <= 0
+    alpha *= keep
+    alpha = alpha.reshape(b, k, t * t)
+    t_incl = np.subtract(f32(1), alpha)
+    np.multiply.accumulate(t_incl, axis=1, out=t_incl)
     weight = alpha
-    weight[..., 1:] *= t_incl[..., :-1]  # alpha * exclusive T
-    weight[t_incl < np.float32(T_MIN)] = 0
-    if rows[:, -1].max() > p.h or cols[:, -1].max() > p.w:  # edge tiles: cells past the grid
-        inside = (rows < p.h)[:, :, None] & (cols < p.w)[:, None, :]
-        weight *= inside.reshape(b, t * t, 1)
+    weight[:, 1:] *= t_incl[:, :-1]  # alpha * exclusive T
+    weight *= t_incl >= f32(T_MIN)
     pairs = int(np.count_nonzero(weight))
-    return np.matmul(weight, p.features[idx]), pairs
+    return np.matmul(p.features[idx].transpose(0, 2, 1), weight), pairs
 
 
-def composite(p: Projected, grid: BevGrid, stats: SplatStats, chunk_elems: int = CHUNK_ELEMS) -> np.ndarray:
-    h, w = grid.shape
-    c = p.features.shape[1]
-    t = p.tile
-    canvas = np.zeros((p.nty * p.ntx, t * t, c), np.float32)
-    i, n = 0, len(p.tiles)
+def _chunks(p: Projected, chunk_elems: int):
+    """(tile slice, padded index (B, K), validity (B, K)) per chunk of tiles with similar list length."""
+    t, i, n = p.tile, 0, len(p.tiles)
     while i < n:
         k = int(p.counts[i])
         j = min(n, i + max(1, chunk_elems // (t * t * k)))
         ar = np.arange(k)
         valid = ar[None, :] < p.counts[i:j, None]
-        idx = p.lists[np.minimum(p.starts[i:j, None] + ar[None, :], len(p.lists) - 1)]
-        idx = np.where(valid, idx, 0)
-        out, pairs = _composite_chunk(p, p.tiles[i:j], idx, valid)
-        canvas[p.tiles[i:j]] = out
-        stats.pairs_composited += pairs
+        idx = np.where(valid, p.lists[np.minimum(p.starts[i:j, None] + ar[None, :], len(p.lists) - 1)], 0)
+        yield slice(i, j), idx, valid
         i = j
-    img = canvas.reshape(p.nty, p.ntx, t, t, c).transpose(4, 0, 2, 1, 3).reshape(c, p.nty * t, p.ntx * t)
-    return np.ascontiguousarray(img[:, :h, :w])
 
 
-def splat_bev(positions, scales, rotations, opacities, features, grid: BevGrid) -> tuple[np.ndarray, SplatStats]:
-    """BeV map (C, H, W) float32 of the gaussians (see `gaussianbev.rasterizer.rasterize_bev`) + stats."""
+def composite(p: Projected, grid: BevGrid, stats: SplatStats, chunk_elems: int = CHUNK_ELEMS,
+              out: np.ndarray | None = None, threads: int | None = None) -> np.ndarray:
+    """Composite all chunks into `out` (C, H, W). Chunks run on `threads` Python threads (NumPy and
+    BLAS release the GIL) with BLAS itself single-threaded: its threads only add sync overhead on
+    these small per-tile matmuls, and thrash badly when the cores are shared."""
+    h, w = grid.shape
+    c = p.features.shape[1]
+    out = output_buffer(out, c, grid)
+    t = p.tile
+    canvas = np.zeros((p.nty * p.ntx, c, t * t), np.float32)
+
+    def run(chunk) -> int:
+        sl, idx, valid = chunk
+        res, pairs = _composite_chunk(p, p.tiles[sl], idx, valid)
+        canvas[p.tiles[sl]] = res
+        return pairs
+
+    threads = threads or min(8, os.cpu_count() or 1)
+    with single_threaded_blas():
+        if threads > 1 and len(p.tiles) > 1:
+            with ThreadPoolExecutor(threads) as pool:
+                stats.pairs_composited += sum(pool.map(run, _chunks(p, chunk_elems)))
+        else:
+            stats.pairs_composited += sum(map(run, _chunks(p, chunk_elems)))
+    img = canvas.reshape(p.nty, p.ntx, c, t, t).transpose(2, 0, 3, 1, 4).reshape(c, p.nty * t, p.ntx * t)
+    out[...] = img[:, :h, :w]
+    return out
+
+
+@lru_cache(maxsize=1)
+def _openblas_threads_api():
+    """(get, set) of the OpenBLAS bundled with NumPy's wheels, or None (other BLAS: left alone)."""
+    libs = glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "*openblas*"))
+    for path in libs:
+        try:
+            dll = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for prefix, suffix in (("scipy_openblas", "64_"), ("scipy_openblas", ""), ("openblas", "64_"), ("openblas", "")):
+            get = getattr(dll, f"{prefix}_get_num_threads{suffix}", None)
+            set_ = getattr(dll, f"{prefix}_set_num_threads{suffix}", None)
+            if get is not None and set_ is not None:
+                return get, set_
+    return None
+
+
+_blas_lock = threading.Lock()
+
+
+@contextmanager
+def single_threaded_blas():
+    api = _openblas_threads_api()
+    if api is None:
+        yield
+        return
+    get, set_ = api
+    with _blas_lock:
+        before = get()
+        set_(1)
+        try:
+            yield
+        finally:
+            set_(before)
+
+
+def output_buffer(out: np.ndarray | None, c: int, grid: BevGrid) -> np.ndarray:
+    """`out` checked as a (C, H, W) C-contiguous float32 buffer to fill, or a new one."""
+    shape = (c,) + grid.shape
+    if out is None:
+        return np.empty(shape, np.float32)
+    if out.shape != shape or out.dtype != np.float32 or not out.flags.c_contiguous:
+        raise ValueError(f"out must be a C-contiguous float32 array of shape {shape}, got {out.dtype} {out.shape}")
+    return out
+
+
+def splat_bev(positions, scales, rotations, opacities, features, grid: BevGrid,
+              out: np.ndarray | None = None) -> tuple[np.ndarray, SplatStats]:
+    """BeV map (C, H, W) float32 of the gaussians (see `gaussianbev.rasterizer.rasterize_bev`) + stats.
+
+    `out`, a (C, H, W) float32 buffer, is filled and returned instead of a new array (saves the page
+    faults of a fresh 20 MB map per frame).
+    """
     stats = SplatStats()
     p = project(positions, scales, rotations, opacities, features, grid, stats=stats)
-    return composite(p, grid, stats), stats
+    return composite(p, grid, stats, out=out), stats
 
 
 Splatter = Callable[..., "tuple[np.ndarray, SplatStats]"]
 
 
 def numba_available() -> bool:
-    try:
-        import numba  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    """Whether numba is installed, without importing it (splat_numba must set its cache dir first)."""
+    if "numba" in sys.modules:
+        return sys.modules["numba"] is not None
+    return importlib.util.find_spec("numba") is not None
 
 
 def get_splatter(name: str = "auto") -> Splatter:
     """`numpy`, `numba` (compiled, `pip install gaussianbev[fast]`) or `auto` (numba when installed)."""
-    if name == "auto":
-        name = "numba" if numba_available() else "numpy"
-    if name == "numpy":
+    if name not in ("auto", "numpy", "numba"):
+        raise UserError(f"unknown splatter backend '{name}' (choose numpy, numba or auto)")
+    if name == "numpy" or (name == "auto" and not numba_available()):
         return splat_bev
-    if name == "numba":
-        if not numba_available():
-            raise UserError("splatter backend 'numba' needs numba: install it with pip install 'gaussianbev[fast]'")
+    try:
         from .splat_numba import splat_bev_numba
-
-        return splat_bev_numba
-    raise UserError(f"unknown splatter backend '{name}' (choose numpy, numba or auto)")
+    except ImportError:
+        if name == "auto":
+            return splat_bev
+        raise UserError("splatter backend 'numba' needs numba: install it with pip install 'gaussianbev[fast]'") from None
+    return splat_bev_numba

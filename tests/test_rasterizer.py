@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 import torch
-
-from gaussianbev.rasterizer import rasterize_bev
 from gaussianbev.runtime.bev_grid import BevGrid
 from gaussianbev.runtime.splat_constants import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
+
+from gaussianbev.rasterizer import rasterize_bev
 
 
 def reference_splat(positions, scales, rotations, opacities, features, grid: BevGrid) -> np.ndarray:

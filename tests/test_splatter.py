@@ -10,12 +10,12 @@ import sys
 import numpy as np
 import pytest
 import torch
-
-from gaussianbev.rasterizer import rasterize_bev
 from gaussianbev.runtime.bev_grid import BevGrid
 from gaussianbev.runtime.errors import UserError
-from gaussianbev.runtime.splat_workload import bound_seconds, canonical_workload, matmul_rate
+from gaussianbev.runtime.splat_workload import benchmark, bound_seconds, canonical_workload, matmul_rate
 from gaussianbev.runtime.splatter import get_splatter, splat_bev
+
+from gaussianbev.rasterizer import rasterize_bev
 
 HAS_NUMBA = importlib.util.find_spec("numba") is not None
 needs_numba = pytest.mark.skipif(not HAS_NUMBA, reason="numba not installed (gaussianbev[fast])")
@@ -112,7 +112,7 @@ def test_bad_gaussians_are_dropped_counted_and_never_propagated(backend):
 def test_zero_and_huge_scales(backend):
     grid = BevGrid(-4.0, 4.0, -4.0, 4.0, 0.5)
     pos = np.array([[1.25, -1.25, 1.0], [0.0, 0.0, 0.0], [10.0, 3.0, -1.0]], np.float32)
-    sca = np.array([[0.0, 0.0, 0.0], [1e12, 1e12, 1e12], [1e15, 1.0, 1.0]], np.float32)
+    sca = np.array([[0.0, 0.0, 0.0], [1e30, 1e30, 1e30], [1e15, 1.0, 1.0]], np.float32)
     rot = np.array([[1, 0, 0, 0]] * 3, np.float32)
     opa = np.array([[0.9], [0.5], [0.3]], np.float32)
     fea = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 0.0]], np.float32)
@@ -165,7 +165,9 @@ def test_numba_matches_numpy_on_canonical_workload():
 def test_numba_cache_dir_is_a_user_cache(tmp_path):
     env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path))
     env.pop("NUMBA_CACHE_DIR", None)
-    code = "import gaussianbev.runtime.splat_numba, os; print(os.environ['NUMBA_CACHE_DIR'])"
+    code = ("from gaussianbev.runtime.splatter import get_splatter\n"
+            "assert get_splatter('auto').__name__ == 'splat_bev_numba'\n"
+            "import numba; print(numba.config.CACHE_DIR)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
     assert out.stdout.strip() == str(tmp_path / "gaussianbev" / "numba")
 
@@ -181,3 +183,37 @@ def test_workload_and_bound():
     rate = matmul_rate(seconds=0.05, n=128)
     assert 1e8 < rate < 1e14
     assert bound_seconds(1000, 128, 256e9) == pytest.approx(1e-6)
+
+
+@pytest.mark.parametrize("backend", backends())
+def test_out_buffer_is_filled_in_place(backend):
+    scene = random_scene(3, m=80)
+    fresh, _ = get_splatter(backend)(*scene, SMALL)
+    out = np.full((8, 40, 48), np.nan, np.float32)
+    bev, _ = get_splatter(backend)(*scene, SMALL, out=out)
+    assert bev is out and np.array_equal(out, fresh)
+    with pytest.raises(ValueError, match=r"out must be a C-contiguous float32 array of shape \(8, 40, 48\)"):
+        get_splatter(backend)(*scene, SMALL, out=np.zeros((8, 48, 40), np.float32))
+
+
+def test_benchmark_reports_bound_and_ratio():
+    r = benchmark("numpy", repeats=1, rate_seconds=0.05)
+    assert r["backend"] == "splat_bev" and r["pairs"] == 1_295_784
+    assert r["bound_s"] == pytest.approx(2 * r["pairs"] * 128 / r["rate_flops"])
+    assert r["ratio"] == pytest.approx(r["time_s"] / r["bound_s"])
+
+
+@pytest.mark.parametrize("backend", backends())
+def test_alpha_threshold_edge_agrees_with_torch(backend):
+    """Opacity exactly 1/255 (float32) at a cell centre composites there; just below it never does."""
+    grid = BevGrid(-2.0, 2.0, -2.0, 2.0, 0.5)
+    edge = np.float32(1 / 255)
+    pos = np.array([[0.25, 0.25, 1.0], [-0.75, -0.75, 0.0]], np.float32)  # both on cell centres
+    sca = np.full((2, 3), 0.1, np.float32)
+    rot = np.array([[1, 0, 0, 0]] * 2, np.float32)
+    opa = np.array([[edge], [np.nextafter(edge, np.float32(0))]], np.float32)
+    fea = np.array([[1.0], [1.0]], np.float32)
+    bev, stats = get_splatter(backend)(pos, sca, rot, opa, fea, grid)
+    ref = torch_bev([pos, sca, rot, opa, fea], grid)
+    assert np.array_equal(bev, ref)
+    assert bev[0, 3, 3] == edge and bev[0, 5, 5] == 0 and stats.pairs_composited == 1
