@@ -73,19 +73,21 @@ PRESETS: dict[str, ModelConfig] = {
         ref_focal=36.0,  # nuScenes / synthetic rig at 480 px wide: f_n ~ 360 px
         bev=BevGrid(-50.0, 50.0, -50.0, 50.0, 0.5),
     ),
-    # Small enough to train to a useful IoU on 2 CPU cores within an hour: 112x240 input,
+    # Small enough to train to a useful IoU on 2 CPU cores within an hour and to ship (2.6 M
+    # parameters): EfficientNet-B0 up to stride 16 trains ~2x faster per step than ResNet-18 here
+    # (measured on 2 loaded cores) at half the parameters. 112x240 input,
     # 14x30 features per camera (2,520 gaussians), C = 32, 100x100 BeV covering +-25 m at 0.5 m
     # (an exact crop of the synthetic world's default 200x200 ground truth).
     "tiny": ModelConfig(
         name="tiny",
-        backbone="resnet18",
+        backbone="efficientnet_b0",
         input_h=112,
         input_w=240,
         neck_channels=64,
         neck_hidden=128,
         embed_dim=32,
         head_hidden=32,
-        bev_width=32,  # half of LSS's BevEncode: ~0.45 s per training step (B = 1) on 2 CPU cores
+        bev_width=32,  # half of LSS's BevEncode
         ref_focal=18.0,  # synthetic rig at 240 px wide: f_n ~ 180 px
         bev=BevGrid(-25.0, 25.0, -25.0, 25.0, 0.5),
     ),

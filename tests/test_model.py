@@ -72,7 +72,7 @@ def test_training_step_is_end_to_end_differentiable():
     out = model(torch.randn(1, 2, 3, H, W), k, t)
     loss = sum(v.square().mean() for v in out.values())
     loss.backward()
-    for prefix in ("generator.backbone.conv1", "generator.disparity_head", "generator.scale_head",
+    for prefix in ("generator.backbone", "generator.disparity_head", "generator.scale_head",
                    "generator.rotation_head", "generator.embedding_head", "bev_head.encoder", "early_heads"):
         grads = [p.grad for name, p in model.named_parameters() if name.startswith(prefix)]
         assert grads and all(g is not None for g in grads), prefix
@@ -145,7 +145,7 @@ def test_checkpoint_round_trip_and_backbone_weights(tmp_path):
 
     weights = tmp_path / "resnet18.pth"
     torch.save(build_backbone("resnet18", full=True).state_dict(), weights)
-    loaded = build_model(cfg, backbone_weights=weights)
+    loaded = build_model(cfg.with_(backbone="resnet18"), backbone_weights=weights)
     ref = torch.load(weights, weights_only=True)
     assert torch.equal(loaded.generator.backbone.layer3[1].conv2.weight, ref["layer3.1.conv2.weight"])
     with pytest.raises(UserError, match="nope.pth: backbone weights file not found"):
