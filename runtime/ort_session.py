@@ -8,11 +8,20 @@ Why each option:
 - ORT_ENABLE_ALL: constant folding, conv+BN+activation fusion, NCHWc layout transforms.
 - session.intra_op.allow_spinning off by default: between the generator and the head the CPU is busy
   with splatting, and spinning workers would steal it (turn it on for back-to-back ORT work).
+- The optimized graph (ORT_ENABLE_ALL: fusions, NCHWc layout, which depends on the CPU's ISA) is saved
+  once and reloaded with optimizations off, which skips ~0.15 s of graph rewriting per process for
+  the paper preset. It goes next to the ONNX file (`generator.ort-opt.onnx` + a `.json` key) when that
+  dir is writable and holds no copy for another machine, else under the user cache dir; the key
+  (source sha256, onnxruntime version, CPU flags) decides whether a saved copy is valid.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
+import platform
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -86,6 +95,7 @@ class SessionConfig:
     threads: int | None = None  # None = physical cores
     allow_spinning: bool = False
     cache_dir: str | None = None  # TensorRT engine cache (engines are slow to build)
+    save_optimized: bool = True  # CPU: reuse the saved optimized graph (see the module docstring)
 
     @property
     def intra_op_threads(self) -> int:
@@ -112,16 +122,107 @@ def _provider_options(name: str, cfg: SessionConfig) -> dict:
     return {}
 
 
-def create_session(path: str | os.PathLike, cfg: SessionConfig = SessionConfig()) -> ort.InferenceSession:
-    """An InferenceSession for one ONNX file; UserError when the file or the provider is unusable."""
-    providers = resolve_providers(cfg.provider)
+OPTIMIZED_SUFFIX = ".ort-opt.onnx"
+
+
+def _cpu_flags() -> str:
     try:
-        return ort.InferenceSession(
-            str(path),
-            sess_options=session_options(cfg),
-            providers=providers,
-            provider_options=[_provider_options(p, cfg) for p in providers],
-        )
+        with open("/proc/cpuinfo") as f:
+            return next((line for line in f if line.startswith(("flags", "Features"))), platform.processor())
+    except OSError:
+        return platform.processor() + platform.machine()
+
+
+def optimized_key(source_sha256: str) -> str:
+    """What a saved optimized graph depends on: the source graph, this onnxruntime, the CPU's ISA."""
+    text = "\n".join([source_sha256, ort.__version__, "ORT_ENABLE_ALL", _cpu_flags().strip()])
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def optimized_user_cache(key: str) -> Path:
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "gaussianbev" / "ort-optimized" / key[:24]
+
+
+def _saved_key(opt: Path) -> str | None:
+    """The key of a saved optimized graph, or None when it is absent or incomplete."""
+    try:
+        meta = json.loads(opt.with_suffix(".json").read_text())
+        return meta["key"] if opt.stat().st_size == meta["size"] else None
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _optimized_paths(path: Path, key: str) -> tuple[Path | None, Path | None]:
+    """(a valid saved optimized graph, or None; where to save one, or None when nowhere is writable)."""
+    beside = path.with_name(path.stem + OPTIMIZED_SUFFIX)
+    cached = optimized_user_cache(key) / beside.name
+    beside_key = _saved_key(beside)
+    for opt in (beside, cached):
+        if _saved_key(opt) == key:
+            return opt, None
+    if beside_key is None and os.access(path.parent, os.W_OK):
+        return None, beside  # never overwrite another machine's copy beside a shared model
+    try:
+        cached.parent.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None, None
+    return None, cached if os.access(cached.parent, os.W_OK) else None
+
+
+def _new_session(path, so, providers, cfg):
+    return ort.InferenceSession(str(path), sess_options=so, providers=providers,
+                                provider_options=[_provider_options(p, cfg) for p in providers])
+
+
+def create_session(path: str | os.PathLike, cfg: SessionConfig = SessionConfig(),
+                   source_sha256: str | None = None) -> ort.InferenceSession:
+    """An InferenceSession for one ONNX file; UserError when the file or the provider is unusable.
+
+    With the file's sha256 (as a verified manifest records it), CPU sessions reuse or save the
+    optimized graph; a saved graph that fails to load is ignored and the source graph used.
+    """
+    providers = resolve_providers(cfg.provider)
+    path = Path(path)
+    so = session_options(cfg)
+    cache = cfg.save_optimized and source_sha256 and providers == [PROVIDER_NAMES["cpu"]]
+    key = optimized_key(source_sha256) if cache else ""
+    saved, target = _optimized_paths(path, key) if cache else (None, None)
+    if saved is not None:
+        so_saved = session_options(cfg)
+        so_saved.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+        try:
+            return _new_session(saved, so_saved, providers, cfg)
+        except _LOAD_ERRORS:
+            target = None  # a damaged cache entry: run the source graph, leave the entry for a later fix
+    tmp = None
+    if target is not None:
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+        os.close(fd)
+        so.optimized_model_filepath = tmp
+    try:
+        session = _new_session(path, so, providers, cfg)
     except _LOAD_ERRORS as e:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
         first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
         raise UserError(f"{path}: ONNX Runtime cannot load this model ({first})") from None
+    if tmp is not None:
+        _commit_optimized(Path(tmp), target, key)
+    return session
+
+
+def _commit_optimized(tmp: Path, target: Path, key: str) -> None:
+    """Rename the graph ORT just wrote into place, then its key file (the commit marker); best effort."""
+    try:
+        if tmp.stat().st_size > 0:
+            os.replace(tmp, target)
+            meta = json.dumps({"key": key, "size": target.stat().st_size, "onnxruntime": ort.__version__})
+            fd, tmp_meta = tempfile.mkstemp(prefix=f".{target.stem}.", suffix=".tmp", dir=target.parent)
+            with os.fdopen(fd, "w") as f:
+                f.write(meta + "\n")
+            os.replace(tmp_meta, target.with_suffix(".json"))
+    except OSError:
+        pass
+    finally:
+        tmp.unlink(missing_ok=True)

@@ -85,6 +85,7 @@ class Pipeline:
         splat: str = "auto",
         threshold: float = 0.5,
         allow_spinning: bool = False,
+        save_optimized: bool = True,
     ):
         if not 0.0 < threshold < 1.0:
             raise UserError(f"--threshold must be in (0, 1), got {threshold}")
@@ -94,10 +95,11 @@ class Pipeline:
         self.input_hw = (self.manifest.input.height, self.manifest.input.width)
         self.threshold = float(threshold)
         cfg = SessionConfig(provider=provider, threads=threads, allow_spinning=allow_spinning,
-                            cache_dir=str(tensorrt_cache_dir(self.manifest)))
+                            cache_dir=str(tensorrt_cache_dir(self.manifest)), save_optimized=save_optimized)
         self.session_config = cfg
-        self.generator = create_session(self.model_dir / GENERATOR_FILE, cfg)
-        self.head = create_session(self.model_dir / HEAD_FILE, cfg)
+        # the verified sha256s let the sessions reuse a saved optimized graph (ort_session)
+        self.generator = create_session(self.model_dir / GENERATOR_FILE, cfg, self.manifest.files[GENERATOR_FILE])
+        self.head = create_session(self.model_dir / HEAD_FILE, cfg, self.manifest.files[HEAD_FILE])
         self.providers = self.generator.get_providers()
         self.splatter = get_splatter(splat)
 

@@ -1,0 +1,81 @@
+"""The torch side of `gbev bench`: random-weight exports of a preset and the torch eager reference.
+
+`export_random_preset` writes a checkpoint of a randomly initialised preset and exports it, so
+`gbev bench --preset paper` times the paper-size network without a trained checkpoint (the
+checkpoint stays next to the export so `--compare-torch` runs the very same weights).
+`TorchEager` is what the speedup is measured against: the same checkpoint in torch eager mode,
+`eval()`, `torch.inference_mode()`, the same thread count, computing exactly what the runtime
+computes (generator -> torch rasterizer -> BeV head -> sigmoid; the early heads, which only feed
+training losses, are skipped).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from gaussianbev.runtime.errors import UserError
+
+from gaussianbev.checkpoint import load_checkpoint, save_checkpoint
+from gaussianbev.config import get_preset
+from gaussianbev.model import build_model
+from gaussianbev.rasterizer import rasterize_bev
+
+from .onnx_export import export_model
+
+RANDOM_SEED = 0
+
+
+@dataclass(frozen=True)
+class RandomExport:
+    ckpt: Path
+    model_dir: Path
+
+
+def export_random_preset(preset: str, root: str | os.PathLike, log=lambda msg: None) -> RandomExport:
+    """Checkpoint + model directory of `preset` with seeded random weights, under `root`."""
+    try:
+        cfg = get_preset(preset)
+    except ValueError as e:
+        raise UserError(f"--preset: {e}") from None
+    root = Path(root)
+    torch.manual_seed(RANDOM_SEED)
+    model = build_model(cfg).eval()
+    ckpt = root / f"{preset}-random.pt"
+    save_checkpoint(ckpt, model.state_dict(), cfg, weights="random")
+    report = export_model(model, cfg, root / f"{preset}-random_onnx", source={"checkpoint": ckpt.name, "weights": "random"},
+                          log=log)
+    return RandomExport(ckpt, report.out_dir)
+
+
+class TorchEager:
+    """A checkpoint as a torch eager model that maps preprocessed arrays to class probabilities."""
+
+    def __init__(self, ckpt: str | os.PathLike, threads: int):
+        cfg, state, _ = load_checkpoint(ckpt)
+        model = build_model(cfg)
+        try:
+            model.load_state_dict(state, strict=True)
+        except RuntimeError as e:
+            raise UserError(f"{ckpt}: weights do not fit the model its config describes ({str(e).splitlines()[0][:200]})") from None
+        torch.set_num_threads(int(threads))
+        self.model = model.eval()
+        self.cfg = cfg
+        self.threads = torch.get_num_threads()
+
+    def __call__(self, images: np.ndarray, k: np.ndarray, cam2ego: np.ndarray) -> np.ndarray:
+        """images (N,3,H,W) normalised, K (N,3,3), cam2ego (N,4,4) -> probabilities (4, H_B, W_B)."""
+        with torch.inference_mode():
+            g, _ = self.model.generator(torch.from_numpy(images), torch.from_numpy(k), torch.from_numpy(cam2ego))
+            bev = rasterize_bev(*g, self.cfg.bev)
+            seg, _, _ = self.model.bev_head(bev[None])
+            return torch.sigmoid(seg[0]).numpy()
+
+
+def checkpoint_matches(ckpt: str | os.PathLike, config: dict) -> bool:
+    """Whether a checkpoint's config is the one a model directory's manifest records."""
+    cfg, _, _ = load_checkpoint(ckpt)
+    return cfg.to_dict() == config

@@ -1,0 +1,234 @@
+"""Measurement helpers for `gbev bench` (torch-free): timing loops, statistics, machine info, peak RSS.
+
+Latency numbers from a shared or throttled machine drift, so everything here reports distributions
+(min / p50 / p90 / p99 / mean / max over n samples) rather than one mean, records the load average
+beside them, and a comparison interleaves its two contenders iteration by iteration so drift hits
+both alike. `pipeline_bench` times `Pipeline.run_frame` (images read from disk and decoded every
+iteration); `splat_bench` times splatter backends on the canonical workload against the
+matmul-rate bound of `splat_workload`.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import resource
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import UserError
+from .ort_session import physical_cores
+from .pipeline import STAGES, Pipeline, Timings
+from .scene_format import SceneDir
+from .splat_workload import bound_seconds, canonical_workload, matmul_rate
+from .splatter import get_splatter, numba_available
+
+STAT_KEYS = ("min", "p50", "p90", "p99", "mean", "max")
+JSON_FORMAT = "gaussianbev-bench/1"
+# Efficiency targets of the canonical splat workload (splat time / matmul bound), per backend.
+SPLAT_TARGETS = {"numpy": 10.0, "numba": 4.0}
+
+
+def summarize(seconds) -> dict:
+    """Statistics of timing samples in milliseconds: min, p50, p90, p99, mean, max and n."""
+    a = np.asarray(list(seconds), dtype=np.float64) * 1e3
+    if a.size == 0:
+        raise ValueError("no samples to summarize")
+    out = {"min": float(a.min()), "p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)),
+           "p99": float(np.percentile(a, 99)), "mean": float(a.mean()), "max": float(a.max())}
+    out["n"] = int(a.size)
+    return out
+
+
+def peak_rss_mib() -> float:
+    """Peak resident set size of this process so far, MiB (ru_maxrss is KiB on Linux, bytes on macOS)."""
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return rss / (1024.0 * 1024.0) if platform.system() == "Darwin" else rss / 1024.0
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_info() -> dict:
+    """What a timing depends on: CPU, core counts, load at the start, library versions."""
+    import onnxruntime
+
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = os.cpu_count() or 1
+    try:
+        load = [round(v, 2) for v in os.getloadavg()]
+    except OSError:
+        load = None
+    info = {
+        "cpu": cpu_model(), "logical_cores": os.cpu_count(), "usable_cores": usable, "physical_cores": physical_cores(),
+        "load_avg_1_5_15": load, "platform": platform.platform(), "python": platform.python_version(),
+        "numpy": np.__version__, "onnxruntime": onnxruntime.__version__,
+    }
+    if numba_available():
+        import numba
+
+        info["numba"] = numba.__version__
+    return info
+
+
+def resolve_splat(name: str) -> str:
+    """The backend `get_splatter(name)` runs: `auto` resolved to numba or numpy."""
+    get_splatter(name)  # validates the name and numba's presence
+    return ("numba" if numba_available() else "numpy") if name == "auto" else name
+
+
+def set_splat_threads(backend: str, threads: int) -> int | None:
+    """Give the compiled splatter the same thread count as ONNX Runtime; returns numba's count."""
+    if backend != "numba":
+        return None
+    import numba
+
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    return numba.get_num_threads()
+
+
+@dataclass
+class Loop:
+    """How many measured iterations: exactly `iters`, or as many as fit in `duration` seconds (at least 1)."""
+
+    warmup: int = 2
+    iters: int | None = 10
+    duration: float | None = None
+
+    def __post_init__(self):
+        if self.warmup < 0:
+            raise UserError(f"--warmup must be >= 0, got {self.warmup}")
+        if self.iters is not None and self.duration is not None:
+            raise UserError("give --iters or --duration, not both")
+        if self.iters is None and self.duration is None:
+            self.iters = 10
+        if self.iters is not None and self.iters < 1:
+            raise UserError(f"--iters must be >= 1, got {self.iters}")
+        if self.duration is not None and not self.duration > 0:
+            raise UserError(f"--duration must be > 0 seconds, got {self.duration}")
+
+    def run(self, step: Callable[[int], None]) -> int:
+        """Call step(i) for the warm-up (i < 0) and the measured iterations (i >= 0); returns their count."""
+        for i in range(-self.warmup, 0):
+            step(i)
+        t_end = time.perf_counter() + (self.duration or 0.0)
+        i = 0
+        while (i < self.iters) if self.iters is not None else (i == 0 or time.perf_counter() < t_end):
+            step(i)
+            i += 1
+        return i
+
+
+@dataclass
+class PipelineSamples:
+    stages: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in STAGES})
+    e2e: list[float] = field(default_factory=list)  # wall time of run_frame (decode .. postprocess)
+    torch: list[float] = field(default_factory=list)  # decode + preprocess + torch eager forward
+    last: object = None  # the last BevResult
+    torch_probs: np.ndarray | None = None
+
+
+def pipeline_bench(pipe: Pipeline, scene: SceneDir, loop: Loop,
+                   torch_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None) -> PipelineSamples:
+    """Time `pipe.run_frame` over the scene's frames (cycled); with `torch_fn`, interleave it.
+
+    The torch side of an iteration decodes the same frame with the same code and preprocesses it
+    with the same function, then calls torch_fn(images, K, cam2ego) -> probs: both sides are timed
+    end to end from the files on disk.
+    """
+    frames = scene.frame_ids
+    if not frames:
+        raise UserError(f"{scene.root}: scene dir has no frames")
+    s = PipelineSamples()
+
+    def step(i: int) -> None:
+        fid = frames[i % len(frames)]
+        t = Timings()
+        t0 = time.perf_counter()
+        result = pipe.run_frame(scene, fid, t)
+        e2e = time.perf_counter() - t0
+        if torch_fn is not None:
+            t1 = time.perf_counter()
+            x, k, cam2ego = pipe.preprocess(scene.load_images(fid), scene.calib)
+            probs = torch_fn(x, k, cam2ego)
+            t_torch = time.perf_counter() - t1
+        if i < 0:
+            return
+        for name in STAGES:
+            s.stages[name].append(t[name])
+        s.e2e.append(e2e)
+        s.last = result
+        if torch_fn is not None:
+            s.torch.append(t_torch)
+            s.torch_probs = probs
+
+    loop.run(step)
+    return s
+
+
+def pipeline_report(s: PipelineSamples) -> dict:
+    """Stage and end-to-end statistics, fps, the torch comparison when there is one."""
+    compute = [e - d for e, d in zip(s.e2e, s.stages["decode"])]
+    e2e = summarize(s.e2e)
+    out = {
+        "stages": {name: summarize(v) for name, v in s.stages.items()},
+        "e2e": e2e,
+        "compute": summarize(compute),  # e2e without decode
+        "fps": 1e3 / e2e["mean"],
+        "fps_p50": 1e3 / e2e["p50"],
+        "iterations": len(s.e2e),
+    }
+    if s.torch:
+        t = summarize(s.torch)
+        out["torch"] = {
+            "e2e": t, "speedup_p50": t["p50"] / e2e["p50"], "speedup_mean": t["mean"] / e2e["mean"],
+            "max_abs_diff_probs": float(np.max(np.abs(s.torch_probs - s.last.probs))),
+        }
+    return out
+
+
+def splat_bench(backends: list[str], loop: Loop, seed: int = 0, rate_seconds: float = 0.5) -> dict:
+    """Each backend on the canonical workload: time, pairs P, matmul rate R, bound 2 P C / R, ratio."""
+    w = canonical_workload(seed)
+    rate = matmul_rate(rate_seconds)
+    c = w.features.shape[1]
+    out = {"workload": {"seed": seed, "gaussians": int(w.positions.shape[0]), "channels": int(c),
+                        "bev_hw": list(w.grid.shape), "resolution_m": w.grid.resolution},
+           "matmul_gflops": rate / 1e9, "backends": {}}
+    for name in backends:
+        fn = get_splatter(name)
+        buf = np.empty((c,) + w.grid.shape, np.float32)
+        fn(*w.arrays(), w.grid, out=buf)  # compiles numba kernels (or loads them from the cache)
+        times: list[float] = []
+        stats = []
+
+        def step(i: int, fn=fn, buf=buf, times=times, stats=stats) -> None:
+            t0 = time.perf_counter()
+            _, st = fn(*w.arrays(), w.grid, out=buf)
+            dt = time.perf_counter() - t0
+            if i >= 0:
+                times.append(dt)
+                stats.append(st)
+
+        loop.run(step)
+        pairs = stats[-1].pairs_composited
+        bound = bound_seconds(pairs, c, rate)
+        t = summarize(times)
+        out["backends"][name] = {
+            "time": t, "pairs": int(pairs), "bound_ms": bound * 1e3, "ratio_p50": t["p50"] / (bound * 1e3),
+            "target_ratio": SPLAT_TARGETS.get(name), "met": t["p50"] / (bound * 1e3) <= SPLAT_TARGETS.get(name, float("inf")),
+        }
+    return out

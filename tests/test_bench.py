@@ -1,0 +1,212 @@
+"""`gbev bench`: statistics, the JSON record (every field, consistent numbers), the torch comparison,
+--splat-only's bound, user errors, and the saved optimized ONNX Runtime graphs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+
+import numpy as np
+import pytest
+from exported_model import exported, write_scene
+from gaussianbev.runtime import bench as rb
+from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.pipeline import STAGES, Pipeline
+
+STAT_FIELDS = set(rb.STAT_KEYS) | {"n"}
+
+
+def run_cli(args, capsys):
+    from gaussianbev.cli.main import main
+
+    old = sys.argv
+    sys.argv = ["gbev", *map(str, args)]
+    try:
+        main()
+        code = 0
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    finally:
+        sys.argv = old
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scene")
+    write_scene(root, 2, ext=".jpg")
+    return root
+
+
+def check_stats(st: dict, n: int) -> None:
+    assert set(st) == STAT_FIELDS and st["n"] == n
+    assert 0 < st["min"] <= st["p50"] <= st["p90"] <= st["p99"] <= st["max"]
+    assert st["min"] <= st["mean"] <= st["max"]
+
+
+def test_summarize_and_loop():
+    st = rb.summarize(np.arange(1, 101) / 1e3)  # 1..100 ms
+    assert st["min"] == pytest.approx(1.0) and st["max"] == pytest.approx(100.0)
+    assert st["p50"] == pytest.approx(50.5) and st["p90"] == pytest.approx(90.1) and st["p99"] == pytest.approx(99.01)
+    assert st["mean"] == pytest.approx(50.5) and st["n"] == 100
+    seen = []
+    assert rb.Loop(warmup=2, iters=3).run(seen.append) == 3 and seen == [-2, -1, 0, 1, 2]
+    assert rb.Loop(warmup=0, iters=None, duration=1e-6).run(lambda i: None) >= 1
+    for kw in ({"iters": 3, "duration": 1.0}, {"iters": 0}, {"warmup": -1}, {"iters": None, "duration": 0.0}):
+        with pytest.raises(UserError):
+            rb.Loop(**kw)
+
+
+def test_machine_info():
+    info = rb.machine_info()
+    assert info["cpu"] and info["logical_cores"] >= 1 and 1 <= info["physical_cores"] <= info["logical_cores"]
+    assert info["onnxruntime"] and rb.peak_rss_mib() > 10
+
+
+def test_bench_json_has_every_field(scene, tmp_path, capsys):
+    ex = exported()
+    out = tmp_path / "bench.json"
+    code, text, err = run_cli(["bench", "--model", ex.model_dir, "--scene-dir", scene, "--iters", 3, "--warmup", 1,
+                               "--splat", "numpy", "--compare-torch", "--json", out], capsys)
+    assert code == 0, err
+    rep = json.loads(out.read_text())
+    assert rep["format"] == rb.JSON_FORMAT and rep["kind"] == "pipeline"
+    for key in ("cpu", "logical_cores", "physical_cores", "usable_cores", "load_avg_1_5_15", "onnxruntime", "numpy"):
+        assert key in rep["machine"]
+    assert set(rep["stages"]) == set(STAGES)
+    for st in rep["stages"].values():
+        assert set(st) == STAT_FIELDS and st["n"] == 3 and st["min"] >= 0
+    for name in ("generator", "splat", "head", "decode", "preprocess"):
+        check_stats(rep["stages"][name], 3)
+    check_stats(rep["e2e"], 3)
+    check_stats(rep["compute"], 3)
+    # the stages are disjoint parts of an iteration's wall time
+    assert sum(rep["stages"][s]["mean"] for s in STAGES) <= rep["e2e"]["mean"] * 1.001
+    assert rep["compute"]["mean"] == pytest.approx(rep["e2e"]["mean"] - rep["stages"]["decode"]["mean"], rel=1e-9)
+    assert rep["fps"] == pytest.approx(1e3 / rep["e2e"]["mean"]) and rep["fps_p50"] == pytest.approx(1e3 / rep["e2e"]["p50"])
+    assert rep["iterations"] == 3 and rep["peak_rss_mib"] > 10
+    m = rep["model"]
+    assert m["preset"] == "tiny" and m["weights"] == "checkpoint" and m["input_hw"] == [32, 64]
+    assert m["cameras"] == 6 and m["camera_wh"] == [96, 54] and m["gaussians"] == 6 * 4 * 8
+    assert m["embed_dim"] == 8 and m["bev_hw"] == [20, 20]
+    st = rep["settings"]
+    assert st["splat"] == "numpy" and st["providers"] == ["CPUExecutionProvider"] and st["provider"] == "cpu"
+    assert st["threads"] >= 1 and st["warmup"] == 1 and st["iters"] == 3 and st["frames"] == 2
+    assert isinstance(st["allow_spinning"], bool) and "decode" in st
+    assert rep["splat_stats"]["n_input"] == 192 and rep["splat_stats"]["pairs_composited"] > 0
+    t = rep["torch"]
+    check_stats(t["e2e"], 3)
+    assert t["speedup_p50"] == pytest.approx(t["e2e"]["p50"] / rep["e2e"]["p50"])
+    assert t["speedup_mean"] == pytest.approx(t["e2e"]["mean"] / rep["e2e"]["mean"])
+    assert t["max_abs_diff_probs"] < 1e-3 and t["threads"] == st["threads"]
+    assert "speedup" in text and "generator" in text and "peak RSS" in text
+
+
+def test_bench_preset_says_weights_are_random(scene, tmp_path, capsys, monkeypatch):
+    from gaussianbev.cli import bench_cmd
+
+    ex = exported()
+    calls = []
+
+    def fake_export(preset, root, console):  # the real one exports in a child process (~30 s for tiny)
+        calls.append(preset)
+        return ex.ckpt, ex.model_dir
+
+    monkeypatch.setattr(bench_cmd, "_export_random", fake_export)
+    out = tmp_path / "b.json"
+    code, text, err = run_cli(["bench", "--preset", "tiny", "--scene-dir", scene, "--iters", 1, "--warmup", 0,
+                               "--json", out], capsys)
+    assert code == 0, err
+    rep = json.loads(out.read_text())
+    assert calls == ["tiny"] and rep["model"]["weights"] == "random" and "torch" not in rep
+    assert "RANDOM weights" in text
+
+
+def test_splat_only_bound(tmp_path, capsys):
+    out = tmp_path / "s.json"
+    code, text, err = run_cli(["bench", "--splat-only", "--splat", "numpy", "--iters", 1, "--warmup", 0, "--json", out], capsys)
+    assert code == 0, err
+    rep = json.loads(out.read_text())
+    assert rep["kind"] == "splat-only"
+    assert rep["workload"] == {"seed": 0, "gaussians": 10_080, "channels": 128, "bev_hw": [200, 200], "resolution_m": 0.5}
+    b = rep["backends"]["numpy"]
+    assert list(rep["backends"]) == ["numpy"] and b["pairs"] > 100_000
+    assert b["bound_ms"] == pytest.approx(2 * b["pairs"] * 128 / (rep["matmul_gflops"] * 1e9) * 1e3)
+    assert b["ratio_p50"] == pytest.approx(b["time"]["p50"] / b["bound_ms"]) and b["target_ratio"] == 10.0
+    assert b["met"] == (b["ratio_p50"] <= 10.0) and "bound" in text
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--model", "x", "--preset", "tiny"], "not both"),
+    (["--iters", "3", "--duration", "2", "--model", "x"], "not both"),
+    (["--splat-only", "--compare-torch"], "--splat-only"),
+    (["--splat", "cuda", "--model", "x"], "--splat"),
+    (["--preset", "huge"], "--preset"),
+])
+def test_user_errors(args, message, capsys):
+    code, _, err = run_cli(["bench", *args], capsys)
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1
+
+
+def test_compare_torch_needs_the_checkpoint(scene, tmp_path, capsys):
+    model = tmp_path / "elsewhere"
+    shutil.copytree(exported().model_dir, model)  # no checkpoint beside this copy
+    code, _, err = run_cli(["bench", "--model", model, "--scene-dir", scene, "--compare-torch", "--iters", 1], capsys)
+    assert code == 2 and "--ckpt" in err
+
+
+def test_optimized_graphs_saved_and_reused(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    model = tmp_path / "model"
+    shutil.copytree(exported().model_dir, model, ignore=shutil.ignore_patterns("*.ort-opt.*"))
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((2, 3, 32, 64)).astype(np.float32)
+    from exported_model import rig
+
+    cams = rig(64, 32, n=2)
+    k = np.stack([c.K for c in cams]).astype(np.float32)
+    c2e = np.stack([c.cam2ego for c in cams]).astype(np.float32)
+    ref = Pipeline(model, save_optimized=False).run_arrays(x, k, c2e).probs
+    assert not (model / "generator.ort-opt.onnx").exists()
+    Pipeline(model).run_arrays(x, k, c2e)  # first load writes them beside the ONNX files
+    for name in ("generator", "head"):
+        meta = json.loads((model / f"{name}.ort-opt.json").read_text())
+        assert meta["size"] == (model / f"{name}.ort-opt.onnx").stat().st_size
+    stamp = (model / "generator.ort-opt.onnx").stat().st_mtime_ns
+    np.testing.assert_array_equal(Pipeline(model).run_arrays(x, k, c2e).probs, ref)  # reused, same numbers
+    assert (model / "generator.ort-opt.onnx").stat().st_mtime_ns == stamp
+    # a copy made on another machine (other key) is left alone: this one's goes to the user cache
+    meta = json.loads((model / "head.ort-opt.json").read_text())
+    (model / "head.ort-opt.json").write_text(json.dumps({**meta, "key": "0" * 64}))
+    np.testing.assert_array_equal(Pipeline(model).run_arrays(x, k, c2e).probs, ref)
+    assert json.loads((model / "head.ort-opt.json").read_text())["key"] == "0" * 64
+    assert len(list((tmp_path / "cache" / "gaussianbev" / "ort-optimized").glob("*/head.ort-opt.onnx"))) == 1
+    # a damaged saved graph is ignored
+    gen = model / "generator.ort-opt.onnx"
+    gen.write_bytes(b"\0" * gen.stat().st_size)
+    np.testing.assert_array_equal(Pipeline(model).run_arrays(x, k, c2e).probs, ref)
+
+
+def test_bench_runs_without_torch(scene, tmp_path):
+    from test_torch_free import run_blocked
+
+    body = """
+        import sys
+        from gaussianbev.cli.main import main
+        sys.argv = ["gbev", "bench", "--model", sys.argv[1], "--scene-dir", sys.argv[2], "--iters", "1",
+                    "--warmup", "0", *sys.argv[3:]]
+        try:
+            main()
+        except SystemExit as e:
+            print("CODE", e.code)
+        else:
+            print("CODE", 0)
+        print("LOADED", sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "onnx", "onnxscript")))
+        """
+    args = (str(exported().model_dir), str(scene))
+    proc = run_blocked(body, *args)
+    assert "CODE 0" in proc.stdout and "LOADED []" in proc.stdout, proc.stderr
+    proc = run_blocked(body, *args, "--compare-torch")
+    assert "CODE 2" in proc.stdout and "--compare-torch needs torch: pip install 'gaussianbev[train]'" in proc.stderr
