@@ -43,7 +43,7 @@ class Augmentation:
     flip_prob: float = 0.5  # mirror the rig and the BeV left <-> right
 
     @classmethod
-    def none(cls) -> "Augmentation":
+    def none(cls) -> Augmentation:
         return cls(scale=(1.0, 1.0), crop_x=(0.5, 0.5), crop_y=(1.0, 1.0), yaw_deg=0.0, translate_m=0.0, flip_prob=0.0)
 
     @property

@@ -9,7 +9,6 @@ from __future__ import annotations
 import os
 from contextlib import nullcontext
 
-import numpy as np
 import torch
 
 from .data import Augmentation, SceneDataset, collate
@@ -36,7 +35,7 @@ def evaluate_model(model: torch.nn.Module, dataset: SceneDataset, batch_size: in
     model.eval()
     loader = torch.utils.data.DataLoader(
         dataset, batch_sampler=_batches(len(dataset), batch_size, dist.rank, dist.world_size),
-        num_workers=workers, collate_fn=collate,
+        num_workers=workers, collate_fn=collate, generator=torch.Generator().manual_seed(0),  # keep the global RNG
     )
     try:
         for batch in loader:
@@ -77,7 +76,7 @@ def evaluate_checkpoint(ckpt: str | os.PathLike, data: str | os.PathLike, min_vi
         "checkpoint": str(ckpt),
         "data": str(data),
         "min_visibility": int(min_visibility),
-        "step": int(rest.get("step", -1)) if isinstance(rest.get("step", -1), (int, np.integer)) else -1,
+        "step": int(rest["step"]) if isinstance(rest.get("step"), int) else None,
         "preset": cfg.name,
     })
     return res

@@ -81,7 +81,7 @@ class GaussianBeVLoss(nn.Module):
         self.object_channels = list(object_channels)
 
     @classmethod
-    def from_config(cls, cfg) -> "GaussianBeVLoss":
+    def from_config(cls, cfg) -> GaussianBeVLoss:
         return cls(cfg.early_supervision, cfg.depth_supervision, cfg.lambda_depth)
 
     def semantic(self, seg, center, offset, batch, weights: UncertaintyWeights) -> tuple[torch.Tensor, dict]:

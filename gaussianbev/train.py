@@ -12,7 +12,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -71,7 +70,7 @@ class TrainOptions:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TrainOptions":
+    def from_dict(cls, d: dict) -> TrainOptions:
         known = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in known})
 
@@ -303,8 +302,11 @@ def _train(opts: TrainOptions, out: Path, info: DistInfo) -> dict:
             epoch, offset = divmod(step, steps_per_epoch)
             train_set.set_epoch(epoch)
             batches = EpochBatches(len(train_set), opts.batch_size, opts.seed, epoch, info.rank, info.world_size, offset)
+            # own generator: creating a loader must not draw from the global RNG (dropout / stochastic
+            # depth use it), or a resumed run, which creates one mid-epoch, would drift from the original
             loader = torch.utils.data.DataLoader(train_set, batch_sampler=batches, num_workers=opts.workers,
-                                                 collate_fn=collate)
+                                                 collate_fn=collate,
+                                                 generator=torch.Generator().manual_seed(opts.seed * 100003 + epoch))
             for batch in loader:
                 loss, logs = runner(_to(batch, info.device))
                 optimizer.zero_grad(set_to_none=True)

@@ -112,7 +112,7 @@ class IoUAccumulator:
             },
         }
 
-    def merge(self, other: "IoUAccumulator") -> None:
+    def merge(self, other: IoUAccumulator) -> None:
         """Add another accumulator's counts (e.g. from another process of a distributed run)."""
         if other.classes != self.classes or other.threshold != self.threshold:
             raise ValueError("cannot merge IoU accumulators with different classes or thresholds")

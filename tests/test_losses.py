@@ -20,7 +20,7 @@ def test_bce_pos_weight_and_ignored_pixels():
     logits = torch.tensor([[[[0.0, 2.0], [-1.0, 5.0]]]])
     target = torch.tensor([[[[1.0, 0.0], [1.0, 0.0]]]])
     valid = torch.tensor([[[[1.0, 1.0], [1.0, 0.0]]]])  # the last pixel is ignored
-    sp = lambda x: math.log1p(math.exp(x))  # noqa: E731 softplus
+    sp = lambda x: math.log1p(math.exp(x))
     expect = (POS_WEIGHT * sp(-0.0) + sp(2.0) + POS_WEIGHT * sp(1.0)) / 3
     assert bce_loss(logits, target, valid).item() == pytest.approx(expect, rel=1e-6)
     # changing the ignored pixel changes nothing
@@ -85,7 +85,7 @@ def test_total_is_eq9_with_uncertainty_weights_and_gradients_reach_them():
 def test_ablations_and_missing_instance_targets():
     batch, out = _batch(), _out(early=False)
     crit = GaussianBeVLoss(early_supervision=False, depth_supervision=False)
-    total, logs = crit(out, batch)
+    _, logs = crit(out, batch)
     assert "early" not in logs and "depth" not in logs
     assert logs["total"] == pytest.approx(logs["sem"], rel=1e-6)
     batch["has_instance"] = torch.zeros(2)
