@@ -1,4 +1,9 @@
-"""`gbev eval`: per-class IoU of a checkpoint on a scene dir (intersection / union over the split)."""
+"""`gbev eval`: per-class IoU on a scene dir (intersection / union over the split).
+
+`--ckpt` evaluates a torch checkpoint; `--model` (or, with neither, the shipped default model)
+evaluates an exported model directory through the torch-free runtime. Both paths share the ground
+truth handling and the counting (`runtime/gt_utils.py`, `runtime/metrics.py`).
+"""
 
 from __future__ import annotations
 
@@ -41,16 +46,24 @@ def _json_safe(x):
 
 
 def eval_(
-    ckpt: Path = typer.Option(..., "--ckpt", help="Training checkpoint (.pt) written by `gbev train`."),
+    ckpt: Optional[Path] = typer.Option(None, "--ckpt", help="Training checkpoint (.pt) written by `gbev train` (torch path)."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Exported model directory (runtime path, no torch). Default: the shipped model."),
     data: Path = typer.Option(..., "--data", help="Scene dir (or folder of scene dirs) with gt/."),
     min_visibility: int = typer.Option(0, "--min-visibility", help="Ignore pixels of objects whose visibility token is below this (2 = 'visibility > 40 %')."),
     threshold: float = typer.Option(0.5, "--threshold", help="Probability above which a pixel is positive."),
     batch_size: int = typer.Option(4, "--batch-size", help="Frames per forward pass."),
     workers: int = typer.Option(0, "--workers", help="DataLoader worker processes."),
-    device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda [default: cuda when available]."),
+    device: Optional[str] = typer.Option(None, "--device", help="Torch path: cpu or cuda (default: cuda when available)."),
+    splat: str = typer.Option("auto", "--splat", help="Runtime path: splatter backend numpy, numba or auto."),
+    threads: Optional[int] = typer.Option(None, "--threads", help="Runtime path: ONNX Runtime threads (default: physical cores)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the result (IoU, counts, settings) to this JSON file."),
 ) -> None:
     """IoU per class at the threshold, the PointBeV / Simple-BEV protocol."""
+    if ckpt is not None and model is not None:
+        raise UserError("give either --ckpt (torch) or --model (runtime), not both")
+    if ckpt is None:
+        _eval_runtime(model, data, min_visibility, threshold, splat, threads, json_out)
+        return
     try:
         import torch  # noqa: F401
     except ImportError:
@@ -75,6 +88,30 @@ def eval_(
     res = evaluate_checkpoint(ckpt, data, min_visibility, threshold, batch_size, workers, device, progress_factory=bar)
     vis = f", visibility >= {min_visibility}" if min_visibility > 1 else ""
     print_iou_table(res, f"{ckpt.name} on {data} ({res['frames']} frames, threshold {threshold}{vis})")
+    if json_out is not None:
+        atomic_write_bytes(json_out, (json.dumps(_json_safe(res), indent=2) + "\n").encode())
+
+
+def _eval_runtime(model: Path | None, data: Path, min_visibility: int, threshold: float, splat: str,
+                  threads: int | None, json_out: Path | None) -> None:
+    from rich.progress import Progress
+
+    from gaussianbev.cli.infer_cmd import default_model_dir
+    from gaussianbev.runtime.evaluation import evaluate_pipeline, frames_with_gt
+    from gaussianbev.runtime.fileio import atomic_write_bytes
+    from gaussianbev.runtime.pipeline import Pipeline
+
+    model = model or default_model_dir()
+    if model is None:
+        raise UserError("no default model is shipped in this install; pass --model DIR or --ckpt FILE")
+    pipe = Pipeline(model, threads=threads, splat=splat, threshold=threshold)
+    total = len(frames_with_gt(data))
+    with Progress(transient=True) as p:
+        task = p.add_task("evaluating", total=total)
+        res = evaluate_pipeline(pipe, data, min_visibility, threshold, progress=lambda n: p.advance(task, n))
+    res.update({"model": str(model), "preset": pipe.manifest.config.get("name")})
+    vis = f", visibility >= {min_visibility}" if min_visibility > 1 else ""
+    print_iou_table(res, f"{model} on {data} ({res['frames']} frames, threshold {threshold}{vis}, runtime)")
     if json_out is not None:
         atomic_write_bytes(json_out, (json.dumps(_json_safe(res), indent=2) + "\n").encode())
 

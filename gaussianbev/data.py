@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -25,7 +24,7 @@ from .runtime.errors import UserError
 from .runtime.gt_utils import check_grid_compatible, ego_motion_2d, ego_motion_4x4, gt_grid, warp_gt
 from .runtime.metrics import visibility_ignore_mask
 from .runtime.preprocess import ResizeCrop, apply_resize_crop, normalize_bgr, plan_resize_crop
-from .runtime.scene_format import SceneDir
+from .runtime.scene_format import SceneDir, find_scene_dirs
 
 # Camera-frame mirror of x: with the image flipped horizontally the camera's x axis points left.
 _FLIP_CAM_X = np.diag([-1.0, 1.0, 1.0, 1.0])
@@ -131,19 +130,6 @@ def sample_depth(depth: np.ndarray, plan: ResizeCrop, flip: bool, feature_hw: tu
         fill = (out <= 0) & np.isfinite(pooled)
         out[fill] = pooled[fill]
     return out
-
-
-def find_scene_dirs(path: str | os.PathLike) -> list[Path]:
-    """A scene dir, or a folder of scene dirs (each with calib.json), sorted."""
-    path = Path(path)
-    if not path.is_dir():
-        raise UserError(f"{path}: data directory not found")
-    if (path / "calib.json").is_file():
-        return [path]
-    subs = sorted(p for p in path.iterdir() if p.is_dir() and (p / "calib.json").is_file())
-    if not subs:
-        raise UserError(f"{path}: neither a scene dir (no calib.json) nor a folder of scene dirs")
-    return subs
 
 
 class SceneDataset:
