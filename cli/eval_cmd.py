@@ -57,11 +57,16 @@ def eval_(
     splat: str = typer.Option("auto", "--splat", help="Runtime path: splatter backend numpy, numba or auto."),
     threads: Optional[int] = typer.Option(None, "--threads", help="Runtime path: ONNX Runtime threads (default: physical cores)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the result (IoU, counts, settings) to this JSON file."),
+    version: str = typer.Option("v1.0-trainval", "--version", help="nuScenes version, for --data nuscenes:/root (torch path)."),
+    split: str = typer.Option("val", "--split", help="nuScenes split, for --data nuscenes:/root (torch path)."),
 ) -> None:
     """IoU per class at the threshold, the PointBeV / Simple-BEV protocol."""
     if ckpt is not None and model is not None:
         raise UserError("give either --ckpt (torch) or --model (runtime), not both")
     if ckpt is None:
+        if str(data).startswith("nuscenes:"):
+            raise UserError("the runtime path reads scene dirs: convert with `gbev nuscenes-to-scene-dir`, "
+                            "or evaluate the checkpoint with --ckpt")
         _eval_runtime(model, data, min_visibility, threshold, splat, threads, json_out)
         return
     try:
@@ -85,7 +90,8 @@ def eval_(
             task = p.add_task("evaluating", total=total)
             yield lambda n: p.advance(task, n)
 
-    res = evaluate_checkpoint(ckpt, data, min_visibility, threshold, batch_size, workers, device, progress_factory=bar)
+    res = evaluate_checkpoint(ckpt, data, min_visibility, threshold, batch_size, workers, device, progress_factory=bar,
+                              nuscenes_version=version, split=split)
     vis = f", visibility >= {min_visibility}" if min_visibility > 1 else ""
     print_iou_table(res, f"{ckpt.name} on {data} ({res['frames']} frames, threshold {threshold}{vis})")
     if json_out is not None:

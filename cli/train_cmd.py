@@ -55,6 +55,8 @@ def train(
     early_supervision: Optional[bool] = typer.Option(None, "--early-supervision/--no-early-supervision", help="Ablation: early BeV heads and their loss."),
     lambda_depth: Optional[float] = typer.Option(None, "--lambda-depth", help="Weight of the depth loss."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    version: str = typer.Option("v1.0-trainval", "--version", help="nuScenes version, for --data nuscenes:/root (v1.0-trainval, v1.0-mini)."),
+    split: str = typer.Option("train", "--split", help="nuScenes split of --data (train, val, all, ...); --val-data uses 'val'."),
 ) -> None:
     """Train a model; the same command runs data-parallel under torchrun (gloo on CPU, nccl on GPU)."""
     try:
@@ -88,7 +90,7 @@ def train(
         resume=resume, overwrite=overwrite, val_every=val_every, log_every=log_every,
         backbone_weights=str(backbone_weights) if backbone_weights else None, threads=threads, augment=augment,
         min_visibility=min_visibility, device=device, stop_after=stop_after, progress=progress,
-        config_overrides=over,
+        config_overrides=over, nuscenes_version=version, split=split,
     )
     for name, value in (("--batch-size", batch_size), ("--val-every", val_every), ("--log-every", log_every)):
         if value < 1:

@@ -132,8 +132,48 @@ def sample_depth(depth: np.ndarray, plan: ResizeCrop, flip: bool, feature_hw: tu
     return out
 
 
+class SceneDirFrames:
+    """Frames with ground truth over one scene dir or a folder of them (the frame-source face that
+    `gaussianbev.nuscenes.adapter.NuScenesFrames` shares: len, frame_ids, calib, load_images, load_gt)."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.scenes = [SceneDir(p) for p in find_scene_dirs(path)]
+        self.refs = [(i, f) for i, s in enumerate(self.scenes) for f in s.frame_ids if s.has_gt(f)]
+        self.frame_ids = [f"{self.scenes[s].root.name}/{f}" for s, f in self.refs]
+
+    def __len__(self) -> int:
+        return len(self.refs)
+
+    def calib(self, i: int):
+        return self.scenes[self.refs[i][0]].calib
+
+    def load_images(self, i: int) -> list[np.ndarray]:
+        s, f = self.refs[i]
+        return self.scenes[s].load_images(f)
+
+    def load_gt(self, i: int) -> dict[str, np.ndarray]:
+        s, f = self.refs[i]
+        return self.scenes[s].load_gt(f)
+
+    def gt_where(self, i: int) -> str:
+        s, f = self.refs[i]
+        return str(self.scenes[s].gt_path(f))
+
+
+def open_frames(path: str | os.PathLike, grid: BevGrid, nuscenes_version: str = "v1.0-trainval",
+                nuscenes_split: str | None = None):
+    """Scene dirs, or `nuscenes:/root` through the devkit (ground truth drawn directly on `grid`)."""
+    from .nuscenes.adapter import is_nuscenes_spec
+
+    if is_nuscenes_spec(path):
+        from .nuscenes.adapter import NuScenesFrames
+
+        return NuScenesFrames(path, version=nuscenes_version, split=nuscenes_split, grid=grid)
+    return SceneDirFrames(path)
+
+
 class SceneDataset:
-    """Frames with ground truth from one or more scene dirs, as NumPy sample dicts.
+    """Frames with ground truth from scene dirs (or nuScenes, see `open_frames`), as NumPy sample dicts.
 
     Sample keys: images (N,3,H,W) float32 normalised; intrinsics (N,3,3) and cam2ego (N,4,4) float32;
     masks and valid (4,Hb,Wb) float32 (valid = 0 where a pixel is ignored: outside the ground truth,
@@ -143,8 +183,8 @@ class SceneDataset:
     """
 
     def __init__(self, path: str | os.PathLike, input_hw: tuple[int, int], grid: BevGrid,
-                 augment: Augmentation | None = None, min_visibility: int = 0, seed: int = 0, stride: int = 8):
-        self.scenes = [SceneDir(p) for p in find_scene_dirs(path)]
+                 augment: Augmentation | None = None, min_visibility: int = 0, seed: int = 0, stride: int = 8,
+                 nuscenes_version: str = "v1.0-trainval", nuscenes_split: str | None = None):
         self.input_hw = (int(input_hw[0]), int(input_hw[1]))
         self.grid = grid
         self.augment = augment or Augmentation.none()
@@ -155,34 +195,46 @@ class SceneDataset:
         if self.input_hw[0] % stride or self.input_hw[1] % stride:
             raise UserError(f"input size {self.input_hw} is not a multiple of the feature stride {stride}")
         self.feature_hw = (self.input_hw[0] // stride, self.input_hw[1] // stride)
-        n_cams = {len(s.cameras) for s in self.scenes}
+        self.source = open_frames(path, grid, nuscenes_version, nuscenes_split)
+        if len(self.source) == 0:
+            raise UserError(f"{path}: no frames with ground truth (gt/<frame>.npz)")
+        n_cams = {len(self.source.calib(i).cameras) for i in self._calib_probe()}
         if len(n_cams) > 1:
             raise UserError(f"{path}: scene dirs have different camera counts {sorted(n_cams)}; they cannot be batched")
         self.num_cameras = n_cams.pop()
-        self.frames = [(i, f) for i, s in enumerate(self.scenes) for f in s.frame_ids if s.has_gt(f)]
-        if not self.frames:
-            raise UserError(f"{path}: no frames with ground truth (gt/<frame>.npz)")
+
+    def _calib_probe(self) -> list[int]:
+        """One frame index per scene dir (calibration is per scene dir), or the first frame."""
+        refs = getattr(self.source, "refs", None)
+        if refs is None:
+            return [0]
+        first = {}
+        for i, (s, _) in enumerate(refs):
+            first.setdefault(s, i)
+        return list(first.values())
+
+    def _where(self, index: int) -> str:
+        where = getattr(self.source, "gt_where", None)
+        return where(index) if where is not None else f"{self.source.frame_ids[index]} ground truth"
 
     def __len__(self) -> int:
-        return len(self.frames)
+        return len(self.source)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
     def frame_name(self, index: int) -> str:
-        s, f = self.frames[index]
-        return f"{self.scenes[s].root.name}/{f}"
+        return self.source.frame_ids[index]
 
     def rng(self, index: int) -> np.random.Generator:
         return np.random.default_rng([self.seed, self.epoch, int(index)])
 
     def __getitem__(self, index: int) -> dict[str, np.ndarray]:
-        s, frame_id = self.frames[index]
-        scene = self.scenes[s]
-        gt_file = scene.gt_path(frame_id)
-        gt = scene.load_gt(frame_id)
-        images = scene.load_images(frame_id)
-        cams = scene.cameras
+        calib = self.source.calib(index)
+        gt_file = self._where(index)
+        gt = self.source.load_gt(index)
+        images = self.source.load_images(index)
+        cams = calib.cameras
         aug = draw_augment(self.rng(index), [(c.width, c.height) for c in cams], self.input_hw, self.augment)
 
         out_imgs = np.empty((len(cams), 3) + self.input_hw, dtype=np.float32)
@@ -192,7 +244,7 @@ class SceneDataset:
             if aug.flip:
                 img, k = flip_image_k(img, k)
             out_imgs[n], ks[n] = normalize_bgr(img), k
-        cam2ego = aug.cam2ego(scene.calib.cam2ego())
+        cam2ego = aug.cam2ego(calib.cam2ego())
 
         depth = np.zeros((len(cams),) + self.feature_hw, dtype=np.float32)
         if "depth" in gt:
@@ -224,8 +276,7 @@ class SceneDataset:
 
     def check_grid(self) -> None:
         """Fail early (naming the file) if the first frame's ground truth cannot feed the model grid."""
-        s, f = self.frames[0]
-        check_grid_compatible(gt_grid(self.scenes[s].load_gt(f)), self.grid, str(self.scenes[s].gt_path(f)))
+        check_grid_compatible(gt_grid(self.source.load_gt(0)), self.grid, self._where(0))
 
 
 def collate(samples: list[dict[str, np.ndarray]]) -> dict:

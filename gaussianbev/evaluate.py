@@ -53,7 +53,8 @@ def evaluate_model(model: torch.nn.Module, dataset: SceneDataset, batch_size: in
 
 def evaluate_checkpoint(ckpt: str | os.PathLike, data: str | os.PathLike, min_visibility: int = 0,
                         threshold: float = 0.5, batch_size: int = 4, workers: int = 0, device: str | None = None,
-                        progress_factory=None) -> dict:
+                        progress_factory=None, nuscenes_version: str = "v1.0-trainval",
+                        split: str | None = "val") -> dict:
     """Load a checkpoint and evaluate it on a scene dir; returns `IoUAccumulator.result()` plus context.
 
     `progress_factory(total)` may return a callable(advance) (e.g. a rich progress task) or a context.
@@ -66,7 +67,8 @@ def evaluate_checkpoint(ckpt: str | os.PathLike, data: str | os.PathLike, min_vi
     model = build_model(cfg)
     model.load_state_dict(state)
     model.to(device)
-    dataset = SceneDataset(data, (cfg.input_h, cfg.input_w), cfg.bev, Augmentation.none(), min_visibility)
+    dataset = SceneDataset(data, (cfg.input_h, cfg.input_w), cfg.bev, Augmentation.none(), min_visibility,
+                           nuscenes_version=nuscenes_version, nuscenes_split=split)
     dataset.check_grid()
     ctx = progress_factory(len(dataset)) if progress_factory is not None else nullcontext(None)
     with ctx as advance:

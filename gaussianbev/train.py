@@ -65,6 +65,9 @@ class TrainOptions:
     stop_after: int | None = None  # leave after this many total steps (checkpointed), resume later
     progress: bool = True
     config_overrides: dict = field(default_factory=dict)  # ModelConfig fields (bev as a dict)
+    nuscenes_version: str = "v1.0-trainval"  # only for --data nuscenes:/root
+    split: str | None = "train"  # nuScenes split of --data ...
+    val_split: str | None = "val"  # ... and of --val-data
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -221,12 +224,14 @@ def _train(opts: TrainOptions, out: Path, info: DistInfo) -> dict:
     torch.manual_seed(opts.seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
     augment = Augmentation() if opts.augment else Augmentation.none()
-    train_set = SceneDataset(opts.data, (cfg.input_h, cfg.input_w), cfg.bev, augment, opts.min_visibility, opts.seed)
+    train_set = SceneDataset(opts.data, (cfg.input_h, cfg.input_w), cfg.bev, augment, opts.min_visibility, opts.seed,
+                             nuscenes_version=opts.nuscenes_version, nuscenes_split=opts.split)
     train_set.check_grid()
     val_set = None
     if opts.val_data:
         val_set = SceneDataset(opts.val_data, (cfg.input_h, cfg.input_w), cfg.bev, Augmentation.none(),
-                               opts.min_visibility)
+                               opts.min_visibility, nuscenes_version=opts.nuscenes_version,
+                               nuscenes_split=opts.val_split)
         val_set.check_grid()
     per_step = opts.batch_size * info.world_size
     steps_per_epoch = len(train_set) // per_step

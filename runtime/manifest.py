@@ -118,6 +118,7 @@ class Manifest:
         }
     )
     parity: dict = field(default_factory=dict)
+    model_card: dict = field(default_factory=dict)  # training data, steps, IoU (docs/model-card.md)
     format: str = MANIFEST_FORMAT
 
     @property
@@ -140,6 +141,7 @@ class Manifest:
             "files": dict(sorted(self.files.items())),
             "config": self.config,
             "parity": self.parity,
+            **({"model_card": self.model_card} if self.model_card else {}),
         }
 
     @classmethod
@@ -168,6 +170,7 @@ class Manifest:
                 classes=tuple(str(c) for c in d["classes"]),
                 graphs=dict(d["graphs"]),
                 parity=dict(d.get("parity", {})),
+                model_card=dict(d.get("model_card", {})),
             )
         except (KeyError, TypeError, ValueError, IndexError) as e:
             raise ModelDirError(f"{path}: malformed manifest ({type(e).__name__}: {e})") from None

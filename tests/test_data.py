@@ -193,7 +193,7 @@ def test_augmented_poses_and_ground_truth_stay_aligned_with_pixels(toy_scene):
             for n in range(4):
                 img = _denorm(s["images"][n])
                 for aligned in (True, False):
-                    c2e = s["cam2ego"][n] if aligned else ds.scenes[0].calib.cam2ego()[n]
+                    c2e = s["cam2ego"][n] if aligned else ds.source.scenes[0].calib.cam2ego()[n]
                     uv, z = project_points(s["intrinsics"][n].astype(np.float64), invert_pose(c2e.astype(np.float64)), pts)
                     ok = (z > 0.5) & (uv[:, 0] >= 0) & (uv[:, 0] < 96) & (uv[:, 1] >= 0) & (uv[:, 1] < 48)
                     px = img[uv[ok, 1].astype(int), uv[ok, 0].astype(int)]

@@ -302,3 +302,34 @@ def test_cli_converts_and_reports_errors(dataset, tmp_path):
     assert "wrote 1 samples as 1 scene dirs" in r.output and len(SceneDir(out / "synth-0001")) == 1
     r = runner.invoke(app, ["nuscenes-to-scene-dir", "--dataroot", str(tmp_path / "missing"), "--out", str(out)])
     assert isinstance(r.exception, UserError) and "data root not found" in str(r.exception)
+
+
+def test_training_dataset_and_eval_read_nuscenes(dataset, tmp_path):
+    """`--data nuscenes:/root --version --split` feeds the same samples as the converted scene dirs."""
+    import torch
+
+    from gaussianbev.checkpoint import save_checkpoint
+    from gaussianbev.config import get_preset
+    from gaussianbev.data import SceneDataset
+    from gaussianbev.evaluate import evaluate_checkpoint
+    from gaussianbev.model import build_model
+
+    root = dataset[0]
+    grid = BevGrid(-20.0, 20.0, -20.0, 20.0, 0.5)
+    ds = SceneDataset(f"nuscenes:{root}", (48, 96), grid, min_visibility=2, nuscenes_version=VERSION,
+                      nuscenes_split="train")
+    assert len(ds) == 2 and ds.num_cameras == 6 and ds.frame_name(1) == "synth-0000/000001"
+    s = ds[0]
+    ref = NuScenesFrames(root, VERSION, "train", grid=grid)
+    np.testing.assert_array_equal(s["masks"], ref.load_gt(0)["masks"].astype(np.float32))
+    assert s["images"].shape == (6, 3, 48, 96) and (s["depth"] > 0).any()
+    assert (s["valid"][:2] == 0).sum() == ((ref.load_gt(0)["visibility"] == 1).sum() * 2)
+
+    cfg = get_preset("tiny").with_(input_h=48, input_w=96, neck_hidden=16, head_hidden=8, bev_width=8, bev=grid)
+    torch.manual_seed(0)
+    ckpt = tmp_path / "m.pt"
+    save_checkpoint(ckpt, build_model(cfg).state_dict(), cfg, step=0)
+    res = evaluate_checkpoint(ckpt, f"nuscenes:{root}", nuscenes_version=VERSION, split="val", device="cpu")
+    assert res["frames"] == 1 and set(res["iou"]) == {"vehicle", "pedestrian", "drivable_area", "lane_boundary"}
+    with pytest.raises(UserError, match="unknown split"):
+        SceneDataset(f"nuscenes:{root}", (48, 96), grid, nuscenes_version=VERSION, nuscenes_split="nope")

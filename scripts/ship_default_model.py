@@ -1,0 +1,175 @@
+"""Turn a finished `gbev train` run into the shipped default model and its model card.
+
+Writes `runtime/default_model/` (generator.onnx, head.onnx, manifest.json with the model card, and
+model.pt: the run's last weights in float16, so the checkpoint stays small and `gbev export --ckpt`
+reproduces the shipped ONNX files), and `docs/model-card.md`. The IoU figures are measured here,
+with the torch model (the `gbev eval --ckpt` path) and the runtime (the `gbev eval --model` path),
+with and without the visibility filter, on a validation split whose seed training never used.
+
+Usage: python scripts/ship_default_model.py --run RUN_DIR --train-data DIR --val-data DIR
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+DEST = REPO / "runtime" / "default_model"
+CARD = REPO / "docs" / "model-card.md"
+
+
+def slim_checkpoint(run: Path, out: Path) -> dict:
+    """The run's last.pt with weights only, floating tensors rounded to float16."""
+    import torch
+
+    from gaussianbev.checkpoint import load_checkpoint, save_checkpoint
+
+    cfg, state, rest = load_checkpoint(run / "last.pt")
+    half = {k: (v.half() if v.is_floating_point() else v) for k, v in state.items()}
+    save_checkpoint(out, half, cfg, step=int(rest["step"]), weights_dtype="float16")
+    del torch
+    return {"step": int(rest["step"]), "train_options": rest.get("train_options", {})}
+
+
+def load_into_fp32(ckpt: Path):
+    """What `gbev export` does with the float16 checkpoint: weights cast into the float32 model."""
+    from gaussianbev.checkpoint import load_checkpoint
+    from gaussianbev.model import build_model
+
+    cfg, state, _ = load_checkpoint(ckpt)
+    model = build_model(cfg)
+    model.load_state_dict(state)
+    return model.eval()
+
+
+def _meta(scene: Path) -> dict:
+    return json.loads((scene / "calib.json").read_text()).get("meta", {})
+
+
+def _run_log(run: Path) -> dict:
+    lines = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    final = next((d["final"] for d in reversed(lines) if "final" in d), {})
+    wall = (run / "metrics.jsonl").stat().st_mtime - (run / "config.json").stat().st_mtime
+    return {"final": final, "wall_seconds": wall, "val_history": [d for d in lines if "val" in d and "step" in d]}
+
+
+def _fmt(v: float) -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.1f}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", type=Path, required=True)
+    ap.add_argument("--train-data", type=Path, required=True)
+    ap.add_argument("--val-data", type=Path, required=True)
+    ap.add_argument("--command", default="bash scripts/build_default_model.sh")
+    args = ap.parse_args()
+
+    from gaussianbev.evaluate import evaluate_checkpoint
+    from gaussianbev.export.onnx_export import export_checkpoint
+    from gaussianbev.runtime.evaluation import evaluate_pipeline
+    from gaussianbev.runtime.manifest import read_manifest, write_manifest
+    from gaussianbev.runtime.pipeline import Pipeline
+
+    tmp = Path(tempfile.mkdtemp(prefix="gbev-ship-"))
+    ckpt = tmp / "model.pt"
+    info = slim_checkpoint(args.run, ckpt)
+    report = export_checkpoint(ckpt, out_dir=tmp / "export")
+    model_dir = report.out_dir
+
+    results = {}
+    for path, label in (("torch", "gbev eval --ckpt"), ("runtime", "gbev eval --model")):
+        for vis in (0, 2):
+            t0 = time.perf_counter()
+            if path == "torch":
+                res = evaluate_checkpoint(ckpt, args.val_data, min_visibility=vis, device="cpu")
+            else:
+                res = evaluate_pipeline(Pipeline(model_dir, splat="auto"), args.val_data, min_visibility=vis)
+            results[f"{path}_vis{vis}"] = {"iou": res["iou"], "frames": res["frames"], "via": label,
+                                           "seconds": time.perf_counter() - t0}
+    agreement = max(abs(results[f"torch_vis{v}"]["iou"][c] - results[f"runtime_vis{v}"]["iou"][c])
+                    for v in (0, 2) for c in results["torch_vis0"]["iou"]
+                    if not math.isnan(results[f"torch_vis{v}"]["iou"][c]))
+
+    log = _run_log(args.run)
+    tm, vm = _meta(args.train_data), _meta(args.val_data)
+    opts = info["train_options"]
+    card = {
+        "preset": json.loads((model_dir / "manifest.json").read_text())["config"]["name"],
+        "data": {"generator": tm.get("generator"), "generator_version": tm.get("version"),
+                 "train": {"seed": tm.get("seed"), "frames": tm.get("frames")},
+                 "val": {"seed": vm.get("seed"), "frames": vm.get("frames")}},
+        "training": {"steps": info["step"], "batch_size": opts.get("batch_size"), "lr": opts.get("lr"),
+                     "threads": opts.get("threads"), "seed": opts.get("seed"),
+                     "wall_seconds": round(log["wall_seconds"], 1), "machine": "2-core CPU, no GPU"},
+        "iou": results,
+        "torch_runtime_max_abs_iou_diff": agreement,
+        "weights": "float16-rounded in model.pt; ONNX exported from those weights",
+        "reproduce": args.command,
+    }
+
+    DEST.mkdir(parents=True, exist_ok=True)
+    for old in DEST.iterdir():
+        old.unlink()
+    for name in ("generator.onnx", "head.onnx", "manifest.json"):
+        shutil.copy2(model_dir / name, DEST / name)
+    shutil.copy2(ckpt, DEST / "model.pt")
+    manifest = read_manifest(DEST)
+    manifest.model_card = card
+    write_manifest(DEST, manifest)
+    read_manifest(DEST)  # verifies the hashes of what was copied
+    CARD.write_text(render_card(card, log))
+    shutil.rmtree(tmp, ignore_errors=True)
+    print(json.dumps(card, indent=2))
+
+
+def render_card(card: dict, log: dict) -> str:
+    classes = list(card["iou"]["torch_vis0"]["iou"])
+    rows = []
+    for key, title in (("torch_vis0", "torch, all objects"), ("runtime_vis0", "runtime, all objects"),
+                       ("torch_vis2", "torch, visibility > 40 %"), ("runtime_vis2", "runtime, visibility > 40 %")):
+        r = card["iou"][key]
+        rows.append(f"| {title} (`{r['via']}`) | " + " | ".join(_fmt(r["iou"][c]) for c in classes) + " |")
+    t = card["training"]
+    d = card["data"]
+    hist = "\n".join(f"| {h['step']} | " + " | ".join(_fmt(h["val"].get(c)) for c in classes) + " |"
+                     for h in log["val_history"])
+    return f"""# Model card: the shipped default model
+
+`runtime/default_model/` (the default `--model` of `gbev infer`, `gbev eval`, `gbev bench`,
+`gbev demo`) and its float16 checkpoint `runtime/default_model/model.pt` (`gbev export --ckpt`
+reproduces the ONNX files from it). The same card is stored in `manifest.json` under `model_card`.
+
+- Preset: `{card['preset']}` (see `gaussianbev/config.py`).
+- Data: the synthetic world ({d['generator']} version {d['generator_version']}), training split seed
+  {d['train']['seed']} ({d['train']['frames']} frames), validation split seed {d['val']['seed']}
+  ({d['val']['frames']} frames, a seed training never saw).
+- Training: {t['steps']} steps, batch {t['batch_size']}, AdamW one-cycle peak lr {t['lr']}, seed
+  {t['seed']}, {t['threads']} torch threads, {t['wall_seconds'] / 60:.0f} min wall time on this
+  {t['machine']} (shared with other jobs while it ran).
+- Reproduce from scratch: `{card['reproduce']}`.
+
+## IoU on the validation split (threshold 0.5, intersection / union over the split)
+
+| path | {' | '.join(classes)} |
+|---|{'---|' * len(classes)}
+{chr(10).join(rows)}
+
+Torch and runtime agree to {card['torch_runtime_max_abs_iou_diff']:.3f} IoU points at most.
+
+## Validation during training (torch, all objects)
+
+| step | {' | '.join(classes)} |
+|---|{'---|' * len(classes)}
+{hist}
+"""
+
+
+if __name__ == "__main__":
+    main()
