@@ -126,7 +126,8 @@ def _print_splat(console, rep: dict) -> None:
 
     w = rep["workload"]
     table = Table(title=f"gbev bench --splat-only: M = {w['gaussians']:,}, C = {w['channels']}, "
-                        f"{w['bev_hw'][0]}x{w['bev_hw'][1]} BeV at {w['resolution_m']} m, seed {w['seed']}",
+                        f"{w['bev_hw'][0]}x{w['bev_hw'][1]} BeV at {w['resolution_m']} m, seed {w['seed']}, "
+                        f"{rep['threads']} thread(s)",
                   title_justify="left")
     for col in ("backend", "min ms", "p50 ms", "p90 ms", "p99 ms", "mean ms", "pairs P", "bound ms", "p50 / bound", "target"):
         table.add_column(col, justify="left" if col == "backend" else "right")
@@ -135,9 +136,18 @@ def _print_splat(console, rep: dict) -> None:
         table.add_row(name, *_fmt_stats(b["time"]), f"{b['pairs']:,}", f"{b['bound_ms']:.2f}", f"{b['ratio_p50']:.1f}", target)
     console.print(table)
     mach = rep["machine"]
-    console.print(f"bound = 2 P C / R, R = {rep['matmul_gflops']:.1f} GFLOP/s (NumPy float32 matmul, measured now); "
+    console.print(f"bound = 2 P C / R for {rep['threads']} thread(s), R = {rep['matmul_gflops']:.1f} GFLOP/s "
+                  f"({rep['matmul_gflops_per_core']:.1f} per thread) = max(NumPy float32 matmul on {rep['matmul_threads']} "
+                  f"BLAS thread(s), as many as the splatter: {rep['matmul_gflops_measured']:.1f}; {rep['threads']} x the "
+                  f"1-thread rate {rep['matmul_gflops_1_thread']:.1f}), measured now; "
                   f"{mach['cpu']}, {mach['physical_cores']} physical cores, load avg {mach['load_avg_1_5_15']}",
                   highlight=False)
+    cpu = "; ".join(f"{n} {b['cpu']['p50']:.1f} ms = {b['cpu_ratio_p50']:.1f}x" for n, b in rep["backends"].items())
+    console.print(f"CPU time p50 against the 1-thread bound: {cpu}", highlight=False)
+    if rep["matmul_contended"]:
+        console.print(f"[yellow]note:[/yellow] multi-threaded BLAS ran under half the 1-thread rate per thread (busy "
+                      f"cores), so R is {rep['threads']} x the 1-thread rate; on busy cores the splat's wall time "
+                      f"suffers too: --threads 1 gives the cleanest figure", highlight=False)
 
 
 def _write_json(path: Path, rep: dict) -> None:
@@ -191,11 +201,11 @@ def bench(
         with console.status("timing the splatter (numba compiles on first use)"):
             rep = {**base, "kind": "splat-only", "settings": {"warmup": loop.warmup, "iters": loop.iters,
                                                               "duration": loop.duration, "splat_threads": splat_threads},
-                   **rb.splat_bench(backends, loop, seed=seed)}
+                   **rb.splat_bench(backends, loop, seed=seed, threads=n_threads)}
         rep["peak_rss_mib"] = rb.peak_rss_mib()
         _print_splat(console, rep)
         summary = "; ".join(f"{n} {b['time']['p50']:.1f} ms = {b['ratio_p50']:.1f}x the bound" for n, b in rep["backends"].items())
-        console.print(f"splat-only: {summary}", highlight=False)
+        console.print(f"splat-only, {rep['threads']} thread(s): {summary}", highlight=False)
         if json_out:
             _write_json(json_out, rep)
         return

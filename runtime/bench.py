@@ -23,7 +23,7 @@ from .errors import UserError
 from .ort_session import physical_cores
 from .pipeline import STAGES, Pipeline, Timings
 from .scene_format import SceneDir
-from .splat_workload import bound_seconds, canonical_workload, matmul_rate
+from .splat_workload import bound_rate, bound_seconds, canonical_workload
 from .splatter import get_splatter, numba_available
 
 STAT_KEYS = ("min", "p50", "p90", "p99", "mean", "max")
@@ -200,35 +200,49 @@ def pipeline_report(s: PipelineSamples) -> dict:
     return out
 
 
-def splat_bench(backends: list[str], loop: Loop, seed: int = 0, rate_seconds: float = 0.5) -> dict:
-    """Each backend on the canonical workload: time, pairs P, matmul rate R, bound 2 P C / R, ratio."""
+def splat_bench(backends: list[str], loop: Loop, seed: int = 0, rate_seconds: float = 0.5, threads: int = 1) -> dict:
+    """Each backend on the canonical workload with `threads` threads: wall and CPU time, pairs P,
+    matmul rate R on the same number of threads, bound 2 P C / R, ratio p50 / bound.
+
+    R is `splat_workload.bound_rate`: NumPy's float32 matmul with its OpenBLAS switched to `threads`
+    threads (fastest of many short repeats), or `threads` x the one-thread rate when that is higher
+    (multi-threaded BLAS collapses on busy cores: `matmul_contended`). The CPU-time ratio
+    (`cpu_ratio_p50`: process CPU time against the one-thread bound) is the figure least affected by
+    other jobs.
+    """
     w = canonical_workload(seed)
-    rate = matmul_rate(rate_seconds)
+    br = bound_rate(rate_seconds, threads=threads)
+    rate, rate1 = br["rate"], br["one_thread"]
     c = w.features.shape[1]
     out = {"workload": {"seed": seed, "gaussians": int(w.positions.shape[0]), "channels": int(c),
                         "bev_hw": list(w.grid.shape), "resolution_m": w.grid.resolution},
-           "matmul_gflops": rate / 1e9, "backends": {}}
+           "threads": threads, "matmul_gflops": rate / 1e9, "matmul_threads": threads,
+           "matmul_gflops_per_core": br["per_thread"] / 1e9, "matmul_gflops_measured": br["measured"] / 1e9,
+           "matmul_gflops_1_thread": rate1 / 1e9, "matmul_contended": br["contended"], "backends": {}}
     for name in backends:
         fn = get_splatter(name)
         buf = np.empty((c,) + w.grid.shape, np.float32)
-        fn(*w.arrays(), w.grid, out=buf)  # compiles numba kernels (or loads them from the cache)
+        fn(*w.arrays(), w.grid, out=buf, threads=threads)  # compiles numba kernels (or loads them from the cache)
         times: list[float] = []
+        cpu: list[float] = []
         stats = []
 
-        def step(i: int, fn=fn, buf=buf, times=times, stats=stats) -> None:
-            t0 = time.perf_counter()
-            _, st = fn(*w.arrays(), w.grid, out=buf)
-            dt = time.perf_counter() - t0
+        def step(i: int, fn=fn, buf=buf, times=times, cpu=cpu, stats=stats) -> None:
+            t0, c0 = time.perf_counter(), time.process_time()
+            _, st = fn(*w.arrays(), w.grid, out=buf, threads=threads)
+            dt, dc = time.perf_counter() - t0, time.process_time() - c0
             if i >= 0:
                 times.append(dt)
+                cpu.append(dc)
                 stats.append(st)
 
         loop.run(step)
         pairs = stats[-1].pairs_composited
         bound = bound_seconds(pairs, c, rate)
-        t = summarize(times)
+        t, tc = summarize(times), summarize(cpu)
         out["backends"][name] = {
-            "time": t, "pairs": int(pairs), "bound_ms": bound * 1e3, "ratio_p50": t["p50"] / (bound * 1e3),
+            "time": t, "cpu": tc, "pairs": int(pairs), "bound_ms": bound * 1e3, "ratio_p50": t["p50"] / (bound * 1e3),
+            "cpu_ratio_p50": tc["p50"] / (bound_seconds(pairs, c, rate1) * 1e3),
             "target_ratio": SPLAT_TARGETS.get(name), "met": t["p50"] / (bound * 1e3) <= SPLAT_TARGETS.get(name, float("inf")),
         }
     return out

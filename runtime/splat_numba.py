@@ -2,9 +2,10 @@
 
 Same results and stats as `splatter.splat_bev`. Three kernels: per-gaussian hygiene + footprint
 (parallel), a stable counting sort of the gaussians into 16x16 tile lists (serial, small), and the
-compositing, parallel over tiles: each tile keeps its pixels' feature accumulators and transmittances
-in a private buffer, walks its list front to back, visits only the cells inside each gaussian's
-square, and stops once every pixel is done. numba's compile cache goes to a user cache dir
+compositing, parallel over tiles: each tile bins its list into per-row lists, then walks each row's
+list front to back with the row's feature accumulators (TILE, C) in a private L1-sized buffer,
+visits only the cells inside each gaussian's square and alpha ellipse, stops once every pixel of
+the row is done, and writes the row into the (C, H, W) map. numba's compile cache goes to a user cache dir
 (~/.cache/gaussianbev/numba or $XDG_CACHE_HOME/gaussianbev/numba), not the install dir, unless
 NUMBA_CACHE_DIR is already set; OMP_WAIT_POLICY defaults to PASSIVE (see below).
 """
@@ -27,6 +28,7 @@ os.environ.setdefault("NUMBA_CACHE_DIR", _default_cache_dir())
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numba
+import numba.extending
 import numpy as np
 from numba import njit, prange
 
@@ -136,6 +138,17 @@ _C = (np.float32(1.0), np.float32(1.0), np.float32(1 / 2), np.float32(1 / 6), np
       np.float32(1 / 120), np.float32(1 / 720), np.float32(1 / 5040))
 
 
+@numba.extending.intrinsic
+def _as_f32(typingctx, x):
+    """Reinterprets an int32's bits as a float32 (a bitcast LLVM keeps inside vectorized loops)."""
+    sig = numba.types.float32(numba.types.int32)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], context.get_value_type(numba.types.float32))
+
+    return sig, codegen
+
+
 @njit(cache=True)
 def _clip(x):
     """Keeps a float pixel bound castable to int (huge footprints are clipped to the grid anyway)."""
@@ -150,57 +163,75 @@ def _axpy(acc, p, a, fea, g):
 
 
 @njit(cache=True)
-def _tile(t, acc, out, starts, lists, geo, opa32, fea, ntx, h, w):
-    """Composite tile t front to back into acc (TILE*TILE, C), write it to out; returns its pairs.
+def _row_out(acc, out, i, j0, tw):
+    """One tile row's accumulators (TILE, C) into out[:, i, j0:j0 + tw] (the (C, H, W) layout)."""
+    for c in range(acc.shape[1]):
+        for lj in range(tw):
+            out[c, i, j0 + lj] = acc[lj, c]
 
-    Per gaussian and tile row, the powers and exps of all TILE columns are computed in one
-    branch-free (vectorized) loop; a short sequential loop then composites the columns inside the
-    gaussian's square and its alpha >= ALPHA_MIN ellipse (ln(ALPHA_MIN / o) <= power, bounded in
-    float64 with slack, so it only prunes), with the exact float32 tests of the NumPy splatter.
+
+@njit(cache=True)
+def _tile(t, acc, out, starts, lists, geo, opa32, fea, ntx, h, w):
+    """Composite tile t row by row, each row front to back, into out; returns its pairs.
+
+    Rows outermost: one row's accumulators (TILE, C) stay in L1 (the whole tile's would not), and a
+    gaussian's feature row, read once per row, serves all its pixels there. A first pass bins the
+    tile's list into per-row lists (rows whose centres can reach alpha >= ALPHA_MIN, bounded in
+    float64 with slack, so it only prunes). Per gaussian and row, the powers, exps, alphas and the
+    exact float32 tests of the NumPy splatter (square rule, power <= 0, alpha >= ALPHA_MIN) for all
+    TILE columns are one branch-free (vectorized) loop, plain float32 math (no fastmath: the discrete
+    choices stay those of NumPy); a short sequential loop then runs the transmittance test and the
+    feature axpy (fastmath) over the columns inside the gaussian's alpha ellipse.
     """
-    c_dim = fea.shape[1]
     half, one, pt5 = np.float32(-0.5), np.float32(1.0), np.float32(0.5)
     amax, amin, tmin = np.float32(ALPHA_MAX), np.float32(ALPHA_MIN), np.float32(T_MIN)
-    acc[:] = 0
     ty, tx = t // ntx, t % ntx
     i0, j0 = ty * TILE, tx * TILE
     th, tw = min(TILE, h - i0), min(TILE, w - j0)
-    trans = np.ones(TILE * TILE, np.float32)
-    done = np.zeros(TILE * TILE, np.bool_)
-    colc = np.empty(TILE, np.float32)
-    for lj in range(TILE):
-        colc[lj] = np.float32(j0 + lj) + pt5
-    pw = np.empty(TILE, np.float32)
-    adx = np.empty(TILE, np.float32)
-    ex = np.empty(TILE, np.float32)
-    bits = np.empty(TILE, np.int32)
-    scale = bits.view(np.float32)
-    n_done = 0
-    n_pairs = 0
-    for s in range(starts[t], starts[t + 1]):
-        if n_done == th * tw:
-            break
+    s0, s1 = starts[t], starts[t + 1]
+    rows = np.empty((TILE, s1 - s0), np.int32)  # per-row lists (indices into `lists`), depth order kept
+    rcnt = np.zeros(TILE, np.int64)
+    for s in range(s0, s1):
         g = lists[s]
         tau = geo[g, 6] - _TAU_SLACK
         if tau >= 0:  # opacity clearly below ALPHA_MIN: never composited
             continue
-        u64, v64, a64, b64, c64 = geo[g, 0], geo[g, 1], geo[g, 2], geo[g, 3], geo[g, 4]
+        v64 = geo[g, 1]
         # rows whose centres can reach alpha >= ALPHA_MIN: dy^2 <= -2 tau Sigma_vv
         dy_max = min(math.sqrt(-2.0 * tau * geo[g, 7]), geo[g, 5]) + _SLACK
         li0 = max(0, math.ceil(_clip(v64 - dy_max - 0.5)) - i0)
         li1 = min(th - 1, math.floor(_clip(v64 + dy_max - 0.5)) - i0)
-        if li0 > li1:
-            continue
-        det = a64 * c64 - b64 * b64
-        u, v = np.float32(u64), np.float32(v64)
-        ca, cb, cc, rad = np.float32(a64), np.float32(b64), np.float32(c64), np.float32(geo[g, 5])
-        op = opa32[g]
         for li in range(li0, li1 + 1):
-            dy = np.float32(i0 + li) + pt5 - v
+            rows[li, rcnt[li]] = s
+            rcnt[li] += 1
+    trans = np.empty(TILE, np.float32)
+    done = np.empty(TILE, np.bool_)
+    colc = np.empty(TILE, np.float32)
+    for lj in range(TILE):
+        colc[lj] = np.float32(j0 + lj) + pt5
+    aok = np.empty(TILE, np.float32)  # alpha where the exact float32 tests pass, else 0
+    zero = np.float32(0.0)
+    n_pairs = 0
+    for li in range(th):
+        acc[:tw] = 0
+        trans[:] = one
+        done[:] = False
+        n_done = 0
+        cy = np.float32(i0 + li) + pt5
+        for r in range(rcnt[li]):
+            if n_done == tw:
+                break
+            g = lists[rows[li, r]]
+            tau = geo[g, 6] - _TAU_SLACK
+            u64, a64, b64, c64 = geo[g, 0], geo[g, 2], geo[g, 3], geo[g, 4]
+            v = np.float32(geo[g, 1])
+            rad = np.float32(geo[g, 5])
+            dy = cy - v
             if abs(dy) > rad:
                 continue
             # columns with power >= tau: 0.5 A dx^2 + B dy dx + 0.5 C dy^2 + tau <= 0
             dy64 = float(dy)
+            det = a64 * c64 - b64 * b64
             disc = max(-dy64 * dy64 * det - 2.0 * a64 * tau, 0.0)
             root = math.sqrt(disc) / a64 + _SLACK
             dxc = -b64 * dy64 / a64
@@ -208,49 +239,43 @@ def _tile(t, acc, out, starts, lists, geo, opa32, fea, ntx, h, w):
             lj1 = min(tw - 1, math.floor(_clip(u64 + dxc + root - 0.5)) - j0)
             if lj0 > lj1:
                 continue
+            u = np.float32(u64)
+            ca, cb, cc = np.float32(a64), np.float32(b64), np.float32(c64)
+            op = opa32[g]
             py = half * cc * dy * dy
             for lj in range(TILE):  # branch-free: vectorizes
                 dx = colc[lj] - u
                 power = half * ca * dx * dx + py
                 power -= cb * dx * dy
-                pw[lj] = power
-                adx[lj] = abs(dx)
                 x = max(power, _EXP_LO)
                 n = np.floor(x * _LOG2E + pt5)
-                r = (x - n * _LN2_HI) - n * _LN2_LO
-                ex[lj] = _C[0] + r * (_C[1] + r * (_C[2] + r * (_C[3] + r * (_C[4] + r * (
-                    _C[5] + r * (_C[6] + r * _C[7]))))))
-                bits[lj] = (np.int32(n) + np.int32(127)) << 23
-            for lj in range(TILE):
-                ex[lj] *= scale[lj]
+                rr = (x - n * _LN2_HI) - n * _LN2_LO
+                e = _C[0] + rr * (_C[1] + rr * (_C[2] + rr * (_C[3] + rr * (_C[4] + rr * (
+                    _C[5] + rr * (_C[6] + rr * _C[7]))))))
+                e *= _as_f32((np.int32(n) + np.int32(127)) << 23)
+                alpha = min(op * e, amax)
+                ok = (abs(dx) <= rad) & (power <= 0) & (alpha >= amin)
+                aok[lj] = alpha if ok else zero
             for lj in range(lj0, lj1 + 1):
-                p = li * TILE + lj
-                if done[p] or adx[lj] > rad or pw[lj] > 0:
+                alpha = aok[lj]
+                if alpha == zero or done[lj]:
                     continue
-                alpha = min(op * ex[lj], amax)
-                if alpha < amin:
-                    continue
-                t_new = trans[p] * (one - alpha)
+                t_new = trans[lj] * (one - alpha)
                 if t_new < tmin:
-                    done[p] = True
+                    done[lj] = True
                     n_done += 1
                     continue
-                _axpy(acc, p, alpha * trans[p], fea, g)
-                trans[p] = t_new
+                _axpy(acc, lj, alpha * trans[lj], fea, g)
+                trans[lj] = t_new
                 n_pairs += 1
-    # (pixel, C) -> (C, H, W) in blocks of 16 channels, so the strided reads stay in L1
-    for c0 in range(0, c_dim, 16):
-        for li in range(th):
-            for c in range(c0, min(c0 + 16, c_dim)):
-                for lj in range(tw):
-                    out[c, i0 + li, j0 + lj] = acc[li * TILE + lj, c]
+        _row_out(acc, out, i0 + li, j0, tw)
     return n_pairs
 
 
 @njit(parallel=True, cache=True)
 def _composite(starts, lists, geo, opa32, fea, order, ntx, h, w, out, accs):
-    """Fill out (C, H, W); pairs per tile. Tiles go longest list first to whichever thread is free
-    (the caller sets a parallel chunk size of one tile), each thread reusing its accumulator accs[i]."""
+    """Fill out (C, H, W); pairs per tile. Tiles go in `order` to whichever thread is free (the caller
+    sets a parallel chunk size of one tile), each thread reusing its row accumulator accs[i]."""
     n_tiles = order.shape[0]
     pairs = np.zeros(n_tiles, np.int64)
     for s in prange(n_tiles):
@@ -260,8 +285,9 @@ def _composite(starts, lists, geo, opa32, fea, order, ntx, h, w, out, accs):
 
 
 def splat_bev_numba(positions, scales, rotations, opacities, features, grid: BevGrid,
-                    out: np.ndarray | None = None):
-    """Same contract and stats as `splatter.splat_bev`, compiled; `out` (C, H, W) float32 is reused."""
+                    out: np.ndarray | None = None, threads: int | None = None):
+    """Same contract and stats as `splatter.splat_bev`, compiled; `out` (C, H, W) float32 is reused.
+    `threads`: numba threads for this call (default: numba's current setting)."""
     pos, sca, rot, opa, fea = _as_inputs(positions, scales, rotations, opacities, features)
     h, w = grid.shape
     stats = SplatStats(n_input=pos.shape[0])
@@ -275,13 +301,20 @@ def splat_bev_numba(positions, scales, rotations, opacities, features, grid: Bev
     starts, lists = _bin(order, rng, TILE, ntx, nty)
     fea = np.ascontiguousarray(fea, dtype=np.float32)
     bev = output_buffer(out, fea.shape[1], grid)
-    order = np.argsort(-np.diff(starts), kind="stable")  # longest tile lists first: balances threads
-    accs = np.empty((numba.config.NUMBA_NUM_THREADS, TILE * TILE, fea.shape[1]), np.float32)
+    # Tiles in raster order, handed out one at a time to whichever thread is free: neighbouring tiles
+    # complete each other's output cache lines while those are still cached (3-4 ms better than
+    # longest-list-first on one core here; the dynamic hand-out keeps the threads balanced).
+    order = np.arange(ntx * nty)
+    accs = np.empty((numba.config.NUMBA_NUM_THREADS, TILE, fea.shape[1]), np.float32)
     previous = numba.set_parallel_chunksize(1)
+    previous_threads = numba.get_num_threads()
+    if threads is not None:
+        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
     try:
         pairs = _composite(starts, lists, geo, opa.astype(np.float32), fea, order, ntx, h, w, bev, accs)
     finally:
         numba.set_parallel_chunksize(previous)
+        numba.set_num_threads(previous_threads)
     stats.pairs_composited = int(pairs.sum())
     return bev, stats
 

@@ -50,26 +50,51 @@ def canonical_workload(seed: int = 0, m: int = 10_080, c: int = 128, grid: BevGr
     return SplatWorkload(pos.astype(f32), scales.astype(f32), q.astype(f32), opac.astype(f32), feats.astype(f32), grid)
 
 
-def matmul_rate(seconds: float = 0.5, n: int = 512) -> float:
-    """Measured float32 matmul rate of this machine with NumPy, in flop/s (the fastest repeat).
+def matmul_rate(seconds: float = 0.5, n: int = 512, threads: int = 1) -> float:
+    """Float32 matmul rate of this machine with NumPy on `threads` BLAS threads, flop/s (fastest repeat).
 
-    Not the median: with multi-threaded BLAS on a machine shared with other jobs, a repeat during
-    which another process holds a core runs ~30x slower (threads wait at barriers), so the median
-    flips between ~250 and ~7 GFLOP/s here and would make the bound, and the efficiency figure,
-    meaningless. The fastest repeat is what the hardware does; the bound stays a true lower bound.
+    Measure it with the thread count the splatter runs on, so time / bound compares like with like:
+    NumPy's bundled OpenBLAS is switched to `threads` for the measurement (the mechanism the NumPy
+    splatter uses for its own call, `splatter.blas_threads`), whatever OPENBLAS_NUM_THREADS says.
+    Not the median but the fastest of many short repeats (one n^3 matmul each, >= 10, for about
+    `seconds`): on a machine shared with other jobs a repeat during which another process holds a
+    core runs slower (with several BLAS threads ~30x slower, as threads wait at barriers), and the
+    fastest repeat is what the hardware does, so the bound stays a true lower bound. With one thread
+    this reads ~150-170 GFLOP/s per core here even at load 4; with two it can still collapse when
+    both cores are never free together, which `gbev bench --splat-only` flags.
     """
+    from .splatter import blas_threads
+
     rng = np.random.default_rng(0)
     a = rng.standard_normal((n, n)).astype(np.float32)
     b = rng.standard_normal((n, n)).astype(np.float32)
     out = np.empty((n, n), np.float32)
-    np.matmul(a, b, out=out)  # warm-up (thread pool, caches)
-    times: list[float] = []
-    t_end = time.perf_counter() + seconds
-    while len(times) < 5 or time.perf_counter() < t_end:
-        t0 = time.perf_counter()
-        np.matmul(a, b, out=out)
-        times.append(time.perf_counter() - t0)
+    with blas_threads(threads):
+        for _ in range(2):  # warm-up (thread pool, caches)
+            np.matmul(a, b, out=out)
+        times: list[float] = []
+        t_end = time.perf_counter() + seconds
+        while len(times) < 10 or time.perf_counter() < t_end:
+            t0 = time.perf_counter()
+            np.matmul(a, b, out=out)
+            times.append(time.perf_counter() - t0)
     return 2.0 * n**3 / float(min(times))
+
+
+def bound_rate(seconds: float = 0.5, n: int = 512, threads: int = 1) -> dict:
+    """The matmul rate the bound of a `threads`-thread splat uses, and what it is made of (flop/s).
+
+    `measured`: `matmul_rate` on `threads` BLAS threads; `one_thread`: on one (robust under load);
+    `rate` = max(measured, threads x one_thread), the strictest honest rate: on a quiet machine the two
+    agree, on a busy one multi-threaded BLAS collapses (`contended`: measured per thread under half
+    the one-thread rate; 6.8 instead of ~150 GFLOP/s per thread here at load 5) and would make the
+    bound, and so the efficiency figure, flatter the splatter.
+    """
+    measured = matmul_rate(seconds, n, threads)
+    one = measured if threads == 1 else matmul_rate(seconds, n, 1)
+    rate = max(measured, threads * one)
+    return {"rate": rate, "per_thread": rate / threads, "threads": threads, "measured": measured,
+            "one_thread": one, "contended": bool(measured / threads < 0.5 * one)}
 
 
 def bound_seconds(pairs_composited: int, channels: int, rate: float) -> float:
@@ -78,39 +103,47 @@ def bound_seconds(pairs_composited: int, channels: int, rate: float) -> float:
 
 
 def benchmark(backend: str = "auto", seed: int = 0, repeats: int = 7, rate_seconds: float = 0.5,
-              rate: float | None = None) -> dict:
-    """Time one splatter backend on the canonical workload: median (and min) of `repeats` runs after
-    a warm-up (numba compiles or loads its cache there), reusing one output buffer as a runtime would.
+              rate: float | None = None, threads: int = 1) -> dict:
+    """Time one splatter backend on the canonical workload with `threads` threads: median (and min)
+    of `repeats` runs after a warm-up (numba compiles or loads its cache there), reusing one output
+    buffer as a runtime would; also the CPU time (process time, robust to other jobs at one thread).
 
-    R is measured in the same run, first: right after a splat, BLAS threads run slow for a while
-    (their OpenMP / thread-pool neighbours are still spinning or asleep), which would inflate the bound.
+    R (`bound_rate`) is measured in the same run, first, for the same number of threads (right after a
+    splat, BLAS threads run slow for a while: their OpenMP / thread-pool neighbours are still
+    spinning or asleep).
     """
     from .splatter import get_splatter
 
-    rate = matmul_rate(rate_seconds) if rate is None else rate
+    rate = bound_rate(rate_seconds, threads=threads)["rate"] if rate is None else rate
     wl = canonical_workload(seed)
     splat = get_splatter(backend)
     out = np.empty((wl.features.shape[1],) + wl.grid.shape, np.float32)
-    _, stats = splat(*wl.arrays(), wl.grid, out=out)
-    times = []
+    _, stats = splat(*wl.arrays(), wl.grid, out=out, threads=threads)
+    times, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        splat(*wl.arrays(), wl.grid, out=out)
+        t0, c0 = time.perf_counter(), time.process_time()
+        splat(*wl.arrays(), wl.grid, out=out, threads=threads)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     bound = bound_seconds(stats.pairs_composited, wl.features.shape[1], rate)
     median = float(np.median(times))
     return {
-        "backend": splat.__name__, "time_s": median, "time_min_s": float(min(times)),
-        "pairs": stats.pairs_composited, "rate_flops": rate, "bound_s": bound, "ratio": median / bound,
+        "backend": splat.__name__, "threads": threads, "time_s": median, "time_min_s": float(min(times)),
+        "cpu_s": float(np.median(cpu)), "pairs": stats.pairs_composited, "rate_flops": rate,
+        "rate_flops_per_core": rate / threads, "bound_s": bound, "ratio": median / bound,
     }
 
 
-if __name__ == "__main__":  # python -m gaussianbev.runtime.splat_workload
+if __name__ == "__main__":  # python -m gaussianbev.runtime.splat_workload [threads]
+    import sys
+
     from .splatter import numba_available
 
-    rate = matmul_rate()
+    n_threads = int(sys.argv[1]) if len(sys.argv) > 1 else 1
+    rate = bound_rate(threads=n_threads)["rate"]
     for name in ["numpy"] + (["numba"] if numba_available() else []):
-        r = benchmark(name, rate=rate)
-        print(f"{name:6s} median {r['time_s'] * 1e3:7.1f} ms  min {r['time_min_s'] * 1e3:7.1f} ms  "
-              f"P {r['pairs']:,}  R {r['rate_flops'] / 1e9:6.1f} GFLOP/s  bound {r['bound_s'] * 1e3:.2f} ms  "
+        r = benchmark(name, rate=rate, threads=n_threads)
+        print(f"{name:6s} {n_threads} thread(s): median {r['time_s'] * 1e3:7.1f} ms  min {r['time_min_s'] * 1e3:7.1f} ms  "
+              f"CPU {r['cpu_s'] * 1e3:7.1f} ms  P {r['pairs']:,}  R {r['rate_flops'] / 1e9:6.1f} GFLOP/s "
+              f"({r['rate_flops_per_core'] / 1e9:.1f} per thread)  bound {r['bound_s'] * 1e3:.2f} ms  "
               f"time/bound {r['ratio']:.1f}")

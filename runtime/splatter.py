@@ -65,6 +65,7 @@ class Projected:
     radius: np.ndarray  # (G,) integer-valued float32, pixels
     opacity: np.ndarray  # (G,)
     features: np.ndarray  # (G, C) float32, C-contiguous
+    geom: np.ndarray  # (G, 8) float32: u, v, A, B, C, radius, opacity, 0 (one gather per chunk)
     tiles: np.ndarray  # (n_active,) tile ids, longest candidate list first
     counts: np.ndarray  # (n_active,) list lengths
     starts: np.ndarray  # (n_active,) offsets into `lists`
@@ -131,18 +132,31 @@ def project(positions, scales, rotations, opacities, features, grid: BevGrid, ti
     idx = np.flatnonzero(keep)
     idx = idx[np.argsort(-pos[idx, 2], kind="stable")]  # decreasing height, ties by input index
     f32 = np.float32
-    # One cell of slack around the exact ranges: the per-pair test in float32 decides, lists only
-    # need to be a superset.
-    cr0 = np.clip(c0[idx] - 1, 0, w - 1).astype(np.int64)
-    cr1 = np.clip(c1[idx] + 1, 0, w - 1).astype(np.int64)
-    rr0 = np.clip(r0_[idx] - 1, 0, h - 1).astype(np.int64)
-    rr1 = np.clip(r1_[idx] + 1, 0, h - 1).astype(np.int64)
+    # Tile lists only need to be a superset of the pairs the exact float32 tests accept, so they use
+    # the smaller of the square and the bounding box of the alpha >= ALPHA_MIN ellipse,
+    # d^T Sigma2^-1 d <= 2 ln(opacity / ALPHA_MIN), i.e. |du| <= sqrt(2 ln(o / ALPHA_MIN) Sigma_uu)
+    # (float64, with slack in the threshold and 0.05 px, plus one cell around the ranges). A gaussian
+    # with float32 opacity < ALPHA_MIN never composites (alpha <= opacity) and is listed nowhere.
+    lidx = idx[opa[idx].astype(f32) >= f32(ALPHA_MIN)]
+    with np.errstate(all="ignore"):
+        k = np.maximum(2.0 * np.log(opa[lidx] / ALPHA_MIN) + 2e-3, 0.0)
+        eu = np.minimum(rr[lidx], np.sqrt(k * a[lidx]) + 0.05)
+        ev = np.minimum(rr[lidx], np.sqrt(k * c[lidx]) + 0.05)
+    ul, vl = uc[lidx], vc[lidx]
+    cr0 = np.clip(np.ceil(ul - eu - 0.5) - 1, 0, w - 1).astype(np.int64)
+    cr1 = np.clip(np.floor(ul + eu - 0.5) + 1, 0, w - 1).astype(np.int64)
+    rr0 = np.clip(np.ceil(vl - ev - 0.5) - 1, 0, h - 1).astype(np.int64)
+    rr1 = np.clip(np.floor(vl + ev - 0.5) + 1, 0, h - 1).astype(np.int64)
+    # lists hold positions in compositing order (idx), so map lidx's entries back to them
+    pos_in_idx = np.flatnonzero(opa[idx].astype(f32) >= f32(ALPHA_MIN))
     tiles, counts, starts, lists, ntx, nty = tile_lists(cr0, cr1, rr0, rr1, h, w, tile)
+    lists = pos_in_idx[lists].astype(np.int32)
+    geom = np.zeros((idx.size, 8), f32)
+    for j, col in enumerate((u[idx], v[idx], con[idx, 0], con[idx, 1], con[idx, 2], radius[idx], opa[idx])):
+        geom[:, j] = col  # float64 -> float32, rounded as astype would
     return Projected(
-        u=u[idx].astype(f32), v=v[idx].astype(f32),
-        con_a=con[idx, 0].astype(f32), con_b=con[idx, 1].astype(f32), con_c=con[idx, 2].astype(f32),
-        radius=radius[idx].astype(f32), opacity=opa[idx].astype(f32),
-        features=np.ascontiguousarray(fea[idx]),
+        u=geom[:, 0], v=geom[:, 1], con_a=geom[:, 2], con_b=geom[:, 3], con_c=geom[:, 4],
+        radius=geom[:, 5], opacity=geom[:, 6], features=np.ascontiguousarray(fea[idx]), geom=geom,
         tiles=tiles, counts=counts, starts=starts, lists=lists, ntx=ntx, nty=nty, tile=tile, h=h, w=w,
     )
 
@@ -168,9 +182,10 @@ def tile_lists(c0, c1, r0, r1, h, w, tile):
 def _composite_chunk(p: Projected, tiles, idx, valid) -> tuple[np.ndarray, int]:
     """Features (B, C, T*T) of B tiles with padded candidate lists idx (B, K); and pairs composited.
 
-    Layout (B, K, T*T): candidates outermost, so the cumprod along them runs over whole rows of
-    pixels (vectorized); BLAS takes the gathered features as a transposed operand, and the result
-    comes out channel-major, as the (C, H, W) map wants it.
+    Layout (K, B, T*T): candidates outermost, so each step of the transmittance scan multiplies two
+    contiguous (B, T*T) slabs (a Python loop over K; ~2x faster than `multiply.accumulate` along a
+    middle axis, same products); BLAS takes the gathered features as a transposed operand and the
+    weights as a strided one, and the result comes out channel-major, as the (C, H, W) map wants it.
     """
     t = p.tile
     f32 = np.float32
@@ -180,33 +195,38 @@ def _composite_chunk(p: Projected, tiles, idx, valid) -> tuple[np.ndarray, int]:
     if rows[:, -1].max() > p.h or cols[:, -1].max() > p.w:  # edge tiles: no cell past the grid
         cols = np.where(cols < p.w, cols, f32(np.inf))
         rows = np.where(rows < p.h, rows, f32(np.inf))
-    dx = cols[:, None, :] - p.u[idx][:, :, None]  # (B, K, Tc) pixel centre - mean
-    dy = rows[:, None, :] - p.v[idx][:, :, None]  # (B, K, Tr)
-    rad = np.where(valid, p.radius[idx], f32(-1.0))[:, :, None]
+    ik = idx.T
+    g = p.geom[ik]  # (K, B, 8): one gather of the per-gaussian parameters
+    dx = cols - g[:, :, 0, None]  # (K, B, Tc) pixel centre - mean
+    dy = rows - g[:, :, 1, None]  # (K, B, Tr)
+    rad = np.where(valid.T, g[:, :, 5], f32(-1.0))[:, :, None]
     # power = -0.5 (A dx^2 + C dy^2) - B dx dy, separable; the square rule folded in as -inf.
     with np.errstate(invalid="ignore"):
-        px = np.where(np.abs(dx) <= rad, f32(-0.5) * p.con_a[idx][:, :, None] * dx * dx, f32(-np.inf))
-        py = np.where(np.abs(dy) <= rad, f32(-0.5) * p.con_c[idx][:, :, None] * dy * dy, f32(-np.inf))
-        bdx = np.where(np.abs(dx) <= rad, p.con_b[idx][:, :, None] * dx, f32(0))
-        dy = np.where(np.abs(dy) <= rad, dy, f32(0))
-    b, k = idx.shape
-    power = px[:, :, None, :] + py[:, :, :, None]  # (B, K, Tr, Tc)
+        inx, iny = np.abs(dx) <= rad, np.abs(dy) <= rad
+        px = np.where(inx, f32(-0.5) * g[:, :, 2, None] * dx * dx, f32(-np.inf))
+        py = np.where(iny, f32(-0.5) * g[:, :, 4, None] * dy * dy, f32(-np.inf))
+        bdx = np.where(inx, g[:, :, 3, None] * dx, f32(0))
+        dy = np.where(iny, dy, f32(0))
+    k, b = ik.shape
+    power = px[:, :, None, :] + py[:, :, :, None]  # (K, B, Tr, Tc)
     power -= bdx[:, :, None, :] * dy[:, :, :, None]
     with np.errstate(under="ignore"):
         alpha = np.exp(power)
-    alpha *= p.opacity[idx][:, :, None, None]
+    alpha *= g[:, :, 6, None, None]  # opacity
     np.minimum(alpha, f32(ALPHA_MAX), out=alpha)
-    keep = alpha >= f32(ALPHA_MIN)
-    keep &= power <= 0
-    alpha *= keep
-    alpha = alpha.reshape(b, k, t * t)
+    alpha *= alpha >= f32(ALPHA_MIN)
+    positive = power > 0  # float32 rounding can push the power of a near-degenerate footprint above 0
+    if positive.any():
+        alpha[positive] = 0
+    alpha = alpha.reshape(k, b, t * t)
     t_incl = np.subtract(f32(1), alpha)
-    np.multiply.accumulate(t_incl, axis=1, out=t_incl)
+    for j in range(1, k):  # inclusive transmittance, front to back
+        np.multiply(t_incl[j], t_incl[j - 1], out=t_incl[j])
     weight = alpha
-    weight[:, 1:] *= t_incl[:, :-1]  # alpha * exclusive T
+    weight[1:] *= t_incl[:-1]  # alpha * exclusive T
     weight *= t_incl >= f32(T_MIN)
     pairs = int(np.count_nonzero(weight))
-    return np.matmul(p.features[idx].transpose(0, 2, 1), weight), pairs
+    return np.matmul(p.features[idx].transpose(0, 2, 1), weight.transpose(1, 0, 2)), pairs
 
 
 def _chunks(p: Projected, chunk_elems: int):
@@ -231,12 +251,22 @@ def composite(p: Projected, grid: BevGrid, stats: SplatStats, chunk_elems: int =
     c = p.features.shape[1]
     out = output_buffer(out, c, grid)
     t = p.tile
-    canvas = np.zeros((p.nty * p.ntx, c, t * t), np.float32)
+    direct = h == p.nty * t and w == p.ntx * t  # tiles cover the grid exactly: write into out
+    if direct:
+        out5 = out.reshape(c, p.nty, t, p.ntx, t)  # a view: (C, tile row, row, tile column, column)
+        empty = np.setdiff1d(np.arange(p.nty * p.ntx), p.tiles)
+        out5[:, empty // p.ntx, :, empty % p.ntx, :] = 0
+    else:
+        canvas = np.zeros((p.nty * p.ntx, c, t * t), np.float32)
 
     def run(chunk) -> int:
         sl, idx, valid = chunk
-        res, pairs = _composite_chunk(p, p.tiles[sl], idx, valid)
-        canvas[p.tiles[sl]] = res
+        tiles = p.tiles[sl]
+        res, pairs = _composite_chunk(p, tiles, idx, valid)
+        if direct:  # disjoint tiles per chunk: threads never write the same cells
+            out5[:, tiles // p.ntx, :, tiles % p.ntx, :] = res.reshape(len(tiles), c, t, t)
+        else:
+            canvas[tiles] = res
         return pairs
 
     threads = threads or min(8, os.cpu_count() or 1)
@@ -246,8 +276,9 @@ def composite(p: Projected, grid: BevGrid, stats: SplatStats, chunk_elems: int =
                 stats.pairs_composited += sum(pool.map(run, _chunks(p, chunk_elems)))
         else:
             stats.pairs_composited += sum(map(run, _chunks(p, chunk_elems)))
-    img = canvas.reshape(p.nty, p.ntx, c, t, t).transpose(2, 0, 3, 1, 4).reshape(c, p.nty * t, p.ntx * t)
-    out[...] = img[:, :h, :w]
+    if not direct:
+        img = canvas.reshape(p.nty, p.ntx, c, t, t).transpose(2, 0, 3, 1, 4).reshape(c, p.nty * t, p.ntx * t)
+        out[...] = img[:, :h, :w]
     return out
 
 
@@ -268,23 +299,29 @@ def _openblas_threads_api():
     return None
 
 
-_blas_lock = threading.Lock()
+_blas_lock = threading.RLock()  # re-entrant: a nested blas_threads block (e.g. a splat inside a measurement) works
 
 
 @contextmanager
-def single_threaded_blas():
+def blas_threads(n: int):
+    """NumPy's bundled OpenBLAS set to `n` threads inside the block (restored after); yields the
+    count in effect, or None when the BLAS is not that OpenBLAS (then it is left alone)."""
     api = _openblas_threads_api()
     if api is None:
-        yield
+        yield None
         return
     get, set_ = api
     with _blas_lock:
         before = get()
-        set_(1)
+        set_(max(1, int(n)))
         try:
-            yield
+            yield int(get())
         finally:
             set_(before)
+
+
+def single_threaded_blas():
+    return blas_threads(1)
 
 
 def output_buffer(out: np.ndarray | None, c: int, grid: BevGrid) -> np.ndarray:
@@ -298,15 +335,15 @@ def output_buffer(out: np.ndarray | None, c: int, grid: BevGrid) -> np.ndarray:
 
 
 def splat_bev(positions, scales, rotations, opacities, features, grid: BevGrid,
-              out: np.ndarray | None = None) -> tuple[np.ndarray, SplatStats]:
+              out: np.ndarray | None = None, threads: int | None = None) -> tuple[np.ndarray, SplatStats]:
     """BeV map (C, H, W) float32 of the gaussians (see `gaussianbev.rasterizer.rasterize_bev`) + stats.
 
     `out`, a (C, H, W) float32 buffer, is filled and returned instead of a new array (saves the page
-    faults of a fresh 20 MB map per frame).
+    faults of a fresh 20 MB map per frame). `threads`: chunks in flight (default min(8, cpu count)).
     """
     stats = SplatStats()
     p = project(positions, scales, rotations, opacities, features, grid, stats=stats)
-    return composite(p, grid, stats, out=out), stats
+    return composite(p, grid, stats, out=out, threads=threads), stats
 
 
 Splatter = Callable[..., "tuple[np.ndarray, SplatStats]"]

@@ -217,3 +217,69 @@ def test_alpha_threshold_edge_agrees_with_torch(backend):
     ref = torch_bev([pos, sca, rot, opa, fea], grid)
     assert np.array_equal(bev, ref)
     assert bev[0, 3, 3] == edge and bev[0, 5, 5] == 0 and stats.pairs_composited == 1
+
+
+def test_grid_not_a_multiple_of_the_tiles_matches_torch():
+    grid = BevGrid(-10.0, 10.5, -12.0, 10.5, 0.5)  # 41 x 45: neither the 8- nor the 16-cell tile divides it
+    scene = random_scene(4, m=200, grid=grid)
+    ref = torch_bev(scene, grid)
+    for name in backends():
+        bev, _ = get_splatter(name)(*scene, grid)
+        assert bev.shape == ref.shape == (8,) + grid.shape
+        assert np.abs(bev - ref).max() < 1e-4 * max(1.0, np.abs(ref).max()), name
+
+
+@pytest.mark.parametrize("backend", backends())
+def test_opacity_below_alpha_min_is_never_listed_or_composited(backend):
+    scene = random_scene(5, m=50)
+    scene[3][:25] = np.float32(1 / 255) * np.float32(0.999)  # half the gaussians: opacity < ALPHA_MIN
+    bev, stats = get_splatter(backend)(*scene, SMALL)
+    ref, ref_stats = splat_bev(*[a[25:] for a in scene], SMALL)
+    assert np.abs(bev - ref).max() < 1e-5 and stats.pairs_composited == ref_stats.pairs_composited
+    assert stats.n_dropped == 0  # not dropped, just never composited
+
+
+@pytest.mark.parametrize("backend", backends())
+def test_threads_argument_gives_the_same_map(backend):
+    scene = random_scene(6)
+    one, s1 = get_splatter(backend)(*scene, SMALL, threads=1)
+    two, s2 = get_splatter(backend)(*scene, SMALL, threads=2)
+    assert np.array_equal(one, two) and s1 == s2
+    if backend == "numba":
+        import numba
+
+        before = numba.get_num_threads()
+        get_splatter(backend)(*scene, SMALL, threads=1)
+        assert numba.get_num_threads() == before  # restored after the call
+
+
+def test_blas_threads_is_set_and_restored():
+    from gaussianbev.runtime.splatter import _openblas_threads_api, blas_threads
+
+    api = _openblas_threads_api()
+    with blas_threads(1) as n:
+        assert n is None if api is None else n == 1
+        with blas_threads(1):  # re-entrant (a splat inside a measurement)
+            pass
+    if api is not None:
+        before = api[0]()
+        with blas_threads(2) as n:
+            assert n >= 1  # OpenBLAS caps it at its own maximum
+        assert api[0]() == before
+
+
+def test_matmul_rate_single_thread_and_benchmark_threads():
+    rate1 = matmul_rate(seconds=0.05, n=128, threads=1)
+    assert 1e8 < rate1 < 1e14
+    r = benchmark("numpy", repeats=1, rate_seconds=0.05, threads=1)
+    assert r["threads"] == 1 and r["rate_flops_per_core"] == r["rate_flops"]
+    assert r["cpu_s"] > 0
+
+
+def test_bound_rate_is_never_below_threads_times_one_thread():
+    from gaussianbev.runtime.splat_workload import bound_rate
+
+    r = bound_rate(seconds=0.05, n=128, threads=2)
+    assert r["threads"] == 2 and r["rate"] >= 2 * r["one_thread"] and r["rate"] >= r["measured"]
+    assert r["per_thread"] == pytest.approx(r["rate"] / 2)
+    assert r["contended"] == (r["measured"] / 2 < 0.5 * r["one_thread"])
