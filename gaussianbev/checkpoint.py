@@ -12,6 +12,7 @@ from pathlib import Path
 
 from .config import ModelConfig
 from .runtime.errors import UserError
+from .runtime.fileio import FILE_MODE
 
 CHECKPOINT_FORMAT = "gaussianbev-checkpoint/1"
 
@@ -31,6 +32,7 @@ def save_checkpoint(path: str | os.PathLike, model_state: dict, cfg: ModelConfig
     os.close(fd)
     try:
         torch.save(payload, tmp)
+        os.chmod(tmp, FILE_MODE)  # mkstemp creates 0600
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
