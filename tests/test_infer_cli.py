@@ -105,7 +105,7 @@ def test_batch_with_a_corrupt_image_reruns_and_overwrite(model_dir, tmp_path, ca
 
 @pytest.mark.parametrize("case", ["no_scene", "no_calib", "frames_syntax", "frames_empty", "png_many", "no_model",
                                   "bad_model", "provider", "cuda", "splat"])
-def test_user_errors(case, scene, model_dir, tmp_path, capsys):
+def test_user_errors(case, scene, model_dir, tmp_path, capsys, monkeypatch):
     args = {"--scene-dir": scene, "--out": tmp_path / "out", "--model": model_dir}
     if case == "no_scene":
         args["--scene-dir"] = tmp_path / "nope"
@@ -123,7 +123,10 @@ def test_user_errors(case, scene, model_dir, tmp_path, capsys):
     elif case == "png_many":
         args["--out"] = tmp_path / "x.png"
         expect = f"{tmp_path / 'x.png'}: --out is a .png file but 4 frames are selected; give a directory"
-    elif case == "no_model":
+    elif case == "no_model":  # an install without the shipped default model
+        import gaussianbev.cli.infer_cmd as infer_cmd
+
+        monkeypatch.setattr(infer_cmd, "default_model_dir", lambda: None)
         del args["--model"]
         expect = "--model is required"
     elif case == "bad_model":
