@@ -6,13 +6,13 @@ untrusted source cannot run code.
 
 from __future__ import annotations
 
+import io
 import os
-import tempfile
 from pathlib import Path
 
 from .config import ModelConfig
 from .runtime.errors import UserError
-from .runtime.fileio import FILE_MODE
+from .runtime.fileio import atomic_write_bytes
 
 CHECKPOINT_FORMAT = "gaussianbev-checkpoint/1"
 
@@ -25,19 +25,10 @@ def save_checkpoint(path: str | os.PathLike, model_state: dict, cfg: ModelConfig
     """Write atomically: {'format', 'config', 'model', **extra} (extra: step, optimizer, ...)."""
     import torch
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"format": CHECKPOINT_FORMAT, "config": cfg.to_dict(), "model": model_state, **extra}
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        torch.save(payload, tmp)
-        os.chmod(tmp, FILE_MODE)  # mkstemp creates 0600
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def load_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> tuple[ModelConfig, dict, dict]:

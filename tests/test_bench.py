@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import sys
 
 import numpy as np
 import pytest
@@ -13,24 +12,9 @@ from exported_model import exported, write_scene
 from gaussianbev.runtime import bench as rb
 from gaussianbev.runtime.errors import UserError
 from gaussianbev.runtime.pipeline import STAGES, Pipeline
+from cli_run import run_cli
 
 STAT_FIELDS = set(rb.STAT_KEYS) | {"n"}
-
-
-def run_cli(args, capsys):
-    from gaussianbev.cli.main import main
-
-    old = sys.argv
-    sys.argv = ["gbev", *map(str, args)]
-    try:
-        main()
-        code = 0
-    except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-    finally:
-        sys.argv = old
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,23 +18,7 @@ from gaussianbev.export import onnx_export
 from gaussianbev.export.onnx_export import ExportError, HeadExport, sample_inputs
 from gaussianbev.generator import GeneratorExport
 from gaussianbev.runtime.manifest import MANIFEST_FORMAT, read_manifest, sha256_file
-
-
-def run_cli(args: list[str], capsys) -> tuple[int, str, str]:
-    """`gbev ARGS` in-process through the console entry point (UserError -> exit 2)."""
-    from gaussianbev.cli.main import main
-
-    old = sys.argv
-    sys.argv = ["gbev", *map(str, args)]
-    try:
-        main()
-        code = 0
-    except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-    finally:
-        sys.argv = old
-    out, err = capsys.readouterr()
-    return code, out, err
+from cli_run import run_cli
 
 
 def session(path: Path) -> ort.InferenceSession:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import sys
 
 import cv2
 import numpy as np
@@ -15,22 +14,7 @@ from gaussianbev.runtime.errors import UserError
 from gaussianbev.runtime.pipeline import Pipeline
 from gaussianbev.runtime.scene_format import SceneDir
 from gaussianbev.runtime.visualize import CLASS_COLORS
-
-
-def run_cli(args, capsys):
-    from gaussianbev.cli.main import main
-
-    old = sys.argv
-    sys.argv = ["gbev", *map(str, args)]
-    try:
-        main()
-        code = 0
-    except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-    finally:
-        sys.argv = old
-    out, err = capsys.readouterr()
-    return code, out, err
+from cli_run import run_cli
 
 
 @pytest.fixture(scope="module")
