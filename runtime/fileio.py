@@ -66,3 +66,13 @@ def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
 
 def write_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> None:
     atomic_write_bytes(path, npz_bytes(arrays))
+
+
+def read_json(path: Path, error: type[Exception]):
+    """Parsed JSON of `path`; `error` (a UserError type) naming the file when it is not valid JSON."""
+    import json
+
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise error(f"{path}: not valid JSON ({e})") from None

@@ -19,7 +19,7 @@ from pathlib import Path
 from . import splat_constants
 from .bev_grid import CLASSES, BevGrid
 from .errors import UserError
-from .fileio import atomic_write_bytes
+from .fileio import atomic_write_bytes, read_json
 from .preprocess import IMAGENET_MEAN_RGB, IMAGENET_STD_RGB, plan_resize_crop
 
 MANIFEST_FORMAT = "gaussianbev-model/1"
@@ -229,10 +229,7 @@ def read_manifest(model_dir: str | os.PathLike, verify: bool = True) -> Manifest
     path = model_dir / MANIFEST_NAME
     if not path.is_file():
         raise ModelDirError(f"{path}: not found (is {model_dir} a directory written by `gbev export`?)")
-    try:
-        d = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ModelDirError(f"{path}: not valid JSON ({e})") from None
+    d = read_json(path, ModelDirError)
     m = Manifest.from_dict(d, path)
     if verify:
         for name, digest in sorted(m.files.items()):

@@ -17,7 +17,7 @@ import numpy as np
 
 from .bev_grid import BevGrid
 from .errors import UserError
-from .fileio import atomic_write_bytes, write_image, write_npz
+from .fileio import atomic_write_bytes, read_json, write_image, write_npz
 from .geometry import pose_matrix, quat_to_matrix
 
 FORMAT_TAG = "gaussianbev-scene/1"
@@ -190,10 +190,7 @@ def read_calib(path: str | os.PathLike) -> Calib:
     path = Path(path)
     if not path.is_file():
         raise SceneFormatError(f"{path}: calibration file not found")
-    try:
-        d = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise SceneFormatError(f"{path}: not valid JSON ({e})") from None
+    d = read_json(path, SceneFormatError)
     return parse_calib(d, path)
 
 
