@@ -3,9 +3,12 @@
 Same results and stats as `splatter.splat_bev`. Three kernels: per-gaussian hygiene + footprint
 (parallel), a stable counting sort of the gaussians into 16x16 tile lists (serial, small), and the
 compositing, parallel over tiles: each tile bins its list into per-row lists, then walks each row's
-list front to back with the row's feature accumulators (TILE, C) in a private L1-sized buffer,
-visits only the cells inside each gaussian's square and alpha ellipse, stops once every pixel of
-the row is done, and writes the row into the (C, H, W) map. numba's compile cache goes to a user cache dir
+list front to back, one gaussian on all 16 cells of the row at a time (`_visit`), keeps the
+gaussians with a non-zero weight, and composites their features with the row's accumulators in
+registers (`_accumulate`), straight into the (C, H, W) map. The three per-row steps numba's loop
+vectorizer gets wrong (it unrolls 16-lane loops into scalar code) are written as LLVM vector IR
+through `numba.extending.intrinsic`; a machine without 512-bit vectors splits them (same results).
+numba's compile cache goes to a user cache dir
 (~/.cache/gaussianbev/numba or $XDG_CACHE_HOME/gaussianbev/numba), not the install dir, unless
 NUMBA_CACHE_DIR is already set; OMP_WAIT_POLICY defaults to PASSIVE (see below).
 """
@@ -27,16 +30,20 @@ os.environ.setdefault("NUMBA_CACHE_DIR", _default_cache_dir())
 # Takes effect only if this process has not started an OpenMP runtime yet; a user setting wins.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+import llvmlite.ir as ir
 import numba
 import numba.extending
 import numpy as np
 from numba import njit, prange
+from numba.core import cgutils
 
 from .bev_grid import BevGrid
 from .splat_constants import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
 from .splatter import SplatStats, _as_inputs, output_buffer
 
-TILE = 16
+TILE = 16  # tile side in cells; a tile row is one vector of LANES cells
+LANES = TILE
+PREFETCH_AHEAD = 8  # visits: how far ahead `_accumulate` requests feature rows
 _COORD_CLAMP = 1e7
 OK, NONFINITE, DEGENERATE, OUTSIDE = 0, 1, 2, 3
 
@@ -133,20 +140,13 @@ _TAU_SLACK = 1e-3  # the exact float32 tests decide (float32 power errors are ~1
 _LOG2E = np.float32(1.4426950408889634)
 _LN2_HI = np.float32(0.693359375)
 _LN2_LO = np.float32(-2.12194440e-4)
-_EXP_LO = np.float32(-87.0)  # exp below this is < 1e-38: treated as exp(-87), far below ALPHA_MIN
+_EXP_LO = -87.0  # exp below this is < 1e-38
+# Powers are clamped below at max(_EXP_LO, tau - 1), tau = ln(ALPHA_MIN / opacity): a clamped pixel
+# still gets alpha ~ ALPHA_MIN / e, rejected exactly as the true (smaller) alpha would be, and
+# op * exp never lands in float32's denormal range, where each vector multiply would take a
+# microcode assist (measured: ~1.7 ms of the canonical workload).
 _C = (np.float32(1.0), np.float32(1.0), np.float32(1 / 2), np.float32(1 / 6), np.float32(1 / 24),
       np.float32(1 / 120), np.float32(1 / 720), np.float32(1 / 5040))
-
-
-@numba.extending.intrinsic
-def _as_f32(typingctx, x):
-    """Reinterprets an int32's bits as a float32 (a bitcast LLVM keeps inside vectorized loops)."""
-    sig = numba.types.float32(numba.types.int32)
-
-    def codegen(context, builder, signature, args):
-        return builder.bitcast(args[0], context.get_value_type(numba.types.float32))
-
-    return sig, codegen
 
 
 @njit(cache=True)
@@ -155,41 +155,193 @@ def _clip(x):
     return min(max(x, -_COORD_CLAMP), _COORD_CLAMP)
 
 
-@njit(fastmath=True, cache=True)
-def _axpy(acc, p, a, fea, g):
-    """acc[p] += a fea[g] over the C channels (fastmath lets LLVM vectorize; not the alpha math)."""
-    for c in range(fea.shape[1]):
-        acc[p, c] += a * fea[g, c]
+@numba.extending.intrinsic
+def _accumulate(typingctx, wgt_t, fea_t, gid_t, n_t, acc_t):
+    """acc (C, LANES) = sum over k < n of fea[gid[k], :, None] * wgt[k, None, :], C a multiple of LANES.
+
+    The register-blocked core of the compositing, emitted as LLVM IR because numba has no vector
+    types: per block of LANES channels the LANES x LANES accumulators (one <LANES x float> per
+    channel, across the row's pixels) live in registers for the whole list, and each visit costs one
+    vector load of its weights plus LANES broadcast-FMAs. Written to memory once per block, already
+    channel-major, as the (C, H, W) map wants it. A narrower machine splits the vectors (slower, same
+    result).
+    """
+    sig = numba.types.void(wgt_t, fea_t, gid_t, n_t, acc_t)
+
+    def codegen(context, builder, signature, args):
+        wgt, fea, gid, n, acc = (context.make_array(ty)(context, builder, a)
+                                 if isinstance(ty, numba.types.Array) else a
+                                 for ty, a in zip(signature.args, args))
+        f32, i32, i64 = ir.FloatType(), ir.IntType(32), ir.IntType(64)
+        vec = ir.VectorType(f32, LANES)
+        vptr = vec.as_pointer()
+        lanes = ir.Constant(i64, LANES)
+        chans = builder.extract_value(fea.shape, 1)
+        fmuladd = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec, vec, vec]),
+                                                 f"llvm.fmuladd.v{LANES}f32")
+        slots = [cgutils.alloca_once(builder, vec) for _ in range(LANES)]  # promoted to registers
+        i8p = ir.IntType(8).as_pointer()
+        pf = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32]),
+                                            "llvm.prefetch.p0i8")
+        undef, zeros = ir.Constant(vec, None), ir.Constant(ir.VectorType(i32, LANES), [0] * LANES)
+        with cgutils.for_range(builder, builder.udiv(chans, lanes)) as block:
+            c0 = builder.mul(block.index, lanes)
+            for s in slots:
+                builder.store(ir.Constant(vec, None), s)
+            with cgutils.for_range(builder, n) as visit:
+                k = visit.index
+                ahead = builder.add(k, ir.Constant(i64, PREFETCH_AHEAD))  # gid is padded past n
+                ga = builder.sext(builder.load(builder.gep(gid.data, [ahead])), i64)
+                nxt = builder.bitcast(builder.gep(fea.data, [builder.add(builder.mul(ga, chans), c0)]), i8p)
+                builder.call(pf, [nxt, ir.Constant(i32, 0), ir.Constant(i32, 3), ir.Constant(i32, 1)])
+                wv = builder.load(builder.bitcast(builder.gep(wgt.data, [builder.mul(k, lanes)]), vptr), align=4)
+                g = builder.sext(builder.load(builder.gep(gid.data, [k])), i64)
+                row = builder.gep(fea.data, [builder.add(builder.mul(g, chans), c0)])
+                for j, s in enumerate(slots):
+                    f = builder.load(builder.gep(row, [ir.Constant(i64, j)]))
+                    fb = builder.shuffle_vector(builder.insert_element(undef, f, ir.Constant(i32, 0)), undef, zeros)
+                    builder.store(builder.call(fmuladd, [fb, wv, builder.load(s)]), s)
+            for j, s in enumerate(slots):
+                dst = builder.gep(acc.data, [builder.mul(builder.add(c0, ir.Constant(i64, j)), lanes)])
+                builder.store(builder.load(s), builder.bitcast(dst, vptr), align=4)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@numba.extending.intrinsic
+def _visit(typingctx, colc_t, trans_t, wgt_t, k_t, u_t, dy_t, py_t, ca_t, cb_t, rad_t, op_t, xlo_t):
+    """One gaussian on one tile row, all LANES pixels at once, as vector IR (numba turns such short
+    loops into scalar code): the NumPy splatter's float32 alpha with its exact tests (square rule,
+    power <= 0, alpha >= ALPHA_MIN; same operation order, no fused or reassociated math, so the
+    discrete choices stay NumPy's), then the front-to-back step T' = T (1 - alpha): where T' < T_MIN
+    the gaussian is not composited and the pixel stops (T' = 0, so every later weight there is 0).
+    Writes wgt[k] = alpha T where composited, updates trans; returns (pairs composited, pixels live).
+    """
+    sig = numba.types.UniTuple(numba.types.int64, 2)(colc_t, trans_t, wgt_t, k_t, u_t, dy_t, py_t, ca_t,
+                                                     cb_t, rad_t, op_t, xlo_t)
+
+    def codegen(context, builder, signature, args):
+        colc, trans, wgt = (context.make_array(ty)(context, builder, a) for ty, a in zip(signature.args[:3], args[:3]))
+        k, u, dy, py, ca, cb, rad, op, x_lo = args[3:]
+        f32, i32, i64 = ir.FloatType(), ir.IntType(32), ir.IntType(64)
+        vec, ivec = ir.VectorType(f32, LANES), ir.VectorType(i32, LANES)
+        vptr = vec.as_pointer()
+        undef, zeros = ir.Constant(vec, None), ir.Constant(ivec, [0] * LANES)
+
+        def const(x):
+            return ir.Constant(vec, [float(np.float32(x))] * LANES)
+
+        def splat(x):
+            return builder.shuffle_vector(builder.insert_element(undef, x, ir.Constant(i32, 0)), undef, zeros)
+
+        def vfun(name, *xs):
+            fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec] * len(xs)),
+                                                f"llvm.{name}.v{LANES}f32")
+            return builder.call(fn, list(xs))
+
+        mul, add, sub = builder.fmul, builder.fadd, builder.fsub
+        zero = const(0.0)
+        dx = sub(builder.load(builder.bitcast(colc.data, vptr), align=4), splat(u))
+        power = add(mul(mul(mul(const(-0.5), splat(ca)), dx), dx), splat(py))  # ((-0.5 A) dx) dx + py
+        power = sub(power, mul(mul(splat(cb), dx), splat(dy)))  # - (B dx) dy
+        xl = splat(x_lo)
+        x = builder.select(builder.fcmp_ordered(">", xl, power), xl, power)  # Python max(power, x_lo)
+        n = vfun("floor", add(mul(x, const(_LOG2E)), const(0.5)))
+        r = sub(sub(x, mul(n, const(_LN2_HI))), mul(n, const(_LN2_LO)))
+        e = const(_C[7])
+        for cf in _C[6::-1]:  # Horner, innermost first: C0 + r (C1 + r (... + r C7))
+            e = add(const(cf), mul(r, e))
+        two_n = builder.bitcast(builder.shl(builder.add(builder.fptosi(n, ivec), ir.Constant(ivec, [127] * LANES)),
+                                            ir.Constant(ivec, [23] * LANES)), vec)
+        raw = mul(splat(op), mul(e, two_n))
+        amax = const(ALPHA_MAX)
+        alpha = builder.select(builder.fcmp_ordered("<", amax, raw), amax, raw)  # Python min(raw, amax)
+        ok = builder.and_(builder.and_(builder.fcmp_ordered("<=", vfun("fabs", dx), splat(rad)),
+                                       builder.fcmp_ordered("<=", power, zero)),
+                          builder.fcmp_ordered(">=", alpha, const(ALPHA_MIN)))
+        a = builder.select(ok, alpha, zero)
+        tptr = builder.bitcast(trans.data, vptr)
+        tr = builder.load(tptr, align=4)
+        t_new = mul(tr, sub(const(1.0), a))
+        go = builder.fcmp_ordered(">=", t_new, const(T_MIN))
+        wv = builder.select(go, mul(a, tr), zero)
+        tr2 = builder.select(go, t_new, zero)
+        builder.store(tr2, tptr, align=4)
+        builder.store(wv, builder.bitcast(builder.gep(wgt.data, [builder.mul(k, ir.Constant(i64, LANES))]), vptr), align=4)
+        mask = ir.IntType(LANES)
+        ctpop = cgutils.get_or_insert_function(builder.module, ir.FunctionType(mask, [mask]), f"llvm.ctpop.i{LANES}")
+
+        def count(bits):
+            return builder.zext(builder.call(ctpop, [builder.bitcast(bits, mask)]), i64)
+
+        pairs = count(builder.fcmp_unordered("!=", wv, zero))
+        live = count(builder.fcmp_unordered("!=", tr2, zero))
+        return context.make_tuple(builder, signature.return_type, [pairs, live])
+
+    return sig, codegen
+
+
+@numba.extending.intrinsic
+def _prefetch_row(typingctx, out_t, i_t, j0_t, tw_t):
+    """Prefetch-for-write of out[:, i, j0:j0 + tw]: a row's C segments lie in C different pages of the
+    (C, H, W) map, and stores missing the cache drain one at a time (measured: ~115 cycles per
+    segment, more than all of the row's compositing), so they are requested while the row computes."""
+    sig = numba.types.void(out_t, i_t, j0_t, tw_t)
+
+    def codegen(context, builder, signature, args):
+        out = context.make_array(out_t)(context, builder, args[0])
+        i64, i32, i8p = ir.IntType(64), ir.IntType(32), ir.IntType(8).as_pointer()
+        pf = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32]),
+                                            "llvm.prefetch.p0i8")
+        h = builder.extract_value(out.shape, 1)
+        w = builder.extract_value(out.shape, 2)
+        first = builder.add(builder.mul(args[1], w), args[2])
+        last = builder.add(first, builder.sub(args[3], ir.Constant(i64, 1)))
+        with cgutils.for_range(builder, builder.extract_value(out.shape, 0)) as ch:
+            plane = builder.mul(ch.index, builder.mul(h, w))
+            for off in (first, last):
+                ptr = builder.bitcast(builder.gep(out.data, [builder.add(plane, off)]), i8p)
+                builder.call(pf, [ptr, ir.Constant(i32, 1), ir.Constant(i32, 3), ir.Constant(i32, 1)])
+        return context.get_dummy_value()
+
+    return sig, codegen
 
 
 @njit(cache=True)
 def _row_out(acc, out, i, j0, tw):
-    """One tile row's accumulators (TILE, C) into out[:, i, j0:j0 + tw] (the (C, H, W) layout)."""
-    for c in range(acc.shape[1]):
-        for lj in range(tw):
-            out[c, i, j0 + lj] = acc[lj, c]
+    """acc (C', TILE) into out[:, i, j0:j0 + tw]; padded channels (see splat_bev_numba) dropped."""
+    if tw == TILE:
+        for ch in range(out.shape[0]):
+            for lj in range(TILE):  # constant trip count: one vector copy per channel
+                out[ch, i, j0 + lj] = acc[ch, lj]
+    else:
+        for ch in range(out.shape[0]):
+            for lj in range(tw):
+                out[ch, i, j0 + lj] = acc[ch, lj]
 
 
 @njit(cache=True)
-def _tile(t, acc, out, starts, lists, geo, opa32, fea, ntx, h, w):
+def _tile(t, out, starts, lists, geo, opa32, fea, ntx, h, w):
     """Composite tile t row by row, each row front to back, into out; returns its pairs.
 
-    Rows outermost: one row's accumulators (TILE, C) stay in L1 (the whole tile's would not), and a
-    gaussian's feature row, read once per row, serves all its pixels there. A first pass bins the
-    tile's list into per-row lists (rows whose centres can reach alpha >= ALPHA_MIN, bounded in
-    float64 with slack, so it only prunes). Per gaussian and row, the powers, exps, alphas and the
-    exact float32 tests of the NumPy splatter (square rule, power <= 0, alpha >= ALPHA_MIN) for all
-    TILE columns are one branch-free (vectorized) loop, plain float32 math (no fastmath: the discrete
-    choices stay those of NumPy); a short sequential loop then runs the transmittance test and the
-    feature axpy (fastmath) over the columns inside the gaussian's alpha ellipse.
+    A first pass bins the tile's list into per-row lists (rows whose centres can reach
+    alpha >= ALPHA_MIN, bounded in float64 with slack, so it only prunes). Per row and gaussian,
+    one branch-free (vectorized) loop over the TILE columns gives the powers, exps, alphas and the
+    exact float32 tests of the NumPy splatter (square rule, power <= 0, alpha >= ALPHA_MIN; plain
+    float32 math, no fastmath, so the discrete choices stay NumPy's), a second one the transmittance
+    step and the weights alpha T (a pixel whose T would fall below T_MIN gets T = 0: it stops, and
+    every later weight there is 0). Gaussians with a non-zero weight in the row are kept with their
+    weight vector; `_accumulate` then composites the row's features in registers.
     """
     half, one, pt5 = np.float32(-0.5), np.float32(1.0), np.float32(0.5)
     amax, amin, tmin = np.float32(ALPHA_MAX), np.float32(ALPHA_MIN), np.float32(T_MIN)
+    zero = np.float32(0.0)
     ty, tx = t // ntx, t % ntx
     i0, j0 = ty * TILE, tx * TILE
     th, tw = min(TILE, h - i0), min(TILE, w - j0)
     s0, s1 = starts[t], starts[t + 1]
-    rows = np.empty((TILE, s1 - s0), np.int32)  # per-row lists (indices into `lists`), depth order kept
+    rows = np.empty((TILE, s1 - s0), np.int32)  # per-row lists of gaussians, depth order kept
     rcnt = np.zeros(TILE, np.int64)
     for s in range(s0, s1):
         g = lists[s]
@@ -202,85 +354,56 @@ def _tile(t, acc, out, starts, lists, geo, opa32, fea, ntx, h, w):
         li0 = max(0, math.ceil(_clip(v64 - dy_max - 0.5)) - i0)
         li1 = min(th - 1, math.floor(_clip(v64 + dy_max - 0.5)) - i0)
         for li in range(li0, li1 + 1):
-            rows[li, rcnt[li]] = s
+            rows[li, rcnt[li]] = g
             rcnt[li] += 1
+    c = fea.shape[1]
+    wgt = np.empty((max(1, s1 - s0), TILE), np.float32)  # the row's kept weight vectors
+    gid = np.zeros(max(1, s1 - s0) + PREFETCH_AHEAD, np.int32)  # padded: prefetched ahead
+    acc = np.empty((c, TILE), np.float32)
     trans = np.empty(TILE, np.float32)
-    done = np.empty(TILE, np.bool_)
     colc = np.empty(TILE, np.float32)
     for lj in range(TILE):
         colc[lj] = np.float32(j0 + lj) + pt5
-    aok = np.empty(TILE, np.float32)  # alpha where the exact float32 tests pass, else 0
-    zero = np.float32(0.0)
     n_pairs = 0
     for li in range(th):
-        acc[:tw] = 0
-        trans[:] = one
-        done[:] = False
-        n_done = 0
+        _prefetch_row(out, i0 + li, j0, tw)
+        for lj in range(TILE):
+            trans[lj] = one if lj < tw else zero  # columns past the grid never composite
         cy = np.float32(i0 + li) + pt5
+        n_kept = 0
         for r in range(rcnt[li]):
-            if n_done == tw:
-                break
-            g = lists[rows[li, r]]
-            tau = geo[g, 6] - _TAU_SLACK
-            u64, a64, b64, c64 = geo[g, 0], geo[g, 2], geo[g, 3], geo[g, 4]
+            g = rows[li, r]
             v = np.float32(geo[g, 1])
             rad = np.float32(geo[g, 5])
             dy = cy - v
             if abs(dy) > rad:
                 continue
-            # columns with power >= tau: 0.5 A dx^2 + B dy dx + 0.5 C dy^2 + tau <= 0
-            dy64 = float(dy)
-            det = a64 * c64 - b64 * b64
-            disc = max(-dy64 * dy64 * det - 2.0 * a64 * tau, 0.0)
-            root = math.sqrt(disc) / a64 + _SLACK
-            dxc = -b64 * dy64 / a64
-            lj0 = max(0, math.ceil(_clip(u64 + dxc - root - 0.5)) - j0)
-            lj1 = min(tw - 1, math.floor(_clip(u64 + dxc + root - 0.5)) - j0)
-            if lj0 > lj1:
-                continue
-            u = np.float32(u64)
-            ca, cb, cc = np.float32(a64), np.float32(b64), np.float32(c64)
+            u = np.float32(geo[g, 0])
+            ca, cb, cc = np.float32(geo[g, 2]), np.float32(geo[g, 3]), np.float32(geo[g, 4])
             op = opa32[g]
+            x_lo = np.float32(max(_EXP_LO, geo[g, 6] - 1.0))
             py = half * cc * dy * dy
-            for lj in range(TILE):  # branch-free: vectorizes
-                dx = colc[lj] - u
-                power = half * ca * dx * dx + py
-                power -= cb * dx * dy
-                x = max(power, _EXP_LO)
-                n = np.floor(x * _LOG2E + pt5)
-                rr = (x - n * _LN2_HI) - n * _LN2_LO
-                e = _C[0] + rr * (_C[1] + rr * (_C[2] + rr * (_C[3] + rr * (_C[4] + rr * (
-                    _C[5] + rr * (_C[6] + rr * _C[7]))))))
-                e *= _as_f32((np.int32(n) + np.int32(127)) << 23)
-                alpha = min(op * e, amax)
-                ok = (abs(dx) <= rad) & (power <= 0) & (alpha >= amin)
-                aok[lj] = alpha if ok else zero
-            for lj in range(lj0, lj1 + 1):
-                alpha = aok[lj]
-                if alpha == zero or done[lj]:
-                    continue
-                t_new = trans[lj] * (one - alpha)
-                if t_new < tmin:
-                    done[lj] = True
-                    n_done += 1
-                    continue
-                _axpy(acc, lj, alpha * trans[lj], fea, g)
-                trans[lj] = t_new
-                n_pairs += 1
+            cnt, live = _visit(colc, trans, wgt, n_kept, u, dy, py, ca, cb, rad, op, x_lo)
+            if cnt:
+                gid[n_kept] = g
+                n_kept += 1
+                n_pairs += cnt
+            if live == 0:  # every pixel of the row has stopped
+                break
+        _accumulate(wgt, fea, gid, n_kept, acc)
         _row_out(acc, out, i0 + li, j0, tw)
     return n_pairs
 
 
 @njit(parallel=True, cache=True)
-def _composite(starts, lists, geo, opa32, fea, order, ntx, h, w, out, accs):
+def _composite(starts, lists, geo, opa32, fea, order, ntx, h, w, out):
     """Fill out (C, H, W); pairs per tile. Tiles go in `order` to whichever thread is free (the caller
-    sets a parallel chunk size of one tile), each thread reusing its row accumulator accs[i]."""
+    sets a parallel chunk size of one tile)."""
     n_tiles = order.shape[0]
     pairs = np.zeros(n_tiles, np.int64)
     for s in prange(n_tiles):
         t = order[s]
-        pairs[t] = _tile(t, accs[numba.get_thread_id()], out, starts, lists, geo, opa32, fea, ntx, h, w)
+        pairs[t] = _tile(t, out, starts, lists, geo, opa32, fea, ntx, h, w)
     return pairs
 
 
@@ -299,19 +422,20 @@ def splat_bev_numba(positions, scales, rotations, opacities, features, grid: Bev
     order = keep[np.argsort(-pos[keep, 2], kind="stable")]  # decreasing height, ties by index
     ntx, nty = -(-w // TILE), -(-h // TILE)
     starts, lists = _bin(order, rng, TILE, ntx, nty)
-    fea = np.ascontiguousarray(fea, dtype=np.float32)
     bev = output_buffer(out, fea.shape[1], grid)
+    fea = np.ascontiguousarray(fea, dtype=np.float32)
+    if fea.shape[1] % LANES:  # `_accumulate` works in blocks of LANES channels: zero-pad the rest
+        fea = np.pad(fea, ((0, 0), (0, -fea.shape[1] % LANES)))
     # Tiles in raster order, handed out one at a time to whichever thread is free: neighbouring tiles
     # complete each other's output cache lines while those are still cached (3-4 ms better than
     # longest-list-first on one core here; the dynamic hand-out keeps the threads balanced).
     order = np.arange(ntx * nty)
-    accs = np.empty((numba.config.NUMBA_NUM_THREADS, TILE, fea.shape[1]), np.float32)
     previous = numba.set_parallel_chunksize(1)
     previous_threads = numba.get_num_threads()
     if threads is not None:
         numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
     try:
-        pairs = _composite(starts, lists, geo, opa.astype(np.float32), fea, order, ntx, h, w, bev, accs)
+        pairs = _composite(starts, lists, geo, opa.astype(np.float32), fea, order, ntx, h, w, bev)
     finally:
         numba.set_parallel_chunksize(previous)
         numba.set_num_threads(previous_threads)

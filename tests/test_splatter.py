@@ -239,6 +239,19 @@ def test_opacity_below_alpha_min_is_never_listed_or_composited(backend):
     assert stats.n_dropped == 0  # not dropped, just never composited
 
 
+@needs_numba
+@pytest.mark.parametrize("c", [20, 48])
+def test_numba_matches_numpy_for_opacities_above_one_and_any_channel_count(c):
+    """The compiled kernel clamps far powers per gaussian (at ln(ALPHA_MIN / opacity) - 1) and works in
+    blocks of 16 channels: neither may change a pixel, even for opacities far above 1."""
+    scene = random_scene(7, m=250, c=c)
+    scene[3] = (scene[3] * np.float32(40.0)) ** 3  # up to 64,000
+    ref, ref_stats = splat_bev(*scene, SMALL)
+    bev, stats = get_splatter("numba")(*scene, SMALL)
+    assert np.abs(bev - ref).max() < 1e-4 * max(1.0, np.abs(ref).max())
+    assert stats == ref_stats
+
+
 @pytest.mark.parametrize("backend", backends())
 def test_threads_argument_gives_the_same_map(backend):
     scene = random_scene(6)
