@@ -46,6 +46,14 @@ LANES = TILE
 PREFETCH_AHEAD = 8  # visits: how far ahead `_accumulate` requests feature rows
 _COORD_CLAMP = 1e7
 OK, NONFINITE, DEGENERATE, OUTSIDE = 0, 1, 2, 3
+_SLACK = 0.05  # px, and a looser power threshold: the float64 ellipse bounds only prune,
+_TAU_SLACK = 1e-3  # the exact float32 tests decide (float32 power errors are ~1e-5)
+
+
+@njit(cache=True)
+def _clip(x):
+    """Keeps a float pixel bound castable to int (huge footprints are clipped to the grid anyway)."""
+    return min(max(x, -_COORD_CLAMP), _COORD_CLAMP)
 
 
 @njit(parallel=True, cache=True)
@@ -53,7 +61,8 @@ def _footprints(pos, sca, rot, opa, fea, x_max, y_max, res, h, w):
     """Per gaussian: status, mean (u, v), conic, radius, inclusive cell ranges (float64 math as NumPy)."""
     m = pos.shape[0]
     status = np.zeros(m, np.int8)
-    geo = np.zeros((m, 8), np.float64)  # u, v, A, B, C, radius, tau = ln(ALPHA_MIN / o), Sigma2_vv
+    geo = np.zeros((m, 8), np.float64)  # u, v, A, B, C, radius, tau = ln(ALPHA_MIN / o), 0
+    rows = np.zeros((m, 2), np.int64)  # rows whose centres can reach alpha >= ALPHA_MIN (may be empty)
     rng = np.zeros((m, 4), np.int64)  # c0, c1, r0, r1 (one cell of slack, clipped to the grid)
     for k in prange(m):
         finite = True
@@ -103,12 +112,21 @@ def _footprints(pos, sca, rot, opa, fea, x_max, y_max, res, h, w):
             status[k] = OUTSIDE
             continue
         geo[k, 0], geo[k, 1], geo[k, 2], geo[k, 3], geo[k, 4], geo[k, 5] = u, v, ca, cb, cc, radius
-        geo[k, 6], geo[k, 7] = math.log(ALPHA_MIN / opa[k]), c_
+        geo[k, 6] = math.log(ALPHA_MIN / opa[k])
+        # dy^2 <= -2 tau Sigma_vv, bounded in float64 with slack (it only prunes: the exact float32
+        # tests decide); tau >= 0 (opacity clearly below ALPHA_MIN): never composited, no rows
+        tau = geo[k, 6] - _TAU_SLACK
+        if tau < 0:
+            dy_max = min(math.sqrt(-2.0 * tau * c_), radius) + _SLACK
+            rows[k, 0] = int(math.ceil(_clip(v - dy_max - 0.5)))
+            rows[k, 1] = int(math.floor(_clip(v + dy_max - 0.5)))
+        else:
+            rows[k, 0], rows[k, 1] = 1, 0
         rng[k, 0] = int(min(max(c0 - 1, 0), w - 1))
         rng[k, 1] = int(min(max(c1 + 1, 0), w - 1))
         rng[k, 2] = int(min(max(r0 - 1, 0), h - 1))
         rng[k, 3] = int(min(max(r1 + 1, 0), h - 1))
-    return status, geo, rng
+    return status, geo, rng, rows
 
 
 @njit(cache=True)
@@ -131,8 +149,6 @@ def _bin(order, rng, tile, ntx, nty):
     return starts, lists
 
 
-_SLACK = 0.05  # px, and a looser power threshold: the float64 ellipse bounds only prune,
-_TAU_SLACK = 1e-3  # the exact float32 tests decide (float32 power errors are ~1e-5)
 
 # float32 exp for the 16-lane row loop: libm's scalar expf would not vectorize. Cody-Waite reduction
 # x = n ln2 + r, |r| <= ln2/2, then a degree-7 Taylor polynomial (error ~5e-9 relative, well under
@@ -147,12 +163,6 @@ _EXP_LO = -87.0  # exp below this is < 1e-38
 # microcode assist (measured: ~1.7 ms of the canonical workload).
 _C = (np.float32(1.0), np.float32(1.0), np.float32(1 / 2), np.float32(1 / 6), np.float32(1 / 24),
       np.float32(1 / 120), np.float32(1 / 720), np.float32(1 / 5040))
-
-
-@njit(cache=True)
-def _clip(x):
-    """Keeps a float pixel bound castable to int (huge footprints are clipped to the grid anyway)."""
-    return min(max(x, -_COORD_CLAMP), _COORD_CLAMP)
 
 
 @numba.extending.intrinsic
@@ -322,7 +332,7 @@ def _row_out(acc, out, i, j0, tw):
 
 
 @njit(cache=True)
-def _tile(t, out, starts, lists, geo, opa32, fea, ntx, h, w):
+def _tile(t, out, starts, lists, geo, row_rng, opa32, fea, ntx, h, w):
     """Composite tile t row by row, each row front to back, into out; returns its pairs.
 
     A first pass bins the tile's list into per-row lists (rows whose centres can reach
@@ -345,14 +355,8 @@ def _tile(t, out, starts, lists, geo, opa32, fea, ntx, h, w):
     rcnt = np.zeros(TILE, np.int64)
     for s in range(s0, s1):
         g = lists[s]
-        tau = geo[g, 6] - _TAU_SLACK
-        if tau >= 0:  # opacity clearly below ALPHA_MIN: never composited
-            continue
-        v64 = geo[g, 1]
-        # rows whose centres can reach alpha >= ALPHA_MIN: dy^2 <= -2 tau Sigma_vv
-        dy_max = min(math.sqrt(-2.0 * tau * geo[g, 7]), geo[g, 5]) + _SLACK
-        li0 = max(0, math.ceil(_clip(v64 - dy_max - 0.5)) - i0)
-        li1 = min(th - 1, math.floor(_clip(v64 + dy_max - 0.5)) - i0)
+        li0 = max(0, row_rng[g, 0] - i0)
+        li1 = min(th - 1, row_rng[g, 1] - i0)
         for li in range(li0, li1 + 1):
             rows[li, rcnt[li]] = g
             rcnt[li] += 1
@@ -384,10 +388,12 @@ def _tile(t, out, starts, lists, geo, opa32, fea, ntx, h, w):
             x_lo = np.float32(max(_EXP_LO, geo[g, 6] - 1.0))
             py = half * cc * dy * dy
             cnt, live = _visit(colc, trans, wgt, n_kept, u, dy, py, ca, cb, rad, op, x_lo)
-            if cnt:
-                gid[n_kept] = g
-                n_kept += 1
-                n_pairs += cnt
+            # kept iff cnt > 0, without a branch: cnt resolves at the end of _visit's long dependency
+            # chain, and a mispredicted branch on it (~30 % of visits keep nothing) would throw away
+            # the overlapped work of the following visits
+            gid[n_kept] = g
+            n_kept += min(cnt, 1)
+            n_pairs += cnt
             if live == 0:  # every pixel of the row has stopped
                 break
         _accumulate(wgt, fea, gid, n_kept, acc)
@@ -396,14 +402,14 @@ def _tile(t, out, starts, lists, geo, opa32, fea, ntx, h, w):
 
 
 @njit(parallel=True, cache=True)
-def _composite(starts, lists, geo, opa32, fea, order, ntx, h, w, out):
+def _composite(starts, lists, geo, row_rng, opa32, fea, order, ntx, h, w, out):
     """Fill out (C, H, W); pairs per tile. Tiles go in `order` to whichever thread is free (the caller
     sets a parallel chunk size of one tile)."""
     n_tiles = order.shape[0]
     pairs = np.zeros(n_tiles, np.int64)
     for s in prange(n_tiles):
         t = order[s]
-        pairs[t] = _tile(t, out, starts, lists, geo, opa32, fea, ntx, h, w)
+        pairs[t] = _tile(t, out, starts, lists, geo, row_rng, opa32, fea, ntx, h, w)
     return pairs
 
 
@@ -414,7 +420,7 @@ def splat_bev_numba(positions, scales, rotations, opacities, features, grid: Bev
     pos, sca, rot, opa, fea = _as_inputs(positions, scales, rotations, opacities, features)
     h, w = grid.shape
     stats = SplatStats(n_input=pos.shape[0])
-    status, geo, rng = _footprints(pos, sca, rot, opa, fea, grid.x_max, grid.y_max, grid.resolution, h, w)
+    status, geo, rng, row_rng = _footprints(pos, sca, rot, opa, fea, grid.x_max, grid.y_max, grid.resolution, h, w)
     stats.n_dropped_nonfinite = int((status == NONFINITE).sum())
     stats.n_dropped_degenerate = int((status == DEGENERATE).sum())
     stats.n_culled_outside = int((status == OUTSIDE).sum())
@@ -435,7 +441,7 @@ def splat_bev_numba(positions, scales, rotations, opacities, features, grid: Bev
     if threads is not None:
         numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
     try:
-        pairs = _composite(starts, lists, geo, opa.astype(np.float32), fea, order, ntx, h, w, bev)
+        pairs = _composite(starts, lists, geo, row_rng, opa.astype(np.float32), fea, order, ntx, h, w, bev)
     finally:
         numba.set_parallel_chunksize(previous)
         numba.set_num_threads(previous_threads)
