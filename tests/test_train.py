@@ -89,7 +89,9 @@ DDP_SCRIPT = textwrap.dedent("""
     import json, os, sys
     from gaussianbev.train import TrainOptions, train
     summary = train(TrainOptions(**json.loads(sys.argv[1])))
-    print("SUMMARY", os.environ["RANK"], json.dumps(summary))
+    # one file per rank: the two processes' stdout lines can interleave in torchrun's pipe
+    with open(os.path.join(sys.argv[2], "summary%s.json" % os.environ["RANK"]), "w") as f:
+        json.dump(summary, f)
 """)
 
 
@@ -100,10 +102,9 @@ def test_ddp_two_processes_keep_replicas_identical(toy, tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.run(
         [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", str(script),
-         json.dumps(opts)], capture_output=True, text=True, timeout=300, env=env)
+         json.dumps(opts), str(tmp_path)], capture_output=True, text=True, timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    summaries = {int(line.split()[1]): json.loads(line.split(" ", 2)[2])
-                 for line in proc.stdout.splitlines() if line.startswith("SUMMARY")}
+    summaries = {int(p.stem.removeprefix("summary")): json.loads(p.read_text()) for p in tmp_path.glob("summary*.json")}
     assert set(summaries) == {0, 1}
     for s in summaries.values():
         assert s["world_size"] == 2 and s["step"] == 3
