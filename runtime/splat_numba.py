@@ -30,10 +30,10 @@ os.environ.setdefault("NUMBA_CACHE_DIR", _default_cache_dir())
 # Takes effect only if this process has not started an OpenMP runtime yet; a user setting wins.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-import llvmlite.ir as ir
 import numba
 import numba.extending
 import numpy as np
+from llvmlite import ir
 from numba import njit, prange
 from numba.core import cgutils
 
@@ -118,8 +118,8 @@ def _footprints(pos, sca, rot, opa, fea, x_max, y_max, res, h, w):
         tau = geo[k, 6] - _TAU_SLACK
         if tau < 0:
             dy_max = min(math.sqrt(-2.0 * tau * c_), radius) + _SLACK
-            rows[k, 0] = int(math.ceil(_clip(v - dy_max - 0.5)))
-            rows[k, 1] = int(math.floor(_clip(v + dy_max - 0.5)))
+            rows[k, 0] = math.ceil(_clip(v - dy_max - 0.5))
+            rows[k, 1] = math.floor(_clip(v + dy_max - 0.5))
         else:
             rows[k, 0], rows[k, 1] = 1, 0
         rng[k, 0] = int(min(max(c0 - 1, 0), w - 1))
@@ -335,18 +335,12 @@ def _row_out(acc, out, i, j0, tw):
 def _tile(t, out, starts, lists, geo, row_rng, opa32, fea, ntx, h, w):
     """Composite tile t row by row, each row front to back, into out; returns its pairs.
 
-    A first pass bins the tile's list into per-row lists (rows whose centres can reach
-    alpha >= ALPHA_MIN, bounded in float64 with slack, so it only prunes). Per row and gaussian,
-    one branch-free (vectorized) loop over the TILE columns gives the powers, exps, alphas and the
-    exact float32 tests of the NumPy splatter (square rule, power <= 0, alpha >= ALPHA_MIN; plain
-    float32 math, no fastmath, so the discrete choices stay NumPy's), a second one the transmittance
-    step and the weights alpha T (a pixel whose T would fall below T_MIN gets T = 0: it stops, and
-    every later weight there is 0). Gaussians with a non-zero weight in the row are kept with their
-    weight vector; `_accumulate` then composites the row's features in registers.
+    A first pass bins the tile's list into per-row lists (the rows `_footprints` bounded). Per row,
+    `_visit` takes each listed gaussian on all TILE cells at once (alphas, exact tests,
+    transmittance, weights), the gaussians that composited anything are kept with their weight
+    vectors, `_accumulate` composites their features in registers and `_row_out` writes the row.
     """
-    half, one, pt5 = np.float32(-0.5), np.float32(1.0), np.float32(0.5)
-    amax, amin, tmin = np.float32(ALPHA_MAX), np.float32(ALPHA_MIN), np.float32(T_MIN)
-    zero = np.float32(0.0)
+    half, one, pt5, zero = np.float32(-0.5), np.float32(1.0), np.float32(0.5), np.float32(0.0)
     ty, tx = t // ntx, t % ntx
     i0, j0 = ty * TILE, tx * TILE
     th, tw = min(TILE, h - i0), min(TILE, w - j0)
