@@ -149,8 +149,7 @@ def _bin(order, rng, tile, ntx, nty):
     return starts, lists
 
 
-
-# float32 exp for the 16-lane row loop: libm's scalar expf would not vectorize. Cody-Waite reduction
+# float32 exp for `_visit` (vector IR: libm's scalar expf would not vectorize). Cody-Waite reduction
 # x = n ln2 + r, |r| <= ln2/2, then a degree-7 Taylor polynomial (error ~5e-9 relative, well under
 # float32's half ulp, so results differ from NumPy's exp by at most an ulp) and 2^n by exponent bits.
 _LOG2E = np.float32(1.4426950408889634)
@@ -163,6 +162,27 @@ _EXP_LO = -87.0  # exp below this is < 1e-38
 # microcode assist (measured: ~1.7 ms of the canonical workload).
 _C = (np.float32(1.0), np.float32(1.0), np.float32(1 / 2), np.float32(1 / 6), np.float32(1 / 24),
       np.float32(1 / 120), np.float32(1 / 720), np.float32(1 / 5040))
+
+
+_F32, _I32, _I64, _I8P = ir.FloatType(), ir.IntType(32), ir.IntType(64), ir.IntType(8).as_pointer()
+_VEC = ir.VectorType(_F32, LANES)
+
+
+def _llvm_fn(builder, name, ret, args):
+    """An LLVM intrinsic (or other function) declared once per module."""
+    return cgutils.get_or_insert_function(builder.module, ir.FunctionType(ret, args), name)
+
+
+def _vec_at(builder, base, index):
+    """Pointer to the LANES floats at base[index] (a float* plus an element offset)."""
+    return builder.bitcast(builder.gep(base, [index]), _VEC.as_pointer())
+
+
+def _prefetch(builder, base, index, write):
+    """Prefetch the cache line of base[index] into all cache levels (for a write or a read)."""
+    fn = _llvm_fn(builder, "llvm.prefetch.p0i8", ir.VoidType(), [_I8P, _I32, _I32, _I32])
+    ptr = builder.bitcast(builder.gep(base, [index]), _I8P)
+    builder.call(fn, [ptr, ir.Constant(_I32, int(write)), ir.Constant(_I32, 3), ir.Constant(_I32, 1)])
 
 
 @numba.extending.intrinsic
@@ -182,17 +202,11 @@ def _accumulate(typingctx, wgt_t, fea_t, gid_t, n_t, acc_t):
         wgt, fea, gid, n, acc = (context.make_array(ty)(context, builder, a)
                                  if isinstance(ty, numba.types.Array) else a
                                  for ty, a in zip(signature.args, args))
-        f32, i32, i64 = ir.FloatType(), ir.IntType(32), ir.IntType(64)
-        vec = ir.VectorType(f32, LANES)
-        vptr = vec.as_pointer()
+        i32, i64, vec = _I32, _I64, _VEC
         lanes = ir.Constant(i64, LANES)
         chans = builder.extract_value(fea.shape, 1)
-        fmuladd = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec, vec, vec]),
-                                                 f"llvm.fmuladd.v{LANES}f32")
+        fmuladd = _llvm_fn(builder, f"llvm.fmuladd.v{LANES}f32", vec, [vec, vec, vec])
         slots = [cgutils.alloca_once(builder, vec) for _ in range(LANES)]  # promoted to registers
-        i8p = ir.IntType(8).as_pointer()
-        pf = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32]),
-                                            "llvm.prefetch.p0i8")
         undef, zeros = ir.Constant(vec, None), ir.Constant(ir.VectorType(i32, LANES), [0] * LANES)
         with cgutils.for_range(builder, builder.udiv(chans, lanes)) as block:
             c0 = builder.mul(block.index, lanes)
@@ -202,9 +216,8 @@ def _accumulate(typingctx, wgt_t, fea_t, gid_t, n_t, acc_t):
                 k = visit.index
                 ahead = builder.add(k, ir.Constant(i64, PREFETCH_AHEAD))  # gid is padded past n
                 ga = builder.sext(builder.load(builder.gep(gid.data, [ahead])), i64)
-                nxt = builder.bitcast(builder.gep(fea.data, [builder.add(builder.mul(ga, chans), c0)]), i8p)
-                builder.call(pf, [nxt, ir.Constant(i32, 0), ir.Constant(i32, 3), ir.Constant(i32, 1)])
-                wv = builder.load(builder.bitcast(builder.gep(wgt.data, [builder.mul(k, lanes)]), vptr), align=4)
+                _prefetch(builder, fea.data, builder.add(builder.mul(ga, chans), c0), write=False)
+                wv = builder.load(_vec_at(builder, wgt.data, builder.mul(k, lanes)), align=4)
                 g = builder.sext(builder.load(builder.gep(gid.data, [k])), i64)
                 row = builder.gep(fea.data, [builder.add(builder.mul(g, chans), c0)])
                 for j, s in enumerate(slots):
@@ -212,8 +225,8 @@ def _accumulate(typingctx, wgt_t, fea_t, gid_t, n_t, acc_t):
                     fb = builder.shuffle_vector(builder.insert_element(undef, f, ir.Constant(i32, 0)), undef, zeros)
                     builder.store(builder.call(fmuladd, [fb, wv, builder.load(s)]), s)
             for j, s in enumerate(slots):
-                dst = builder.gep(acc.data, [builder.mul(builder.add(c0, ir.Constant(i64, j)), lanes)])
-                builder.store(builder.load(s), builder.bitcast(dst, vptr), align=4)
+                dst = _vec_at(builder, acc.data, builder.mul(builder.add(c0, ir.Constant(i64, j)), lanes))
+                builder.store(builder.load(s), dst, align=4)
         return context.get_dummy_value()
 
     return sig, codegen
@@ -234,10 +247,10 @@ def _visit(typingctx, colc_t, trans_t, wgt_t, k_t, u_t, dy_t, py_t, ca_t, cb_t, 
     def codegen(context, builder, signature, args):
         colc, trans, wgt = (context.make_array(ty)(context, builder, a) for ty, a in zip(signature.args[:3], args[:3]))
         k, u, dy, py, ca, cb, rad, op, x_lo = args[3:]
-        f32, i32, i64 = ir.FloatType(), ir.IntType(32), ir.IntType(64)
-        vec, ivec = ir.VectorType(f32, LANES), ir.VectorType(i32, LANES)
-        vptr = vec.as_pointer()
+        i32, i64, vec = _I32, _I64, _VEC
+        ivec = ir.VectorType(i32, LANES)
         undef, zeros = ir.Constant(vec, None), ir.Constant(ivec, [0] * LANES)
+        zero_i = ir.Constant(i64, 0)
 
         def const(x):
             return ir.Constant(vec, [float(np.float32(x))] * LANES)
@@ -246,13 +259,11 @@ def _visit(typingctx, colc_t, trans_t, wgt_t, k_t, u_t, dy_t, py_t, ca_t, cb_t, 
             return builder.shuffle_vector(builder.insert_element(undef, x, ir.Constant(i32, 0)), undef, zeros)
 
         def vfun(name, *xs):
-            fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec] * len(xs)),
-                                                f"llvm.{name}.v{LANES}f32")
-            return builder.call(fn, list(xs))
+            return builder.call(_llvm_fn(builder, f"llvm.{name}.v{LANES}f32", vec, [vec] * len(xs)), list(xs))
 
         mul, add, sub = builder.fmul, builder.fadd, builder.fsub
         zero = const(0.0)
-        dx = sub(builder.load(builder.bitcast(colc.data, vptr), align=4), splat(u))
+        dx = sub(builder.load(_vec_at(builder, colc.data, zero_i), align=4), splat(u))
         power = add(mul(mul(mul(const(-0.5), splat(ca)), dx), dx), splat(py))  # ((-0.5 A) dx) dx + py
         power = sub(power, mul(mul(splat(cb), dx), splat(dy)))  # - (B dx) dy
         xl = splat(x_lo)
@@ -271,16 +282,16 @@ def _visit(typingctx, colc_t, trans_t, wgt_t, k_t, u_t, dy_t, py_t, ca_t, cb_t, 
                                        builder.fcmp_ordered("<=", power, zero)),
                           builder.fcmp_ordered(">=", alpha, const(ALPHA_MIN)))
         a = builder.select(ok, alpha, zero)
-        tptr = builder.bitcast(trans.data, vptr)
+        tptr = _vec_at(builder, trans.data, zero_i)
         tr = builder.load(tptr, align=4)
         t_new = mul(tr, sub(const(1.0), a))
         go = builder.fcmp_ordered(">=", t_new, const(T_MIN))
         wv = builder.select(go, mul(a, tr), zero)
         tr2 = builder.select(go, t_new, zero)
         builder.store(tr2, tptr, align=4)
-        builder.store(wv, builder.bitcast(builder.gep(wgt.data, [builder.mul(k, ir.Constant(i64, LANES))]), vptr), align=4)
+        builder.store(wv, _vec_at(builder, wgt.data, builder.mul(k, ir.Constant(i64, LANES))), align=4)
         mask = ir.IntType(LANES)
-        ctpop = cgutils.get_or_insert_function(builder.module, ir.FunctionType(mask, [mask]), f"llvm.ctpop.i{LANES}")
+        ctpop = _llvm_fn(builder, f"llvm.ctpop.i{LANES}", mask, [mask])
 
         def count(bits):
             return builder.zext(builder.call(ctpop, [builder.bitcast(bits, mask)]), i64)
@@ -301,18 +312,14 @@ def _prefetch_row(typingctx, out_t, i_t, j0_t, tw_t):
 
     def codegen(context, builder, signature, args):
         out = context.make_array(out_t)(context, builder, args[0])
-        i64, i32, i8p = ir.IntType(64), ir.IntType(32), ir.IntType(8).as_pointer()
-        pf = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32]),
-                                            "llvm.prefetch.p0i8")
         h = builder.extract_value(out.shape, 1)
         w = builder.extract_value(out.shape, 2)
         first = builder.add(builder.mul(args[1], w), args[2])
-        last = builder.add(first, builder.sub(args[3], ir.Constant(i64, 1)))
+        last = builder.add(first, builder.sub(args[3], ir.Constant(_I64, 1)))
         with cgutils.for_range(builder, builder.extract_value(out.shape, 0)) as ch:
             plane = builder.mul(ch.index, builder.mul(h, w))
-            for off in (first, last):
-                ptr = builder.bitcast(builder.gep(out.data, [builder.add(plane, off)]), i8p)
-                builder.call(pf, [ptr, ir.Constant(i32, 1), ir.Constant(i32, 3), ir.Constant(i32, 1)])
+            for off in (first, last):  # a 16-cell segment may straddle two lines
+                _prefetch(builder, out.data, builder.add(plane, off), write=True)
         return context.get_dummy_value()
 
     return sig, codegen
