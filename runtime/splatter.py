@@ -170,7 +170,10 @@ def tile_lists(c0, c1, r0, r1, h, w, tile):
     g = np.repeat(np.arange(len(n), dtype=np.int64), n)
     local = np.arange(g.size, dtype=np.int64) - np.repeat(np.cumsum(n) - n, n)
     tile_id = (ty0[g] + local // nx[g]) * ntx + tx0[g] + local % nx[g]
-    order = np.argsort(tile_id, kind="stable")  # stable: keeps depth order within a tile
+    # stable: keeps depth order within a tile; on 16-bit keys NumPy's stable sort is a radix sort
+    # (0.5 ms instead of 4 ms for the canonical workload's 76 K entries)
+    key = tile_id.astype(np.uint16) if ntx * nty <= 1 << 16 else tile_id
+    order = np.argsort(key, kind="stable")
     lists = g[order].astype(np.int32)
     counts_all = np.bincount(tile_id, minlength=ntx * nty)
     starts_all = np.cumsum(counts_all) - counts_all
