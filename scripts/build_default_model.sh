@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Regenerate the synthetic data, retrain the tiny preset from scratch and ship it as the default
-# model (runtime/default_model/ + docs/model-card.md). About an hour on a 2-core CPU.
+# model (runtime/default_model/ + docs/model-card.md). About 80 minutes on a 2-core CPU.
 # Needs the training extras: pip install torch==2.13.0 && pip install -e ".[train,fast]"
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -9,5 +9,5 @@ mkdir -p "$WORK"
 gbev synth --out "$WORK/train" --frames 400 --seed 1 --workers 2 --overwrite
 gbev synth --out "$WORK/val" --frames 60 --seed 1000 --workers 2 --overwrite
 gbev train --data "$WORK/train" --val-data "$WORK/val" --preset tiny --out "$WORK/run" --overwrite \
-  --steps 3000 --batch-size 2 --lr 1e-3 --threads 2 --workers 1 --seed 0 --val-every 500 --log-every 20
+  --steps 4000 --batch-size 2 --lr 1e-3 --threads 2 --workers 1 --seed 0 --val-every 500 --log-every 20
 python scripts/ship_default_model.py --run "$WORK/run" --train-data "$WORK/train" --val-data "$WORK/val"
