@@ -48,6 +48,11 @@ _COORD_CLAMP = 1e7
 OK, NONFINITE, DEGENERATE, OUTSIDE = 0, 1, 2, 3
 _SLACK = 0.05  # px, and a looser power threshold: the float64 ellipse bounds only prune,
 _TAU_SLACK = 1e-3  # the exact float32 tests decide (float32 power errors are ~1e-5)
+_EXP_LO = -87.0  # exp below this is < 1e-38
+# Powers are clamped below at max(_EXP_LO, tau - 1), tau = ln(ALPHA_MIN / opacity): a clamped pixel
+# still gets alpha ~ ALPHA_MIN / e, rejected exactly as the true (smaller) alpha would be, and
+# op * exp never lands in float32's denormal range, where each vector multiply would take a
+# microcode assist (measured: ~1.7 ms of the canonical workload).
 
 
 @njit(cache=True)
@@ -61,7 +66,7 @@ def _footprints(pos, sca, rot, opa, fea, x_max, y_max, res, h, w):
     """Per gaussian: status, mean (u, v), conic, radius, inclusive cell ranges (float64 math as NumPy)."""
     m = pos.shape[0]
     status = np.zeros(m, np.int8)
-    geo = np.zeros((m, 8), np.float64)  # u, v, A, B, C, radius, tau = ln(ALPHA_MIN / o), 0
+    geo = np.zeros((m, 8), np.float64)  # u, v, A, B, C, radius, tau = ln(ALPHA_MIN / o), power floor
     rows = np.zeros((m, 2), np.int64)  # rows whose centres can reach alpha >= ALPHA_MIN (may be empty)
     rng = np.zeros((m, 4), np.int64)  # c0, c1, r0, r1 (one cell of slack, clipped to the grid)
     for k in prange(m):
@@ -113,6 +118,7 @@ def _footprints(pos, sca, rot, opa, fea, x_max, y_max, res, h, w):
             continue
         geo[k, 0], geo[k, 1], geo[k, 2], geo[k, 3], geo[k, 4], geo[k, 5] = u, v, ca, cb, cc, radius
         geo[k, 6] = math.log(ALPHA_MIN / opa[k])
+        geo[k, 7] = max(_EXP_LO, geo[k, 6] - 1.0)  # where `_visit` clamps the power (see _EXP_LO)
         # dy^2 <= -2 tau Sigma_vv, bounded in float64 with slack (it only prunes: the exact float32
         # tests decide); tau >= 0 (opacity clearly below ALPHA_MIN): never composited, no rows
         tau = geo[k, 6] - _TAU_SLACK
@@ -155,11 +161,6 @@ def _bin(order, rng, tile, ntx, nty):
 _LOG2E = np.float32(1.4426950408889634)
 _LN2_HI = np.float32(0.693359375)
 _LN2_LO = np.float32(-2.12194440e-4)
-_EXP_LO = -87.0  # exp below this is < 1e-38
-# Powers are clamped below at max(_EXP_LO, tau - 1), tau = ln(ALPHA_MIN / opacity): a clamped pixel
-# still gets alpha ~ ALPHA_MIN / e, rejected exactly as the true (smaller) alpha would be, and
-# op * exp never lands in float32's denormal range, where each vector multiply would take a
-# microcode assist (measured: ~1.7 ms of the canonical workload).
 _C = (np.float32(1.0), np.float32(1.0), np.float32(1 / 2), np.float32(1 / 6), np.float32(1 / 24),
       np.float32(1 / 120), np.float32(1 / 720), np.float32(1 / 5040))
 
@@ -176,6 +177,19 @@ def _llvm_fn(builder, name, ret, args):
 def _vec_at(builder, base, index):
     """Pointer to the LANES floats at base[index] (a float* plus an element offset)."""
     return builder.bitcast(builder.gep(base, [index]), _VEC.as_pointer())
+
+
+def _splat(builder, x):
+    """A scalar broadcast to all LANES lanes."""
+    undef = ir.Constant(_VEC, None)
+    lane0 = builder.insert_element(undef, x, ir.Constant(_I32, 0))
+    return builder.shuffle_vector(lane0, undef, ir.Constant(ir.VectorType(_I32, LANES), [0] * LANES))
+
+
+def _unpack(context, builder, signature, args):
+    """An intrinsic's arguments: array structs (.data, .shape) for arrays, plain values otherwise."""
+    return [context.make_array(ty)(context, builder, a) if isinstance(ty, numba.types.Array) else a
+            for ty, a in zip(signature.args, args)]
 
 
 def _prefetch(builder, base, index, write):
@@ -199,15 +213,12 @@ def _accumulate(typingctx, wgt_t, fea_t, gid_t, n_t, acc_t):
     sig = numba.types.void(wgt_t, fea_t, gid_t, n_t, acc_t)
 
     def codegen(context, builder, signature, args):
-        wgt, fea, gid, n, acc = (context.make_array(ty)(context, builder, a)
-                                 if isinstance(ty, numba.types.Array) else a
-                                 for ty, a in zip(signature.args, args))
-        i32, i64, vec = _I32, _I64, _VEC
+        wgt, fea, gid, n, acc = _unpack(context, builder, signature, args)
+        i64, vec = _I64, _VEC
         lanes = ir.Constant(i64, LANES)
         chans = builder.extract_value(fea.shape, 1)
         fmuladd = _llvm_fn(builder, f"llvm.fmuladd.v{LANES}f32", vec, [vec, vec, vec])
         slots = [cgutils.alloca_once(builder, vec) for _ in range(LANES)]  # promoted to registers
-        undef, zeros = ir.Constant(vec, None), ir.Constant(ir.VectorType(i32, LANES), [0] * LANES)
         with cgutils.for_range(builder, builder.udiv(chans, lanes)) as block:
             c0 = builder.mul(block.index, lanes)
             for s in slots:
@@ -222,8 +233,7 @@ def _accumulate(typingctx, wgt_t, fea_t, gid_t, n_t, acc_t):
                 row = builder.gep(fea.data, [builder.add(builder.mul(g, chans), c0)])
                 for j, s in enumerate(slots):
                     f = builder.load(builder.gep(row, [ir.Constant(i64, j)]))
-                    fb = builder.shuffle_vector(builder.insert_element(undef, f, ir.Constant(i32, 0)), undef, zeros)
-                    builder.store(builder.call(fmuladd, [fb, wv, builder.load(s)]), s)
+                    builder.store(builder.call(fmuladd, [_splat(builder, f), wv, builder.load(s)]), s)
             for j, s in enumerate(slots):
                 dst = _vec_at(builder, acc.data, builder.mul(builder.add(c0, ir.Constant(i64, j)), lanes))
                 builder.store(builder.load(s), dst, align=4)
@@ -245,18 +255,16 @@ def _visit(typingctx, colc_t, trans_t, wgt_t, k_t, u_t, dy_t, py_t, ca_t, cb_t, 
                                                      cb_t, rad_t, op_t, xlo_t)
 
     def codegen(context, builder, signature, args):
-        colc, trans, wgt = (context.make_array(ty)(context, builder, a) for ty, a in zip(signature.args[:3], args[:3]))
-        k, u, dy, py, ca, cb, rad, op, x_lo = args[3:]
-        i32, i64, vec = _I32, _I64, _VEC
-        ivec = ir.VectorType(i32, LANES)
-        undef, zeros = ir.Constant(vec, None), ir.Constant(ivec, [0] * LANES)
+        colc, trans, wgt, k, u, dy, py, ca, cb, rad, op, x_lo = _unpack(context, builder, signature, args)
+        i64, vec = _I64, _VEC
+        ivec = ir.VectorType(_I32, LANES)
         zero_i = ir.Constant(i64, 0)
 
         def const(x):
             return ir.Constant(vec, [float(np.float32(x))] * LANES)
 
         def splat(x):
-            return builder.shuffle_vector(builder.insert_element(undef, x, ir.Constant(i32, 0)), undef, zeros)
+            return _splat(builder, x)
 
         def vfun(name, *xs):
             return builder.call(_llvm_fn(builder, f"llvm.{name}.v{LANES}f32", vec, [vec] * len(xs)), list(xs))
@@ -311,11 +319,11 @@ def _prefetch_row(typingctx, out_t, i_t, j0_t, tw_t):
     sig = numba.types.void(out_t, i_t, j0_t, tw_t)
 
     def codegen(context, builder, signature, args):
-        out = context.make_array(out_t)(context, builder, args[0])
+        out, i, j0, tw = _unpack(context, builder, signature, args)
         h = builder.extract_value(out.shape, 1)
         w = builder.extract_value(out.shape, 2)
-        first = builder.add(builder.mul(args[1], w), args[2])
-        last = builder.add(first, builder.sub(args[3], ir.Constant(_I64, 1)))
+        first = builder.add(builder.mul(i, w), j0)
+        last = builder.add(first, builder.sub(tw, ir.Constant(_I64, 1)))
         with cgutils.for_range(builder, builder.extract_value(out.shape, 0)) as ch:
             plane = builder.mul(ch.index, builder.mul(h, w))
             for off in (first, last):  # a 16-cell segment may straddle two lines
@@ -328,14 +336,9 @@ def _prefetch_row(typingctx, out_t, i_t, j0_t, tw_t):
 @njit(cache=True)
 def _row_out(acc, out, i, j0, tw):
     """acc (C', TILE) into out[:, i, j0:j0 + tw]; padded channels (see splat_bev_numba) dropped."""
-    if tw == TILE:
-        for ch in range(out.shape[0]):
-            for lj in range(TILE):  # constant trip count: one vector copy per channel
-                out[ch, i, j0 + lj] = acc[ch, lj]
-    else:
-        for ch in range(out.shape[0]):
-            for lj in range(tw):
-                out[ch, i, j0 + lj] = acc[ch, lj]
+    for ch in range(out.shape[0]):
+        for lj in range(tw):
+            out[ch, i, j0 + lj] = acc[ch, lj]
 
 
 @njit(cache=True)
@@ -386,7 +389,7 @@ def _tile(t, out, starts, lists, geo, row_rng, opa32, fea, ntx, h, w):
             u = np.float32(geo[g, 0])
             ca, cb, cc = np.float32(geo[g, 2]), np.float32(geo[g, 3]), np.float32(geo[g, 4])
             op = opa32[g]
-            x_lo = np.float32(max(_EXP_LO, geo[g, 6] - 1.0))
+            x_lo = np.float32(geo[g, 7])
             py = half * cc * dy * dy
             cnt, live = _visit(colc, trans, wgt, n_kept, u, dy, py, ca, cb, rad, op, x_lo)
             # kept iff cnt > 0, without a branch: cnt resolves at the end of _visit's long dependency

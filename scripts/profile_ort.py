@@ -29,11 +29,13 @@ from gaussianbev.runtime.ort_session import SessionConfig, session_options
 from gaussianbev.config import ModelConfig
 
 
-def profile(path: Path, feed: dict, threads: int, runs: int, prefix: str) -> list[dict]:
+def profile(path: Path, arrays: tuple[np.ndarray, ...], threads: int, runs: int, prefix: str) -> list[dict]:
+    """Kernel events of `runs` runs of the graph at `path` on `arrays` (its inputs, in order)."""
     so = session_options(SessionConfig(threads=threads))
     so.enable_profiling = True
     so.profile_file_prefix = prefix
     sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    feed = {i.name: a for i, a in zip(sess.get_inputs(), arrays)}
     sess.run(None, feed)  # warm-up: its events are dropped below
     for _ in range(runs):
         sess.run(None, feed)
@@ -92,14 +94,12 @@ def main() -> None:
     cfg = ModelConfig.from_dict(manifest.config)
     images, k, cam2ego = sample_inputs(cfg, 6)
     with tempfile.TemporaryDirectory() as tmp:
-        gen = args.model_dir / "generator.onnx"
-        names = [i.name for i in ort.InferenceSession(str(gen), providers=["CPUExecutionProvider"]).get_inputs()]
-        feed = dict(zip(names, (images.numpy(), k.numpy(), cam2ego.numpy())))
-        report("generator", profile(gen, feed, args.threads, args.runs, f"{tmp}/gen"), args.runs, args.top)
-        head = args.model_dir / "head.onnx"
-        name = ort.InferenceSession(str(head), providers=["CPUExecutionProvider"]).get_inputs()[0].name
+        gen_inputs = (images.numpy(), k.numpy(), cam2ego.numpy())
+        nodes = profile(args.model_dir / "generator.onnx", gen_inputs, args.threads, args.runs, f"{tmp}/gen")
+        report("generator", nodes, args.runs, args.top)
         bev = np.random.default_rng(0).standard_normal((1, cfg.embed_dim) + cfg.bev.shape).astype(np.float32)
-        report("head", profile(head, {name: bev}, args.threads, args.runs, f"{tmp}/head"), args.runs, args.top)
+        nodes = profile(args.model_dir / "head.onnx", (bev,), args.threads, args.runs, f"{tmp}/head")
+        report("head", nodes, args.runs, args.top)
     if args.ckpt:
         for graph, ms in torch_times(args.ckpt, args.threads, args.runs, (images, k, cam2ego), bev).items():
             print(f"torch eager {graph}: {ms:.0f} ms (median of {args.runs})")
