@@ -37,6 +37,9 @@ from llvmlite import ir
 from numba import njit, prange
 from numba.core import cgutils
 
+if not numba.config.CACHE_DIR:  # numba was imported before this module, without NUMBA_CACHE_DIR:
+    numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]  # it reads the setting lazily, per function
+
 from .bev_grid import BevGrid
 from .splat_constants import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
 from .splatter import SplatStats, _as_inputs, output_buffer

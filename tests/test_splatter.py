@@ -172,6 +172,23 @@ def test_numba_cache_dir_is_a_user_cache(tmp_path):
     assert out.stdout.strip() == str(tmp_path / "gaussianbev" / "numba")
 
 
+@needs_numba
+def test_numba_cache_dir_is_a_user_cache_even_if_numba_was_imported_first(tmp_path):
+    """numba reads NUMBA_CACHE_DIR at its own import: the cache must still leave the install dir."""
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path))
+    env.pop("NUMBA_CACHE_DIR", None)
+    code = ("import numba\n"
+            "from gaussianbev.runtime.splat_numba import splat_bev_numba\n"
+            "from gaussianbev.runtime.splat_workload import canonical_workload\n"
+            "wl = canonical_workload(0, m=50, c=16)\n"
+            "splat_bev_numba(*wl.arrays(), wl.grid)\n"
+            "print(numba.config.CACHE_DIR)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    cache = tmp_path / "gaussianbev" / "numba"
+    assert out.stdout.strip() == str(cache)
+    assert any(cache.rglob("splat_numba._tile-*.nbi"))
+
+
 def test_workload_and_bound():
     wl = canonical_workload(seed=0)
     assert wl.features.shape == (10_080, 128) and wl.grid.shape == (200, 200)
