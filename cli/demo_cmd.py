@@ -41,7 +41,7 @@ def demo(
     from gaussianbev.runtime.gt_utils import crop_gt
     from gaussianbev.runtime.metrics import IoUAccumulator
     from gaussianbev.runtime.pipeline import Pipeline
-    from gaussianbev.runtime.splatter import numba_available
+    from gaussianbev.runtime.splat import numba_available
     from gaussianbev.runtime.visualize import camera_mosaic, colorize_bev, side_by_side
     from gaussianbev.synth import SynthParams, generate_scene_dir
 

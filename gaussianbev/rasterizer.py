@@ -1,7 +1,7 @@
 """Differentiable orthographic BeV rasterizer (GaussianBeV Sec. 3.3) in pure, device-agnostic torch.
 
 3DGS's forward pass with a camera looking straight down, rendering C-dim features; the contract
-(constants, per-pixel square rule, compositing order) is `gaussianbev.runtime.splat_constants` and
+(constants, per-pixel square rule, compositing order) is `gaussianbev.runtime.splat.contract` and
 docs/rasterizer.md. Vectorized by tiles: gaussians sorted once by decreasing height, per-tile padded
 candidate lists (K = the actual largest count in a chunk of similar tiles, no truncation), alphas for
 all (pixel, candidate) pairs, transmittance by an exclusive cumprod, features composited by one
@@ -18,7 +18,7 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from .runtime.bev_grid import BevGrid
-from .runtime.splat_constants import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
+from .runtime.splat.contract import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
 
 _COORD_CLAMP = 1e7  # pixel coordinates beyond this are far outside any grid; clamp before int casts
 

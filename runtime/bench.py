@@ -5,7 +5,7 @@ Latency numbers from a shared or throttled machine drift, so everything here rep
 beside them, and a comparison interleaves its two contenders iteration by iteration so drift hits
 both alike. `pipeline_bench` times `Pipeline.run_frame` (images read from disk and decoded every
 iteration); `splat_bench` times splatter backends on the canonical workload against the
-matmul-rate bound of `splat_workload`.
+matmul-rate bound of `splat.workload`.
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ from .errors import UserError
 from .ort_session import physical_cores
 from .pipeline import STAGES, Pipeline, Timings
 from .scene_format import SceneDir
-from .splat_workload import bound_rate, bound_seconds, canonical_workload
-from .splatter import get_splatter, numba_available
+from .splat import numba_available, resolve_splat, set_splat_threads  # noqa: F401 - resolve/set re-exported for the CLI
+from .splat.workload import bound_rate, bound_seconds, canonical_workload, time_backend
 
 STAT_KEYS = ("min", "p50", "p90", "p99", "mean", "max")
 JSON_FORMAT = "gaussianbev-bench/1"
@@ -82,22 +82,6 @@ def machine_info() -> dict:
 
         info["numba"] = numba.__version__
     return info
-
-
-def resolve_splat(name: str) -> str:
-    """The backend `get_splatter(name)` runs: `auto` resolved to numba or numpy."""
-    get_splatter(name)  # validates the name and numba's presence
-    return ("numba" if numba_available() else "numpy") if name == "auto" else name
-
-
-def set_splat_threads(backend: str, threads: int) -> int | None:
-    """Give the compiled splatter the same thread count as ONNX Runtime; returns numba's count."""
-    if backend != "numba":
-        return None
-    import numba
-
-    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
-    return numba.get_num_threads()
 
 
 @dataclass
@@ -204,7 +188,7 @@ def splat_bench(backends: list[str], loop: Loop, seed: int = 0, rate_seconds: fl
     """Each backend on the canonical workload with `threads` threads: wall and CPU time, pairs P,
     matmul rate R on the same number of threads, bound 2 P C / R, ratio p50 / bound.
 
-    R is `splat_workload.bound_rate`: NumPy's float32 matmul with its OpenBLAS switched to `threads`
+    R is `splat.workload.bound_rate`: NumPy's float32 matmul with its OpenBLAS switched to `threads`
     threads (fastest of many short repeats), or `threads` x the one-thread rate when that is higher
     (multi-threaded BLAS collapses on busy cores: `matmul_contended`). The CPU-time ratio
     (`cpu_ratio_p50`: process CPU time against the one-thread bound) is the figure least affected by
@@ -220,23 +204,8 @@ def splat_bench(backends: list[str], loop: Loop, seed: int = 0, rate_seconds: fl
            "matmul_gflops_per_core": br["per_thread"] / 1e9, "matmul_gflops_measured": br["measured"] / 1e9,
            "matmul_gflops_1_thread": rate1 / 1e9, "matmul_contended": br["contended"], "backends": {}}
     for name in backends:
-        fn = get_splatter(name)
-        buf = np.empty((c,) + w.grid.shape, np.float32)
-        fn(*w.arrays(), w.grid, out=buf, threads=threads)  # compiles numba kernels (or loads them from the cache)
-        times: list[float] = []
-        cpu: list[float] = []
-        stats = []
-
-        def step(i: int, fn=fn, buf=buf, times=times, cpu=cpu, stats=stats) -> None:
-            t0, c0 = time.perf_counter(), time.process_time()
-            _, st = fn(*w.arrays(), w.grid, out=buf, threads=threads)
-            dt, dc = time.perf_counter() - t0, time.process_time() - c0
-            if i >= 0:
-                times.append(dt)
-                cpu.append(dc)
-                stats.append(st)
-
-        loop.run(step)
+        timing = time_backend(name, w, loop.run, threads=threads)
+        times, cpu, stats = timing.wall, timing.cpu, [timing.stats]
         pairs = stats[-1].pairs_composited
         bound = bound_seconds(pairs, c, rate)
         t, tc = summarize(times), summarize(cpu)

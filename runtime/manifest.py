@@ -16,7 +16,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import splat_constants
+from .splat import contract
 from .bev_grid import CLASSES, BevGrid
 from .errors import UserError
 from .fileio import atomic_write_bytes, read_json
@@ -48,8 +48,8 @@ _REQUIRED = (
 
 
 def rasterizer_constants() -> dict[str, float]:
-    """The splatting contract's constants (`splat_constants`), as the manifest records them."""
-    return {k: float(v) for k, v in sorted(vars(splat_constants).items()) if k.isupper() and isinstance(v, (int, float))}
+    """The splatting contract's constants (`splat.contract`), as the manifest records them."""
+    return {k: float(v) for k, v in sorted(vars(contract).items()) if k.isupper() and isinstance(v, (int, float))}
 
 
 class ModelDirError(UserError):

@@ -22,7 +22,7 @@ from .manifest import GENERATOR_FILE, GENERATOR_OUTPUTS, HEAD_FILE, HEAD_OUTPUTS
 from .ort_session import SessionConfig, create_session
 from .preprocess import prepare_frame
 from .scene_format import Calib, SceneDir
-from .splatter import SplatStats, get_splatter
+from .splat import SplatStats, get_splatter
 
 STAGES = ("decode", "preprocess", "generator", "splat", "head", "postprocess")
 

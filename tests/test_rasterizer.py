@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 from gaussianbev.runtime.bev_grid import BevGrid
-from gaussianbev.runtime.splat_constants import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
+from gaussianbev.runtime.splat.contract import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
 
 from gaussianbev.rasterizer import rasterize_bev
 

@@ -12,8 +12,9 @@ import pytest
 import torch
 from gaussianbev.runtime.bev_grid import BevGrid
 from gaussianbev.runtime.errors import UserError
-from gaussianbev.runtime.splat_workload import benchmark, bound_seconds, canonical_workload, matmul_rate
-from gaussianbev.runtime.splatter import get_splatter, splat_bev
+from gaussianbev.runtime.splat.workload import benchmark, bound_seconds, canonical_workload, matmul_rate
+from gaussianbev.runtime.splat import get_splatter
+from gaussianbev.runtime.splat.numpy_backend import splat_bev
 
 from gaussianbev.rasterizer import rasterize_bev
 
@@ -142,7 +143,7 @@ def test_numba_missing_gives_install_hint():
     # A fresh interpreter where importing numba fails, as on an install without gaussianbev[fast].
     code = (
         "import sys; sys.modules['numba'] = None\n"
-        "from gaussianbev.runtime.splatter import get_splatter\n"
+        "from gaussianbev.runtime.splat import get_splatter\n"
         "from gaussianbev.runtime.errors import UserError\n"
         "assert get_splatter('auto').__name__ == 'splat_bev'\n"
         "try:\n    get_splatter('numba')\nexcept UserError as e:\n    print(e)\n"
@@ -165,7 +166,7 @@ def test_numba_matches_numpy_on_canonical_workload():
 def test_numba_cache_dir_is_a_user_cache(tmp_path):
     env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path))
     env.pop("NUMBA_CACHE_DIR", None)
-    code = ("from gaussianbev.runtime.splatter import get_splatter\n"
+    code = ("from gaussianbev.runtime.splat import get_splatter\n"
             "assert get_splatter('auto').__name__ == 'splat_bev_numba'\n"
             "import numba; print(numba.config.CACHE_DIR)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
@@ -178,15 +179,15 @@ def test_numba_cache_dir_is_a_user_cache_even_if_numba_was_imported_first(tmp_pa
     env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path))
     env.pop("NUMBA_CACHE_DIR", None)
     code = ("import numba\n"
-            "from gaussianbev.runtime.splat_numba import splat_bev_numba\n"
-            "from gaussianbev.runtime.splat_workload import canonical_workload\n"
+            "from gaussianbev.runtime.splat.numba_backend import splat_bev_numba\n"
+            "from gaussianbev.runtime.splat.workload import canonical_workload\n"
             "wl = canonical_workload(0, m=50, c=16)\n"
             "splat_bev_numba(*wl.arrays(), wl.grid)\n"
             "print(numba.config.CACHE_DIR)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
     cache = tmp_path / "gaussianbev" / "numba"
     assert out.stdout.strip() == str(cache)
-    assert any(cache.rglob("splat_numba._tile-*.nbi"))
+    assert any(cache.rglob("numba_backend._tile-*.nbi"))
 
 
 def test_workload_and_bound():
@@ -284,7 +285,7 @@ def test_threads_argument_gives_the_same_map(backend):
 
 
 def test_blas_threads_is_set_and_restored():
-    from gaussianbev.runtime.splatter import _openblas_threads_api, blas_threads
+    from gaussianbev.runtime.splat.numpy_backend import _openblas_threads_api, blas_threads
 
     api = _openblas_threads_api()
     with blas_threads(1) as n:
@@ -307,7 +308,7 @@ def test_matmul_rate_single_thread_and_benchmark_threads():
 
 
 def test_bound_rate_is_never_below_threads_times_one_thread():
-    from gaussianbev.runtime.splat_workload import bound_rate
+    from gaussianbev.runtime.splat.workload import bound_rate
 
     r = bound_rate(seconds=0.05, n=128, threads=2)
     assert r["threads"] == 2 and r["rate"] >= 2 * r["one_thread"] and r["rate"] >= r["measured"]

@@ -1,6 +1,6 @@
-"""Compiled BeV splatter (numba, `pip install gaussianbev[fast]`): the `splat_constants` contract as loops.
+"""Compiled BeV splatter (numba, `pip install gaussianbev[fast]`): the `contract` as loops.
 
-Same results and stats as `splatter.splat_bev`. Three kernels: per-gaussian hygiene + footprint
+Same results and stats as `numpy_backend.splat_bev`. Three kernels: per-gaussian hygiene + footprint
 (parallel), a stable counting sort of the gaussians into 16x16 tile lists (serial, small), and the
 compositing, parallel over tiles: each tile bins its list into per-row lists, then walks each row's
 list front to back, one gaussian on all 16 cells of the row at a time (`_visit`), keeps the
@@ -40,9 +40,9 @@ from numba.core import cgutils
 if not numba.config.CACHE_DIR:  # numba was imported before this module, without NUMBA_CACHE_DIR:
     numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]  # it reads the setting lazily, per function
 
-from .bev_grid import BevGrid
-from .splat_constants import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
-from .splatter import SplatStats, _as_inputs, output_buffer
+from ..bev_grid import BevGrid
+from .contract import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
+from .contract import SplatStats, as_inputs, output_buffer
 
 TILE = 16  # tile side in cells; a tile row is one vector of LANES cells
 LANES = TILE
@@ -422,9 +422,9 @@ def _composite(starts, lists, geo, row_rng, opa32, fea, order, ntx, h, w, out):
 
 def splat_bev_numba(positions, scales, rotations, opacities, features, grid: BevGrid,
                     out: np.ndarray | None = None, threads: int | None = None):
-    """Same contract and stats as `splatter.splat_bev`, compiled; `out` (C, H, W) float32 is reused.
+    """Same contract and stats as `numpy_backend.splat_bev`, compiled; `out` (C, H, W) float32 is reused.
     `threads`: numba threads for this call (default: numba's current setting)."""
-    pos, sca, rot, opa, fea = _as_inputs(positions, scales, rotations, opacities, features)
+    pos, sca, rot, opa, fea = as_inputs(positions, scales, rotations, opacities, features)
     h, w = grid.shape
     stats = SplatStats(n_input=pos.shape[0])
     status, geo, rng, row_rng = _footprints(pos, sca, rot, opa, fea, grid.x_max, grid.y_max, grid.resolution, h, w)

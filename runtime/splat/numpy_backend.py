@@ -1,4 +1,4 @@
-"""Torch-free BeV splatter: the rasterizer contract (`splat_constants`) in vectorized NumPy.
+"""Torch-free BeV splatter: the rasterizer contract (`contract`) in vectorized NumPy.
 
 Same result as `gaussianbev.rasterizer.rasterize_bev` (to float32 rounding) on clean input, plus input
 hygiene for the runtime: gaussians with a non-finite parameter, non-positive opacity or a degenerate
@@ -9,48 +9,28 @@ Vectorized by tiles (no per-gaussian or per-pixel Python loop): gaussians sorted
 height; per-tile candidate lists; tiles grouped into chunks of similar list length, each padded to its
 own longest list; per chunk, alphas of all (pixel, candidate) pairs by broadcasting, transmittance by
 cumprod along the list, and the features composited by one batched BLAS matmul.
-`get_splatter` picks this backend or the compiled one in `splat_numba`.
+`get_splatter` (the package) picks this backend or the compiled one in `numba_backend`.
 """
 
 from __future__ import annotations
 
 import ctypes
 import glob
-import importlib.util
 import os
-import sys
 import threading
-from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 
-from .bev_grid import BevGrid
-from .errors import UserError
-from .splat_constants import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
+from ..bev_grid import BevGrid
+from .contract import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN, SplatStats, as_inputs, output_buffer
 
 TILE = 8
 CHUNK_ELEMS = 1 << 18  # (pixel, candidate) pairs per chunk: keeps the temporaries in cache
 _COORD_CLAMP = 1e7
-
-
-@dataclass
-class SplatStats:
-    n_input: int = 0
-    n_dropped_nonfinite: int = 0  # a NaN/inf in any parameter
-    n_dropped_degenerate: int = 0  # opacity <= 0 or a non-invertible 2D covariance
-    n_culled_outside: int = 0  # square covers no cell centre of the grid
-    pairs_composited: int = 0  # (pixel, gaussian) pairs that contributed (P of the bench bound)
-
-    @property
-    def n_dropped(self) -> int:
-        return self.n_dropped_nonfinite + self.n_dropped_degenerate
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 @dataclass
@@ -77,22 +57,10 @@ class Projected:
     w: int
 
 
-def _as_inputs(positions, scales, rotations, opacities, features):
-    pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-    m = pos.shape[0]
-    sca = np.asarray(scales, dtype=np.float64).reshape(m, 3)
-    rot = np.asarray(rotations, dtype=np.float64).reshape(m, 4)
-    opa = np.asarray(opacities, dtype=np.float64).reshape(m)
-    fea = np.asarray(features, dtype=np.float32)
-    if fea.ndim != 2 or fea.shape[0] != m:
-        raise ValueError(f"features must be (M, C) with M = {m}, got {fea.shape}")
-    return pos, sca, rot, opa, fea
-
-
 def project(positions, scales, rotations, opacities, features, grid: BevGrid, tile: int = TILE,
             stats: SplatStats | None = None) -> Projected:
     """Drop bad gaussians, sort by height, compute footprints (float64, then float32) and tile lists."""
-    pos, sca, rot, opa, fea = _as_inputs(positions, scales, rotations, opacities, features)
+    pos, sca, rot, opa, fea = as_inputs(positions, scales, rotations, opacities, features)
     stats = stats if stats is not None else SplatStats()
     stats.n_input = pos.shape[0]
     res = grid.resolution
@@ -327,16 +295,6 @@ def single_threaded_blas():
     return blas_threads(1)
 
 
-def output_buffer(out: np.ndarray | None, c: int, grid: BevGrid) -> np.ndarray:
-    """`out` checked as a (C, H, W) C-contiguous float32 buffer to fill, or a new one."""
-    shape = (c,) + grid.shape
-    if out is None:
-        return np.empty(shape, np.float32)
-    if out.shape != shape or out.dtype != np.float32 or not out.flags.c_contiguous:
-        raise ValueError(f"out must be a C-contiguous float32 array of shape {shape}, got {out.dtype} {out.shape}")
-    return out
-
-
 def splat_bev(positions, scales, rotations, opacities, features, grid: BevGrid,
               out: np.ndarray | None = None, threads: int | None = None) -> tuple[np.ndarray, SplatStats]:
     """BeV map (C, H, W) float32 of the gaussians (see `gaussianbev.rasterizer.rasterize_bev`) + stats.
@@ -347,28 +305,3 @@ def splat_bev(positions, scales, rotations, opacities, features, grid: BevGrid,
     stats = SplatStats()
     p = project(positions, scales, rotations, opacities, features, grid, stats=stats)
     return composite(p, grid, stats, out=out, threads=threads), stats
-
-
-Splatter = Callable[..., "tuple[np.ndarray, SplatStats]"]
-
-
-def numba_available() -> bool:
-    """Whether numba is installed, without importing it (splat_numba must set its cache dir first)."""
-    if "numba" in sys.modules:
-        return sys.modules["numba"] is not None
-    return importlib.util.find_spec("numba") is not None
-
-
-def get_splatter(name: str = "auto") -> Splatter:
-    """`numpy`, `numba` (compiled, `pip install gaussianbev[fast]`) or `auto` (numba when installed)."""
-    if name not in ("auto", "numpy", "numba"):
-        raise UserError(f"unknown splatter backend '{name}' (choose numpy, numba or auto)")
-    if name == "numpy" or (name == "auto" and not numba_available()):
-        return splat_bev
-    try:
-        from .splat_numba import splat_bev_numba
-    except ImportError:
-        if name == "auto":
-            return splat_bev
-        raise UserError("splatter backend 'numba' needs numba: install it with pip install 'gaussianbev[fast]'") from None
-    return splat_bev_numba

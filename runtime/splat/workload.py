@@ -1,4 +1,5 @@
-"""The canonical splatter benchmark workload and its matmul-rate bound (for `gbev bench --splat-only`).
+"""The canonical splatter benchmark workload, its matmul-rate bound and the one timing harness of a backend
+(`gbev bench --splat-only` and `python -m gaussianbev.runtime.splat.workload` both time through `time_backend`).
 
 Compositing P (pixel, gaussian) pairs of C-dim features is at least 2 P C flops, so a splatter can
 at best run at the machine's dense float32 matmul rate R: bound = 2 P C / R, and splat time / bound
@@ -8,11 +9,13 @@ is an efficiency figure comparable across machines.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from .bev_grid import BevGrid
+from ..bev_grid import BevGrid
+from .contract import SplatStats
 
 
 @dataclass(frozen=True)
@@ -55,7 +58,7 @@ def matmul_rate(seconds: float = 0.5, n: int = 512, threads: int = 1) -> float:
 
     Measure it with the thread count the splatter runs on, so time / bound compares like with like:
     NumPy's bundled OpenBLAS is switched to `threads` for the measurement (the mechanism the NumPy
-    splatter uses for its own call, `splatter.blas_threads`), whatever OPENBLAS_NUM_THREADS says.
+    splatter uses for its own call, `numpy_backend.blas_threads`), whatever OPENBLAS_NUM_THREADS says.
     Not the median but the fastest of many short repeats (one n^3 matmul each, >= 10, for about
     `seconds`): on a machine shared with other jobs a repeat during which another process holds a
     core runs slower (with several BLAS threads ~30x slower, as threads wait at barriers), and the
@@ -63,7 +66,7 @@ def matmul_rate(seconds: float = 0.5, n: int = 512, threads: int = 1) -> float:
     this reads ~150-170 GFLOP/s per core here even at load 4; with two it can still collapse when
     both cores are never free together, which `gbev bench --splat-only` flags.
     """
-    from .splatter import blas_threads
+    from .numpy_backend import blas_threads
 
     rng = np.random.default_rng(0)
     a = rng.standard_normal((n, n)).astype(np.float32)
@@ -102,44 +105,81 @@ def bound_seconds(pairs_composited: int, channels: int, rate: float) -> float:
     return 2.0 * pairs_composited * channels / rate
 
 
+@dataclass
+class BackendTiming:
+    """Samples of one backend on one workload: wall and process-CPU seconds per measured call."""
+
+    backend: str  # the splat function's name (splat_bev, splat_bev_numba)
+    wall: list[float] = field(default_factory=list)
+    cpu: list[float] = field(default_factory=list)
+    stats: SplatStats | None = None  # of the last call
+
+
+def fixed_loop(n: int, warmup: int = 0) -> Callable[[Callable[[int], None]], int]:
+    """A loop driver for `time_backend`: `warmup` unmeasured calls (i < 0), then `n` measured ones."""
+    def run(step: Callable[[int], None]) -> int:
+        for i in range(-warmup, n):
+            step(i)
+        return n
+
+    return run
+
+
+def time_backend(backend: str, wl: SplatWorkload, loop: Callable[[Callable[[int], None]], int],
+                 threads: int = 1) -> BackendTiming:
+    """Time `get_splatter(backend)` on `wl`, reusing one output buffer as a runtime would.
+
+    One untimed call first compiles numba's kernels (or loads them from its cache); then `loop(step)`
+    calls step(i) for i < 0 (warm-up, not recorded) and i >= 0 (recorded): `fixed_loop(n)` or
+    `gaussianbev.runtime.bench.Loop.run` (iterations or a duration).
+    """
+    from . import get_splatter
+
+    fn = get_splatter(backend)
+    buf = np.empty((wl.features.shape[1],) + wl.grid.shape, np.float32)
+    fn(*wl.arrays(), wl.grid, out=buf, threads=threads)
+    res = BackendTiming(fn.__name__)
+
+    def step(i: int) -> None:
+        t0, c0 = time.perf_counter(), time.process_time()
+        _, st = fn(*wl.arrays(), wl.grid, out=buf, threads=threads)
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        if i >= 0:
+            res.wall.append(dt)
+            res.cpu.append(dc)
+            res.stats = st
+
+    loop(step)
+    return res
+
+
 def benchmark(backend: str = "auto", seed: int = 0, repeats: int = 7, rate_seconds: float = 0.5,
               rate: float | None = None, threads: int = 1) -> dict:
-    """Time one splatter backend on the canonical workload with `threads` threads: median (and min)
-    of `repeats` runs after a warm-up (numba compiles or loads its cache there), reusing one output
-    buffer as a runtime would; also the CPU time (process time, robust to other jobs at one thread).
+    """One backend on the canonical workload with `threads` threads: median (and min) of `repeats`
+    runs after the warm-up call, the CPU time (process time, robust to other jobs at one thread), P,
+    R and the ratio to the bound.
 
     R (`bound_rate`) is measured in the same run, first, for the same number of threads (right after a
     splat, BLAS threads run slow for a while: their OpenMP / thread-pool neighbours are still
     spinning or asleep).
     """
-    from .splatter import get_splatter
-
     rate = bound_rate(rate_seconds, threads=threads)["rate"] if rate is None else rate
     wl = canonical_workload(seed)
-    splat = get_splatter(backend)
-    out = np.empty((wl.features.shape[1],) + wl.grid.shape, np.float32)
-    _, stats = splat(*wl.arrays(), wl.grid, out=out, threads=threads)
-    times, cpu = [], []
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        splat(*wl.arrays(), wl.grid, out=out, threads=threads)
-        times.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-    bound = bound_seconds(stats.pairs_composited, wl.features.shape[1], rate)
-    median = float(np.median(times))
+    t = time_backend(backend, wl, fixed_loop(repeats), threads=threads)
+    bound = bound_seconds(t.stats.pairs_composited, wl.features.shape[1], rate)
+    median = float(np.median(t.wall))
     return {
-        "backend": splat.__name__, "threads": threads, "time_s": median, "time_min_s": float(min(times)),
-        "cpu_s": float(np.median(cpu)), "pairs": stats.pairs_composited, "rate_flops": rate,
+        "backend": t.backend, "threads": threads, "time_s": median, "time_min_s": float(min(t.wall)),
+        "cpu_s": float(np.median(t.cpu)), "pairs": t.stats.pairs_composited, "rate_flops": rate,
         "rate_flops_per_core": rate / threads, "bound_s": bound, "ratio": median / bound,
     }
 
 
-if __name__ == "__main__":  # python -m gaussianbev.runtime.splat_workload [threads]
-    import sys
+def _main(argv: Iterator[str]) -> None:
+    from . import numba_available
 
-    from .splatter import numba_available
-
-    n_threads = int(sys.argv[1]) if len(sys.argv) > 1 else 1
+    args = list(argv)
+    n_threads = int(args[0]) if args else 1
     rate = bound_rate(threads=n_threads)["rate"]
     for name in ["numpy"] + (["numba"] if numba_available() else []):
         r = benchmark(name, rate=rate, threads=n_threads)
@@ -147,3 +187,9 @@ if __name__ == "__main__":  # python -m gaussianbev.runtime.splat_workload [thre
               f"CPU {r['cpu_s'] * 1e3:7.1f} ms  P {r['pairs']:,}  R {r['rate_flops'] / 1e9:6.1f} GFLOP/s "
               f"({r['rate_flops_per_core'] / 1e9:.1f} per thread)  bound {r['bound_s'] * 1e3:.2f} ms  "
               f"time/bound {r['ratio']:.1f}")
+
+
+if __name__ == "__main__":  # python -m gaussianbev.runtime.splat.workload [threads]
+    import sys
+
+    _main(sys.argv[1:])

@@ -1,0 +1,71 @@
+"""BeV splatting backends behind one contract (`contract`): pick one with `get_splatter`.
+
+`numpy_backend` is vectorized NumPy (always there); `numba_backend` is the compiled twin
+(`gaussianbev[fast]`), loaded only when asked for, because importing numba costs ~0.3 s and it must
+see its cache dir first. `workload` is the canonical benchmark workload, its bound and the timing
+harness.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from collections.abc import Callable
+
+import numpy as np
+
+from ..errors import ParameterError, UserError
+from .contract import SplatStats
+
+SPLAT_BACKENDS = ("numpy", "numba")
+SPLAT_CHOICES = SPLAT_BACKENDS + ("auto",)  # auto = numba when installed, else numpy
+
+Splatter = Callable[..., "tuple[np.ndarray, SplatStats]"]
+
+
+def numba_available() -> bool:
+    """Whether numba is installed, without importing it (the numba backend must set its cache dir first)."""
+    if "numba" in sys.modules:
+        return sys.modules["numba"] is not None
+    return importlib.util.find_spec("numba") is not None
+
+
+def _check(name: str) -> None:
+    if name not in SPLAT_CHOICES:
+        raise ParameterError("splat", f"unknown splatter backend {name!r} ({{name}}: choose numpy, numba or auto)")
+
+
+def resolve_splat(name: str) -> str:
+    """The backend `get_splatter(name)` runs: `auto` resolved to numba or numpy."""
+    get_splatter(name)  # validates the name and numba's presence
+    return ("numba" if numba_available() else "numpy") if name == "auto" else name
+
+
+def get_splatter(name: str = "auto") -> Splatter:
+    """`numpy`, `numba` (compiled, `pip install gaussianbev[fast]`) or `auto` (numba when installed)."""
+    _check(name)
+    from .numpy_backend import splat_bev
+
+    if name == "numpy" or (name == "auto" and not numba_available()):
+        return splat_bev
+    try:
+        from .numba_backend import splat_bev_numba
+    except ImportError:
+        if name == "auto":
+            return splat_bev
+        raise UserError("splatter backend 'numba' needs numba: install it with pip install 'gaussianbev[fast]'") from None
+    return splat_bev_numba
+
+
+def set_splat_threads(backend: str, threads: int) -> int | None:
+    """Give the compiled splatter `threads` threads (as many as ONNX Runtime); returns numba's count."""
+    if backend != "numba":
+        return None
+    import numba
+
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    return numba.get_num_threads()
+
+
+__all__ = ["SPLAT_BACKENDS", "SPLAT_CHOICES", "SplatStats", "Splatter", "get_splatter", "numba_available",
+           "resolve_splat", "set_splat_threads"]
