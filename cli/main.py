@@ -7,7 +7,7 @@ import sys
 import typer
 
 from gaussianbev import __version__
-from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.errors import ParameterError, UserError
 
 from . import bench_cmd, demo_cmd, eval_cmd, export_cmd, infer_cmd, nuscenes_cmd, synth_cmd, train_cmd
 
@@ -38,10 +38,18 @@ for _module in (synth_cmd, train_cmd, eval_cmd, export_cmd, infer_cmd, bench_cmd
     _module.register(app)
 
 
+def flag_of(param: str) -> str:
+    """The command-line flag of a runtime API parameter (`threads` -> `--threads`)."""
+    return "--" + param.replace("_", "-")
+
+
 def main() -> None:
     """Console entry point: user mistakes become one line on stderr and exit code 2."""
     try:
         app()
+    except ParameterError as e:  # the runtime names its parameter (`threads`); a user typed the flag
+        typer.secho(f"error: {e.message_for(flag_of(e.param))}", fg=typer.colors.RED, err=True)
+        sys.exit(2)
     except UserError as e:
         typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
         sys.exit(2)

@@ -28,7 +28,7 @@ from pathlib import Path
 import onnxruntime as ort
 from onnxruntime.capi import onnxruntime_pybind11_state as _ort_state
 
-from .errors import UserError
+from .errors import ParameterError, UserError
 
 PROVIDER_NAMES = {
     "cpu": "CPUExecutionProvider",
@@ -47,6 +47,10 @@ _LOAD_ERRORS = (_ort_state.Fail, _ort_state.InvalidGraph, _ort_state.InvalidProt
 
 class ProviderError(UserError):
     """A requested execution provider that this onnxruntime build does not ship."""
+
+
+class UnknownProviderError(ProviderError, ParameterError):
+    """A `provider` value that is no provider at all."""
 
 
 def physical_cores() -> int:
@@ -73,7 +77,7 @@ def resolve_providers(provider: str = "cpu") -> list[str]:
     elif provider in PROVIDER_NAMES:
         chosen = provider
     else:
-        raise ProviderError(f"unknown provider {provider!r} (choose from {', '.join(PROVIDER_CHOICES)})")
+        raise UnknownProviderError("provider", f"unknown provider {provider!r} ({{name}}: choose from {', '.join(PROVIDER_CHOICES)})")
     name = PROVIDER_NAMES[chosen]
     if name not in available:
         hint = "install onnxruntime-gpu (with CUDA/cuDNN, and TensorRT for tensorrt)" if chosen != "cpu" else ""
@@ -104,7 +108,7 @@ class SessionConfig:
 
 def session_options(cfg: SessionConfig) -> ort.SessionOptions:
     if cfg.threads is not None and cfg.threads < 1:
-        raise UserError(f"--threads must be >= 1, got {cfg.threads}")
+        raise ParameterError("threads", f"{{name}} must be >= 1, got {cfg.threads}")
     so = ort.SessionOptions()
     so.intra_op_num_threads = cfg.intra_op_threads
     so.inter_op_num_threads = 1

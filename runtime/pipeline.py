@@ -1,65 +1,35 @@
-"""The torch-free inference pipeline: camera images + calibration -> BeV class probabilities.
+"""The torch-free engine: camera images + calibration -> BeV class probabilities, one frame or a stream.
 
-decode -> preprocess (`prepare_frame`, K adjusted exactly as in training) -> generator.onnx
-(one gaussian per feature-map pixel) -> splat (NumPy / numba, the same function as the torch
-rasterizer) -> head.onnx -> sigmoid / threshold. Every stage is timed into `BevResult.timings`
-so `gbev bench` and `gbev infer` report the same numbers.
+decode -> preprocess (`RigInput`: K adjusted exactly as in training, once per calibration) ->
+generator.onnx (one gaussian per feature-map pixel) -> splat (NumPy / numba, the same function as the
+torch rasterizer) -> head.onnx -> sigmoid / threshold. Every stage is timed into `BevResult.timings`.
+
+`Pipeline.open(...)` is the one way in; `run` does one frame from memory, `stream` owns the frame
+loop over a scene dir or any `FrameSource` (decode prefetch, per-frame errors as values), in the
+shape of ultralytics' `BasePredictor.stream_inference`: every `gbev` verb that runs a model drains it.
 """
 
 from __future__ import annotations
 
+import itertools
 import os
-import time
-from contextlib import contextmanager
-from dataclasses import dataclass, field
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from .bev_grid import CLASSES, BevGrid
-from .errors import UserError
+from .errors import ParameterError, UserError
+from .frames import FrameSource, open_source, select_frames
 from .manifest import GENERATOR_FILE, GENERATOR_OUTPUTS, HEAD_FILE, HEAD_OUTPUTS, Manifest, read_manifest
+from .options import DEFAULTS, check_choice, resolve_model_dir
 from .ort_session import SessionConfig, create_session
-from .preprocess import prepare_frame
+from .prefetch import prefetch
+from .result import STAGES, BevResult, FrameResult, Timings
+from .rig import RigInput
 from .scene_format import Calib, SceneDir
-from .splat import SplatStats, get_splatter
+from .splat import SplatStats, get_splatter, resolve_splat
 
-STAGES = ("decode", "preprocess", "generator", "splat", "head", "postprocess")
-
-
-class Timings(dict):
-    """Seconds per stage (STAGES order); `with t.stage(name):` adds the block's wall time."""
-
-    def __init__(self, **seconds: float):
-        super().__init__({s: 0.0 for s in STAGES})
-        self.update(seconds)
-
-    @contextmanager
-    def stage(self, name: str):
-        t0 = time.perf_counter()
-        try:
-            yield
-        finally:
-            self[name] = self.get(name, 0.0) + time.perf_counter() - t0
-
-    @property
-    def total(self) -> float:
-        return float(sum(self.values()))
-
-
-@dataclass
-class BevResult:
-    probs: np.ndarray  # (4, H_B, W_B) float32, sigmoid of the segmentation logits, CLASSES order
-    masks: np.ndarray  # (4, H_B, W_B) bool, probs >= threshold
-    center: np.ndarray  # (H_B, W_B) float32 centerness probability
-    offset: np.ndarray  # (2, H_B, W_B) float32 (row, column) offset to the instance centre, in cells
-    grid: BevGrid
-    num_gaussians: int
-    dropped: int  # gaussians the splatter refused (non-finite parameters or degenerate covariance)
-    splat_stats: dict = field(default_factory=dict)  # SplatStats.to_dict(): culled, pairs composited, ...
-    threshold: float = 0.5
-    timings: Timings = field(default_factory=Timings)
-    classes: tuple[str, ...] = CLASSES
+__all__ = ["STAGES", "BevResult", "FrameResult", "Pipeline", "Timings"]
 
 
 def tensorrt_cache_dir(manifest: Manifest) -> Path:
@@ -74,21 +44,42 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
     return np.where(x >= 0, 1.0 / (1.0 + e), e / (1.0 + e)).astype(np.float32)
 
 
+def _reason(e: BaseException) -> str:
+    """The one-line reason a frame failed, as a FrameResult carries it."""
+    text = str(e).strip().splitlines()
+    return text[0] if text else type(e).__name__
+
+
 class Pipeline:
     """A loaded model directory: two ONNX Runtime sessions and a splatter."""
+
+    @classmethod
+    def open(cls, model: str | os.PathLike | None = None, provider: str = DEFAULTS["provider"],
+             threads: int | None = None, splat: str = DEFAULTS["splat"], threshold: float = DEFAULTS["threshold"],
+             **session) -> Pipeline:
+        """Open a model dir (None = the model shipped with this install), verified against its manifest.
+
+        provider: cpu, cuda, tensorrt or auto; threads: ONNX Runtime (and numba) threads, None = the
+        physical cores; splat: numpy, numba or auto; threshold: probability at which a cell is the
+        class. `allow_spinning` / `save_optimized` tune the ONNX Runtime sessions (`ort_session`).
+        """
+        return cls(resolve_model_dir(model), provider=provider, threads=threads, splat=splat, threshold=threshold,
+                   **session)
 
     def __init__(
         self,
         model_dir: str | os.PathLike,
-        provider: str = "cpu",
+        provider: str = DEFAULTS["provider"],
         threads: int | None = None,
-        splat: str = "auto",
-        threshold: float = 0.5,
+        splat: str = DEFAULTS["splat"],
+        threshold: float = DEFAULTS["threshold"],
         allow_spinning: bool = False,
         save_optimized: bool = True,
     ):
+        check_choice("provider", provider)
+        check_choice("splat", splat)
         if not 0.0 < threshold < 1.0:
-            raise UserError(f"--threshold must be in (0, 1), got {threshold}")
+            raise ParameterError("threshold", f"{{name}} must be in (0, 1), got {threshold}")
         self.model_dir = Path(model_dir)
         self.manifest: Manifest = read_manifest(self.model_dir)
         self.grid = self.manifest.bev_grid
@@ -102,34 +93,37 @@ class Pipeline:
         self.head = create_session(self.model_dir / HEAD_FILE, cfg, self.manifest.files[HEAD_FILE])
         self.providers = self.generator.get_providers()
         self.splatter = get_splatter(splat)
+        self.splat_backend = resolve_splat(splat)
+        self._rig: tuple[Calib, RigInput] | None = None
+
+    @property
+    def threads(self) -> int:
+        """ONNX Runtime intra-op threads in effect."""
+        return self.session_config.intra_op_threads
 
     # -- stages -------------------------------------------------------------------------------------
+    def rig(self, calib: Calib) -> RigInput:
+        """The per-calibration input plan, built once and reused while frames keep the same `Calib`."""
+        if self._rig is None or self._rig[0] is not calib:
+            self._rig = (calib, RigInput.build(calib, self.input_hw))
+        return self._rig[1]
+
     def preprocess(self, images: list[np.ndarray], calib: Calib) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Network input (N,3,H,W) float32, adjusted K (N,3,3) and cam2ego (N,4,4) of one rig frame."""
-        if len(images) != len(calib.cameras):
-            raise UserError(f"{len(images)} images for a rig of {len(calib.cameras)} cameras ({', '.join(calib.names)})")
-        for img, cam in zip(images, calib.cameras):
-            if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-                raise UserError(f"camera {cam.name}: expected a BGR uint8 (H, W, 3) image, got {img.dtype} {img.shape}")
-            if img.shape[:2] != (cam.height, cam.width):
-                raise UserError(
-                    f"camera {cam.name}: image is {img.shape[1]}x{img.shape[0]} but the calibration says {cam.width}x{cam.height}"
-                )
-        x, k = prepare_frame(images, calib.intrinsics(), self.input_hw)
-        return x, k.astype(np.float32), calib.cam2ego().astype(np.float32)
+        """Network input (N,3,H,W) float32, adjusted K (N,3,3) and cam2ego (N,4,4) float32 of one rig frame."""
+        rig = self.rig(calib)
+        return rig.prepare(images), rig.k, rig.cam2ego
 
     def gaussians(self, images: np.ndarray, k: np.ndarray, cam2ego: np.ndarray) -> dict[str, np.ndarray]:
-        """generator.onnx: the gaussians (positions, scales, rotations, opacities, features) by name."""
-        feeds = {"images": np.ascontiguousarray(images, dtype=np.float32), "K": np.ascontiguousarray(k, dtype=np.float32),
-                 "cam2ego": np.ascontiguousarray(cam2ego, dtype=np.float32)}
-        return dict(zip(GENERATOR_OUTPUTS, self.generator.run(list(GENERATOR_OUTPUTS), feeds)))
+        """generator.onnx on float32 inputs: the gaussians (positions, scales, rotations, opacities, features) by name."""
+        out = self.generator.run(list(GENERATOR_OUTPUTS), {"images": images, "K": k, "cam2ego": cam2ego})
+        return dict(zip(GENERATOR_OUTPUTS, out))
 
     def splat(self, g: dict[str, np.ndarray]) -> tuple[np.ndarray, SplatStats]:
         return self.splatter(g["positions"], g["scales"], g["rotations"], g["opacities"], g["features"], self.grid)
 
     def head_logits(self, bev: np.ndarray) -> dict[str, np.ndarray]:
-        """head.onnx on one BeV map (C, H_B, W_B): seg (4,H,W), center (1,H,W), offset (2,H,W) logits."""
-        out = self.head.run(list(HEAD_OUTPUTS), {"bev": np.ascontiguousarray(bev[None], dtype=np.float32)})
+        """head.onnx on one float32 BeV map (C, H_B, W_B): seg (4,H,W), center (1,H,W), offset (2,H,W) logits."""
+        out = self.head.run(list(HEAD_OUTPUTS), {"bev": bev[None]})
         return {name: v[0] for name, v in zip(HEAD_OUTPUTS, out)}
 
     # -- whole frames -------------------------------------------------------------------------------
@@ -137,20 +131,24 @@ class Pipeline:
         """One rig frame: BGR uint8 images in calib camera order -> BevResult."""
         t = timings if timings is not None else Timings()
         with t.stage("preprocess"):
-            x, k, cam2ego = self.preprocess(images, calib)
-        return self.run_arrays(x, k, cam2ego, t)
+            rig = self.rig(calib)
+            x = rig.prepare(images)
+        return self._infer(x, rig.k, rig.cam2ego, t, rig.names)
 
     def run_arrays(self, images: np.ndarray, k: np.ndarray, cam2ego: np.ndarray, timings: Timings | None = None) -> BevResult:
         """Already preprocessed input: images (N,3,H,W) normalized float32, K (N,3,3), cam2ego (N,4,4)."""
-        t = timings if timings is not None else Timings()
         n = images.shape[0]
         if images.shape[1:] != (3,) + self.input_hw or k.shape != (n, 3, 3) or cam2ego.shape != (n, 4, 4):
             raise ValueError(
                 f"expected images (N,3,{self.input_hw[0]},{self.input_hw[1]}), K (N,3,3), cam2ego (N,4,4); "
                 f"got {images.shape}, {k.shape}, {cam2ego.shape}"
             )
+        f32 = [np.ascontiguousarray(a, dtype=np.float32) for a in (images, k, cam2ego)]
+        return self._infer(*f32, timings if timings is not None else Timings())
+
+    def _infer(self, x: np.ndarray, k: np.ndarray, cam2ego: np.ndarray, t: Timings, cameras=()) -> BevResult:
         with t.stage("generator"):
-            g = self.gaussians(images, k, cam2ego)
+            g = self.gaussians(x, k, cam2ego)
         with t.stage("splat"):
             bev, stats = self.splat(g)
         with t.stage("head"):
@@ -168,6 +166,7 @@ class Pipeline:
                 splat_stats=stats.to_dict(),
                 threshold=self.threshold,
                 timings=t,
+                cameras=tuple(cameras),
             )
         return result
 
@@ -178,3 +177,46 @@ class Pipeline:
             images = scene.load_images(frame_id)
         return self.run(images, scene.calib, t)
 
+    def stream(self, source: str | os.PathLike | SceneDir | FrameSource, frames: str | slice | Iterable[int] | None = None,
+               workers: int = 2, ahead: int = 2, with_gt: bool = False, keep_images: bool = False) -> Iterator[FrameResult]:
+        """Run frames of `source` (a scene dir path, a folder of scene dirs, a SceneDir or a FrameSource) in order.
+
+        frames: None (all), `A:B` text or a slice over the frame order, or indices (any iterable, an
+        endless one included: frames are read lazily). workers: threads decoding the next `ahead`
+        frames while the current one runs (0 = decode inline, timed as the `decode` stage).
+        with_gt: only frames with ground truth, and `FrameResult.gt` holds it; keep_images: keep the
+        decoded images on the result (for `render`). A frame whose images, ground truth or
+        calibration are bad comes back with `error` set; the stream goes on.
+        """
+        if workers < 0:
+            raise ParameterError("workers", f"{{name}} must be >= 0, got {workers}")
+        src = open_source(source, require_gt=with_gt)
+        if isinstance(frames, (str, slice, Sequence)) or frames is None:
+            indices: Iterable[int] = select_frames(frames, len(src))
+        else:
+            indices = iter(frames)
+
+        def load(i: int):
+            return src.load_images(i), (src.load_gt(i) if with_gt else None)
+
+        for item in prefetch(load, indices, workers=workers, ahead=ahead):
+            i = item.key
+            t = Timings(decode=item.seconds)
+            fid = src.frame_ids[i]
+            if item.error is not None:
+                if not isinstance(item.error, (UserError, OSError)):
+                    raise item.error
+                yield FrameResult(i, fid, error=_reason(item.error), timings=t)
+                continue
+            images, gt = item.value
+            try:
+                result = self.run(images, src.calib(i), t)
+            except UserError as e:
+                yield FrameResult(i, fid, error=_reason(e), timings=t)
+                continue
+            yield FrameResult(i, fid, result, None, t, images if keep_images else None, gt)
+
+
+def cycle_frames(n: int) -> Iterator[int]:
+    """Frame indices 0..n-1 over and over (an endless `frames=` for timing loops)."""
+    return itertools.cycle(range(n))

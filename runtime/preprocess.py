@@ -68,6 +68,11 @@ def plan_resize_crop(
 
 def apply_resize_crop(image: np.ndarray, k: np.ndarray, plan: ResizeCrop) -> tuple[np.ndarray, np.ndarray]:
     """Resized and cropped image (zero padding where the window leaves the image) and its K."""
+    return resize_crop_image(image, plan), plan.adjust_k(k)
+
+
+def resize_crop_image(image: np.ndarray, plan: ResizeCrop) -> np.ndarray:
+    """The image half of `apply_resize_crop` (a rig's K is adjusted once per calibration: `rig.RigInput`)."""
     if image.shape[:2] != (plan.src_h, plan.src_w):
         raise ValueError(f"image {image.shape[:2]} does not match plan source {(plan.src_h, plan.src_w)}")
     if (plan.resized_w, plan.resized_h) != (plan.src_w, plan.src_h):
@@ -78,7 +83,7 @@ def apply_resize_crop(image: np.ndarray, k: np.ndarray, plan: ResizeCrop) -> tup
     sx1, sy1 = min(x0 + plan.out_w, plan.resized_w), min(y0 + plan.out_h, plan.resized_h)
     if sx1 > sx0 and sy1 > sy0:
         out[sy0 - y0 : sy1 - y0, sx0 - x0 : sx1 - x0] = image[sy0:sy1, sx0:sx1]
-    return out, plan.adjust_k(k)
+    return out
 
 
 def normalize_bgr(image: np.ndarray) -> np.ndarray:

@@ -92,11 +92,11 @@ def colorize_bev(
 def _grid_lines(img: np.ndarray, grid: BevGrid, scale: int, step: float) -> None:
     """Thin lines where x or y is a multiple of `step` metres (blended, so the map shows through)."""
     for x in np.arange(math.ceil(grid.x_min / step) * step, grid.x_max + 1e-9, step):
-        r = int(round((grid.x_max - x) / grid.resolution * scale))
+        r = int(round(grid.to_pixels((x, 0.0))[1] * scale))
         if 0 <= r < img.shape[0]:
             img[r] = img[r] * 0.5 + np.asarray(GRID_LINE, np.float32) * 0.5
     for y in np.arange(math.ceil(grid.y_min / step) * step, grid.y_max + 1e-9, step):
-        c = int(round((grid.y_max - y) / grid.resolution * scale))
+        c = int(round(grid.to_pixels((0.0, y))[0] * scale))
         if 0 <= c < img.shape[1]:
             img[:, c] = img[:, c] * 0.5 + np.asarray(GRID_LINE, np.float32) * 0.5
 
@@ -190,3 +190,31 @@ def side_by_side(panels: list[np.ndarray], titles: list[str] | None = None, gap:
             cv2.putText(out, title, (x + 4, th - 7), FONT, 0.5, (235, 235, 235), 1, cv2.LINE_AA)
         x += panel.shape[1] + gap
     return out
+
+
+BEV_MIN_PIXELS = 400  # BeV cells are upscaled by an integer factor until the map is at least this big
+
+
+def bev_scale(grid: BevGrid) -> int:
+    """The one scale rule of result pictures: the smallest integer upscale that makes the map >= BEV_MIN_PIXELS."""
+    return max(1, math.ceil(BEV_MIN_PIXELS / max(grid.shape)))
+
+
+def render_frame(probs: np.ndarray, grid: BevGrid, threshold: float = 0.5, images: list[np.ndarray] | None = None,
+                 names: list[str] | None = None, gt_masks: np.ndarray | None = None, title: str = "BeV") -> np.ndarray:
+    """The picture of one result (`gbev infer`, `gbev demo`, `BevResult.render`): the predicted BeV, then the
+    ground truth when given, then the camera mosaic when images are given, scaled to the BeV's height."""
+    scale = bev_scale(grid)
+    bev = colorize_bev(probs, grid, threshold=threshold, scale=scale)
+    panels, titles = [bev], [title]
+    if gt_masks is not None:
+        panels.append(colorize_bev(gt_masks, grid, scale=scale))
+        titles.append("ground truth")
+    if images:
+        rows = 1 if len(images) <= 3 else 2
+        tile_h = max(16, bev.shape[0] // rows)
+        tile_w = max(16, round(tile_h * images[0].shape[1] / images[0].shape[0]))
+        names = list(names) if names is not None else [f"camera {i}" for i in range(len(images))]
+        panels.append(camera_mosaic(images, names, (tile_w, tile_h)))
+        titles.append("cameras")
+    return side_by_side(panels, titles)

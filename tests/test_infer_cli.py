@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from exported_model import exported, write_scene
-from gaussianbev.cli.infer_cmd import parse_frames
+from gaussianbev.runtime.frames import parse_frames
 from gaussianbev.runtime.errors import UserError
 from gaussianbev.runtime.pipeline import Pipeline
 from gaussianbev.runtime.scene_format import SceneDir
@@ -108,9 +108,9 @@ def test_user_errors(case, scene, model_dir, tmp_path, capsys, monkeypatch):
         args["--out"] = tmp_path / "x.png"
         expect = f"{tmp_path / 'x.png'}: --out is a .png file but 4 frames are selected; give a directory"
     elif case == "no_model":  # an install without the shipped default model
-        import gaussianbev.cli.infer_cmd as infer_cmd
+        import gaussianbev.runtime.options as options
 
-        monkeypatch.setattr(infer_cmd, "default_model_dir", lambda: None)
+        monkeypatch.setattr(options, "default_model_dir", lambda: None)
         del args["--model"]
         expect = "--model is required"
     elif case == "bad_model":

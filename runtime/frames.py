@@ -1,0 +1,153 @@
+"""Where rig frames come from: the `FrameSource` protocol and the one frame index over scene dirs.
+
+Training, evaluation (torch and runtime), `Pipeline.stream`, `gbev infer` and `gbev demo` all read
+frames through this face, addressed by position, so a scene dir, a folder of scene dirs and the
+nuScenes adapter (`gaussianbev.nuscenes.adapter.NuScenesFrames`) are interchangeable.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from .errors import ParameterError, UserError
+from .scene_format import Calib, SceneDir, find_scene_dirs
+
+
+@runtime_checkable
+class FrameSource(Protocol):
+    """Rig frames by index 0..len-1; `frame_ids[i]` names frame i in messages and outputs."""
+
+    frame_ids: Sequence[str]
+
+    def __len__(self) -> int: ...
+
+    def calib(self, i: int) -> Calib: ...
+
+    def load_images(self, i: int) -> list[np.ndarray]:
+        """BGR uint8 images of frame i in `calib(i)` camera order."""
+        ...
+
+    def load_gt(self, i: int) -> dict[str, np.ndarray]:
+        """Ground-truth arrays of frame i (`scene_format.GT_KEYS`); an error where there is none."""
+        ...
+
+    def gt_where(self, i: int) -> str:
+        """Where frame i's ground truth comes from (a file path, or a description), for messages."""
+        ...
+
+
+@dataclass(frozen=True)
+class FrameRef:
+    """One frame of a scene dir under a root: the scene, its path relative to the root, the frame id."""
+
+    scene: SceneDir
+    scene_rel: Path  # Path(".") when the root is the scene dir itself
+    frame_id: str
+
+    @property
+    def name(self) -> str:
+        """`<scene dir name>/<frame id>`: unique over the sorted scene dirs of one root."""
+        return f"{self.scene.root.name}/{self.frame_id}"
+
+
+class SceneFrames:
+    """The frames of one scene dir or of a folder of scene dirs, scene by scene, frame ids sorted.
+
+    `require_gt` keeps only frames with `gt/<frame>.npz` (training, evaluation); `strict=False`
+    lists frames that miss a camera image too (they fail one by one when loaded, as `gbev infer`
+    reports them). `frame_ids` are the bare frame ids for a single scene dir and
+    `<scene>/<frame id>` for a folder of them, unless `qualified` says otherwise.
+    """
+
+    def __init__(self, path: str | os.PathLike, require_gt: bool = False, strict: bool = True,
+                 qualified: bool | None = None):
+        self.root = Path(path)
+        dirs = find_scene_dirs(self.root)
+        self.scenes = [SceneDir(p, strict=strict) for p in dirs]
+        self.refs = [FrameRef(s, s.root.relative_to(self.root), f) for s in self.scenes for f in s.frame_ids
+                     if not require_gt or s.has_gt(f)]
+        qualified = len(self.scenes) > 1 or dirs[0] != self.root if qualified is None else qualified
+        self.frame_ids = [r.name if qualified else r.frame_id for r in self.refs]
+
+    def __len__(self) -> int:
+        return len(self.refs)
+
+    def calib(self, i: int) -> Calib:
+        return self.refs[i].scene.calib
+
+    def load_images(self, i: int) -> list[np.ndarray]:
+        r = self.refs[i]
+        return r.scene.load_images(r.frame_id)
+
+    def has_gt(self, i: int) -> bool:
+        r = self.refs[i]
+        return r.scene.has_gt(r.frame_id)
+
+    def load_gt(self, i: int) -> dict[str, np.ndarray]:
+        r = self.refs[i]
+        return r.scene.load_gt(r.frame_id)
+
+    def gt_where(self, i: int) -> str:
+        r = self.refs[i]
+        return str(r.scene.gt_path(r.frame_id))
+
+    def calib_groups(self) -> list[int]:
+        """The first frame index of each scene dir that has frames (calibration is per scene dir)."""
+        first: dict[int, int] = {}
+        for i, r in enumerate(self.refs):
+            first.setdefault(id(r.scene), i)
+        return list(first.values())
+
+
+def open_source(source: str | os.PathLike | SceneDir | FrameSource, require_gt: bool = False,
+                strict: bool = False) -> FrameSource:
+    """A FrameSource for a path (scene dir or folder of them), a `SceneDir`, or a FrameSource as is."""
+    if isinstance(source, SceneDir):
+        src = SceneFrames.__new__(SceneFrames)
+        src.root, src.scenes = source.root, [source]
+        src.refs = [FrameRef(source, Path("."), f) for f in source.frame_ids if not require_gt or source.has_gt(f)]
+        src.frame_ids = [r.frame_id for r in src.refs]
+        return src
+    if isinstance(source, (str, os.PathLike)):
+        return SceneFrames(source, require_gt=require_gt, strict=strict)
+    if isinstance(source, FrameSource):
+        return source
+    raise ParameterError("source", f"{{name}} must be a scene dir path, a SceneDir or a FrameSource, got {type(source).__name__}")
+
+
+def parse_frames(text: str | None, n: int) -> slice:
+    """`A:B` (python slice semantics over the sorted frame ids), `A:`, `:B`, or a single index `A`."""
+    if text is None:
+        return slice(None)
+    parts = text.split(":")
+    try:
+        if len(parts) == 1:
+            i = int(parts[0])
+            i = i + n if i < 0 else i
+            return slice(i, i + 1) if 0 <= i < n else slice(0, 0)
+        if len(parts) == 2:
+            return slice(*(int(p) if p.strip() else None for p in parts))
+    except ValueError:
+        pass
+    raise ParameterError("frames", f"{{name}} {text!r}: expected A:B, A:, :B or A (indices into the sorted frame ids)")
+
+
+def select_frames(frames: str | slice | Sequence[int] | None, n: int) -> list[int] | range:
+    """Frame indices of a selection: None (all), `A:B` text, a slice, or explicit indices."""
+    if frames is None:
+        return range(n)
+    if isinstance(frames, str):
+        frames = parse_frames(frames, n)
+    if isinstance(frames, slice):
+        return range(n)[frames]
+    out = [int(i) for i in frames]
+    bad = [i for i in out if not 0 <= i < n]
+    if bad:
+        raise UserError(f"frame index {bad[0]} is out of range for {n} frames")
+    return out
