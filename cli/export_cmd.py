@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Annotated
 
 import typer
 
@@ -13,13 +13,21 @@ DEFAULT_OPSET = 18  # mirrors export.onnx_export.DEFAULT_OPSET (not imported: th
 TORCH_MISSING = "gbev export needs torch: pip install 'gaussianbev[train]'"
 
 
+# Boolean flags get metavar="": typer's rich help would otherwise give them a <bool> type column.
 def export(
-    ckpt: Path = typer.Option(..., "--ckpt", help="Training checkpoint (.pt) written by `gbev train`."),
-    out: Optional[Path] = typer.Option(
-        None, "--out", help="Model directory to write (default: <ckpt stem>_onnx/ next to the checkpoint)."
-    ),
-    opset: int = typer.Option(DEFAULT_OPSET, "--opset", help="ONNX opset of both graphs (18..23)."),
-    force: bool = typer.Option(False, "--force", help="Replace an existing model directory."),
+    ckpt: Annotated[Path, typer.Option("--ckpt", help="Training checkpoint (.pt) written by `gbev train`.")],
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out", help="Model directory to write (default: <ckpt stem>_onnx/ next to the checkpoint)."
+        ),
+    ] = None,
+    opset: Annotated[
+        int, typer.Option("--opset", help="ONNX opset of both graphs (18..23).")
+    ] = DEFAULT_OPSET,
+    force: Annotated[
+        bool, typer.Option("--force", metavar="", help="Replace an existing model directory.")
+    ] = False,
 ) -> None:
     """Export generator.onnx + head.onnx + manifest.json, checked against torch with ONNX Runtime."""
     try:

@@ -3,33 +3,78 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Annotated
 
 import typer
 
 
+# Boolean flags get metavar="": typer's rich help would otherwise give them a <bool> type column.
 def nuscenes_to_scene_dir(
-    dataroot: str = typer.Option(..., "--dataroot", "--data", help="nuScenes data root (also accepted as nuscenes:/path)."),
-    out: Path = typer.Option(..., "--out", "-o", help="Folder to receive one scene dir per nuScenes scene."),
-    version: str = typer.Option("v1.0-trainval", "--version", help="Version folder: v1.0-trainval, v1.0-mini, ..."),
-    split: Optional[str] = typer.Option(None, "--split", help="train, val (mini_train / mini_val on v1.0-mini), a name in <version>/splits.json, or all [default: all]."),
-    scenes: Optional[str] = typer.Option(None, "--scenes", help="Comma-separated scene names (overrides --split)."),
-    scale: float = typer.Option(1.0, "--scale", help="Image scale in (0, 1]: 0.25 gives 400x225 like the synthetic world; K follows exactly."),
-    grid_extent: float = typer.Option(50.0, "--grid-extent", help="BeV ground truth covers x, y in [-E, E] metres."),
-    grid_res: float = typer.Option(0.5, "--grid-res", help="BeV cell size in metres."),
-    ref_channel: str = typer.Option("LIDAR_TOP", "--ref-channel", help="Sensor whose keyframe ego pose is the BeV frame."),
-    map_layers: bool = typer.Option(True, "--map/--no-map", help="Drivable area and lane boundaries from the map expansion."),
-    road_edges: bool = typer.Option(True, "--road-edges/--no-road-edges", help="Lane boundaries include the drivable area's edge."),
-    depth: bool = typer.Option(True, "--depth/--no-depth", help="Sparse LIDAR_TOP depth maps in the ground truth."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace scene dirs that already exist under OUT."),
+    dataroot: Annotated[
+        str,
+        typer.Option("--dataroot", "--data", help="nuScenes data root (also accepted as nuscenes:/path)."),
+    ],
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Folder to receive one scene dir per nuScenes scene.")
+    ],
+    version: Annotated[
+        str, typer.Option("--version", help="Version folder: v1.0-trainval, v1.0-mini, ...")
+    ] = "v1.0-trainval",
+    split: Annotated[
+        str | None,
+        typer.Option(
+            "--split",
+            help="train, val (mini_train / mini_val on v1.0-mini), a name in <version>/splits.json, or all [default: all].",
+        ),
+    ] = None,
+    scenes: Annotated[
+        str | None, typer.Option("--scenes", help="Comma-separated scene names (overrides --split).")
+    ] = None,
+    scale: Annotated[
+        float,
+        typer.Option(
+            "--scale",
+            help="Image scale in (0, 1]: 0.25 gives 400x225 like the synthetic world; K follows exactly.",
+        ),
+    ] = 1.0,
+    grid_extent: Annotated[
+        float, typer.Option("--grid-extent", help="BeV ground truth covers x, y in [-E, E] metres.")
+    ] = 50.0,
+    grid_res: Annotated[float, typer.Option("--grid-res", help="BeV cell size in metres.")] = 0.5,
+    ref_channel: Annotated[
+        str, typer.Option("--ref-channel", help="Sensor whose keyframe ego pose is the BeV frame.")
+    ] = "LIDAR_TOP",
+    map_layers: Annotated[
+        bool,
+        typer.Option(
+            "--map/--no-map", metavar="", help="Drivable area and lane boundaries from the map expansion."
+        ),
+    ] = True,
+    road_edges: Annotated[
+        bool,
+        typer.Option(
+            "--road-edges/--no-road-edges",
+            metavar="",
+            help="Lane boundaries include the drivable area's edge.",
+        ),
+    ] = True,
+    depth: Annotated[
+        bool,
+        typer.Option(
+            "--depth/--no-depth", metavar="", help="Sparse LIDAR_TOP depth maps in the ground truth."
+        ),
+    ] = True,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", metavar="", help="Replace scene dirs that already exist under OUT.")
+    ] = False,
 ) -> None:
     """Convert nuScenes keyframe samples into scene dirs, so `gbev infer`, `train` and `eval` can read them."""
-    from gaussianbev.runtime.bev_grid import BevGrid
-    from gaussianbev.runtime.errors import UserError
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from gaussianbev.nuscenes.adapter import NuScenesFrames
     from gaussianbev.nuscenes.convert import convert_to_scene_dirs
+    from gaussianbev.runtime.bev_grid import BevGrid
+    from gaussianbev.runtime.errors import UserError
 
     try:
         grid = BevGrid(-grid_extent, grid_extent, -grid_extent, grid_extent, grid_res)

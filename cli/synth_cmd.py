@@ -3,28 +3,52 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
 
+# Boolean flags get metavar="": typer's rich help would otherwise give them a <bool> type column.
 def synth(
-    out: Path = typer.Option(..., "--out", "-o", help="Scene dir to create (must not exist or be empty)."),
-    frames: int = typer.Option(200, "--frames", "-n", help="Number of frames to generate."),
-    seed: int = typer.Option(0, "--seed", "-s", help="Random seed: the same seed gives byte-identical output."),
-    width: int = typer.Option(400, "--width", help="Image width in pixels (K scales with it)."),
-    height: int = typer.Option(225, "--height", help="Image height in pixels."),
-    grid_extent: float = typer.Option(50.0, "--grid-extent", help="BeV ground truth covers x, y in [-E, E] metres."),
-    grid_res: float = typer.Option(0.5, "--grid-res", help="BeV cell size in metres."),
-    preview: bool = typer.Option(False, "--preview", help="Also write OUT/preview.png: frame 0's cameras beside its BeV ground truth."),
-    boxes: bool = typer.Option(False, "--boxes", help="Draw the ground-truth boxes on the preview's camera images."),
-    workers: int = typer.Option(1, "--workers", "-j", help="Worker processes (output does not depend on it)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing scene dir at OUT."),
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Scene dir to create (must not exist or be empty).")
+    ],
+    frames: Annotated[int, typer.Option("--frames", "-n", help="Number of frames to generate.")] = 200,
+    seed: Annotated[
+        int, typer.Option("--seed", "-s", help="Random seed: the same seed gives byte-identical output.")
+    ] = 0,
+    width: Annotated[int, typer.Option("--width", help="Image width in pixels (K scales with it).")] = 400,
+    height: Annotated[int, typer.Option("--height", help="Image height in pixels.")] = 225,
+    grid_extent: Annotated[
+        float, typer.Option("--grid-extent", help="BeV ground truth covers x, y in [-E, E] metres.")
+    ] = 50.0,
+    grid_res: Annotated[float, typer.Option("--grid-res", help="BeV cell size in metres.")] = 0.5,
+    preview: Annotated[
+        bool,
+        typer.Option(
+            "--preview",
+            metavar="",
+            help="Also write OUT/preview.png: frame 0's cameras beside its BeV ground truth.",
+        ),
+    ] = False,
+    boxes: Annotated[
+        bool,
+        typer.Option(
+            "--boxes", metavar="", help="Draw the ground-truth boxes on the preview's camera images."
+        ),
+    ] = False,
+    workers: Annotated[
+        int, typer.Option("--workers", "-j", help="Worker processes (output does not depend on it).")
+    ] = 1,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", metavar="", help="Replace an existing scene dir at OUT.")
+    ] = False,
 ) -> None:
     """Generate synthetic multi-camera driving frames with BeV ground truth."""
-    from gaussianbev.runtime.bev_grid import BevGrid
-    from gaussianbev.runtime.errors import UserError
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+    from gaussianbev.runtime.bev_grid import BevGrid
+    from gaussianbev.runtime.errors import UserError
     from gaussianbev.synth import SynthParams, generate_scene_dir
     from gaussianbev.synth.preview import write_preview
 

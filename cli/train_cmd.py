@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Annotated
 
 import typer
 
@@ -12,7 +12,7 @@ from gaussianbev.runtime.errors import UserError
 TORCH_MISSING = "gbev train needs torch: pip install 'gaussianbev[train]'"
 
 
-def _input_size(value: Optional[str]) -> Optional[tuple[int, int]]:
+def _input_size(value: str | None) -> tuple[int, int] | None:
     if value is None:
         return None
     try:
@@ -24,39 +24,140 @@ def _input_size(value: Optional[str]) -> Optional[tuple[int, int]]:
     return h, w
 
 
+# Boolean flags get metavar="": typer's rich help would otherwise give them a <bool> type column.
 def train(
-    data: Path = typer.Option(..., "--data", help="Training scene dir (or a folder of scene dirs) with gt/."),
-    out: Path = typer.Option(..., "--out", help="Run directory: last.pt, best.pt, metrics.jsonl, config.json."),
-    preset: str = typer.Option("tiny", "--preset", help="Model preset: tiny (CPU-sized) or paper."),
-    val_data: Optional[Path] = typer.Option(None, "--val-data", help="Validation scene dir for periodic IoU and best.pt."),
-    steps: Optional[int] = typer.Option(None, "--steps", help="Total optimizer steps (overrides --epochs)."),
-    epochs: Optional[int] = typer.Option(None, "--epochs", help="Epochs over --data [default: 20 when --steps is not given]."),
-    batch_size: int = typer.Option(4, "--batch-size", help="Frames per step and process."),
-    lr: float = typer.Option(3e-4, "--lr", help="Peak learning rate of the one-cycle schedule (AdamW)."),
-    weight_decay: float = typer.Option(1e-7, "--weight-decay", help="AdamW weight decay."),
-    workers: int = typer.Option(0, "--workers", help="DataLoader worker processes (0 = load in the main process)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of weights, data order and augmentation."),
-    resume: bool = typer.Option(False, "--resume", help="Continue from OUT/last.pt (schedule, data order, RNG restored)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Start afresh even if OUT holds a checkpoint."),
-    val_every: int = typer.Option(500, "--val-every", help="Steps between validations and checkpoints."),
-    log_every: int = typer.Option(10, "--log-every", help="Steps between metrics.jsonl lines."),
-    stop_after: Optional[int] = typer.Option(None, "--stop-after", help="Stop (checkpointed) after this many total steps; continue with --resume."),
-    backbone_weights: Optional[Path] = typer.Option(None, "--backbone-weights", help="torchvision state dict (.pth) to initialise the image backbone."),
-    threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads per process."),
-    device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda [default: cuda when available]."),
-    augment: bool = typer.Option(True, "--augment/--no-augment", help="Image (scale, crop, flip) and BeV (rotation, translation) augmentation."),
-    min_visibility: int = typer.Option(0, "--min-visibility", help="Ignore objects with a visibility token below this (2 = 'visibility > 40 %') in loss and validation."),
-    input_size: Optional[str] = typer.Option(None, "--input-size", help="Network input HxW, multiples of 8 [default: the preset's]."),
-    bev_range: Optional[float] = typer.Option(None, "--bev-range", help="Half-size of the square BeV grid in metres [default: the preset's]."),
-    bev_backbone: Optional[bool] = typer.Option(None, "--bev-backbone/--no-bev-backbone", help="Ablation: LSS BeV backbone before the heads."),
-    rotation_head: Optional[bool] = typer.Option(None, "--rotation-head/--no-rotation-head", help="Ablation: predicted gaussian rotations."),
-    offset_head: Optional[bool] = typer.Option(None, "--offset-head/--no-offset-head", help="Ablation: predicted 3D offsets."),
-    depth_supervision: Optional[bool] = typer.Option(None, "--depth-supervision/--no-depth-supervision", help="Ablation: the depth loss."),
-    early_supervision: Optional[bool] = typer.Option(None, "--early-supervision/--no-early-supervision", help="Ablation: early BeV heads and their loss."),
-    lambda_depth: Optional[float] = typer.Option(None, "--lambda-depth", help="Weight of the depth loss."),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
-    version: str = typer.Option("v1.0-trainval", "--version", help="nuScenes version, for --data nuscenes:/root (v1.0-trainval, v1.0-mini)."),
-    split: str = typer.Option("train", "--split", help="nuScenes split of --data (train, val, all, ...); --val-data uses 'val'."),
+    data: Annotated[
+        Path, typer.Option("--data", help="Training scene dir (or a folder of scene dirs) with gt/.")
+    ],
+    out: Annotated[
+        Path, typer.Option("--out", help="Run directory: last.pt, best.pt, metrics.jsonl, config.json.")
+    ],
+    preset: Annotated[
+        str, typer.Option("--preset", help="Model preset: tiny (CPU-sized) or paper.")
+    ] = "tiny",
+    val_data: Annotated[
+        Path | None, typer.Option("--val-data", help="Validation scene dir for periodic IoU and best.pt.")
+    ] = None,
+    steps: Annotated[
+        int | None, typer.Option("--steps", help="Total optimizer steps (overrides --epochs).")
+    ] = None,
+    epochs: Annotated[
+        int | None,
+        typer.Option("--epochs", help="Epochs over --data [default: 20 when --steps is not given]."),
+    ] = None,
+    batch_size: Annotated[int, typer.Option("--batch-size", help="Frames per step and process.")] = 4,
+    lr: Annotated[
+        float, typer.Option("--lr", help="Peak learning rate of the one-cycle schedule (AdamW).")
+    ] = 3e-4,
+    weight_decay: Annotated[float, typer.Option("--weight-decay", help="AdamW weight decay.")] = 1e-7,
+    workers: Annotated[
+        int, typer.Option("--workers", help="DataLoader worker processes (0 = load in the main process).")
+    ] = 0,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of weights, data order and augmentation.")] = 0,
+    resume: Annotated[
+        bool,
+        typer.Option(
+            "--resume", metavar="", help="Continue from OUT/last.pt (schedule, data order, RNG restored)."
+        ),
+    ] = False,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", metavar="", help="Start afresh even if OUT holds a checkpoint.")
+    ] = False,
+    val_every: Annotated[
+        int, typer.Option("--val-every", help="Steps between validations and checkpoints.")
+    ] = 500,
+    log_every: Annotated[int, typer.Option("--log-every", help="Steps between metrics.jsonl lines.")] = 10,
+    stop_after: Annotated[
+        int | None,
+        typer.Option(
+            "--stop-after", help="Stop (checkpointed) after this many total steps; continue with --resume."
+        ),
+    ] = None,
+    backbone_weights: Annotated[
+        Path | None,
+        typer.Option(
+            "--backbone-weights", help="torchvision state dict (.pth) to initialise the image backbone."
+        ),
+    ] = None,
+    threads: Annotated[int | None, typer.Option("--threads", help="torch CPU threads per process.")] = None,
+    device: Annotated[
+        str | None, typer.Option("--device", help="cpu or cuda [default: cuda when available].")
+    ] = None,
+    augment: Annotated[
+        bool,
+        typer.Option(
+            "--augment/--no-augment",
+            metavar="",
+            help="Image (scale, crop, flip) and BeV (rotation, translation) augmentation.",
+        ),
+    ] = True,
+    min_visibility: Annotated[
+        int,
+        typer.Option(
+            "--min-visibility",
+            help="Ignore objects with a visibility token below this (2 = 'visibility > 40 %') in loss and validation.",
+        ),
+    ] = 0,
+    input_size: Annotated[
+        str | None,
+        typer.Option("--input-size", help="Network input HxW, multiples of 8 [default: the preset's]."),
+    ] = None,
+    bev_range: Annotated[
+        float | None,
+        typer.Option(
+            "--bev-range", help="Half-size of the square BeV grid in metres [default: the preset's]."
+        ),
+    ] = None,
+    bev_backbone: Annotated[
+        bool | None,
+        typer.Option(
+            "--bev-backbone/--no-bev-backbone",
+            metavar="",
+            help="Ablation: LSS BeV backbone before the heads.",
+        ),
+    ] = None,
+    rotation_head: Annotated[
+        bool | None,
+        typer.Option(
+            "--rotation-head/--no-rotation-head", metavar="", help="Ablation: predicted gaussian rotations."
+        ),
+    ] = None,
+    offset_head: Annotated[
+        bool | None,
+        typer.Option("--offset-head/--no-offset-head", metavar="", help="Ablation: predicted 3D offsets."),
+    ] = None,
+    depth_supervision: Annotated[
+        bool | None,
+        typer.Option(
+            "--depth-supervision/--no-depth-supervision", metavar="", help="Ablation: the depth loss."
+        ),
+    ] = None,
+    early_supervision: Annotated[
+        bool | None,
+        typer.Option(
+            "--early-supervision/--no-early-supervision",
+            metavar="",
+            help="Ablation: early BeV heads and their loss.",
+        ),
+    ] = None,
+    lambda_depth: Annotated[
+        float | None, typer.Option("--lambda-depth", help="Weight of the depth loss.")
+    ] = None,
+    progress: Annotated[
+        bool, typer.Option("--progress/--no-progress", metavar="", help="Show a progress bar.")
+    ] = True,
+    version: Annotated[
+        str,
+        typer.Option(
+            "--version", help="nuScenes version, for --data nuscenes:/root (v1.0-trainval, v1.0-mini)."
+        ),
+    ] = "v1.0-trainval",
+    split: Annotated[
+        str,
+        typer.Option(
+            "--split", help="nuScenes split of --data (train, val, all, ...); --val-data uses 'val'."
+        ),
+    ] = "train",
 ) -> None:
     """Train a model; the same command runs data-parallel under torchrun (gloo on CPU, nccl on GPU)."""
     try:
@@ -65,7 +166,8 @@ def train(
         raise UserError(TORCH_MISSING) from None
     from gaussianbev.config import get_preset
     from gaussianbev.runtime.bev_grid import BevGrid
-    from gaussianbev.train import TrainOptions, train as run_training
+    from gaussianbev.train import TrainOptions
+    from gaussianbev.train import train as run_training
 
     over: dict = {}
     hw = _input_size(input_size)
