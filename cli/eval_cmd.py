@@ -102,22 +102,18 @@ def _eval_runtime(model: Path | None, data: Path, min_visibility: int, threshold
                   threads: int | None, json_out: Path | None) -> None:
     from rich.progress import Progress
 
-    from gaussianbev.cli.infer_cmd import default_model_dir
     from gaussianbev.runtime.evaluation import evaluate_pipeline, frames_with_gt
     from gaussianbev.runtime.fileio import atomic_write_bytes
     from gaussianbev.runtime.pipeline import Pipeline
 
-    model = model or default_model_dir()
-    if model is None:
-        raise UserError("no default model is shipped in this install; pass --model DIR or --ckpt FILE")
-    pipe = Pipeline(model, threads=threads, splat=splat, threshold=threshold)
-    total = len(frames_with_gt(data))
+    pipe = Pipeline.open(model, threads=threads, splat=splat, threshold=threshold)
+    source = frames_with_gt(data)
     with Progress(transient=True) as p:
-        task = p.add_task("evaluating", total=total)
-        res = evaluate_pipeline(pipe, data, min_visibility, threshold, progress=lambda n: p.advance(task, n))
-    res.update({"model": str(model), "preset": pipe.manifest.config.get("name")})
+        task = p.add_task("evaluating", total=len(source))
+        res = evaluate_pipeline(pipe, source, min_visibility, threshold, progress=lambda n: p.advance(task, n))
+    res.update({"data": str(data), "model": str(pipe.model_dir), "preset": pipe.manifest.config.get("name")})
     vis = f", visibility >= {min_visibility}" if min_visibility > 1 else ""
-    print_iou_table(res, f"{model} on {data} ({res['frames']} frames, threshold {threshold}{vis}, runtime)")
+    print_iou_table(res, f"{pipe.model_dir} on {data} ({res['frames']} frames, threshold {threshold}{vis}, runtime)")
     if json_out is not None:
         atomic_write_bytes(json_out, (json.dumps(_json_safe(res), indent=2) + "\n").encode())
 

@@ -3,13 +3,14 @@
 Latency numbers from a shared or throttled machine drift, so everything here reports distributions
 (min / p50 / p90 / p99 / mean / max over n samples) rather than one mean, records the load average
 beside them, and a comparison interleaves its two contenders iteration by iteration so drift hits
-both alike. `pipeline_bench` times `Pipeline.run_frame` (images read from disk and decoded every
+both alike. `pipeline_bench` drains `Pipeline.stream` (images read from disk and decoded every
 iteration); `splat_bench` times splatter backends on the canonical workload against the
 matmul-rate bound of `splat.workload`.
 """
 
 from __future__ import annotations
 
+import itertools
 import os
 import platform
 import resource
@@ -19,9 +20,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import UserError
+from .errors import ParameterError, UserError
+from .frames import FrameSource, open_source
 from .ort_session import physical_cores
-from .pipeline import STAGES, Pipeline, Timings
+from .pipeline import Pipeline
+from .result import STAGES
 from .scene_format import SceneDir
 from .splat import numba_available, resolve_splat, set_splat_threads  # noqa: F401 - resolve/set re-exported for the CLI
 from .splat.workload import bound_rate, bound_seconds, canonical_workload, time_backend
@@ -94,15 +97,15 @@ class Loop:
 
     def __post_init__(self):
         if self.warmup < 0:
-            raise UserError(f"--warmup must be >= 0, got {self.warmup}")
+            raise ParameterError("warmup", f"{{name}} must be >= 0, got {self.warmup}")
         if self.iters is not None and self.duration is not None:
-            raise UserError("give --iters or --duration, not both")
+            raise ParameterError("iters", "give {name} or --duration, not both")
         if self.iters is None and self.duration is None:
             self.iters = 10
         if self.iters is not None and self.iters < 1:
-            raise UserError(f"--iters must be >= 1, got {self.iters}")
+            raise ParameterError("iters", f"{{name}} must be >= 1, got {self.iters}")
         if self.duration is not None and not self.duration > 0:
-            raise UserError(f"--duration must be > 0 seconds, got {self.duration}")
+            raise ParameterError("duration", f"{{name}} must be > 0 seconds, got {self.duration}")
 
     def run(self, step: Callable[[int], None]) -> int:
         """Call step(i) for the warm-up (i < 0) and the measured iterations (i >= 0); returns their count."""
@@ -119,42 +122,45 @@ class Loop:
 @dataclass
 class PipelineSamples:
     stages: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in STAGES})
-    e2e: list[float] = field(default_factory=list)  # wall time of run_frame (decode .. postprocess)
+    e2e: list[float] = field(default_factory=list)  # wall time of one streamed frame (decode .. postprocess)
     torch: list[float] = field(default_factory=list)  # decode + preprocess + torch eager forward
     last: object = None  # the last BevResult
     torch_probs: np.ndarray | None = None
 
 
-def pipeline_bench(pipe: Pipeline, scene: SceneDir, loop: Loop,
+def pipeline_bench(pipe: Pipeline, source: SceneDir | FrameSource, loop: Loop,
                    torch_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None) -> PipelineSamples:
-    """Time `pipe.run_frame` over the scene's frames (cycled); with `torch_fn`, interleave it.
+    """Drain `pipe.stream` over the source's frames (cycled, decoded inline so decode is timed each
+    iteration); with `torch_fn`, interleave it.
 
     The torch side of an iteration decodes the same frame with the same code and preprocesses it
     with the same function, then calls torch_fn(images, K, cam2ego) -> probs: both sides are timed
     end to end from the files on disk.
     """
-    frames = scene.frame_ids
-    if not frames:
-        raise UserError(f"{scene.root}: scene dir has no frames")
+    src = open_source(source)
+    n = len(src)
+    if not n:
+        raise UserError(f"{getattr(src, 'root', source)}: scene dir has no frames")
     s = PipelineSamples()
+    frames = pipe.stream(src, frames=(i % n for i in itertools.count(-loop.warmup)), workers=0)
 
     def step(i: int) -> None:
-        fid = frames[i % len(frames)]
-        t = Timings()
         t0 = time.perf_counter()
-        result = pipe.run_frame(scene, fid, t)
+        fr = next(frames)
         e2e = time.perf_counter() - t0
+        if not fr.ok:
+            raise UserError(f"frame {fr.frame_id}: {fr.error}")
         if torch_fn is not None:
             t1 = time.perf_counter()
-            x, k, cam2ego = pipe.preprocess(scene.load_images(fid), scene.calib)
+            x, k, cam2ego = pipe.preprocess(src.load_images(fr.index), src.calib(fr.index))
             probs = torch_fn(x, k, cam2ego)
             t_torch = time.perf_counter() - t1
         if i < 0:
             return
         for name in STAGES:
-            s.stages[name].append(t[name])
+            s.stages[name].append(fr.timings[name])
         s.e2e.append(e2e)
-        s.last = result
+        s.last = fr.result
         if torch_fn is not None:
             s.torch.append(t_torch)
             s.torch_probs = probs
@@ -215,3 +221,54 @@ def splat_bench(backends: list[str], loop: Loop, seed: int = 0, rate_seconds: fl
             "target_ratio": SPLAT_TARGETS.get(name), "met": t["p50"] / (bound * 1e3) <= SPLAT_TARGETS.get(name, float("inf")),
         }
     return out
+
+
+def base_report(command: list[str]) -> dict:
+    """Fields every bench report starts with: format, the command, the time, the machine."""
+    return {"format": JSON_FORMAT, "command": list(command), "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "machine": machine_info()}
+
+
+def pipeline_bench_report(pipe: Pipeline, scene: SceneDir, loop: Loop, command: list[str], weights: str = "checkpoint",
+                          scene_label: str | None = None, torch_fn=None, torch_meta: dict | None = None) -> dict:
+    """The `gaussianbev-bench/1` pipeline report: time the pipeline (and torch_fn, interleaved) on `scene`.
+
+    `weights` says where the model's weights come from ("checkpoint", "random"); `torch_meta` is merged
+    into the report's `torch` section (threads, checkpoint, what it measures).
+    """
+    splat_threads = set_splat_threads(pipe.splat_backend, pipe.threads)
+    samples = pipeline_bench(pipe, scene, loop, torch_fn)
+    res = samples.last
+    cam = scene.calib.cameras[0]
+    m = pipe.manifest
+    rep = {
+        **base_report(command),
+        "kind": "pipeline",
+        "model": {"dir": str(pipe.model_dir), "preset": m.config.get("name", "?"), "weights": weights,
+                  "input_hw": list(pipe.input_hw), "cameras": len(scene.calib.cameras), "camera_wh": [cam.width, cam.height],
+                  "gaussians": res.num_gaussians, "embed_dim": m.embed_dim, "bev_hw": list(m.bev_grid.shape),
+                  "backbone": m.config.get("backbone")},
+        "settings": {"provider": pipe.session_config.provider, "providers": list(pipe.providers), "threads": pipe.threads,
+                     "splat_threads": splat_threads, "splat": pipe.splat_backend,
+                     "allow_spinning": pipe.session_config.allow_spinning, "warmup": loop.warmup, "iters": loop.iters,
+                     "duration": loop.duration, "decode": "images read from disk and decoded every iteration (page-cached reads)",
+                     "scene": scene_label or str(scene.root), "frames": len(scene.frame_ids)},
+        **pipeline_report(samples),
+        "splat_stats": res.splat_stats,
+        "peak_rss_mib": peak_rss_mib(),
+    }
+    if "torch" in rep and torch_meta:
+        rep["torch"].update(torch_meta)
+    return rep
+
+
+def splat_bench_report(backends: list[str], loop: Loop, command: list[str], seed: int = 0,
+                       threads: int | None = None) -> dict:
+    """The `gaussianbev-bench/1` splat-only report: `splat_bench` of each backend plus settings and RSS."""
+    n_threads = threads or physical_cores()
+    splat_threads = set_splat_threads("numba", n_threads) if "numba" in backends else None
+    rep = {**base_report(command), "kind": "splat-only",
+           "settings": {"warmup": loop.warmup, "iters": loop.iters, "duration": loop.duration, "splat_threads": splat_threads},
+           **splat_bench(backends, loop, seed=seed, threads=n_threads)}
+    rep["peak_rss_mib"] = peak_rss_mib()
+    return rep

@@ -2,8 +2,9 @@
 
 Same protocol as `gaussianbev.evaluate` (threshold on probabilities, intersection and union summed
 over the split, low-visibility object pixels ignored), with the ground truth handled by the same
-`gt_utils.crop_gt` / `metrics.visibility_ignore_mask`, so the torch and runtime figures are
-comparable to the last pixel.
+`gt_utils.crop_gt` / `gt_utils.valid_mask`, so the torch and runtime figures are comparable to the
+last pixel. `Evaluator` scores the frames of a `Pipeline.stream(..., with_gt=True)`; `gbev eval` and
+`gbev demo` both drain one.
 """
 
 from __future__ import annotations
@@ -11,67 +12,62 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 
-from .bev_grid import CLASSES
+from .bev_grid import BevGrid
 from .errors import UserError
-from .gt_utils import crop_gt
-from .metrics import IoUAccumulator, visibility_ignore_mask
+from .frames import FrameSource, SceneFrames
+from .gt_utils import crop_gt, valid_mask
+from .metrics import IoUAccumulator
 from .pipeline import Pipeline
-from .scene_format import SceneDir, find_scene_dirs
+from .result import FrameResult
 
 
-@dataclass
-class FrameRef:
-    scene: SceneDir
-    frame_id: str
-
-    @property
-    def name(self) -> str:
-        return f"{self.scene.root.name}/{self.frame_id}"
-
-
-def frames_with_gt(data: str | os.PathLike) -> list[FrameRef]:
+def frames_with_gt(data: str | os.PathLike) -> SceneFrames:
     """Every frame that has ground truth, over one scene dir or a folder of them, in sorted order."""
-    refs = [FrameRef(s, f) for s in map(SceneDir, find_scene_dirs(data)) for f in s.frame_ids if s.has_gt(f)]
-    if not refs:
+    src = SceneFrames(data, require_gt=True, strict=True, qualified=True)
+    if not len(src):
         raise UserError(f"{data}: no frames with ground truth (gt/<frame>.npz)")
-    return refs
+    return src
 
 
-def valid_mask(gt_cropped: dict[str, np.ndarray], min_visibility: int, where: str) -> np.ndarray:
-    """(4, H, W) bool: pixels that count (inside the ground truth, not a filtered low-visibility object)."""
-    valid = np.broadcast_to(gt_cropped["inside"][None], (len(CLASSES),) + gt_cropped["inside"].shape).copy()
-    if min_visibility > 1:
-        if "visibility" not in gt_cropped:
-            raise UserError(f"{where}: no 'visibility' map, needed for --min-visibility {min_visibility}")
-        valid &= ~visibility_ignore_mask(gt_cropped["visibility"], min_visibility)
-    return valid
+class Evaluator:
+    """Accumulates IoU counts of streamed frames against their ground truth on the model grid."""
+
+    def __init__(self, source: FrameSource, grid: BevGrid, min_visibility: int = 0, threshold: float = 0.5):
+        self.source, self.grid, self.min_visibility = source, grid, int(min_visibility)
+        self.acc = IoUAccumulator(threshold=threshold)
+
+    def add(self, fr: FrameResult) -> dict[str, np.ndarray]:
+        """Count one frame (from a `with_gt` stream); returns its ground truth cropped to the grid.
+        A frame that failed is a UserError: IoU over a silently smaller split would mislead."""
+        if not fr.ok:
+            raise UserError(f"frame {fr.frame_id}: {fr.error}")
+        where = self.source.gt_where(fr.index)
+        gt = crop_gt(fr.gt, self.grid, where)
+        self.acc.update(fr.result.probs, gt["masks"], ~valid_mask(gt, self.min_visibility, where))
+        return gt
 
 
 def evaluate_pipeline(
     pipeline: Pipeline,
-    data: str | os.PathLike,
+    data: str | os.PathLike | FrameSource,
     min_visibility: int = 0,
     threshold: float = 0.5,
     progress: Callable[[int], None] | None = None,
+    workers: int = 2,
 ) -> dict:
     """`IoUAccumulator.result()` of the pipeline over `data`, plus frames/s of the whole loop."""
-    refs = frames_with_gt(data)
-    acc = IoUAccumulator(threshold=threshold)
+    source = data if isinstance(data, FrameSource) else frames_with_gt(data)
+    ev = Evaluator(source, pipeline.grid, min_visibility, threshold)
     t0 = time.perf_counter()
-    for ref in refs:
-        result = pipeline.run_frame(ref.scene, ref.frame_id)
-        where = str(ref.scene.gt_path(ref.frame_id))
-        gt = crop_gt(ref.scene.load_gt(ref.frame_id), pipeline.grid, where)
-        valid = valid_mask(gt, min_visibility, where)
-        acc.update(result.probs, gt["masks"], ~valid)
+    for fr in pipeline.stream(source, with_gt=True, workers=workers):
+        ev.add(fr)
         if progress is not None:
             progress(1)
-    res = acc.result()
+    res = ev.acc.result()
     elapsed = time.perf_counter() - t0
     res.update({"data": str(data), "min_visibility": int(min_visibility), "seconds": elapsed,
-                "frames_per_second": len(refs) / elapsed if elapsed > 0 else float("nan")})
+                "frames_per_second": len(source) / elapsed if elapsed > 0 else float("nan")})
     return res

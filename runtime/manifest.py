@@ -47,9 +47,13 @@ _REQUIRED = (
 )
 
 
+CONTRACT_CONSTANTS = ("ALPHA_MAX", "ALPHA_MIN", "EIG_FLOOR", "LOWPASS", "RADIUS_SIGMAS", "T_MIN")
+
+
 def rasterizer_constants() -> dict[str, float]:
-    """The splatting contract's constants (`splat.contract`), as the manifest records them."""
-    return {k: float(v) for k, v in sorted(vars(contract).items()) if k.isupper() and isinstance(v, (int, float))}
+    """The splatting contract's constants (`splat.contract`) that define the function a model was trained
+    with, as the manifest records them (implementation details such as record columns are not among them)."""
+    return {k: float(getattr(contract, k)) for k in sorted(CONTRACT_CONSTANTS)}
 
 
 class ModelDirError(UserError):

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from gaussianbev.cli.infer_cmd import default_model_dir
+from gaussianbev.runtime.options import default_model_dir
 from gaussianbev.cli.main import app
 from gaussianbev.runtime.manifest import read_manifest
 

@@ -1,0 +1,95 @@
+"""Tables of `gbev bench` reports for people (the reports themselves are built in `runtime/bench.py`)."""
+
+from __future__ import annotations
+
+from gaussianbev.runtime.result import STAGES
+
+
+def _fmt_stats(st: dict) -> list[str]:
+    return [f"{st[k]:.1f}" for k in ("min", "p50", "p90", "p99", "mean")]
+
+
+def print_pipeline(console, rep: dict) -> None:
+    from rich.table import Table
+
+    m, st = rep["model"], rep["settings"]
+    weights = "RANDOM weights (timing is real; masks are meaningless)" if m["weights"] == "random" else f"weights: {m['weights']}"
+    table = Table(title=f"gbev bench: {m['preset']} preset, {weights}", title_justify="left")
+    for col in ("stage", "min ms", "p50 ms", "p90 ms", "p99 ms", "mean ms", "share"):
+        table.add_column(col, justify="left" if col == "stage" else "right")
+    total = rep["e2e"]["mean"]
+    for name in STAGES:
+        s = rep["stages"][name]
+        table.add_row(name, *_fmt_stats(s), f"{100 * s['mean'] / total:.0f} %")
+    table.add_row("end to end", *_fmt_stats(rep["e2e"]), "100 %", style="bold")
+    table.add_row("compute (no decode)", *_fmt_stats(rep["compute"]), "")
+    if "torch" in rep:
+        table.add_row("torch eager e2e", *_fmt_stats(rep["torch"]["e2e"]), "", style="yellow")
+    console.print(table)
+    mach = rep["machine"]
+    rows = [
+        ("model", f"{m['dir']} ({m['preset']}, weights {m['weights']})"),
+        ("input", f"{m['cameras']} cameras {m['camera_wh'][0]}x{m['camera_wh'][1]} -> network {m['input_hw'][1]}x{m['input_hw'][0]}"),
+        ("gaussians", (f"{m['gaussians']:,} (C = {m['embed_dim']}), BeV {m['bev_hw'][0]}x{m['bev_hw'][1]}, "
+                       f"{rep['splat_stats'].get('pairs_composited', 0):,} pairs composited")),
+        ("provider", ", ".join(st["providers"])),
+        ("threads", f"ONNX Runtime {st['threads']}, splatter {st['splat_threads'] or '-'}"
+                    + (f", torch {rep['torch']['threads']}" if "torch" in rep else "")
+                    + f"; spinning {'on' if st['allow_spinning'] else 'off'}"),
+        ("splat backend", st["splat"]),
+        ("frames", f"{st['scene']}: {st['frames']} frame(s); decode = {st['decode']}"),
+        ("fps", f"{rep['fps']:.2f} (1000 / mean e2e), {rep['fps_p50']:.2f} at p50"),
+        ("peak RSS", f"{rep['peak_rss_mib']:.0f} MiB" + (" (includes the torch model)" if "torch" in rep else "")),
+        ("iterations", f"{rep['iterations']} measured after {st['warmup']} warm-up"),
+        ("machine", (f"{mach['cpu']}, {mach['physical_cores']} physical / {mach['logical_cores']} logical cores, "
+                     f"load avg {mach['load_avg_1_5_15']}")),
+    ]
+    for k, v in rows:
+        console.print(f"[bold]{k:>13}[/bold]  {v}", highlight=False)
+
+
+def print_splat(console, rep: dict) -> None:
+    from rich.table import Table
+
+    w = rep["workload"]
+    table = Table(title=f"gbev bench --splat-only: M = {w['gaussians']:,}, C = {w['channels']}, "
+                        f"{w['bev_hw'][0]}x{w['bev_hw'][1]} BeV at {w['resolution_m']} m, seed {w['seed']}, "
+                        f"{rep['threads']} thread(s)",
+                  title_justify="left")
+    for col in ("backend", "min ms", "p50 ms", "p90 ms", "p99 ms", "mean ms", "pairs P", "bound ms", "p50 / bound", "target"):
+        table.add_column(col, justify="left" if col == "backend" else "right")
+    for name, b in rep["backends"].items():
+        target = f"<= {b['target_ratio']:g} {'met' if b['met'] else 'MISSED'}" if b["target_ratio"] else "-"
+        table.add_row(name, *_fmt_stats(b["time"]), f"{b['pairs']:,}", f"{b['bound_ms']:.2f}", f"{b['ratio_p50']:.1f}", target)
+    console.print(table)
+    mach = rep["machine"]
+    console.print(f"bound = 2 P C / R for {rep['threads']} thread(s), R = {rep['matmul_gflops']:.1f} GFLOP/s "
+                  f"({rep['matmul_gflops_per_core']:.1f} per thread) = max(NumPy float32 matmul on {rep['matmul_threads']} "
+                  f"BLAS thread(s), as many as the splatter: {rep['matmul_gflops_measured']:.1f}; {rep['threads']} x the "
+                  f"1-thread rate {rep['matmul_gflops_1_thread']:.1f}), measured now; "
+                  f"{mach['cpu']}, {mach['physical_cores']} physical cores, load avg {mach['load_avg_1_5_15']}",
+                  highlight=False)
+    cpu = "; ".join(f"{n} {b['cpu']['p50']:.1f} ms = {b['cpu_ratio_p50']:.1f}x" for n, b in rep["backends"].items())
+    console.print(f"CPU time p50 against the 1-thread bound: {cpu}", highlight=False)
+    if rep["matmul_contended"]:
+        console.print(f"[yellow]note:[/yellow] multi-threaded BLAS ran under half the 1-thread rate per thread (busy "
+                      f"cores), so R is {rep['threads']} x the 1-thread rate; on busy cores the splat's wall time "
+                      f"suffers too: --threads 1 gives the cleanest figure", highlight=False)
+
+
+def pipeline_line(rep: dict) -> str:
+    """The one-line summary of a pipeline report."""
+    line = (f"{rep['model']['preset']}: end to end p50 {rep['e2e']['p50']:.1f} ms ({rep['fps']:.2f} fps), "
+            f"splat {rep['stages']['splat']['p50']:.1f} ms ({rep['settings']['splat']}), "
+            f"peak RSS {rep['peak_rss_mib']:.0f} MiB")
+    if "torch" in rep:
+        t = rep["torch"]
+        line += (f"; torch eager p50 {t['e2e']['p50']:.1f} ms: speedup {t['speedup_p50']:.2f}x at p50, "
+                 f"{t['speedup_mean']:.2f}x on means")
+    return line
+
+
+def splat_line(rep: dict) -> str:
+    """The one-line summary of a splat-only report."""
+    summary = "; ".join(f"{n} {b['time']['p50']:.1f} ms = {b['ratio_p50']:.1f}x the bound" for n, b in rep["backends"].items())
+    return f"splat-only, {rep['threads']} thread(s): {summary}"
