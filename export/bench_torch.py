@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from gaussianbev.runtime.errors import UserError
 
-from gaussianbev.checkpoint import load_checkpoint, save_checkpoint
+from gaussianbev.checkpoint import load_checkpoint, load_model, save_checkpoint
 from gaussianbev.config import get_preset
 from gaussianbev.model import build_model
 from gaussianbev.rasterizer import rasterize_bev
@@ -55,12 +55,7 @@ class TorchEager:
     """A checkpoint as a torch eager model that maps preprocessed arrays to class probabilities."""
 
     def __init__(self, ckpt: str | os.PathLike, threads: int):
-        cfg, state, _ = load_checkpoint(ckpt)
-        model = build_model(cfg)
-        try:
-            model.load_state_dict(state, strict=True)
-        except RuntimeError as e:
-            raise UserError(f"{ckpt}: weights do not fit the model its config describes ({str(e).splitlines()[0][:200]})") from None
+        model, cfg, _ = load_model(ckpt)
         torch.set_num_threads(int(threads))
         self.model = model.eval()
         self.cfg = cfg

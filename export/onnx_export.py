@@ -34,10 +34,9 @@ import torch
 from torch import nn
 
 from gaussianbev import __version__
-from gaussianbev.checkpoint import load_checkpoint
+from gaussianbev.checkpoint import load_model
 from gaussianbev.config import ModelConfig
 from gaussianbev.generator import GeneratorExport
-from gaussianbev.model import build_model
 from gaussianbev.runtime.errors import UserError
 from gaussianbev.runtime.manifest import (
     GENERATOR_FILE, GENERATOR_INPUTS, GENERATOR_OUTPUTS, HEAD_FILE, HEAD_INPUTS, HEAD_OUTPUTS, MANIFEST_NAME, InputSpec, Manifest,
@@ -114,15 +113,32 @@ class HeadExport(nn.Module):
         return seg, center, offset
 
 
-def _max_diffs(ours: list[np.ndarray], ref: list, names) -> dict[str, dict[str, float]]:
+def _max_diffs(ours: dict[str, np.ndarray], ref: dict[str, torch.Tensor], names) -> dict[str, dict[str, float]]:
+    """Differences output by output, matched by name: a reordered tuple cannot pass as a match."""
+    missing = [n for n in names if n not in ours or n not in ref]
+    if missing:
+        side = "ONNX Runtime" if missing[0] not in ours else "torch"
+        raise ExportError(f"output '{missing[0]}' is missing from the {side} outputs")
     out = {}
-    for name, a, r in zip(names, ours, ref):
-        r = r.detach().cpu().numpy()
+    for name in names:
+        a, r = ours[name], ref[name].detach().cpu().numpy()
         if a.shape != r.shape:
             raise ExportError(f"ONNX output '{name}' has shape {a.shape}, torch {r.shape}")
         out[name] = {"max_abs_diff": float(np.max(np.abs(a - r))) if a.size else 0.0,
                      "scale": float(np.max(np.abs(r))) if r.size else 0.0}
     return out
+
+
+def _check_graph_names(file: str, sess: ort.InferenceSession, inputs, outputs) -> None:
+    """The runtime feeds and fetches by these names, so the graph must carry exactly them, in order."""
+    for kind, want, got in (("inputs", inputs, [i.name for i in sess.get_inputs()]),
+                            ("outputs", outputs, [o.name for o in sess.get_outputs()])):
+        if list(got) != list(want):
+            raise ExportError(f"{file}: the exported graph's {kind} are {list(got)}, the runtime expects {list(want)}")
+
+
+def _run_named(sess: ort.InferenceSession, names, feeds: dict) -> dict[str, np.ndarray]:
+    return dict(zip(names, sess.run(list(names), feeds)))
 
 
 def _check_tolerance(graph: str, diffs: dict[str, dict[str, float]]) -> None:
@@ -178,7 +194,8 @@ def export_model(model, cfg: ModelConfig, out_dir: str | os.PathLike, opset: int
                 dynamic_shapes={"images": {0: n}, "k": {0: n}, "cam2ego": {0: n}}, external_data=False,
                 optimize=True, verbose=False,
             )
-            bev = model(images[None], k[None], cam2ego[None])["bev"]  # the torch rasterizer's map of the sample
+            ref_out = model(images[None], k[None], cam2ego[None])  # seg, center, offset by name, and the bev
+            bev = ref_out["bev"]  # the torch rasterizer's map of the sample
             log("exporting head.onnx")
             _quiet_export(
                 head, (bev,), str(tmp / HEAD_FILE), dynamo=True, opset_version=opset,
@@ -196,16 +213,19 @@ def export_model(model, cfg: ModelConfig, out_dir: str | os.PathLike, opset: int
         so.log_severity_level = 3
         gen_sess = ort.InferenceSession(str(tmp / GENERATOR_FILE), so, providers=["CPUExecutionProvider"])
         head_sess = ort.InferenceSession(str(tmp / HEAD_FILE), so, providers=["CPUExecutionProvider"])
+        _check_graph_names(GENERATOR_FILE, gen_sess, GENERATOR_INPUTS, GENERATOR_OUTPUTS)
+        _check_graph_names(HEAD_FILE, head_sess, HEAD_INPUTS, HEAD_OUTPUTS)
         parity: dict = {"rtol": RTOL, "atol": ATOL, "provider": "CPUExecutionProvider", "generator": {}}
         with torch.no_grad():
             for n_cam in CHECK_CAMERAS:
                 x, kk, tt = (images, k, cam2ego) if n_cam == TRACE_CAMERAS else sample_inputs(cfg, n_cam, seed=n_cam)
-                ours = gen_sess.run(list(GENERATOR_OUTPUTS), {"images": x.numpy(), "K": kk.numpy(), "cam2ego": tt.numpy()})
-                diffs = _max_diffs(ours, list(gen(x, kk, tt)), GENERATOR_OUTPUTS)
+                ours = _run_named(gen_sess, GENERATOR_OUTPUTS, {"images": x.numpy(), "K": kk.numpy(), "cam2ego": tt.numpy()})
+                ref = model.generator(x, kk, tt)[0]._asdict()  # the torch names, not the export tuple's order
+                diffs = _max_diffs(ours, ref, GENERATOR_OUTPUTS)
                 _check_tolerance(f"{GENERATOR_FILE} ({n_cam} cameras)", diffs)
                 parity["generator"][f"{n_cam}_cameras"] = diffs
-            ours = head_sess.run(list(HEAD_OUTPUTS), {"bev": bev.numpy()})
-            diffs = _max_diffs(ours, list(head(bev)), HEAD_OUTPUTS)
+            ours = _run_named(head_sess, HEAD_OUTPUTS, {"bev": bev.numpy()})
+            diffs = _max_diffs(ours, ref_out, HEAD_OUTPUTS)
             _check_tolerance(HEAD_FILE, diffs)
             parity["head"] = diffs
         del gen_sess, head_sess
@@ -248,18 +268,12 @@ def _move_into_place(tmp: Path, out_dir: Path) -> None:
 
 def export_checkpoint(ckpt: str | os.PathLike, out_dir: str | os.PathLike | None = None, opset: int = DEFAULT_OPSET,
                       force: bool = False, log=lambda msg: None) -> ExportReport:
-    """Load a checkpoint (CheckpointError for unusable files) and export it."""
+    """Load a checkpoint (CheckpointError for unusable files or weights that do not fit) and export it."""
     ckpt = Path(ckpt)
-    cfg, state, rest = load_checkpoint(ckpt)
+    model, cfg, rest = load_model(ckpt)
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(ckpt)
     if out_dir.exists() and not force:  # refuse before spending time on the export
         raise ExportError(f"{out_dir}: already exists (use --force to replace it)")
-    model = build_model(cfg)
-    try:
-        model.load_state_dict(state, strict=True)
-    except RuntimeError as e:
-        first = str(e).strip().splitlines()[0][:200]
-        raise ExportError(f"{ckpt}: weights do not fit the model its config describes ({first})") from None
     source = {"checkpoint": ckpt.name}
     if "step" in rest and isinstance(rest["step"], int):
         source["step"] = rest["step"]

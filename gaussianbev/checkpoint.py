@@ -9,10 +9,14 @@ from __future__ import annotations
 import io
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING, NamedTuple
 
 from .config import ModelConfig
 from .runtime.errors import UserError
 from .runtime.fileio import atomic_write_bytes
+
+if TYPE_CHECKING:
+    from .model import GaussianBeV
 
 CHECKPOINT_FORMAT = "gaussianbev-checkpoint/1"
 
@@ -55,3 +59,30 @@ def load_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> tuple
         raise CheckpointError(f"{path}: checkpoint has no model weights")
     rest = {k: v for k, v in payload.items() if k not in ("format", "config", "model")}
     return cfg, state, rest
+
+
+class LoadedModel(NamedTuple):
+    model: GaussianBeV  # as `build_model` leaves it (training mode); callers choose eval()
+    config: ModelConfig
+    extra: dict  # the payload beyond config and weights: step, optimizer, train_options, ...
+
+
+def load_weights(model, state: dict, path: str | os.PathLike) -> None:
+    """Load `state` strictly, so every caller reports a checkpoint that does not fit in one line."""
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        text = str(e).strip()
+        first = text.splitlines()[0][:200] if text else type(e).__name__
+        raise CheckpointError(f"{Path(path)}: weights do not fit the model its config describes ({first})") from None
+
+
+def load_model(path: str | os.PathLike, map_location: str = "cpu") -> LoadedModel:
+    """The model a checkpoint's config describes, with its weights: what export, bench and eval share."""
+    from .model import build_model
+
+    path = Path(path)
+    cfg, state, rest = load_checkpoint(path, map_location)
+    model = build_model(cfg)
+    load_weights(model, state, path)
+    return LoadedModel(model, cfg, rest)

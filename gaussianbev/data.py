@@ -19,12 +19,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .runtime.bev_grid import CLASSES, BevGrid
+from .runtime.bev_grid import BevGrid
 from .runtime.errors import UserError
-from .runtime.gt_utils import check_grid_compatible, ego_motion_2d, ego_motion_4x4, gt_grid, warp_gt
-from .runtime.metrics import visibility_ignore_mask
+from .runtime.frames import FrameSource, SceneFrames
+from .runtime.gt_utils import (
+    check_grid_compatible,
+    ego_motion_2d,
+    ego_motion_4x4,
+    gt_grid,
+    valid_mask,
+    warp_gt,
+)
 from .runtime.preprocess import ResizeCrop, apply_resize_crop, normalize_bgr, plan_resize_crop
-from .runtime.scene_format import SceneDir, find_scene_dirs
 
 # Camera-frame mirror of x: with the image flipped horizontally the camera's x axis points left.
 _FLIP_CAM_X = np.diag([-1.0, 1.0, 1.0, 1.0])
@@ -132,44 +138,18 @@ def sample_depth(depth: np.ndarray, plan: ResizeCrop, flip: bool, feature_hw: tu
     return out
 
 
-class SceneDirFrames:
-    """Frames with ground truth over one scene dir or a folder of them (the frame-source face that
-    `gaussianbev.nuscenes.adapter.NuScenesFrames` shares: len, frame_ids, calib, load_images, load_gt)."""
-
-    def __init__(self, path: str | os.PathLike):
-        self.scenes = [SceneDir(p) for p in find_scene_dirs(path)]
-        self.refs = [(i, f) for i, s in enumerate(self.scenes) for f in s.frame_ids if s.has_gt(f)]
-        self.frame_ids = [f"{self.scenes[s].root.name}/{f}" for s, f in self.refs]
-
-    def __len__(self) -> int:
-        return len(self.refs)
-
-    def calib(self, i: int):
-        return self.scenes[self.refs[i][0]].calib
-
-    def load_images(self, i: int) -> list[np.ndarray]:
-        s, f = self.refs[i]
-        return self.scenes[s].load_images(f)
-
-    def load_gt(self, i: int) -> dict[str, np.ndarray]:
-        s, f = self.refs[i]
-        return self.scenes[s].load_gt(f)
-
-    def gt_where(self, i: int) -> str:
-        s, f = self.refs[i]
-        return str(self.scenes[s].gt_path(f))
-
-
 def open_frames(path: str | os.PathLike, grid: BevGrid, nuscenes_version: str = "v1.0-trainval",
-                nuscenes_split: str | None = None):
-    """Scene dirs, or `nuscenes:/root` through the devkit (ground truth drawn directly on `grid`)."""
+                nuscenes_split: str | None = None) -> FrameSource:
+    """Frames with ground truth: scene dirs (named `<scene>/<frame>` even for a single scene dir, the
+    names training has always logged), or `nuscenes:/root` through the devkit (ground truth drawn
+    directly on `grid`)."""
     from .nuscenes.adapter import is_nuscenes_spec
 
     if is_nuscenes_spec(path):
         from .nuscenes.adapter import NuScenesFrames
 
         return NuScenesFrames(path, version=nuscenes_version, split=nuscenes_split, grid=grid)
-    return SceneDirFrames(path)
+    return SceneFrames(path, require_gt=True, qualified=True)
 
 
 class SceneDataset:
@@ -198,24 +178,13 @@ class SceneDataset:
         self.source = open_frames(path, grid, nuscenes_version, nuscenes_split)
         if len(self.source) == 0:
             raise UserError(f"{path}: no frames with ground truth (gt/<frame>.npz)")
-        n_cams = {len(self.source.calib(i).cameras) for i in self._calib_probe()}
+        # Every frame's calibration, deduplicated by identity: sources hand out one cached Calib per
+        # scene (or per nuScenes sensor set), so this costs a lookup per frame, not a read.
+        calibs = {id(c): c for c in map(self.source.calib, range(len(self.source)))}
+        n_cams = {len(c.cameras) for c in calibs.values()}
         if len(n_cams) > 1:
             raise UserError(f"{path}: scene dirs have different camera counts {sorted(n_cams)}; they cannot be batched")
         self.num_cameras = n_cams.pop()
-
-    def _calib_probe(self) -> list[int]:
-        """One frame index per scene dir (calibration is per scene dir), or the first frame."""
-        refs = getattr(self.source, "refs", None)
-        if refs is None:
-            return [0]
-        first = {}
-        for i, (s, _) in enumerate(refs):
-            first.setdefault(s, i)
-        return list(first.values())
-
-    def _where(self, index: int) -> str:
-        where = getattr(self.source, "gt_where", None)
-        return where(index) if where is not None else f"{self.source.frame_ids[index]} ground truth"
 
     def __len__(self) -> int:
         return len(self.source)
@@ -231,7 +200,7 @@ class SceneDataset:
 
     def __getitem__(self, index: int) -> dict[str, np.ndarray]:
         calib = self.source.calib(index)
-        gt_file = self._where(index)
+        gt_file = self.source.gt_where(index)
         gt = self.source.load_gt(index)
         images = self.source.load_images(index)
         cams = calib.cameras
@@ -253,13 +222,9 @@ class SceneDataset:
             for n, plan in enumerate(aug.plans):
                 depth[n] = sample_depth(gt["depth"][n], plan, aug.flip, self.feature_hw, self.stride)
 
-        bev = warp_gt(gt, self.grid, aug.motion, where=str(gt_file))
+        bev = warp_gt(gt, self.grid, aug.motion, where=gt_file)
         hb, wb = self.grid.shape
-        valid = np.broadcast_to(bev["inside"][None], (len(CLASSES), hb, wb)).copy()
-        if self.min_visibility > 1:
-            if "visibility" not in bev:
-                raise UserError(f"{gt_file}: no 'visibility' map, needed for min_visibility={self.min_visibility}")
-            valid &= ~visibility_ignore_mask(bev["visibility"], self.min_visibility)
+        valid = valid_mask(bev, self.min_visibility, gt_file)
         has_instance = "center" in bev and "offset" in bev
         return {
             "images": out_imgs,
@@ -276,7 +241,7 @@ class SceneDataset:
 
     def check_grid(self) -> None:
         """Fail early (naming the file) if the first frame's ground truth cannot feed the model grid."""
-        check_grid_compatible(gt_grid(self.source.load_gt(0)), self.grid, self._where(0))
+        check_grid_compatible(gt_grid(self.source.load_gt(0)), self.grid, self.source.gt_where(0))
 
 
 def collate(samples: list[dict[str, np.ndarray]]) -> dict:

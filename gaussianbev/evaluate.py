@@ -59,13 +59,10 @@ def evaluate_checkpoint(ckpt: str | os.PathLike, data: str | os.PathLike, min_vi
 
     `progress_factory(total)` may return a callable(advance) (e.g. a rich progress task) or a context.
     """
-    from .checkpoint import load_checkpoint
-    from .model import build_model
+    from .checkpoint import load_model
 
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    cfg, state, rest = load_checkpoint(ckpt)
-    model = build_model(cfg)
-    model.load_state_dict(state)
+    model, cfg, rest = load_model(ckpt)
     model.to(device)
     dataset = SceneDataset(data, (cfg.input_h, cfg.input_w), cfg.bev, Augmentation.none(), min_visibility,
                            nuscenes_version=nuscenes_version, nuscenes_split=split)

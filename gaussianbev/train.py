@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from .checkpoint import CheckpointError, load_checkpoint, load_weights, save_checkpoint
 from .config import ModelConfig, get_preset
 from .data import Augmentation, SceneDataset, collate
 from .distributed import DistInfo, all_reduce_sum, barrier, init_distributed, replica_max_abs_diff, shutdown
@@ -254,7 +254,7 @@ def _train(opts: TrainOptions, out: Path, info: DistInfo) -> dict:
     step, best = 0, -math.inf
     if resume_payload is not None:
         state, rest = resume_payload
-        model.load_state_dict(state)
+        load_weights(model, state, out / "last.pt")
         criterion.load_state_dict(rest["loss"])
         optimizer.load_state_dict(rest["optimizer"])
         scheduler.load_state_dict(rest["scheduler"])

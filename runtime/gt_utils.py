@@ -12,8 +12,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .bev_grid import BevGrid
+from .bev_grid import CLASSES, BevGrid
 from .errors import UserError
+from .metrics import visibility_ignore_mask
 
 # Arrays that live on the BeV grid, by how they are resampled.
 _NEAREST_2D = ("visibility", "instance")
@@ -46,6 +47,23 @@ def crop_gt(gt: dict[str, np.ndarray], dst: BevGrid, where: str = "ground truth"
         if key in gt:
             out[key] = gt[key][rows, cols]
     return out
+
+
+def valid_mask(gt_on_grid: dict[str, np.ndarray], min_visibility: int, where: str) -> np.ndarray:
+    """(4, H, W) bool, True where a pixel counts: inside the ground truth and not a low-visibility object.
+
+    The one definition training targets, torch evaluation and runtime evaluation share, so their IoU
+    figures ignore the same pixels. `gt_on_grid` is the ground truth already on the model grid
+    (`crop_gt` / `warp_gt`, with `inside`); `where` names it in the error when min_visibility > 1
+    needs a 'visibility' map that is absent.
+    """
+    inside = np.asarray(gt_on_grid["inside"], dtype=bool)
+    valid = np.broadcast_to(inside[None], (len(CLASSES),) + inside.shape).copy()
+    if min_visibility > 1:
+        if "visibility" not in gt_on_grid:
+            raise UserError(f"{where}: no 'visibility' map, needed for --min-visibility {min_visibility}")
+        valid &= ~visibility_ignore_mask(gt_on_grid["visibility"], min_visibility)
+    return valid
 
 
 def ego_motion_2d(yaw: float = 0.0, tx: float = 0.0, ty: float = 0.0, flip_y: bool = False) -> np.ndarray:

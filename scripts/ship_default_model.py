@@ -39,13 +39,9 @@ def slim_checkpoint(run: Path, out: Path) -> dict:
 
 def load_into_fp32(ckpt: Path):
     """What `gbev export` does with the float16 checkpoint: weights cast into the float32 model."""
-    from gaussianbev.checkpoint import load_checkpoint
-    from gaussianbev.model import build_model
+    from gaussianbev.checkpoint import load_model
 
-    cfg, state, _ = load_checkpoint(ckpt)
-    model = build_model(cfg)
-    model.load_state_dict(state)
-    return model.eval()
+    return load_model(ckpt).model.eval()
 
 
 def _meta(scene: Path) -> dict:

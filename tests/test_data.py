@@ -274,3 +274,24 @@ def test_user_errors_name_the_file(tmp_path, toy_scene):
     write_gt(root / "gt" / "0000.npz", gt)
     with pytest.raises(UserError, match=r"0000\.npz: no 'visibility' map"):
         SceneDataset(root, (48, 96), MODEL_GRID, min_visibility=2)[0]
+
+
+def test_frames_of_scene_dirs_are_a_frame_source_with_gt_only(tmp_path):
+    from gaussianbev.runtime.frames import FrameSource
+
+    one = write_toy_scene(tmp_path / "one" / "scene_a", frames=2)
+    (one / "gt" / "0001.npz").unlink()  # a frame without ground truth is not a training frame
+    ds = SceneDataset(one, (48, 96), MODEL_GRID)
+    assert isinstance(ds.source, FrameSource)
+    assert len(ds) == 1 and ds.frame_name(0) == "scene_a/0000"  # qualified even for a single scene dir
+    write_toy_scene(tmp_path / "one" / "scene_b", frames=1, seed=2)
+    ds = SceneDataset(tmp_path / "one", (48, 96), MODEL_GRID)
+    assert [ds.frame_name(i) for i in range(len(ds))] == ["scene_a/0000", "scene_b/0000"] and ds.num_cameras == 4
+    write_toy_scene(tmp_path / "one" / "scene_c", frames=1, cams=toy_rig()[:3])
+    with pytest.raises(UserError, match=r"different camera counts \[3, 4\]; they cannot be batched"):
+        SceneDataset(tmp_path / "one", (48, 96), MODEL_GRID)
+    (one / "gt" / "0000.npz").unlink()
+    (tmp_path / "one" / "scene_b" / "gt" / "0000.npz").unlink()
+    (tmp_path / "one" / "scene_c" / "gt" / "0000.npz").unlink()
+    with pytest.raises(UserError, match=r"no frames with ground truth"):
+        SceneDataset(tmp_path / "one", (48, 96), MODEL_GRID)

@@ -153,3 +153,49 @@ def test_export_errors(case, tmp_path, capsys):
     assert expect in err
     assert len(err.strip().splitlines()) == 1
     assert not (tmp_path / "model_onnx").exists()
+
+
+def test_weights_that_do_not_fit_give_one_error_through_export_and_eval(tmp_path):
+    from gaussianbev.checkpoint import CheckpointError, load_model
+    from gaussianbev.evaluate import evaluate_checkpoint
+    from gaussianbev.export.onnx_export import export_checkpoint
+
+    ckpt = tmp_path / "model.pt"
+    state = random_model(tiny_config()).state_dict()
+    state.pop(next(iter(state)))
+    save_checkpoint(ckpt, state, tiny_config())
+    messages = []
+    for load in (lambda: export_checkpoint(ckpt), lambda: evaluate_checkpoint(ckpt, tmp_path / "no-data", device="cpu"),
+                 lambda: load_model(str(ckpt))):
+        with pytest.raises(CheckpointError) as e:
+            load()
+        messages.append(str(e.value))
+    assert messages[0].startswith(f"{ckpt}: weights do not fit the model its config describes (")
+    assert len(messages[0].splitlines()) == 1
+    assert messages == [messages[0]] * 3
+    assert not (tmp_path / "model_onnx").exists()
+
+
+def test_parity_matches_outputs_by_name_and_graph_names_are_checked():
+    class Sess:
+        def __init__(self, inputs, outputs):
+            self.i, self.o = inputs, outputs
+
+        def get_inputs(self):
+            return [type("V", (), {"name": n}) for n in self.i]
+
+        def get_outputs(self):
+            return [type("V", (), {"name": n}) for n in self.o]
+
+    a, b = np.zeros((2, 3), np.float32), np.ones((2, 3), np.float32)
+    ref = {"x": torch.from_numpy(a), "y": torch.from_numpy(b)}
+    assert onnx_export._max_diffs({"y": b, "x": a}, ref, ("x", "y"))["y"]["max_abs_diff"] == 0.0
+    assert onnx_export._max_diffs({"x": b, "y": a}, ref, ("x", "y"))["x"]["max_abs_diff"] == 1.0
+    with pytest.raises(ExportError, match="output 'y' is missing from the ONNX Runtime outputs"):
+        onnx_export._max_diffs({"x": a}, ref, ("x", "y"))
+    onnx_export._check_graph_names("head.onnx", Sess(["bev"], ["seg", "center", "offset"]), ("bev",),
+                                   ("seg", "center", "offset"))
+    with pytest.raises(ExportError, match=r"^head\.onnx: the exported graph's outputs are \['seg', 'offset', 'center'\], "
+                                          r"the runtime expects \['seg', 'center', 'offset'\]$"):
+        onnx_export._check_graph_names("head.onnx", Sess(["bev"], ["seg", "offset", "center"]), ("bev",),
+                                       ("seg", "center", "offset"))

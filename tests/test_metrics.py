@@ -92,3 +92,30 @@ def test_ignore_mask_shapes_merge_and_errors():
         a.update(p, g[:, :, :4])
     with pytest.raises(ValueError, match="threshold"):
         IoUAccumulator(threshold=1.0)
+
+
+def test_valid_mask_polarity_visibility_filter_and_missing_map():
+    from gaussianbev.runtime.errors import UserError
+    from gaussianbev.runtime.gt_utils import valid_mask
+
+    inside = np.ones((3, 4), dtype=bool)
+    inside[:, 0] = False  # cells warped in from outside the ground truth
+    vis = np.zeros((3, 4), dtype=np.uint8)
+    vis[1, 1], vis[1, 2], vis[2, 3] = 1, 2, 4
+    gt = {"inside": inside, "visibility": vis}
+    valid = valid_mask(gt, 0, "f.npz")
+    assert valid.shape == (len(CLASSES), 3, 4) and valid.dtype == bool
+    np.testing.assert_array_equal(valid, np.broadcast_to(inside, valid.shape))  # True = the pixel counts
+    np.testing.assert_array_equal(valid_mask(gt, 1, "f.npz"), valid)  # 1 keeps every object
+    v2 = valid_mask(gt, 2, "f.npz")
+    objects = [c for c, name in enumerate(CLASSES) if name in ("vehicle", "pedestrian")]
+    for c in range(len(CLASSES)):
+        expect = inside.copy()
+        if c in objects:
+            expect[1, 1] = False  # token 1 (<= 40 %) ignored for object classes only
+        np.testing.assert_array_equal(v2[c], expect)
+    assert not valid_mask(gt, 3, "f.npz")[objects[0], 1, 2]
+    del gt["visibility"]
+    np.testing.assert_array_equal(valid_mask(gt, 1, "f.npz"), valid)  # not needed: no error
+    with pytest.raises(UserError, match=r"^scene/gt/0001\.npz: no 'visibility' map, needed for --min-visibility 2$"):
+        valid_mask(gt, 2, "scene/gt/0001.npz")

@@ -110,6 +110,13 @@ def test_calibration_matches_the_rig(frames):
     assert frames.calib(0) is frames.calib(1)  # one calibrated_sensor per channel and scene
 
 
+def test_is_a_frame_source(frames):
+    from gaussianbev.runtime.frames import FrameSource
+
+    assert isinstance(frames, FrameSource)
+    assert frames.gt_where(2) == f"synth-0001/000000 ground truth (nuScenes {VERSION} sample {frames.sample_token(2)})"
+
+
 def test_images_are_the_rendered_ones(frames, dataset):
     made = dataset[1]
     for i in range(len(frames)):

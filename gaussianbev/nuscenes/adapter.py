@@ -9,7 +9,10 @@ Per frame it serves:
   CAM_BACK_RIGHT, CAM_BACK, CAM_BACK_LEFT, CAM_FRONT_LEFT); K = camera_intrinsic with +0.5 on
   cx, cy (nuScenes puts pixel centres on integers, we at +0.5), cam2ego = calibrated_sensor;
 - `load_images(i)`: the six BGR images;
-- `load_gt(i)`: the arrays of `runtime.scene_format.GT_KEYS` on the requested grid.
+- `load_gt(i)`: the arrays of `runtime.scene_format.GT_KEYS` on the requested grid;
+- `gt_where(i)`: names that ground truth in messages (it has no file).
+
+That is the `runtime.frames.FrameSource` protocol, so training and evaluation read it like scene dirs.
 
 The BeV frame is the ego pose of the keyframe's `ref_channel` sample_data, LIDAR_TOP by default as
 in Simple-BEV / PointBeV. Like them, cam2ego is the calibration alone: the ego motion between the
@@ -74,7 +77,7 @@ class SampleInfo:
 
 
 class NuScenesFrames:
-    """Keyframe samples of a nuScenes version (optionally one split / some scenes) as a frame source."""
+    """Keyframe samples of a nuScenes version (optionally one split / some scenes) as a `FrameSource`."""
 
     def __init__(self, dataroot: str | os.PathLike, version: str = "v1.0-trainval", split: str | None = None,
                  scenes: list[str] | None = None, grid: BevGrid = BevGrid(), ref_channel: str = LIDAR_CHANNEL,
@@ -254,3 +257,7 @@ class NuScenesFrames:
 
     def has_gt(self, i: int) -> bool:
         return True
+
+    def gt_where(self, i: int) -> str:
+        """No file holds it: the ground truth is drawn from the tables of this sample."""
+        return f"{self.frame_ids[i]} ground truth (nuScenes {self.version} sample {self.samples[i].token})"
