@@ -70,7 +70,7 @@ def infer(
             if not fr.ok:
                 progress.console.print(f"[red]frame {fr.frame_id}: {escape(fr.error)}[/red]", highlight=False, soft_wrap=True)
             progress.update(task, advance=1, description=f"frame {fr.frame_id}")
-    typer.echo(summary.line())
+    typer.echo(summary.line(redo="--overwrite to redo"))
     if summary.failed:
         raise typer.Exit(1)
 

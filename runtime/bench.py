@@ -99,7 +99,7 @@ class Loop:
         if self.warmup < 0:
             raise ParameterError("warmup", f"{{name}} must be >= 0, got {self.warmup}")
         if self.iters is not None and self.duration is not None:
-            raise ParameterError("iters", "give {name} or --duration, not both")
+            raise ParameterError("iters", "give {name} or a duration, not both")
         if self.iters is None and self.duration is None:
             self.iters = 10
         if self.iters is not None and self.iters < 1:

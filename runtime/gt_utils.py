@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from .bev_grid import CLASSES, BevGrid
-from .errors import UserError
+from .errors import ParameterError, UserError
 from .metrics import visibility_ignore_mask
 
 # Arrays that live on the BeV grid, by how they are resampled.
@@ -61,7 +61,7 @@ def valid_mask(gt_on_grid: dict[str, np.ndarray], min_visibility: int, where: st
     valid = np.broadcast_to(inside[None], (len(CLASSES),) + inside.shape).copy()
     if min_visibility > 1:
         if "visibility" not in gt_on_grid:
-            raise UserError(f"{where}: no 'visibility' map, needed for --min-visibility {min_visibility}")
+            raise ParameterError("min_visibility", f"{where}: no 'visibility' map, needed for {{name}} {min_visibility}")
         valid &= ~visibility_ignore_mask(gt_on_grid["visibility"], min_visibility)
     return valid
 

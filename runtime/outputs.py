@@ -104,14 +104,15 @@ class RunSummary:
     def elapsed(self) -> float:
         return time.perf_counter() - self.started
 
-    def line(self) -> str:
+    def line(self, redo: str = "overwrite=True redoes them") -> str:
+        """`N frames in S s (F frames/s); compute ...; K skipped (outputs exist; <redo>); J failed: ids`."""
         elapsed = self.elapsed
         text = f"{self.done} frames in {elapsed:.2f} s ({self.done / elapsed if elapsed > 0 else 0.0:.2f} frames/s)"
         if self.done:
             compute = self.totals.compute / self.done
             text += f"; compute {compute * 1e3:.0f} ms/frame ({1.0 / compute if compute > 0 else 0.0:.2f} frames/s)"
         if self.skipped:
-            text += f"; {self.skipped} skipped (outputs exist; --overwrite to redo)"
+            text += f"; {self.skipped} skipped (outputs exist; {redo})"
         if self.failed:
             text += f"; {len(self.failed)} failed: {', '.join(self.failed)}"
         return text

@@ -117,5 +117,5 @@ def test_valid_mask_polarity_visibility_filter_and_missing_map():
     assert not valid_mask(gt, 3, "f.npz")[objects[0], 1, 2]
     del gt["visibility"]
     np.testing.assert_array_equal(valid_mask(gt, 1, "f.npz"), valid)  # not needed: no error
-    with pytest.raises(UserError, match=r"^scene/gt/0001\.npz: no 'visibility' map, needed for --min-visibility 2$"):
+    with pytest.raises(UserError, match=r"^scene/gt/0001\.npz: no 'visibility' map, needed for min_visibility 2$"):
         valid_mask(gt, 2, "scene/gt/0001.npz")
