@@ -2,12 +2,13 @@
 
 3DGS's forward pass with a camera looking straight down, rendering C-dim features; the contract
 (constants, per-pixel square rule, compositing order) is `gaussianbev.runtime.splat.contract` and
-docs/rasterizer.md. Vectorized by tiles: gaussians sorted once by decreasing height, per-tile padded
-candidate lists (K = the actual largest count in a chunk of similar tiles, no truncation), alphas for
-all (pixel, candidate) pairs, transmittance by an exclusive cumprod, features composited by one
-batched matmul per chunk. Each chunk is a custom autograd Function with the 3DGS backward written out
-(vectorized); it saves only its inputs and recomputes the alphas, so memory stays at one chunk's
-temporaries. Autograd handles the per-gaussian projection and the gathers.
+docs/rasterizer.md. Three stages, the reference the runtime splatters mirror under the same names:
+`project` (per-gaussian footprints), `bin_tiles` (per-tile padded candidate lists, K = the actual
+largest count in a chunk of similar tiles, no truncation) and `composite` (alphas for all (pixel,
+candidate) pairs, transmittance by an exclusive cumprod, features by one batched matmul per chunk).
+Each chunk is a custom autograd Function with the 3DGS backward written out (vectorized); it saves only
+its inputs and recomputes the alphas, so memory stays at one chunk's temporaries. Autograd handles the
+per-gaussian projection and the gathers.
 """
 
 from __future__ import annotations
@@ -17,13 +18,13 @@ import math
 import torch
 from torch.autograd.function import once_differentiable
 
-from .runtime.bev_grid import BevGrid
+from .runtime.bev_grid import BevGrid, ego_to_pixel
 from .runtime.splat.contract import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
 
 _COORD_CLAMP = 1e7  # pixel coordinates beyond this are far outside any grid; clamp before int casts
 
 
-def project_gaussians(positions, scales, rotations, grid: BevGrid):
+def project(positions, scales, rotations, grid: BevGrid):
     """Per-gaussian BeV footprint: mean (u, v), conic (A, B, C) of Sigma2^-1, integer radius, validity.
 
     Sigma2 = J Sigma3[:2,:2] J^T + LOWPASS I with J = [[0, -1/res], [-1/res, 0]] (Sec. 3.3: the 3DGS
@@ -47,8 +48,7 @@ def project_gaussians(positions, scales, rotations, grid: BevGrid):
     valid = det > 0
     safe_det = torch.where(valid, det, torch.ones_like(det))
     con_a, con_b, con_c = c / safe_det, -b / safe_det, a / safe_det
-    u = (grid.y_max - positions[:, 1]) / res
-    v = (grid.x_max - positions[:, 0]) / res
+    u, v = ego_to_pixel(positions[:, 0], positions[:, 1], *grid.pixel_map())
     with torch.no_grad():
         mid = 0.5 * (a + c)
         lam = mid + torch.sqrt(torch.clamp(mid * mid - det, min=EIG_FLOOR))
@@ -65,8 +65,8 @@ def _pixel_ranges(center, radius, size):
     return lo.clamp(0, size - 1).long(), hi.clamp(0, size - 1).long(), (hi >= 0) & (lo <= size - 1)
 
 
-def _tile_lists(u, v, radius, valid, grid: BevGrid, tile: int):
-    """Per-tile candidate lists in depth order: (tile ids sorted by count desc, padded index, counts)."""
+def bin_tiles(u, v, radius, valid, grid: BevGrid, tile: int):
+    """Per-tile candidate lists in depth order: (tile ids sorted by count desc, padded index, counts, ntx)."""
     h, w = grid.shape
     ntx, nty = -(-w // tile), -(-h // tile)
     c0, c1, okc = _pixel_ranges(u, radius, w)
@@ -177,39 +177,24 @@ class _CompositeTiles(torch.autograd.Function):
         return None, None, None, d_u, d_v, d_a, d_b, d_c, d_opac, d_feats
 
 
-def rasterize_bev(
-    positions: torch.Tensor,
-    scales: torch.Tensor,
-    rotations: torch.Tensor,
-    opacities: torch.Tensor,
-    features: torch.Tensor,
-    grid: BevGrid,
-    tile: int = 8,
-    chunk_elems: int = 1 << 20,
-) -> torch.Tensor:
-    """Splat M gaussians (positions (M,3) ego metres, scales (M,3) metres, rotations (M,4) w,x,y,z,
-    opacities (M,1) or (M,), features (M,C)) into the (C, H, W) BeV map of `grid`.
+def composite(u, v, con_a, con_b, con_c, radius, opac, feats, bins, grid: BevGrid, tile: int,
+              chunk_elems: int) -> torch.Tensor:
+    """The (C, H, W) map of projected gaussians (in compositing order) from their `bin_tiles` lists.
 
-    Differentiable w.r.t. all five inputs (height only orders the gaussians). `tile` and `chunk_elems`
-    (pixel-candidate pairs per chunk) only trade speed for memory; the result does not depend on them.
+    Chunks of tiles with similar list lengths, each one `_CompositeTiles` call (autograd through
+    the gathers), so memory stays at one chunk's temporaries.
     """
+    tiles, padded, counts, ntx = bins
     h, w = grid.shape
-    c = features.shape[-1]
-    dev, dt = features.device, features.dtype
-    out = features.new_zeros((c, h, w))
-    if positions.shape[0] == 0:
-        return out
-    order = torch.argsort(-positions[:, 2].detach(), stable=True)  # decreasing height, ties by index
-    pos, sca, rot = positions[order], scales[order], rotations[order]
-    opac, feats = opacities.reshape(-1)[order], features[order]
-    u, v, con_a, con_b, con_c, radius, valid = project_gaussians(pos, sca, rot, grid)
-    tiles, padded, counts, ntx = _tile_lists(u.detach(), v.detach(), radius, valid, grid, tile)
+    c = feats.shape[-1]
+    dev, dt = feats.device, feats.dtype
+    out = feats.new_zeros((c, h, w))
     n_active = int((counts > 0).sum())
     if n_active == 0:
         return out
     counts_cpu = counts[:n_active].tolist()
     nty = -(-h // tile)
-    canvas = features.new_zeros((nty * ntx, tile * tile, c))
+    canvas = feats.new_zeros((nty * ntx, tile * tile, c))
     offs = torch.arange(tile, device=dev, dtype=dt) + 0.5
     radius = radius.to(dt)
     i, results, ids = 0, [], []
@@ -231,3 +216,29 @@ def rasterize_bev(
     canvas = canvas.index_copy(0, torch.cat(ids), torch.cat(results))
     img = canvas.reshape(nty, ntx, tile, tile, c).permute(4, 0, 2, 1, 3).reshape(c, nty * tile, ntx * tile)
     return img[:, :h, :w]
+
+
+def rasterize_bev(
+    positions: torch.Tensor,
+    scales: torch.Tensor,
+    rotations: torch.Tensor,
+    opacities: torch.Tensor,
+    features: torch.Tensor,
+    grid: BevGrid,
+    tile: int = 8,
+    chunk_elems: int = 1 << 20,
+) -> torch.Tensor:
+    """Splat M gaussians (positions (M,3) ego metres, scales (M,3) metres, rotations (M,4) w,x,y,z,
+    opacities (M,1) or (M,), features (M,C)) into the (C, H, W) BeV map of `grid`.
+
+    Differentiable w.r.t. all five inputs (height only orders the gaussians). `tile` and `chunk_elems`
+    (pixel-candidate pairs per chunk) only trade speed for memory; the result does not depend on them.
+    """
+    if positions.shape[0] == 0:
+        return features.new_zeros((features.shape[-1],) + grid.shape)
+    order = torch.argsort(-positions[:, 2].detach(), stable=True)  # decreasing height, ties by index
+    pos, sca, rot = positions[order], scales[order], rotations[order]
+    opac, feats = opacities.reshape(-1)[order], features[order]
+    u, v, con_a, con_b, con_c, radius, valid = project(pos, sca, rot, grid)
+    bins = bin_tiles(u.detach(), v.detach(), radius, valid, grid, tile)
+    return composite(u, v, con_a, con_b, con_c, radius, opac, feats, bins, grid, tile, chunk_elems)

@@ -5,14 +5,41 @@ row 0 is the far-forward edge (x = x_max), rows go backwards (decreasing x); col
 edge (y = y_max), columns go right (decreasing y). Cell (i, j) covers
 x in [x_max - (i+1) res, x_max - i res), y in [y_max - (j+1) res, y_max - j res).
 Continuous BeV pixel coordinates are (u, v) = ((y_max - y) / res, (x_max - x) / res), so a cell's
-centre sits at (j + 0.5, i + 0.5) as in 3DGS.
+centre sits at (j + 0.5, i + 0.5) as in 3DGS. That map is written once, in `ego_to_pixel`; everything
+that maps ego points to BeV pixels (the rasterizer, both splatters, the synthetic renderer, the
+pictures) evaluates it through `BevGrid.pixel_map`, so they all round alike.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import NamedTuple
 
 import numpy as np
+
+
+def ego_to_pixel(x, y, u0, v0, res):
+    """BeV pixel (u, v) of ego (x, y) under the pixel map (u0, v0, res) (`BevGrid.pixel_map`).
+
+    Plain arithmetic, so one function serves floats, NumPy arrays, torch tensors (autograd) and numba
+    kernels; and one float form ((u0 - y) / res; u0 / res - y / res rounds differently), which the
+    implementations' bit-identical agreement rests on.
+    """
+    return (u0 - y) / res, (v0 - x) / res
+
+
+class PixelMap(NamedTuple):
+    """Coefficients of the ego -> BeV pixel map, as scalars (numba kernels take them as arguments)."""
+
+    u0: float  # ego y of u = 0 (the grid's left edge, y_max)
+    v0: float  # ego x of v = 0 (the grid's far edge, x_max)
+    res: float  # metres per cell
+
+    def matrix(self) -> np.ndarray:
+        """The map as the affine 2x3 matrix A, (u, v) = A @ (x, y, 1), e.g. for cv2.warpAffine. Equal to
+        `ego_to_pixel` only up to rounding (A's form divides each term separately)."""
+        return np.array([[0.0, -1.0 / self.res, self.u0 / self.res],
+                         [-1.0 / self.res, 0.0, self.v0 / self.res]])
 
 
 @dataclass(frozen=True)
@@ -42,16 +69,26 @@ class BevGrid:
     def shape(self) -> tuple[int, int]:
         return self.height, self.width
 
+    def pixel_map(self) -> PixelMap:
+        """The ego -> BeV pixel map's coefficients; evaluate it with `ego_to_pixel`."""
+        return PixelMap(self.y_max, self.x_max, self.resolution)
+
     def to_pixels(self, xy: np.ndarray) -> np.ndarray:
         """Continuous (u, v) = (column, row) BeV pixel coordinates of ego (x, y) points (..., 2)."""
         xy = np.asarray(xy, dtype=np.float64)
-        return np.stack([(self.y_max - xy[..., 1]), (self.x_max - xy[..., 0])], axis=-1) / self.resolution
+        return np.stack(ego_to_pixel(xy[..., 0], xy[..., 1], *self.pixel_map()), axis=-1)
 
     def cell_centers(self) -> tuple[np.ndarray, np.ndarray]:
         """Ego x (H,) of each row centre and ego y (W,) of each column centre."""
         xs = self.x_max - (np.arange(self.height) + 0.5) * self.resolution
         ys = self.y_max - (np.arange(self.width) + 0.5) * self.resolution
         return xs, ys
+
+    def window(self, rows: slice, cols: slice) -> BevGrid:
+        """The grid of this one's cells rows x cols (integer bounds, step 1): the inverse of `crop_of`."""
+        res = self.resolution
+        return BevGrid(self.x_max - rows.stop * res, self.x_max - rows.start * res,
+                       self.y_max - cols.stop * res, self.y_max - cols.start * res, res)
 
     def crop_of(self, other: "BevGrid") -> tuple[slice, slice] | None:
         """Rows/columns of `other` (a finer or equal grid) that this grid covers, when it is an exact crop."""

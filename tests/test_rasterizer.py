@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from gaussianbev.runtime.bev_grid import BevGrid
+from gaussianbev.runtime.bev_grid import BevGrid, ego_to_pixel
 from gaussianbev.runtime.splat.contract import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
 
 from gaussianbev.rasterizer import rasterize_bev
@@ -172,3 +172,28 @@ def test_empty_and_outside():
     out = rasterize_bev(pos, torch.ones(1, 3), torch.tensor([[1.0, 0, 0, 0]]), torch.ones(1, 1),
                         torch.ones(1, 4), grid)
     assert out.abs().max() == 0
+
+
+@pytest.mark.parametrize("grid", [BevGrid(), BevGrid(-7.2, 9.2, -6.4, 10.4, 0.4),
+                                  BevGrid(-4.8, 6.3, -3.9, 7.2, 0.3)])
+def test_pixel_map_agrees_with_to_pixels_and_cell_centres(grid):
+    pm = grid.pixel_map()
+    a = pm.matrix()  # (u, v) = A @ (x, y, 1)
+    xy = np.random.default_rng(0).uniform(-60, 60, (1000, 2))
+    uv = grid.to_pixels(xy)
+    np.testing.assert_allclose(np.c_[xy, np.ones(len(xy))] @ a.T, uv, rtol=0, atol=1e-9)
+    # one float form for NumPy and torch: bit-identical
+    assert np.array_equal(np.stack(ego_to_pixel(xy[:, 0], xy[:, 1], *pm), -1), uv)
+    t = torch.tensor(xy)
+    assert np.array_equal(torch.stack(ego_to_pixel(t[:, 0], t[:, 1], *pm), -1).numpy(), uv)
+    # cell (i, j) has its centre at (j + 0.5, i + 0.5)
+    xs, ys = grid.cell_centers()
+    i, j = np.meshgrid(np.arange(grid.height), np.arange(grid.width), indexing="ij")
+    centres = np.stack([xs[i], ys[j]], -1)
+    expected = np.stack([j + 0.5, i + 0.5], -1)
+    np.testing.assert_allclose(grid.to_pixels(centres), expected, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(centres @ a[:, :2].T + a[:, 2], expected, rtol=0, atol=1e-9)
+    # a window of cells is the exact crop those cells are
+    rows, cols = slice(3, grid.height - 2), slice(1, 7)
+    sub = grid.window(rows, cols)
+    assert sub.shape == (rows.stop - rows.start, cols.stop - cols.start) and sub.crop_of(grid) == (rows, cols)

@@ -314,3 +314,21 @@ def test_bound_rate_is_never_below_threads_times_one_thread():
     assert r["threads"] == 2 and r["rate"] >= 2 * r["one_thread"] and r["rate"] >= r["measured"]
     assert r["per_thread"] == pytest.approx(r["rate"] / 2)
     assert r["contended"] == (r["measured"] / 2 < 0.5 * r["one_thread"])
+
+
+
+@needs_numba
+def test_both_backends_project_the_same_record():
+    from gaussianbev.runtime.splat import numba_backend, numpy_backend
+    from gaussianbev.runtime.splat.contract import COL_POWER_FLOOR, COL_RADIUS, RECORD_COLS, as_inputs
+
+    scene = random_scene(0)
+    fp = numpy_backend.project(*scene, SMALL)
+    pos, sca, rot, opa, fea = as_inputs(*scene)
+    status, geo, _, _ = numba_backend.project(pos, sca, rot, opa, fea, *SMALL.pixel_map(), *SMALL.shape)
+    keep = np.flatnonzero(status == 0)
+    rec = geo[keep[np.argsort(-pos[keep, 2], kind="stable")]].astype(np.float32)  # compositing order
+    assert fp.geom.shape == rec.shape and rec.shape[1] == RECORD_COLS
+    np.testing.assert_allclose(rec[:, :COL_POWER_FLOOR], fp.geom[:, :COL_POWER_FLOOR], rtol=1e-6)
+    assert np.array_equal(rec[:, COL_RADIUS], fp.geom[:, COL_RADIUS])
+    np.testing.assert_allclose(rec[:, COL_POWER_FLOOR], fp.geom[:, COL_POWER_FLOOR], rtol=1e-6)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from gaussianbev.runtime.bev_grid import BevGrid
+from gaussianbev.runtime.bev_grid import BevGrid, ego_to_pixel
 from gaussianbev.runtime.scene_format import Camera
 
 from . import world as W
@@ -32,9 +32,8 @@ _SIGNS = np.array([[1, 1, -1], [-1, 1, -1], [-1, -1, -1], [1, -1, -1], [1, 1, 1]
 
 def _texture_maps(grid: BevGrid, gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """cv2.remap coordinates (cv2 puts texel centres on integers) of ground points on a texture grid."""
-    mx = ((grid.y_max - gy) / grid.resolution - 0.5).astype(np.float32)
-    my = ((grid.x_max - gx) / grid.resolution - 0.5).astype(np.float32)
-    return mx, my
+    u, v = ego_to_pixel(gx, gy, *grid.pixel_map())
+    return (u - 0.5).astype(np.float32), (v - 0.5).astype(np.float32)
 
 
 class CameraView:

@@ -184,9 +184,7 @@ class Occupancy:
         c0, r0, c1, r1 = max(c0, 0), max(r0, 0), min(c1, w), min(r1, h)
         if c1 <= c0 or r1 <= r0:
             return None, None
-        sub = BevGrid(self.grid.x_max - r1 * self.grid.resolution, self.grid.x_max - r0 * self.grid.resolution,
-                      self.grid.y_max - c1 * self.grid.resolution, self.grid.y_max - c0 * self.grid.resolution,
-                      self.grid.resolution)
+        sub = self.grid.window(slice(r0, r1), slice(c0, c1))
         return (slice(r0, r1), slice(c0, c1)), fill_polys(np.zeros(sub.shape, np.uint8), sub, [poly])
 
     def overlaps(self, poly: np.ndarray, layer: np.ndarray | None = None) -> bool:

@@ -5,8 +5,9 @@ The rasterizer is 3DGS's forward pass (Kerbl et al. 2023, graphdeco-inria/diff-g
 with an orthographic camera looking straight down, rendering C-dim features (GaussianBeV Sec. 3.3):
 
 1. Sigma3 = R S S^T R^T, R from the normalised quaternion (w, x, y, z), S = diag(scales).
-2. BeV pixel coords (u, v) = ((y_max - y)/res, (x_max - x)/res) (`BevGrid`), so the projection's
-   Jacobian is the constant J = [[0, -1/res], [-1/res, 0]] and Sigma2 = J Sigma3[:2, :2] J^T + LOWPASS I.
+2. BeV pixel coords (u, v) of the mean from `BevGrid.pixel_map` (u runs along -y, v along -x, both
+   in cells), so the projection's Jacobian is the constant J = [[0, -1/res], [-1/res, 0]] and
+   Sigma2 = J Sigma3[:2, :2] J^T + LOWPASS I.
 3. det(Sigma2) <= 0 -> dropped. Eigenvalues mid +- sqrt(max(EIG_FLOOR, mid^2 - det)),
    radius = ceil(RADIUS_SIGMAS * sqrt(lambda_max)) pixels.
 4. A gaussian is considered at pixel (i, j) (centre (j + 0.5, i + 0.5)) only when the centre lies in its
@@ -17,6 +18,10 @@ with an orthographic camera looking straight down, rendering C-dim features (Gau
 6. Front to back in order of decreasing height z (ties by input index, stable). T starts at 1; a
    gaussian with T (1 - alpha) < T_MIN is not composited and the pixel stops. Zero background.
    Since T never increases, "stop" equals masking every gaussian whose inclusive T is < T_MIN.
+
+The torch reference and both runtime backends run the same three stages under the same names:
+`project` (hygiene and footprints: means, conics, radii), `bin_tiles` (per-tile gaussian lists in
+compositing order) and `composite` (alphas, transmittance, features into the (C, H, W) map).
 """
 
 from __future__ import annotations
@@ -34,6 +39,22 @@ RADIUS_SIGMAS = 3.0  # radius = ceil(3 sqrt(lambda_max))
 ALPHA_MAX = 0.99  # alpha clamp, keeps 1 - alpha > 0 for the backward pass
 ALPHA_MIN = 1.0 / 255.0  # smaller alphas are skipped
 T_MIN = 1e-4  # a pixel stops before its transmittance would fall below this
+EXP_LO = -87.0  # exp below this is < 1e-38 (float32's normal range ends there)
+
+# The per-gaussian record `project` packs for `composite` in both runtime backends: the NumPy
+# backend's (G, 8) float32 `geom` (kept gaussians, compositing order), the numba backend's (M, 8)
+# float64 `geo` (input order, rounded to float32 where `composite` reads it). One row is what the
+# compositing reads of a gaussian: one gather per chunk in NumPy, one cache line per visit in numba.
+COL_U, COL_V = 0, 1  # projected mean, BeV pixel coordinates (column, row)
+COL_CON_A, COL_CON_B, COL_CON_C = 2, 3, 4  # conic Sigma2^-1 = [[A, B], [B, C]]
+COL_RADIUS = 5  # integer-valued, pixels: the square rule's half side
+COL_OPACITY = 6
+# max(EXP_LO, tau - 1), tau = ln(ALPHA_MIN / opacity): numba's exp clamps powers below this, so a
+# clamped pixel still gets alpha ~ ALPHA_MIN / e (rejected, as the true smaller alpha is) and
+# opacity * exp never lands in float32's denormal range (microcode assists, ~1.7 ms measured).
+# The NumPy backend fills it too, so the two records compare, but does not read it.
+COL_POWER_FLOOR = 7
+RECORD_COLS = 8
 
 
 @dataclass

@@ -1,13 +1,13 @@
 """Compiled BeV splatter (numba, `pip install gaussianbev[fast]`): the `contract` as loops.
 
-Same results and stats as `numpy_backend.splat_bev`. Three kernels: per-gaussian hygiene + footprint
-(parallel), a stable counting sort of the gaussians into 16x16 tile lists (serial, small), and the
-compositing, parallel over tiles: each tile bins its list into per-row lists, then walks each row's
-list front to back, one gaussian on all 16 cells of the row at a time (`_visit`), keeps the
-gaussians with a non-zero weight, and composites their features with the row's accumulators in
-registers (`_accumulate`), straight into the (C, H, W) map. The three per-row steps numba's loop
-vectorizer gets wrong (it unrolls 16-lane loops into scalar code) are written as LLVM vector IR
-through `numba.extending.intrinsic`; a machine without 512-bit vectors splits them (same results).
+Same results and stats as `numpy_backend.splat_bev`, in the same three stages: `project` (per-gaussian
+hygiene + footprint, parallel), `bin_tiles` (a stable counting sort of the gaussians into 16x16 tile
+lists, serial, small) and `composite`, parallel over tiles: each tile bins its list into per-row lists,
+then walks each row's list front to back, one gaussian on all 16 cells of the row at a time (`_visit`),
+keeps the gaussians with a non-zero weight, and composites their features with the row's accumulators
+in registers (`_accumulate`), straight into the (C, H, W) map. The three per-row steps numba's loop
+vectorizer gets wrong (it unrolls 16-lane loops into scalar code) are written as LLVM vector IR through
+`numba.extending.intrinsic`; a machine without 512-bit vectors splits them (same results).
 numba's compile cache goes to a user cache dir
 (~/.cache/gaussianbev/numba or $XDG_CACHE_HOME/gaussianbev/numba), not the install dir, unless
 NUMBA_CACHE_DIR is already set; OMP_WAIT_POLICY defaults to PASSIVE (see below).
@@ -40,9 +40,10 @@ from numba.core import cgutils
 if not numba.config.CACHE_DIR:  # numba was imported before this module, without NUMBA_CACHE_DIR:
     numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]  # it reads the setting lazily, per function
 
-from ..bev_grid import BevGrid
-from .contract import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
-from .contract import SplatStats, as_inputs, output_buffer
+from ..bev_grid import BevGrid, ego_to_pixel
+from .contract import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, EXP_LO, LOWPASS, RADIUS_SIGMAS, T_MIN
+from .contract import COL_CON_A, COL_CON_B, COL_CON_C, COL_OPACITY, COL_POWER_FLOOR, COL_RADIUS, COL_U, COL_V
+from .contract import RECORD_COLS, SplatStats, as_inputs, output_buffer
 
 TILE = 16  # tile side in cells; a tile row is one vector of LANES cells
 LANES = TILE
@@ -51,11 +52,9 @@ _COORD_CLAMP = 1e7
 OK, NONFINITE, DEGENERATE, OUTSIDE = 0, 1, 2, 3
 _SLACK = 0.05  # px, and a looser power threshold: the float64 ellipse bounds only prune,
 _TAU_SLACK = 1e-3  # the exact float32 tests decide (float32 power errors are ~1e-5)
-_EXP_LO = -87.0  # exp below this is < 1e-38
-# Powers are clamped below at max(_EXP_LO, tau - 1), tau = ln(ALPHA_MIN / opacity): a clamped pixel
-# still gets alpha ~ ALPHA_MIN / e, rejected exactly as the true (smaller) alpha would be, and
-# op * exp never lands in float32's denormal range, where each vector multiply would take a
-# microcode assist (measured: ~1.7 ms of the canonical workload).
+# The shared pixel map, compiled (inlined into `project`). numba's cache does not notice edits to
+# bev_grid.py: clear $NUMBA_CACHE_DIR after changing `ego_to_pixel`.
+_ego_to_pixel = njit(inline="always")(ego_to_pixel)
 
 
 @njit(cache=True)
@@ -65,11 +64,15 @@ def _clip(x):
 
 
 @njit(parallel=True, cache=True)
-def _footprints(pos, sca, rot, opa, fea, x_max, y_max, res, h, w):
-    """Per gaussian: status, mean (u, v), conic, radius, inclusive cell ranges (float64 math as NumPy)."""
+def project(pos, sca, rot, opa, fea, u0, v0, res, h, w):
+    """numba twin of `numpy_backend.project`: per gaussian (input order) its status, its record (float64
+    math as NumPy's), its inclusive tile-list cell range and the rows its alpha can reach.
+
+    (u0, v0, res) is `BevGrid.pixel_map()`; the rows are bounded here, once per gaussian, so
+    `composite` never visits a row the alpha >= ALPHA_MIN ellipse misses."""
     m = pos.shape[0]
     status = np.zeros(m, np.int8)
-    geo = np.zeros((m, 8), np.float64)  # u, v, A, B, C, radius, tau = ln(ALPHA_MIN / o), power floor
+    geo = np.zeros((m, RECORD_COLS), np.float64)  # the contract's record (COL_*)
     rows = np.zeros((m, 2), np.int64)  # rows whose centres can reach alpha >= ALPHA_MIN (may be empty)
     rng = np.zeros((m, 4), np.int64)  # c0, c1, r0, r1 (one cell of slack, clipped to the grid)
     for k in prange(m):
@@ -109,8 +112,7 @@ def _footprints(pos, sca, rot, opa, fea, x_max, y_max, res, h, w):
         if not (math.isfinite(ca) and math.isfinite(cb) and math.isfinite(cc) and math.isfinite(radius)):
             status[k] = DEGENERATE
             continue
-        u = (y_max - pos[k, 1]) / res
-        v = (x_max - pos[k, 0]) / res
+        u, v = _ego_to_pixel(pos[k, 0], pos[k, 1], u0, v0, res)
         rr = min(radius, _COORD_CLAMP)
         uc = min(max(u, -_COORD_CLAMP), _COORD_CLAMP)
         vc = min(max(v, -_COORD_CLAMP), _COORD_CLAMP)
@@ -119,16 +121,17 @@ def _footprints(pos, sca, rot, opa, fea, x_max, y_max, res, h, w):
         if c1 < 0 or c0 > w - 1 or r1 < 0 or r0 > h - 1 or c0 > c1 or r0 > r1:
             status[k] = OUTSIDE
             continue
-        geo[k, 0], geo[k, 1], geo[k, 2], geo[k, 3], geo[k, 4], geo[k, 5] = u, v, ca, cb, cc, radius
-        geo[k, 6] = math.log(ALPHA_MIN / opa[k])
-        geo[k, 7] = max(_EXP_LO, geo[k, 6] - 1.0)  # where `_visit` clamps the power (see _EXP_LO)
-        # dy^2 <= -2 tau Sigma_vv, bounded in float64 with slack (it only prunes: the exact float32
+        geo[k, COL_U], geo[k, COL_V], geo[k, COL_RADIUS], geo[k, COL_OPACITY] = u, v, radius, opa[k]
+        geo[k, COL_CON_A], geo[k, COL_CON_B], geo[k, COL_CON_C] = ca, cb, cc
+        tau = math.log(ALPHA_MIN / opa[k])
+        geo[k, COL_POWER_FLOOR] = max(EXP_LO, tau - 1.0)  # where `_visit` clamps the power
+        # dv^2 <= -2 tau Sigma_vv, bounded in float64 with slack (it only prunes: the exact float32
         # tests decide); tau >= 0 (opacity clearly below ALPHA_MIN): never composited, no rows
-        tau = geo[k, 6] - _TAU_SLACK
+        tau -= _TAU_SLACK
         if tau < 0:
-            dy_max = min(math.sqrt(-2.0 * tau * c_), radius) + _SLACK
-            rows[k, 0] = math.ceil(_clip(v - dy_max - 0.5))
-            rows[k, 1] = math.floor(_clip(v + dy_max - 0.5))
+            dv_reach = min(math.sqrt(-2.0 * tau * c_), radius) + _SLACK
+            rows[k, 0] = math.ceil(_clip(v - dv_reach - 0.5))
+            rows[k, 1] = math.floor(_clip(v + dv_reach - 0.5))
         else:
             rows[k, 0], rows[k, 1] = 1, 0
         rng[k, 0] = int(min(max(c0 - 1, 0), w - 1))
@@ -139,8 +142,9 @@ def _footprints(pos, sca, rot, opa, fea, x_max, y_max, res, h, w):
 
 
 @njit(cache=True)
-def _bin(order, rng, tile, ntx, nty):
-    """Stable counting sort of the gaussians (given in compositing order) into per-tile lists."""
+def bin_tiles(order, rng, tile, ntx, nty):
+    """numba twin of `numpy_backend.bin_tiles`: a stable counting sort of the gaussians (given in
+    compositing order) into per-tile lists, all tiles in raster order (CSR `starts`, `lists`)."""
     counts = np.zeros(ntx * nty + 1, np.int64)
     for g in order:
         for ty in range(rng[g, 2] // tile, rng[g, 3] // tile + 1):
@@ -345,10 +349,10 @@ def _row_out(acc, out, i, j0, tw):
 
 
 @njit(cache=True)
-def _tile(t, out, starts, lists, geo, row_rng, opa32, fea, ntx, h, w):
+def _tile(t, out, starts, lists, geo, row_rng, fea, ntx, h, w):
     """Composite tile t row by row, each row front to back, into out; returns its pairs.
 
-    A first pass bins the tile's list into per-row lists (the rows `_footprints` bounded). Per row,
+    A first pass bins the tile's list into per-row lists (the rows `project` bounded). Per row,
     `_visit` takes each listed gaussian on all TILE cells at once (alphas, exact tests,
     transmittance, weights), the gaussians that composited anything are kept with their weight
     vectors, `_accumulate` composites their features in registers and `_row_out` writes the row.
@@ -384,15 +388,16 @@ def _tile(t, out, starts, lists, geo, row_rng, opa32, fea, ntx, h, w):
         n_kept = 0
         for r in range(rcnt[li]):
             g = rows[li, r]
-            v = np.float32(geo[g, 1])
-            rad = np.float32(geo[g, 5])
+            v = np.float32(geo[g, COL_V])
+            rad = np.float32(geo[g, COL_RADIUS])
             dy = cy - v
             if abs(dy) > rad:
                 continue
-            u = np.float32(geo[g, 0])
-            ca, cb, cc = np.float32(geo[g, 2]), np.float32(geo[g, 3]), np.float32(geo[g, 4])
-            op = opa32[g]
-            x_lo = np.float32(geo[g, 7])
+            u = np.float32(geo[g, COL_U])
+            ca, cb = np.float32(geo[g, COL_CON_A]), np.float32(geo[g, COL_CON_B])
+            cc = np.float32(geo[g, COL_CON_C])
+            op = np.float32(geo[g, COL_OPACITY])
+            x_lo = np.float32(geo[g, COL_POWER_FLOOR])
             py = half * cc * dy * dy
             cnt, live = _visit(colc, trans, wgt, n_kept, u, dy, py, ca, cb, rad, op, x_lo)
             # kept iff cnt > 0, without a branch: cnt resolves at the end of _visit's long dependency
@@ -409,14 +414,15 @@ def _tile(t, out, starts, lists, geo, row_rng, opa32, fea, ntx, h, w):
 
 
 @njit(parallel=True, cache=True)
-def _composite(starts, lists, geo, row_rng, opa32, fea, order, ntx, h, w, out):
-    """Fill out (C, H, W); pairs per tile. Tiles go in `order` to whichever thread is free (the caller
-    sets a parallel chunk size of one tile)."""
+def composite(starts, lists, geo, row_rng, fea, order, ntx, h, w, out):
+    """numba twin of `numpy_backend.composite`: fills out (C, H, W), tile by tile (`_tile`); pairs per
+    tile. Tiles go in `order` to whichever thread is free (the caller sets a parallel chunk size of one
+    tile)."""
     n_tiles = order.shape[0]
     pairs = np.zeros(n_tiles, np.int64)
     for s in prange(n_tiles):
         t = order[s]
-        pairs[t] = _tile(t, out, starts, lists, geo, row_rng, opa32, fea, ntx, h, w)
+        pairs[t] = _tile(t, out, starts, lists, geo, row_rng, fea, ntx, h, w)
     return pairs
 
 
@@ -427,14 +433,14 @@ def splat_bev_numba(positions, scales, rotations, opacities, features, grid: Bev
     pos, sca, rot, opa, fea = as_inputs(positions, scales, rotations, opacities, features)
     h, w = grid.shape
     stats = SplatStats(n_input=pos.shape[0])
-    status, geo, rng, row_rng = _footprints(pos, sca, rot, opa, fea, grid.x_max, grid.y_max, grid.resolution, h, w)
+    status, geo, rng, row_rng = project(pos, sca, rot, opa, fea, *grid.pixel_map(), h, w)
     stats.n_dropped_nonfinite = int((status == NONFINITE).sum())
     stats.n_dropped_degenerate = int((status == DEGENERATE).sum())
     stats.n_culled_outside = int((status == OUTSIDE).sum())
     keep = np.flatnonzero(status == OK)
     order = keep[np.argsort(-pos[keep, 2], kind="stable")]  # decreasing height, ties by index
     ntx, nty = -(-w // TILE), -(-h // TILE)
-    starts, lists = _bin(order, rng, TILE, ntx, nty)
+    starts, lists = bin_tiles(order, rng, TILE, ntx, nty)
     bev = output_buffer(out, fea.shape[1], grid)
     fea = np.ascontiguousarray(fea, dtype=np.float32)
     if fea.shape[1] % LANES:  # `_accumulate` works in blocks of LANES channels: zero-pad the rest
@@ -448,7 +454,7 @@ def splat_bev_numba(positions, scales, rotations, opacities, features, grid: Bev
     if threads is not None:
         numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
     try:
-        pairs = _composite(starts, lists, geo, row_rng, opa.astype(np.float32), fea, order, ntx, h, w, bev)
+        pairs = composite(starts, lists, geo, row_rng, fea, order, ntx, h, w, bev)
     finally:
         numba.set_parallel_chunksize(previous)
         numba.set_num_threads(previous_threads)

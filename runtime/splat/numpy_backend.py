@@ -5,10 +5,11 @@ hygiene for the runtime: gaussians with a non-finite parameter, non-positive opa
 covariance are dropped and counted (never propagated), gaussians whose square covers no cell centre
 are culled, and footprints are clipped to the grid so huge scales cost at most the grid.
 
-Vectorized by tiles (no per-gaussian or per-pixel Python loop): gaussians sorted once by decreasing
-height; per-tile candidate lists; tiles grouped into chunks of similar list length, each padded to its
-own longest list; per chunk, alphas of all (pixel, candidate) pairs by broadcasting, transmittance by
-cumprod along the list, and the features composited by one batched BLAS matmul.
+Vectorized by tiles (no per-gaussian or per-pixel Python loop), in the rasterizer's three stages:
+`project` (gaussians sorted once by decreasing height, footprints packed into the contract's record),
+`bin_tiles` (per-tile candidate lists), `composite` (tiles grouped into chunks of similar list
+length, each padded to its own longest list; per chunk, alphas of all (pixel, candidate) pairs by
+broadcasting, transmittance by cumprod along the list, features by one batched BLAS matmul).
 `get_splatter` (the package) picks this backend or the compiled one in `numba_backend`.
 """
 
@@ -25,8 +26,10 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..bev_grid import BevGrid
-from .contract import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN, SplatStats, as_inputs, output_buffer
+from ..bev_grid import BevGrid, ego_to_pixel
+from .contract import (ALPHA_MAX, ALPHA_MIN, COL_CON_A, COL_CON_B, COL_CON_C, COL_OPACITY, COL_POWER_FLOOR,
+                       COL_RADIUS, COL_U, COL_V, EIG_FLOOR, EXP_LO, LOWPASS, RADIUS_SIGMAS, RECORD_COLS,
+                       T_MIN, SplatStats, as_inputs, output_buffer)
 
 TILE = 8
 CHUNK_ELEMS = 1 << 18  # (pixel, candidate) pairs per chunk: keeps the temporaries in cache
@@ -34,32 +37,34 @@ _COORD_CLAMP = 1e7
 
 
 @dataclass
-class Projected:
-    """Footprints of the kept gaussians in compositing order (decreasing height), float32 + lists."""
+class Footprints:
+    """What `project` hands on: the kept gaussians in compositing order (decreasing height)."""
 
-    u: np.ndarray  # (G,) BeV column coordinate of the mean
-    v: np.ndarray  # (G,) BeV row coordinate of the mean
-    con_a: np.ndarray  # conic = Sigma2^-1 = [[A, B], [B, C]]
-    con_b: np.ndarray
-    con_c: np.ndarray
-    radius: np.ndarray  # (G,) integer-valued float32, pixels
-    opacity: np.ndarray  # (G,)
+    geom: np.ndarray  # (G, RECORD_COLS) float32, the contract's per-gaussian record (COL_*)
     features: np.ndarray  # (G, C) float32, C-contiguous
-    geom: np.ndarray  # (G, 8) float32: u, v, A, B, C, radius, opacity, 0 (one gather per chunk)
-    tiles: np.ndarray  # (n_active,) tile ids, longest candidate list first
-    counts: np.ndarray  # (n_active,) list lengths
-    starts: np.ndarray  # (n_active,) offsets into `lists`
-    lists: np.ndarray  # (sum counts,) int32 gaussian indices, per tile in compositing order
-    ntx: int
-    nty: int
-    tile: int
+    listed: np.ndarray  # (L,) int64 rows of geom that can composite (float32 opacity >= ALPHA_MIN)
+    ranges: np.ndarray  # (L, 4) int64 inclusive cells c0, c1, r0, r1 the listed ones may reach
     h: int
     w: int
 
 
-def project(positions, scales, rotations, opacities, features, grid: BevGrid, tile: int = TILE,
-            stats: SplatStats | None = None) -> Projected:
-    """Drop bad gaussians, sort by height, compute footprints (float64, then float32) and tile lists."""
+@dataclass
+class TileLists:
+    """What `bin_tiles` hands on: per-tile lists of geom rows, longest list first."""
+
+    tiles: np.ndarray  # (n_active,) tile ids
+    counts: np.ndarray  # (n_active,) list lengths
+    starts: np.ndarray  # (n_active,) offsets into `lists`
+    lists: np.ndarray  # (sum counts,) int32 geom rows, per tile in compositing order
+    ntx: int
+    nty: int
+    tile: int
+
+
+def project(positions, scales, rotations, opacities, features, grid: BevGrid,
+            stats: SplatStats | None = None) -> Footprints:
+    """NumPy twin of `gaussianbev.rasterizer.project`: hygiene (counted in `stats`), footprints in
+    float64 rounded once to float32, and the cells each gaussian's tile lists must cover."""
     pos, sca, rot, opa, fea = as_inputs(positions, scales, rotations, opacities, features)
     stats = stats if stats is not None else SplatStats()
     stats.n_input = pos.shape[0]
@@ -82,8 +87,7 @@ def project(positions, scales, rotations, opacities, features, grid: BevGrid, ti
         mid = 0.5 * (a + c)
         radius = np.ceil(RADIUS_SIGMAS * np.sqrt(mid + np.sqrt(np.maximum(mid * mid - det, EIG_FLOOR))))
         con = np.stack([c / det, -b / det, a / det], 1)
-        u = (grid.y_max - pos[:, 1]) / res
-        v = (grid.x_max - pos[:, 0]) / res
+        u, v = ego_to_pixel(pos[:, 0], pos[:, 1], *grid.pixel_map())
         good = finite & np.isfinite(con).all(1) & np.isfinite(radius)
         degenerate = finite & ~((opa > 0) & (det > 0) & good)
         keep = good & (opa > 0) & (det > 0)
@@ -105,32 +109,33 @@ def project(positions, scales, rotations, opacities, features, grid: BevGrid, ti
     # d^T Sigma2^-1 d <= 2 ln(opacity / ALPHA_MIN), i.e. |du| <= sqrt(2 ln(o / ALPHA_MIN) Sigma_uu)
     # (float64, with slack in the threshold and 0.05 px, plus one cell around the ranges). A gaussian
     # with float32 opacity < ALPHA_MIN never composites (alpha <= opacity) and is listed nowhere.
-    lidx = idx[opa[idx].astype(f32) >= f32(ALPHA_MIN)]
+    listed = np.flatnonzero(opa[idx].astype(f32) >= f32(ALPHA_MIN))  # rows of geom
+    lidx = idx[listed]
     with np.errstate(all="ignore"):
         k = np.maximum(2.0 * np.log(opa[lidx] / ALPHA_MIN) + 2e-3, 0.0)
         eu = np.minimum(rr[lidx], np.sqrt(k * a[lidx]) + 0.05)
         ev = np.minimum(rr[lidx], np.sqrt(k * c[lidx]) + 0.05)
     ul, vl = uc[lidx], vc[lidx]
-    cr0 = np.clip(np.ceil(ul - eu - 0.5) - 1, 0, w - 1).astype(np.int64)
-    cr1 = np.clip(np.floor(ul + eu - 0.5) + 1, 0, w - 1).astype(np.int64)
-    rr0 = np.clip(np.ceil(vl - ev - 0.5) - 1, 0, h - 1).astype(np.int64)
-    rr1 = np.clip(np.floor(vl + ev - 0.5) + 1, 0, h - 1).astype(np.int64)
-    # lists hold positions in compositing order (idx), so map lidx's entries back to them
-    pos_in_idx = np.flatnonzero(opa[idx].astype(f32) >= f32(ALPHA_MIN))
-    tiles, counts, starts, lists, ntx, nty = tile_lists(cr0, cr1, rr0, rr1, h, w, tile)
-    lists = pos_in_idx[lists].astype(np.int32)
-    geom = np.zeros((idx.size, 8), f32)
-    for j, col in enumerate((u[idx], v[idx], con[idx, 0], con[idx, 1], con[idx, 2], radius[idx], opa[idx])):
+    ranges = np.empty((lidx.size, 4), np.int64)
+    ranges[:, 0] = np.clip(np.ceil(ul - eu - 0.5) - 1, 0, w - 1)
+    ranges[:, 1] = np.clip(np.floor(ul + eu - 0.5) + 1, 0, w - 1)
+    ranges[:, 2] = np.clip(np.ceil(vl - ev - 0.5) - 1, 0, h - 1)
+    ranges[:, 3] = np.clip(np.floor(vl + ev - 0.5) + 1, 0, h - 1)
+    geom = np.empty((idx.size, RECORD_COLS), f32)
+    oi = opa[idx]
+    for j, col in ((COL_U, u[idx]), (COL_V, v[idx]), (COL_CON_A, con[idx, 0]), (COL_CON_B, con[idx, 1]),
+                   (COL_CON_C, con[idx, 2]), (COL_RADIUS, radius[idx]), (COL_OPACITY, oi),
+                   (COL_POWER_FLOOR, np.maximum(EXP_LO, np.log(ALPHA_MIN / oi) - 1.0))):
         geom[:, j] = col  # float64 -> float32, rounded as astype would
-    return Projected(
-        u=geom[:, 0], v=geom[:, 1], con_a=geom[:, 2], con_b=geom[:, 3], con_c=geom[:, 4],
-        radius=geom[:, 5], opacity=geom[:, 6], features=np.ascontiguousarray(fea[idx]), geom=geom,
-        tiles=tiles, counts=counts, starts=starts, lists=lists, ntx=ntx, nty=nty, tile=tile, h=h, w=w,
-    )
+    return Footprints(geom=geom, features=np.ascontiguousarray(fea[idx]), listed=listed, ranges=ranges,
+                      h=h, w=w)
 
 
-def tile_lists(c0, c1, r0, r1, h, w, tile):
-    """Per-tile gaussian lists from inclusive pixel ranges, gaussians given in compositing order."""
+def bin_tiles(fp: Footprints, tile: int = TILE) -> TileLists:
+    """NumPy twin of `gaussianbev.rasterizer.bin_tiles`: a stable sort of (gaussian, tile) pairs by
+    tile, so each tile's list keeps the compositing order; tiles ordered longest list first."""
+    h, w = fp.h, fp.w
+    c0, c1, r0, r1 = fp.ranges.T
     ntx, nty = -(-w // tile), -(-h // tile)
     tx0, tx1, ty0, ty1 = c0 // tile, c1 // tile, r0 // tile, r1 // tile
     nx = tx1 - tx0 + 1
@@ -142,15 +147,16 @@ def tile_lists(c0, c1, r0, r1, h, w, tile):
     # (0.5 ms instead of 4 ms for the canonical workload's 76 K entries)
     key = tile_id.astype(np.uint16) if ntx * nty <= 1 << 16 else tile_id
     order = np.argsort(key, kind="stable")
-    lists = g[order].astype(np.int32)
+    lists = fp.listed[g[order]].astype(np.int32)  # entries of `listed` -> rows of geom
     counts_all = np.bincount(tile_id, minlength=ntx * nty)
     starts_all = np.cumsum(counts_all) - counts_all
     tiles = np.argsort(-counts_all, kind="stable")
     tiles = tiles[counts_all[tiles] > 0]
-    return tiles, counts_all[tiles], starts_all[tiles], lists, ntx, nty
+    return TileLists(tiles=tiles, counts=counts_all[tiles], starts=starts_all[tiles], lists=lists,
+                     ntx=ntx, nty=nty, tile=tile)
 
 
-def _composite_chunk(p: Projected, tiles, idx, valid) -> tuple[np.ndarray, int]:
+def _composite_chunk(fp: Footprints, bins: TileLists, tiles, idx, valid) -> tuple[np.ndarray, int]:
     """Features (B, C, T*T) of B tiles with padded candidate lists idx (B, K); and pairs composited.
 
     Layout (K, B, T*T): candidates outermost, so each step of the transmittance scan multiplies two
@@ -158,32 +164,32 @@ def _composite_chunk(p: Projected, tiles, idx, valid) -> tuple[np.ndarray, int]:
     middle axis, same products); BLAS takes the gathered features as a transposed operand and the
     weights as a strided one, and the result comes out channel-major, as the (C, H, W) map wants it.
     """
-    t = p.tile
+    t, ntx = bins.tile, bins.ntx
     f32 = np.float32
     offs = np.arange(t, dtype=f32) + f32(0.5)
-    cols = (tiles % p.ntx).astype(f32)[:, None] * t + offs  # (B, T) pixel-centre u
-    rows = (tiles // p.ntx).astype(f32)[:, None] * t + offs  # (B, T) pixel-centre v
-    if rows[:, -1].max() > p.h or cols[:, -1].max() > p.w:  # edge tiles: no cell past the grid
-        cols = np.where(cols < p.w, cols, f32(np.inf))
-        rows = np.where(rows < p.h, rows, f32(np.inf))
+    cols = (tiles % ntx).astype(f32)[:, None] * t + offs  # (B, T) pixel-centre u
+    rows = (tiles // ntx).astype(f32)[:, None] * t + offs  # (B, T) pixel-centre v
+    if rows[:, -1].max() > fp.h or cols[:, -1].max() > fp.w:  # edge tiles: no cell past the grid
+        cols = np.where(cols < fp.w, cols, f32(np.inf))
+        rows = np.where(rows < fp.h, rows, f32(np.inf))
     ik = idx.T
-    g = p.geom[ik]  # (K, B, 8): one gather of the per-gaussian parameters
-    dx = cols - g[:, :, 0, None]  # (K, B, Tc) pixel centre - mean
-    dy = rows - g[:, :, 1, None]  # (K, B, Tr)
-    rad = np.where(valid.T, g[:, :, 5], f32(-1.0))[:, :, None]
+    g = fp.geom[ik]  # (K, B, RECORD_COLS): one gather of the per-gaussian records
+    dx = cols - g[:, :, COL_U, None]  # (K, B, Tc) pixel centre - mean
+    dy = rows - g[:, :, COL_V, None]  # (K, B, Tr)
+    rad = np.where(valid.T, g[:, :, COL_RADIUS], f32(-1.0))[:, :, None]
     # power = -0.5 (A dx^2 + C dy^2) - B dx dy, separable; the square rule folded in as -inf.
     with np.errstate(invalid="ignore"):
         inx, iny = np.abs(dx) <= rad, np.abs(dy) <= rad
-        px = np.where(inx, f32(-0.5) * g[:, :, 2, None] * dx * dx, f32(-np.inf))
-        py = np.where(iny, f32(-0.5) * g[:, :, 4, None] * dy * dy, f32(-np.inf))
-        bdx = np.where(inx, g[:, :, 3, None] * dx, f32(0))
+        px = np.where(inx, f32(-0.5) * g[:, :, COL_CON_A, None] * dx * dx, f32(-np.inf))
+        py = np.where(iny, f32(-0.5) * g[:, :, COL_CON_C, None] * dy * dy, f32(-np.inf))
+        bdx = np.where(inx, g[:, :, COL_CON_B, None] * dx, f32(0))
         dy = np.where(iny, dy, f32(0))
     k, b = ik.shape
     power = px[:, :, None, :] + py[:, :, :, None]  # (K, B, Tr, Tc)
     power -= bdx[:, :, None, :] * dy[:, :, :, None]
     with np.errstate(under="ignore"):
         alpha = np.exp(power)
-    alpha *= g[:, :, 6, None, None]  # opacity
+    alpha *= g[:, :, COL_OPACITY, None, None]
     np.minimum(alpha, f32(ALPHA_MAX), out=alpha)
     alpha *= alpha >= f32(ALPHA_MIN)
     positive = power > 0  # float32 rounding can push the power of a near-degenerate footprint above 0
@@ -197,58 +203,62 @@ def _composite_chunk(p: Projected, tiles, idx, valid) -> tuple[np.ndarray, int]:
     weight[1:] *= t_incl[:-1]  # alpha * exclusive T
     weight *= t_incl >= f32(T_MIN)
     pairs = int(np.count_nonzero(weight))
-    return np.matmul(p.features[idx].transpose(0, 2, 1), weight.transpose(1, 0, 2)), pairs
+    return np.matmul(fp.features[idx].transpose(0, 2, 1), weight.transpose(1, 0, 2)), pairs
 
 
-def _chunks(p: Projected, chunk_elems: int):
+def _chunks(bins: TileLists, chunk_elems: int):
     """(tile slice, padded index (B, K), validity (B, K)) per chunk of tiles with similar list length."""
-    t, i, n = p.tile, 0, len(p.tiles)
+    t, i, n = bins.tile, 0, len(bins.tiles)
     while i < n:
-        k = int(p.counts[i])
+        k = int(bins.counts[i])
         j = min(n, i + max(1, chunk_elems // (t * t * k)))
         ar = np.arange(k)
-        valid = ar[None, :] < p.counts[i:j, None]
-        idx = np.where(valid, p.lists[np.minimum(p.starts[i:j, None] + ar[None, :], len(p.lists) - 1)], 0)
+        valid = ar[None, :] < bins.counts[i:j, None]
+        at = np.minimum(bins.starts[i:j, None] + ar[None, :], len(bins.lists) - 1)
+        idx = np.where(valid, bins.lists[at], 0)
         yield slice(i, j), idx, valid
         i = j
 
 
-def composite(p: Projected, grid: BevGrid, stats: SplatStats, chunk_elems: int = CHUNK_ELEMS,
-              out: np.ndarray | None = None, threads: int | None = None) -> np.ndarray:
-    """Composite all chunks into `out` (C, H, W). Chunks run on `threads` Python threads (NumPy and
-    BLAS release the GIL) with BLAS itself single-threaded: its threads only add sync overhead on
-    these small per-tile matmuls, and thrash badly when the cores are shared."""
+def composite(fp: Footprints, bins: TileLists, grid: BevGrid, stats: SplatStats,
+              chunk_elems: int = CHUNK_ELEMS, out: np.ndarray | None = None,
+              threads: int | None = None) -> np.ndarray:
+    """NumPy twin of `gaussianbev.rasterizer.composite`: chunks of similar-length tiles into `out`.
+
+    Chunks run on `threads` Python threads (NumPy and BLAS release the GIL) with BLAS itself
+    single-threaded: its threads only add sync overhead on these small per-tile matmuls, and thrash
+    badly when the cores are shared."""
     h, w = grid.shape
-    c = p.features.shape[1]
+    c = fp.features.shape[1]
     out = output_buffer(out, c, grid)
-    t = p.tile
-    direct = h == p.nty * t and w == p.ntx * t  # tiles cover the grid exactly: write into out
+    t, ntx, nty = bins.tile, bins.ntx, bins.nty
+    direct = h == nty * t and w == ntx * t  # tiles cover the grid exactly: write into out
     if direct:
-        out5 = out.reshape(c, p.nty, t, p.ntx, t)  # a view: (C, tile row, row, tile column, column)
-        empty = np.setdiff1d(np.arange(p.nty * p.ntx), p.tiles)
-        out5[:, empty // p.ntx, :, empty % p.ntx, :] = 0
+        out5 = out.reshape(c, nty, t, ntx, t)  # a view: (C, tile row, row, tile column, column)
+        empty = np.setdiff1d(np.arange(nty * ntx), bins.tiles)
+        out5[:, empty // ntx, :, empty % ntx, :] = 0
     else:
-        canvas = np.zeros((p.nty * p.ntx, c, t * t), np.float32)
+        canvas = np.zeros((nty * ntx, c, t * t), np.float32)
 
     def run(chunk) -> int:
         sl, idx, valid = chunk
-        tiles = p.tiles[sl]
-        res, pairs = _composite_chunk(p, tiles, idx, valid)
+        tiles = bins.tiles[sl]
+        res, pairs = _composite_chunk(fp, bins, tiles, idx, valid)
         if direct:  # disjoint tiles per chunk: threads never write the same cells
-            out5[:, tiles // p.ntx, :, tiles % p.ntx, :] = res.reshape(len(tiles), c, t, t)
+            out5[:, tiles // ntx, :, tiles % ntx, :] = res.reshape(len(tiles), c, t, t)
         else:
             canvas[tiles] = res
         return pairs
 
     threads = threads or min(8, os.cpu_count() or 1)
     with single_threaded_blas():
-        if threads > 1 and len(p.tiles) > 1:
+        if threads > 1 and len(bins.tiles) > 1:
             with ThreadPoolExecutor(threads) as pool:
-                stats.pairs_composited += sum(pool.map(run, _chunks(p, chunk_elems)))
+                stats.pairs_composited += sum(pool.map(run, _chunks(bins, chunk_elems)))
         else:
-            stats.pairs_composited += sum(map(run, _chunks(p, chunk_elems)))
+            stats.pairs_composited += sum(map(run, _chunks(bins, chunk_elems)))
     if not direct:
-        img = canvas.reshape(p.nty, p.ntx, c, t, t).transpose(2, 0, 3, 1, 4).reshape(c, p.nty * t, p.ntx * t)
+        img = canvas.reshape(nty, ntx, c, t, t).transpose(2, 0, 3, 1, 4).reshape(c, nty * t, ntx * t)
         out[...] = img[:, :h, :w]
     return out
 
@@ -303,5 +313,5 @@ def splat_bev(positions, scales, rotations, opacities, features, grid: BevGrid,
     faults of a fresh 20 MB map per frame). `threads`: chunks in flight (default min(8, cpu count)).
     """
     stats = SplatStats()
-    p = project(positions, scales, rotations, opacities, features, grid, stats=stats)
-    return composite(p, grid, stats, out=out, threads=threads), stats
+    fp = project(positions, scales, rotations, opacities, features, grid, stats=stats)
+    return composite(fp, bin_tiles(fp), grid, stats, out=out, threads=threads), stats
