@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Annotated
 
@@ -20,38 +19,13 @@ from gaussianbev.runtime.errors import UserError
 from gaussianbev.runtime.options import CHOICES, DEFAULTS
 
 
-def _need_torch(what: str) -> None:
-    """UserError naming the missing package when torch (or the exporter's onnx / onnxscript) is absent."""
-    import importlib.util
-
-    for mod in ("torch", "onnx", "onnxscript"):
-        try:
-            found = importlib.util.find_spec(mod) is not None  # finds, does not import (RSS stays torch-free)
-        except ImportError:
-            found = False
-        if not found:
-            raise UserError(f"{what} needs {mod}: pip install 'gaussianbev[train]'")
-
-
-def _export_in_child(preset: str, root: str) -> tuple[str, str]:
-    """Runs in the spawned child: only there are torch and the exporter imported."""
-    from gaussianbev.export.bench_torch import export_random_preset
-
-    r = export_random_preset(preset, root)
-    return str(r.ckpt), str(r.model_dir)
-
-
 def _export_random(preset: str, root: Path, console) -> tuple[Path, Path]:
-    """Random-weight export of `preset` in a spawned child process: (checkpoint, model dir)."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
+    """A random-weight export of `preset` made in a child process (torch never enters this one)."""
+    from gaussianbev.export.random_export import export_random_in_child
 
-    t0 = time.perf_counter()
-    with console.status(f"exporting a randomly initialised '{preset}' model (no checkpoint needed)"), \
-            ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
-        ckpt, model_dir = pool.submit(_export_in_child, preset, str(root)).result()
-    console.print(f"exported random-weight '{preset}' model in {time.perf_counter() - t0:.0f} s", highlight=False)
-    return Path(ckpt), Path(model_dir)
+    ckpt, model_dir, seconds = export_random_in_child(preset, root, console.status)
+    console.print(f"exported random-weight '{preset}' model in {seconds:.0f} s", highlight=False)
+    return ckpt, model_dir
 
 
 def _torch_eager(pipe, ckpt: Path | None):
@@ -141,6 +115,7 @@ def bench(
 
 def _bench_pipeline(console, rb, command, model, preset, ckpt, scene_dir, loop, threads, splat, provider, spin,
                     compare_torch) -> dict:
+    from gaussianbev.export.random_export import require_export_tools
     from gaussianbev.runtime.pipeline import Pipeline
     from gaussianbev.runtime.scene_format import SceneDir
 
@@ -152,7 +127,7 @@ def _bench_pipeline(console, rb, command, model, preset, ckpt, scene_dir, loop, 
         if preset not in PRESETS:
             raise UserError(f"--preset {preset!r}: choose from {', '.join(PRESETS)}")
     if compare_torch or (preset is not None and model is None):
-        _need_torch("--compare-torch" if compare_torch else "--preset (exporting a model)")
+        require_export_tools("--compare-torch" if compare_torch else "--preset (exporting a model)")
     with tempfile.TemporaryDirectory(prefix="gbev-bench-") as tmp:
         weights = "checkpoint"
         if model is None and preset is not None:
