@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Optional
+from typing import Annotated
 
 import typer
 
@@ -45,20 +45,32 @@ def _json_safe(x):
     return x
 
 
+# Keyword-only, so that the required --data can keep its place in the help after --ckpt and --model.
 def eval_(
-    ckpt: Optional[Path] = typer.Option(None, "--ckpt", help="Training checkpoint (.pt) written by `gbev train` (torch path)."),
-    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Exported model directory (runtime path, no torch). Default: the shipped model."),
-    data: Path = typer.Option(..., "--data", help="Scene dir (or folder of scene dirs) with gt/."),
-    min_visibility: int = typer.Option(0, "--min-visibility", help="Ignore pixels of objects whose visibility token is below this (2 = 'visibility > 40 %')."),
-    threshold: float = typer.Option(0.5, "--threshold", help="Probability above which a pixel is positive."),
-    batch_size: int = typer.Option(4, "--batch-size", help="Frames per forward pass."),
-    workers: int = typer.Option(0, "--workers", help="DataLoader worker processes."),
-    device: Optional[str] = typer.Option(None, "--device", help="Torch path: cpu or cuda (default: cuda when available)."),
-    splat: str = typer.Option("auto", "--splat", help="Runtime path: splatter backend numpy, numba or auto."),
-    threads: Optional[int] = typer.Option(None, "--threads", help="Runtime path: ONNX Runtime threads (default: physical cores)."),
-    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the result (IoU, counts, settings) to this JSON file."),
-    version: str = typer.Option("v1.0-trainval", "--version", help="nuScenes version, for --data nuscenes:/root (torch path)."),
-    split: str = typer.Option("val", "--split", help="nuScenes split, for --data nuscenes:/root (torch path)."),
+    *,
+    ckpt: Annotated[Path | None, typer.Option("--ckpt",
+        help="Training checkpoint (.pt) written by `gbev train` (torch path).")] = None,
+    model: Annotated[Path | None, typer.Option("--model", "-m",
+        help="Exported model directory (runtime path, no torch). Default: the shipped model.")] = None,
+    data: Annotated[Path, typer.Option("--data", help="Scene dir (or folder of scene dirs) with gt/.")],
+    min_visibility: Annotated[int, typer.Option("--min-visibility", help="Ignore pixels of objects whose "
+        "visibility token is below this (2 = 'visibility > 40 %').")] = 0,
+    threshold: Annotated[float, typer.Option("--threshold",
+        help="Probability above which a pixel is positive.")] = 0.5,
+    batch_size: Annotated[int, typer.Option("--batch-size", help="Frames per forward pass.")] = 4,
+    workers: Annotated[int, typer.Option("--workers", help="DataLoader worker processes.")] = 0,
+    device: Annotated[str | None, typer.Option("--device",
+        help="Torch path: cpu or cuda (default: cuda when available).")] = None,
+    splat: Annotated[str, typer.Option("--splat",
+        help="Runtime path: splatter backend numpy, numba or auto.")] = "auto",
+    threads: Annotated[int | None, typer.Option("--threads",
+        help="Runtime path: ONNX Runtime threads (default: physical cores).")] = None,
+    json_out: Annotated[Path | None, typer.Option("--json",
+        help="Also write the result (IoU, counts, settings) to this JSON file.")] = None,
+    version: Annotated[str, typer.Option("--version",
+        help="nuScenes version, for --data nuscenes:/root (torch path).")] = "v1.0-trainval",
+    split: Annotated[str, typer.Option("--split",
+        help="nuScenes split, for --data nuscenes:/root (torch path).")] = "val",
 ) -> None:
     """IoU per class at the threshold, the PointBeV / Simple-BEV protocol."""
     if ckpt is not None and model is not None:
@@ -90,8 +102,8 @@ def eval_(
             task = p.add_task("evaluating", total=total)
             yield lambda n: p.advance(task, n)
 
-    res = evaluate_checkpoint(ckpt, data, min_visibility, threshold, batch_size, workers, device, progress_factory=bar,
-                              nuscenes_version=version, split=split)
+    res = evaluate_checkpoint(ckpt, data, min_visibility, threshold, batch_size, workers, device,
+                              progress_factory=bar, nuscenes_version=version, split=split)
     vis = f", visibility >= {min_visibility}" if min_visibility > 1 else ""
     print_iou_table(res, f"{ckpt.name} on {data} ({res['frames']} frames, threshold {threshold}{vis})")
     if json_out is not None:

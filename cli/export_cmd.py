@@ -16,18 +16,12 @@ TORCH_MISSING = "gbev export needs torch: pip install 'gaussianbev[train]'"
 # Boolean flags get metavar="": typer's rich help would otherwise give them a <bool> type column.
 def export(
     ckpt: Annotated[Path, typer.Option("--ckpt", help="Training checkpoint (.pt) written by `gbev train`.")],
-    out: Annotated[
-        Path | None,
-        typer.Option(
-            "--out", help="Model directory to write (default: <ckpt stem>_onnx/ next to the checkpoint)."
-        ),
-    ] = None,
-    opset: Annotated[
-        int, typer.Option("--opset", help="ONNX opset of both graphs (18..23).")
-    ] = DEFAULT_OPSET,
-    force: Annotated[
-        bool, typer.Option("--force", metavar="", help="Replace an existing model directory.")
-    ] = False,
+    out: Annotated[Path | None, typer.Option("--out",
+        help="Model directory to write (default: <ckpt stem>_onnx/ next to the checkpoint).")] = None,
+    opset: Annotated[int, typer.Option("--opset",
+        help="ONNX opset of both graphs (18..23).")] = DEFAULT_OPSET,
+    force: Annotated[bool, typer.Option("--force", metavar="",
+        help="Replace an existing model directory.")] = False,
 ) -> None:
     """Export generator.onnx + head.onnx + manifest.json, checked against torch with ONNX Runtime."""
     try:
@@ -46,12 +40,13 @@ def export(
     console = Console(stderr=True)
     with console.status("exporting") as status:
         report = export_checkpoint(ckpt, out, opset=opset, force=force, log=lambda msg: status.update(msg))
-    worst_gen = max(d["max_abs_diff"] for per_n in report.parity["generator"].values() for d in per_n.values())
+    gen = report.parity["generator"]
+    worst_gen = max(d["max_abs_diff"] for per_n in gen.values() for d in per_n.values())
     worst_head = max(d["max_abs_diff"] for d in report.parity["head"].values())
     mb = sum(report.sizes.values()) / 1e6
     typer.echo(
-        f"wrote {report.out_dir} ({mb:.1f} MB, opset {opset}) in {report.seconds:.1f} s; ONNX Runtime vs torch "
-        f"max abs diff: gaussians {worst_gen:.2e} ({', '.join(report.parity['generator'])}), head {worst_head:.2e}"
+        f"wrote {report.out_dir} ({mb:.1f} MB, opset {opset}) in {report.seconds:.1f} s; ONNX Runtime vs "
+        f"torch max abs diff: gaussians {worst_gen:.2e} ({', '.join(gen)}), head {worst_head:.2e}"
     )
 
 

@@ -25,139 +25,67 @@ def _input_size(value: str | None) -> tuple[int, int] | None:
 
 
 # Boolean flags get metavar="": typer's rich help would otherwise give them a <bool> type column.
+# Help strings say "(default: ...)": rich help reads "[default: ...]" as markup and drops it.
 def train(
-    data: Annotated[
-        Path, typer.Option("--data", help="Training scene dir (or a folder of scene dirs) with gt/.")
-    ],
-    out: Annotated[
-        Path, typer.Option("--out", help="Run directory: last.pt, best.pt, metrics.jsonl, config.json.")
-    ],
-    preset: Annotated[
-        str, typer.Option("--preset", help="Model preset: tiny (CPU-sized) or paper.")
-    ] = "tiny",
-    val_data: Annotated[
-        Path | None, typer.Option("--val-data", help="Validation scene dir for periodic IoU and best.pt.")
-    ] = None,
-    steps: Annotated[
-        int | None, typer.Option("--steps", help="Total optimizer steps (overrides --epochs).")
-    ] = None,
-    epochs: Annotated[
-        int | None,
-        typer.Option("--epochs", help="Epochs over --data [default: 20 when --steps is not given]."),
-    ] = None,
+    data: Annotated[Path, typer.Option("--data",
+        help="Training scene dir (or a folder of scene dirs) with gt/.")],
+    out: Annotated[Path, typer.Option("--out",
+        help="Run directory: last.pt, best.pt, metrics.jsonl, config.json.")],
+    preset: Annotated[str, typer.Option("--preset",
+        help="Model preset: tiny (CPU-sized) or paper.")] = "tiny",
+    val_data: Annotated[Path | None, typer.Option("--val-data",
+        help="Validation scene dir for periodic IoU and best.pt.")] = None,
+    steps: Annotated[int | None, typer.Option("--steps",
+        help="Total optimizer steps (overrides --epochs).")] = None,
+    epochs: Annotated[int | None, typer.Option("--epochs",
+        help="Epochs over --data (default: 20 when --steps is not given).")] = None,
     batch_size: Annotated[int, typer.Option("--batch-size", help="Frames per step and process.")] = 4,
-    lr: Annotated[
-        float, typer.Option("--lr", help="Peak learning rate of the one-cycle schedule (AdamW).")
-    ] = 3e-4,
+    lr: Annotated[float, typer.Option("--lr",
+        help="Peak learning rate of the one-cycle schedule (AdamW).")] = 3e-4,
     weight_decay: Annotated[float, typer.Option("--weight-decay", help="AdamW weight decay.")] = 1e-7,
-    workers: Annotated[
-        int, typer.Option("--workers", help="DataLoader worker processes (0 = load in the main process).")
-    ] = 0,
+    workers: Annotated[int, typer.Option("--workers",
+        help="DataLoader worker processes (0 = load in the main process).")] = 0,
     seed: Annotated[int, typer.Option("--seed", help="Seed of weights, data order and augmentation.")] = 0,
-    resume: Annotated[
-        bool,
-        typer.Option(
-            "--resume", metavar="", help="Continue from OUT/last.pt (schedule, data order, RNG restored)."
-        ),
-    ] = False,
-    overwrite: Annotated[
-        bool, typer.Option("--overwrite", metavar="", help="Start afresh even if OUT holds a checkpoint.")
-    ] = False,
-    val_every: Annotated[
-        int, typer.Option("--val-every", help="Steps between validations and checkpoints.")
-    ] = 500,
+    resume: Annotated[bool, typer.Option("--resume", metavar="",
+        help="Continue from OUT/last.pt (schedule, data order, RNG restored).")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", metavar="",
+        help="Start afresh even if OUT holds a checkpoint.")] = False,
+    val_every: Annotated[int, typer.Option("--val-every",
+        help="Steps between validations and checkpoints.")] = 500,
     log_every: Annotated[int, typer.Option("--log-every", help="Steps between metrics.jsonl lines.")] = 10,
-    stop_after: Annotated[
-        int | None,
-        typer.Option(
-            "--stop-after", help="Stop (checkpointed) after this many total steps; continue with --resume."
-        ),
-    ] = None,
-    backbone_weights: Annotated[
-        Path | None,
-        typer.Option(
-            "--backbone-weights", help="torchvision state dict (.pth) to initialise the image backbone."
-        ),
-    ] = None,
+    stop_after: Annotated[int | None, typer.Option("--stop-after",
+        help="Stop (checkpointed) after this many total steps; continue with --resume.")] = None,
+    backbone_weights: Annotated[Path | None, typer.Option("--backbone-weights",
+        help="torchvision state dict (.pth) to initialise the image backbone.")] = None,
     threads: Annotated[int | None, typer.Option("--threads", help="torch CPU threads per process.")] = None,
-    device: Annotated[
-        str | None, typer.Option("--device", help="cpu or cuda [default: cuda when available].")
-    ] = None,
-    augment: Annotated[
-        bool,
-        typer.Option(
-            "--augment/--no-augment",
-            metavar="",
-            help="Image (scale, crop, flip) and BeV (rotation, translation) augmentation.",
-        ),
-    ] = True,
-    min_visibility: Annotated[
-        int,
-        typer.Option(
-            "--min-visibility",
-            help="Ignore objects with a visibility token below this (2 = 'visibility > 40 %') in loss and validation.",
-        ),
-    ] = 0,
-    input_size: Annotated[
-        str | None,
-        typer.Option("--input-size", help="Network input HxW, multiples of 8 [default: the preset's]."),
-    ] = None,
-    bev_range: Annotated[
-        float | None,
-        typer.Option(
-            "--bev-range", help="Half-size of the square BeV grid in metres [default: the preset's]."
-        ),
-    ] = None,
-    bev_backbone: Annotated[
-        bool | None,
-        typer.Option(
-            "--bev-backbone/--no-bev-backbone",
-            metavar="",
-            help="Ablation: LSS BeV backbone before the heads.",
-        ),
-    ] = None,
-    rotation_head: Annotated[
-        bool | None,
-        typer.Option(
-            "--rotation-head/--no-rotation-head", metavar="", help="Ablation: predicted gaussian rotations."
-        ),
-    ] = None,
-    offset_head: Annotated[
-        bool | None,
-        typer.Option("--offset-head/--no-offset-head", metavar="", help="Ablation: predicted 3D offsets."),
-    ] = None,
-    depth_supervision: Annotated[
-        bool | None,
-        typer.Option(
-            "--depth-supervision/--no-depth-supervision", metavar="", help="Ablation: the depth loss."
-        ),
-    ] = None,
-    early_supervision: Annotated[
-        bool | None,
-        typer.Option(
-            "--early-supervision/--no-early-supervision",
-            metavar="",
-            help="Ablation: early BeV heads and their loss.",
-        ),
-    ] = None,
-    lambda_depth: Annotated[
-        float | None, typer.Option("--lambda-depth", help="Weight of the depth loss.")
-    ] = None,
-    progress: Annotated[
-        bool, typer.Option("--progress/--no-progress", metavar="", help="Show a progress bar.")
-    ] = True,
-    version: Annotated[
-        str,
-        typer.Option(
-            "--version", help="nuScenes version, for --data nuscenes:/root (v1.0-trainval, v1.0-mini)."
-        ),
-    ] = "v1.0-trainval",
-    split: Annotated[
-        str,
-        typer.Option(
-            "--split", help="nuScenes split of --data (train, val, all, ...); --val-data uses 'val'."
-        ),
-    ] = "train",
+    device: Annotated[str | None, typer.Option("--device",
+        help="cpu or cuda (default: cuda when available).")] = None,
+    augment: Annotated[bool, typer.Option("--augment/--no-augment", metavar="",
+        help="Image (scale, crop, flip) and BeV (rotation, translation) augmentation.")] = True,
+    min_visibility: Annotated[int, typer.Option("--min-visibility", help="Ignore objects with a visibility "
+        "token below this (2 = 'visibility > 40 %') in loss and validation.")] = 0,
+    input_size: Annotated[str | None, typer.Option("--input-size",
+        help="Network input HxW, multiples of 8 (default: the preset's).")] = None,
+    bev_range: Annotated[float | None, typer.Option("--bev-range",
+        help="Half-size of the square BeV grid in metres (default: the preset's).")] = None,
+    bev_backbone: Annotated[bool | None, typer.Option("--bev-backbone/--no-bev-backbone", metavar="",
+        help="Ablation: LSS BeV backbone before the heads.")] = None,
+    rotation_head: Annotated[bool | None, typer.Option("--rotation-head/--no-rotation-head", metavar="",
+        help="Ablation: predicted gaussian rotations.")] = None,
+    offset_head: Annotated[bool | None, typer.Option("--offset-head/--no-offset-head", metavar="",
+        help="Ablation: predicted 3D offsets.")] = None,
+    depth_supervision: Annotated[bool | None, typer.Option("--depth-supervision/--no-depth-supervision",
+        metavar="", help="Ablation: the depth loss.")] = None,
+    early_supervision: Annotated[bool | None, typer.Option("--early-supervision/--no-early-supervision",
+        metavar="", help="Ablation: early BeV heads and their loss.")] = None,
+    lambda_depth: Annotated[float | None, typer.Option("--lambda-depth",
+        help="Weight of the depth loss.")] = None,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress", metavar="",
+        help="Show a progress bar.")] = True,
+    version: Annotated[str, typer.Option("--version",
+        help="nuScenes version, for --data nuscenes:/root (v1.0-trainval, v1.0-mini).")] = "v1.0-trainval",
+    split: Annotated[str, typer.Option("--split",
+        help="nuScenes split of --data (train, val, all, ...); --val-data uses 'val'.")] = "train",
 ) -> None:
     """Train a model; the same command runs data-parallel under torchrun (gloo on CPU, nccl on GPU)."""
     try:
@@ -179,20 +107,20 @@ def train(
             over["bev"] = BevGrid(-bev_range, bev_range, -bev_range, bev_range, res).to_dict()
         except ValueError as e:
             raise UserError(f"--bev-range {bev_range}: {e}") from None
-    for key, value in (("bev_backbone", bev_backbone), ("rotation_head", rotation_head), ("offset_head", offset_head),
-                       ("depth_supervision", depth_supervision), ("early_supervision", early_supervision),
-                       ("lambda_depth", lambda_depth)):
+    for key, value in (("bev_backbone", bev_backbone), ("rotation_head", rotation_head),
+                       ("offset_head", offset_head), ("depth_supervision", depth_supervision),
+                       ("early_supervision", early_supervision), ("lambda_depth", lambda_depth)):
         if value is not None:
             over[key] = value
     if backbone_weights is not None and not backbone_weights.is_file():
         raise UserError(f"{backbone_weights}: backbone weights not found")
     opts = TrainOptions(
-        data=str(data), out=str(out), preset=preset, val_data=str(val_data) if val_data else None, steps=steps,
-        epochs=epochs, batch_size=batch_size, lr=lr, weight_decay=weight_decay, workers=workers, seed=seed,
-        resume=resume, overwrite=overwrite, val_every=val_every, log_every=log_every,
-        backbone_weights=str(backbone_weights) if backbone_weights else None, threads=threads, augment=augment,
-        min_visibility=min_visibility, device=device, stop_after=stop_after, progress=progress,
-        config_overrides=over, nuscenes_version=version, split=split,
+        data=str(data), out=str(out), preset=preset, val_data=str(val_data) if val_data else None,
+        steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, weight_decay=weight_decay, workers=workers,
+        seed=seed, resume=resume, overwrite=overwrite, val_every=val_every, log_every=log_every,
+        backbone_weights=str(backbone_weights) if backbone_weights else None, threads=threads,
+        augment=augment, min_visibility=min_visibility, device=device, stop_after=stop_after,
+        progress=progress, config_overrides=over, nuscenes_version=version, split=split,
     )
     for name, value in (("--batch-size", batch_size), ("--val-every", val_every), ("--log-every", log_every)):
         if value < 1:
@@ -201,8 +129,8 @@ def train(
     if summary.get("is_main", True):
         val = summary.get("val")
         shown = ", ".join(f"{k} {v:.1f}" for k, v in val.items()) if val else "no validation data"
-        typer.echo(f"{out}: {summary['step']}/{summary['total_steps']} steps, {summary['steps_per_s']:.2f} step/s; "
-                   f"IoU {shown}")
+        typer.echo(f"{out}: {summary['step']}/{summary['total_steps']} steps, "
+                   f"{summary['steps_per_s']:.2f} step/s; IoU {shown}")
 
 
 def register(app: typer.Typer) -> None:
