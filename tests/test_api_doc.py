@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from gaussianbev.runtime.options import default_model_dir
-from test_torch_free import run_blocked
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "api.md"
 pytestmark = pytest.mark.skipif(default_model_dir() is None, reason="the examples use the shipped default model")
@@ -19,7 +18,7 @@ def python_blocks() -> list[str]:
     return re.findall(r"```python\n(.*?)```", DOC.read_text(), flags=re.S)
 
 
-def test_api_examples_run_without_torch(tmp_path):
+def test_api_examples_run_without_torch(tmp_path, run_blocked):
     blocks = python_blocks()
     assert len(blocks) >= 3
     # the first block shows two forms of open(); the later blocks are the runnable example

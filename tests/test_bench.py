@@ -8,17 +8,16 @@ import shutil
 
 import numpy as np
 import pytest
-from exported_model import exported, write_scene
+
 from gaussianbev.runtime import bench as rb
 from gaussianbev.runtime.errors import UserError
 from gaussianbev.runtime.pipeline import STAGES, Pipeline
-from cli_run import run_cli
 
 STAT_FIELDS = set(rb.STAT_KEYS) | {"n"}
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
+def scene(tmp_path_factory, write_scene):
     root = tmp_path_factory.mktemp("scene")
     write_scene(root, 2, ext=".jpg")
     return root
@@ -49,11 +48,11 @@ def test_machine_info():
     assert info["onnxruntime"] and rb.peak_rss_mib() > 10
 
 
-def test_bench_json_has_every_field(scene, tmp_path, capsys):
-    ex = exported()
+def test_bench_json_has_every_field(scene, tmp_path, exported, run_cli):
+    ex = exported
     out = tmp_path / "bench.json"
     code, text, err = run_cli(["bench", "--model", ex.model_dir, "--scene-dir", scene, "--iters", 3, "--warmup", 1,
-                               "--splat", "numpy", "--compare-torch", "--json", out], capsys)
+                               "--splat", "numpy", "--compare-torch", "--json", out])
     assert code == 0, err
     rep = json.loads(out.read_text())
     assert rep["format"] == rb.JSON_FORMAT and rep["kind"] == "pipeline"
@@ -88,10 +87,10 @@ def test_bench_json_has_every_field(scene, tmp_path, capsys):
     assert "speedup" in text and "generator" in text and "peak RSS" in text
 
 
-def test_bench_preset_says_weights_are_random(scene, tmp_path, capsys, monkeypatch):
+def test_bench_preset_says_weights_are_random(scene, tmp_path, monkeypatch, exported, run_cli):
     from gaussianbev.cli import bench_cmd
 
-    ex = exported()
+    ex = exported
     calls = []
 
     def fake_export(preset, root, console):  # the real one exports in a child process (~30 s for tiny)
@@ -101,16 +100,16 @@ def test_bench_preset_says_weights_are_random(scene, tmp_path, capsys, monkeypat
     monkeypatch.setattr(bench_cmd, "_export_random", fake_export)
     out = tmp_path / "b.json"
     code, text, err = run_cli(["bench", "--preset", "tiny", "--scene-dir", scene, "--iters", 1, "--warmup", 0,
-                               "--json", out], capsys)
+                               "--json", out])
     assert code == 0, err
     rep = json.loads(out.read_text())
     assert calls == ["tiny"] and rep["model"]["weights"] == "random" and "torch" not in rep
     assert "RANDOM weights" in text
 
 
-def test_splat_only_bound(tmp_path, capsys):
+def test_splat_only_bound(tmp_path, run_cli):
     out = tmp_path / "s.json"
-    code, text, err = run_cli(["bench", "--splat-only", "--splat", "numpy", "--iters", 1, "--warmup", 0, "--json", out], capsys)
+    code, text, err = run_cli(["bench", "--splat-only", "--splat", "numpy", "--iters", 1, "--warmup", 0, "--json", out])
     assert code == 0, err
     rep = json.loads(out.read_text())
     assert rep["kind"] == "splat-only"
@@ -129,26 +128,24 @@ def test_splat_only_bound(tmp_path, capsys):
     (["--splat", "cuda", "--model", "x"], "--splat"),
     (["--preset", "huge"], "--preset"),
 ])
-def test_user_errors(args, message, capsys):
-    code, _, err = run_cli(["bench", *args], capsys)
+def test_user_errors(args, message, run_cli):
+    code, _, err = run_cli(["bench", *args])
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1
 
 
-def test_compare_torch_needs_the_checkpoint(scene, tmp_path, capsys):
+def test_compare_torch_needs_the_checkpoint(scene, tmp_path, exported, run_cli):
     model = tmp_path / "elsewhere"
-    shutil.copytree(exported().model_dir, model)  # no checkpoint beside this copy
-    code, _, err = run_cli(["bench", "--model", model, "--scene-dir", scene, "--compare-torch", "--iters", 1], capsys)
+    shutil.copytree(exported.model_dir, model)  # no checkpoint beside this copy
+    code, _, err = run_cli(["bench", "--model", model, "--scene-dir", scene, "--compare-torch", "--iters", 1])
     assert code == 2 and "--ckpt" in err
 
 
-def test_optimized_graphs_saved_and_reused(tmp_path, monkeypatch):
+def test_optimized_graphs_saved_and_reused(tmp_path, monkeypatch, exported, rig):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     model = tmp_path / "model"
-    shutil.copytree(exported().model_dir, model, ignore=shutil.ignore_patterns("*.ort-opt.*"))
+    shutil.copytree(exported.model_dir, model, ignore=shutil.ignore_patterns("*.ort-opt.*"))
     rng = np.random.default_rng(0)
     x = rng.standard_normal((2, 3, 32, 64)).astype(np.float32)
-    from exported_model import rig
-
     cams = rig(64, 32, n=2)
     k = np.stack([c.K for c in cams]).astype(np.float32)
     c2e = np.stack([c.cam2ego for c in cams]).astype(np.float32)
@@ -173,9 +170,7 @@ def test_optimized_graphs_saved_and_reused(tmp_path, monkeypatch):
     np.testing.assert_array_equal(Pipeline(model).run_arrays(x, k, c2e).probs, ref)
 
 
-def test_bench_runs_without_torch(scene, tmp_path):
-    from test_torch_free import run_blocked
-
+def test_bench_runs_without_torch(scene, tmp_path, exported, run_blocked):
     body = """
         import sys
         from gaussianbev.cli.main import main
@@ -189,7 +184,7 @@ def test_bench_runs_without_torch(scene, tmp_path):
             print("CODE", 0)
         print("LOADED", sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "onnx", "onnxscript")))
         """
-    args = (str(exported().model_dir), str(scene))
+    args = (str(exported.model_dir), str(scene))
     proc = run_blocked(body, *args)
     assert "CODE 0" in proc.stdout and "LOADED []" in proc.stdout, proc.stderr
     proc = run_blocked(body, *args, "--compare-torch")

@@ -11,14 +11,12 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from exported_model import exported, random_model, tiny_config
 from gaussianbev.checkpoint import CHECKPOINT_FORMAT, save_checkpoint
 from gaussianbev.config import ModelConfig
 from gaussianbev.export import onnx_export
 from gaussianbev.export.onnx_export import ExportError, HeadExport, sample_inputs
 from gaussianbev.generator import GeneratorExport
 from gaussianbev.runtime.manifest import MANIFEST_FORMAT, read_manifest, sha256_file
-from cli_run import run_cli
 
 
 def session(path: Path) -> ort.InferenceSession:
@@ -26,8 +24,8 @@ def session(path: Path) -> ort.InferenceSession:
 
 
 @pytest.fixture(scope="module")
-def model_and_dir():
-    ex = exported()
+def model_and_dir(exported, tiny_config, random_model):
+    ex = exported
     cfg = tiny_config()
     return random_model(cfg), cfg, ex
 
@@ -96,18 +94,18 @@ def test_manifest_describes_the_export(model_and_dir):
     read_manifest(ex.model_dir)
 
 
-def test_export_cli_refuses_existing_dir_then_force_replaces(model_and_dir, capsys, tmp_path):
+def test_export_cli_refuses_existing_dir_then_force_replaces(model_and_dir, run_cli, tmp_path):
     _, _, ex = model_and_dir
-    code, _, err = run_cli(["export", "--ckpt", ex.ckpt], capsys)
+    code, _, err = run_cli(["export", "--ckpt", ex.ckpt])
     assert code == 2
     assert f"{ex.model_dir}: already exists (use --force to replace it)" in err
     out = tmp_path / "forced"
     out.mkdir()
     (out / "stale.txt").write_text("old")
-    code, _, err = run_cli(["export", "--ckpt", ex.ckpt, "--out", out, "--force"], capsys)
+    code, _, err = run_cli(["export", "--ckpt", ex.ckpt, "--out", out, "--force"])
     assert code == 2 and f"{out}: not a model directory (no manifest.json); refusing to replace it" in err
     (out / "manifest.json").write_text("{}")  # an older export: replaced
-    code, stdout, err = run_cli(["export", "--ckpt", ex.ckpt, "--out", out, "--force", "--opset", "20"], capsys)
+    code, stdout, err = run_cli(["export", "--ckpt", ex.ckpt, "--out", out, "--force", "--opset", "20"])
     assert code == 0, err
     assert "max abs diff" in stdout
     assert not (out / "stale.txt").exists()
@@ -117,7 +115,7 @@ def test_export_cli_refuses_existing_dir_then_force_replaces(model_and_dir, caps
     assert sorted(p.name for p in tmp_path.iterdir()) == ["forced"]
 
 
-def test_export_fails_above_tolerance_and_leaves_nothing(monkeypatch, tmp_path):
+def test_export_fails_above_tolerance_and_leaves_nothing(monkeypatch, tmp_path, tiny_config, random_model):
     cfg = tiny_config()
     monkeypatch.setattr(onnx_export, "RTOL", 0.0)
     monkeypatch.setattr(onnx_export, "ATOL", 0.0)
@@ -127,7 +125,7 @@ def test_export_fails_above_tolerance_and_leaves_nothing(monkeypatch, tmp_path):
 
 
 @pytest.mark.parametrize("case", ["missing", "corrupt", "foreign", "wrong_format", "wrong_weights", "opset"])
-def test_export_errors(case, tmp_path, capsys):
+def test_export_errors(case, tmp_path, run_cli, tiny_config, random_model):
     ckpt = tmp_path / "model.pt"
     args = ["export", "--ckpt", ckpt]
     if case == "corrupt":
@@ -148,14 +146,14 @@ def test_export_errors(case, tmp_path, capsys):
         expect = "--opset 11 is not supported (choose 18..23)"
     else:
         expect = f"{ckpt}: checkpoint not found"
-    code, _, err = run_cli(args, capsys)
+    code, _, err = run_cli(args)
     assert code == 2
     assert expect in err
     assert len(err.strip().splitlines()) == 1
     assert not (tmp_path / "model_onnx").exists()
 
 
-def test_weights_that_do_not_fit_give_one_error_through_export_and_eval(tmp_path):
+def test_weights_that_do_not_fit_give_one_error_through_export_and_eval(tmp_path, tiny_config, random_model):
     from gaussianbev.checkpoint import CheckpointError, load_model
     from gaussianbev.evaluate import evaluate_checkpoint
     from gaussianbev.export.onnx_export import export_checkpoint

@@ -8,31 +8,29 @@ import cv2
 import numpy as np
 import pytest
 
-from exported_model import exported, write_scene
-from gaussianbev.runtime.frames import parse_frames
 from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.frames import parse_frames
 from gaussianbev.runtime.pipeline import Pipeline
 from gaussianbev.runtime.scene_format import SceneDir
 from gaussianbev.runtime.visualize import CLASS_COLORS
-from cli_run import run_cli
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
+def scene(tmp_path_factory, write_scene):
     root = tmp_path_factory.mktemp("scene")
     write_scene(root, 4)
     return root
 
 
 @pytest.fixture(scope="module")
-def model_dir():
-    return exported().model_dir
+def model_dir(exported):
+    return exported.model_dir
 
 
-def test_single_frame_png_and_npz_match_the_pipeline(scene, model_dir, tmp_path, capsys):
+def test_single_frame_png_and_npz_match_the_pipeline(scene, model_dir, tmp_path, run_cli):
     out = tmp_path / "bev.png"
     code, stdout, err = run_cli(["infer", "--scene-dir", scene, "--out", out, "--model", model_dir, "--frames", "1:2",
-                                 "--save-npz", "--splat", "numpy"], capsys)
+                                 "--save-npz", "--splat", "numpy"])
     assert code == 0, err
     assert stdout.startswith("1 frames in ") and "frames/s" in stdout
     img = cv2.imread(str(out))
@@ -51,35 +49,35 @@ def test_single_frame_png_and_npz_match_the_pipeline(scene, model_dir, tmp_path,
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bev.npz", "bev.png"]  # no temp files left
 
 
-def test_no_mosaic_is_the_bev_panel_alone(scene, model_dir, tmp_path, capsys):
+def test_no_mosaic_is_the_bev_panel_alone(scene, model_dir, tmp_path, run_cli):
     out = tmp_path / "bev.png"
     code, _, err = run_cli(["infer", "--scene-dir", scene, "--out", out, "--model", model_dir, "--frames", "0",
-                            "--no-mosaic", "--splat", "numpy", "--threads", "1"], capsys)
+                            "--no-mosaic", "--splat", "numpy", "--threads", "1"])
     assert code == 0, err
     img = cv2.imread(str(out))
     assert img.shape[1] == 400  # 20 cells x 20 px, no mosaic beside it
 
 
-def test_batch_with_a_corrupt_image_reruns_and_overwrite(model_dir, tmp_path, capsys):
+def test_batch_with_a_corrupt_image_reruns_and_overwrite(model_dir, tmp_path, run_cli, write_scene):
     scene = tmp_path / "scene"
     write_scene(scene, 4, ext=".jpg")
     bad = scene / "CAM_BACK" / "000002.jpg"
     bad.write_bytes(b"\xff\xd8 this is not a jpeg")
     out = tmp_path / "out"
     args = ["infer", "--scene-dir", scene, "--out", out, "--model", model_dir, "--save-npz", "--splat", "numpy"]
-    code, stdout, err = run_cli(args, capsys)
+    code, stdout, err = run_cli(args)
     assert code == 1
     assert f"frame 000002: {bad}: not a decodable image (corrupt or unsupported)" in err
     assert sorted(p.name for p in out.iterdir()) == [f"00000{i}.{e}" for i in (0, 1, 3) for e in ("npz", "png")]
     assert stdout.startswith("3 frames in ") and "1 failed: 000002" in stdout
     stamp = os.stat(out / "000000.png").st_mtime_ns
 
-    code, stdout, err = run_cli(args, capsys)  # rerun: done frames are skipped, the bad one fails again
+    code, stdout, err = run_cli(args)  # rerun: done frames are skipped, the bad one fails again
     assert code == 1 and stdout.startswith("0 frames in ") and "3 skipped" in stdout
     assert os.stat(out / "000000.png").st_mtime_ns == stamp
 
     bad.unlink()  # fix the scene: a frame missing a camera image is reported, not fatal
-    code, stdout, err = run_cli(args + ["--overwrite", "--frames", "1:"], capsys)
+    code, stdout, err = run_cli(args + ["--overwrite", "--frames", "1:"])
     assert code == 1
     assert "frame 000002: " in err and "frame 000002 has no CAM_BACK image" in err
     assert stdout.startswith("2 frames in ")
@@ -89,7 +87,7 @@ def test_batch_with_a_corrupt_image_reruns_and_overwrite(model_dir, tmp_path, ca
 
 @pytest.mark.parametrize("case", ["no_scene", "no_calib", "frames_syntax", "frames_empty", "png_many", "no_model",
                                   "bad_model", "provider", "cuda", "splat"])
-def test_user_errors(case, scene, model_dir, tmp_path, capsys, monkeypatch):
+def test_user_errors(case, scene, model_dir, tmp_path, run_cli, monkeypatch):
     args = {"--scene-dir": scene, "--out": tmp_path / "out", "--model": model_dir}
     if case == "no_scene":
         args["--scene-dir"] = tmp_path / "nope"
@@ -129,7 +127,7 @@ def test_user_errors(case, scene, model_dir, tmp_path, capsys, monkeypatch):
     else:
         args["--splat"] = "gpu"
         expect = "--splat 'gpu': choose from numpy, numba, auto"
-    code, _, err = run_cli(["infer", *[x for kv in args.items() for x in kv]], capsys)
+    code, _, err = run_cli(["infer", *[x for kv in args.items() for x in kv]])
     assert code == 2
     assert err.startswith("error: ") and expect in err, err
     assert len(err.strip().splitlines()) == 1

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import torch
 
-from exported_model import exported, random_model, rig, smooth_images, tiny_config
 from gaussianbev.rasterizer import rasterize_bev
 from gaussianbev.runtime.errors import UserError
 from gaussianbev.runtime.manifest import read_manifest
@@ -24,17 +23,17 @@ from gaussianbev.runtime.scene_format import Calib
 
 
 @pytest.fixture(scope="module", params=["numpy", "numba"])
-def setup(request):
-    ex = exported()
+def setup(request, exported, tiny_config, random_model):
+    ex = exported
     cfg = tiny_config()
     return random_model(cfg), cfg, ex, Pipeline(ex.model_dir, splat=request.param)
 
 
-def synthetic_world_frame(seed: int):
+def synthetic_world_frame(seed: int, grid):
     """Frame 0 of the synthetic world for `seed`, rendered at the test rig's size."""
     from gaussianbev.synth.generate import SynthParams, make_frame
 
-    _, frame, _ = make_frame(seed, 0, SynthParams(width=96, height=54, grid=tiny_config().bev))
+    _, frame, _ = make_frame(seed, 0, SynthParams(width=96, height=54, grid=grid))
     return frame.images
 
 
@@ -47,10 +46,10 @@ def torch_probs(model, images, calib):
 
 
 @pytest.mark.parametrize("n_cams,source", [(6, "world"), (5, "smooth")])
-def test_pipeline_matches_torch_model(setup, n_cams, source):
-    model, _, _, pipe = setup
+def test_pipeline_matches_torch_model(setup, n_cams, source, rig, smooth_images):
+    model, cfg, _, pipe = setup
     calib = Calib(cameras=rig(n=n_cams))
-    images = synthetic_world_frame(3) if source == "world" else smooth_images(n_cams, 2)
+    images = synthetic_world_frame(3, cfg.bev) if source == "world" else smooth_images(n_cams, 2)
     ref, _ = torch_probs(model, images, calib)
     res = pipe.run(images, calib)
     assert res.probs.shape == (4, 20, 20) and res.probs.dtype == np.float32
@@ -62,7 +61,7 @@ def test_pipeline_matches_torch_model(setup, n_cams, source):
     assert res.timings["generator"] > 0 and res.timings["head"] > 0 and res.timings["decode"] == 0
 
 
-def test_splatter_matches_torch_rasterizer_on_generator_output(setup):
+def test_splatter_matches_torch_rasterizer_on_generator_output(setup, rig, smooth_images):
     _, cfg, _, pipe = setup
     calib = Calib(cameras=rig())
     x, k = prepare_frame(smooth_images(6, 9), calib.intrinsics(), (32, 64))
@@ -80,7 +79,7 @@ def test_splatter_matches_torch_rasterizer_on_generator_output(setup):
     assert stats.n_input == 6 * 32
 
 
-def test_run_arrays_gaussians_match_torch_generator(setup):
+def test_run_arrays_gaussians_match_torch_generator(setup, rig, smooth_images):
     model, _, _, pipe = setup
     calib = Calib(cameras=rig())
     x, k = prepare_frame(smooth_images(6, 4), calib.intrinsics(), (32, 64))
@@ -93,7 +92,7 @@ def test_run_arrays_gaussians_match_torch_generator(setup):
         pipe.run_arrays(x[:, :, :16], k, calib.cam2ego())
 
 
-def test_pipeline_rejects_images_that_do_not_match_the_calibration(setup):
+def test_pipeline_rejects_images_that_do_not_match_the_calibration(setup, rig, smooth_images):
     *_, pipe = setup
     calib = Calib(cameras=rig())
     with pytest.raises(UserError, match=r"^5 images for a rig of 6 cameras"):
@@ -104,9 +103,9 @@ def test_pipeline_rejects_images_that_do_not_match_the_calibration(setup):
         pipe.run(images, calib)
 
 
-def copy_model(tmp_path):
+def copy_model(tmp_path, exported):
     d = tmp_path / "model"
-    shutil.copytree(exported().model_dir, d)
+    shutil.copytree(exported.model_dir, d)
     return d
 
 
@@ -118,8 +117,8 @@ def edit_manifest(d, **changes):
 
 @pytest.mark.parametrize("case", ["no_dir", "no_manifest", "bad_json", "format", "missing_file", "sha", "rasterizer",
                                   "crop", "not_onnx"])
-def test_model_dir_errors(case, tmp_path):
-    d = copy_model(tmp_path)
+def test_model_dir_errors(case, tmp_path, exported):
+    d = copy_model(tmp_path, exported)
     m = json.loads((d / "manifest.json").read_text())
     if case == "no_dir":
         d = tmp_path / "nowhere"
@@ -158,7 +157,7 @@ def test_model_dir_errors(case, tmp_path):
     assert "\n" not in str(e.value)
 
 
-def test_providers_and_session_options():
+def test_providers_and_session_options(exported):
     assert resolve_providers("cpu") == ["CPUExecutionProvider"]
     assert resolve_providers("auto")[-1] == "CPUExecutionProvider"
     import onnxruntime as ort
@@ -176,7 +175,7 @@ def test_providers_and_session_options():
     assert session_options(SessionConfig(allow_spinning=True)).get_session_config_entry(
         "session.intra_op.allow_spinning") == "1"
     assert session_options(SessionConfig()).intra_op_num_threads >= 1
-    auto = Pipeline(exported().model_dir, provider="auto", threads=1, splat="numpy")
+    auto = Pipeline(exported.model_dir, provider="auto", threads=1, splat="numpy")
     assert auto.providers[-1] == "CPUExecutionProvider" and auto.providers[0] == resolve_providers("auto")[0]
 
 
@@ -209,7 +208,7 @@ def test_prefetch_keeps_order_returns_errors_and_overlaps():
     assert [i.value for i in inline] == [0, 10]
 
 
-def test_manifest_roundtrip_reads_what_export_wrote():
-    m = read_manifest(exported().model_dir)
+def test_manifest_roundtrip_reads_what_export_wrote(exported):
+    m = read_manifest(exported.model_dir)
     assert m.feature_hw == (4, 8) and m.num_gaussians_per_camera == 32
     assert m.bev_grid.shape == (20, 20) and m.input.height == 32

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from exported_model import exported, tiny_config
 from gaussianbev.cli.main import app
 from gaussianbev.runtime.errors import UserError
 
@@ -17,7 +16,7 @@ runner = CliRunner()
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
+def scene(tmp_path_factory, tiny_config):
     from gaussianbev.synth import SynthParams, generate_scene_dir
 
     out = tmp_path_factory.mktemp("evalscene") / "scene"
@@ -25,12 +24,12 @@ def scene(tmp_path_factory):
     return out
 
 
-def test_runtime_iou_counts_match_torch(scene):
+def test_runtime_iou_counts_match_torch(scene, exported):
     from gaussianbev.evaluate import evaluate_checkpoint
     from gaussianbev.runtime.evaluation import evaluate_pipeline
     from gaussianbev.runtime.pipeline import Pipeline
 
-    ex = exported()
+    ex = exported
     for min_vis in (0, 2):
         torch_res = evaluate_checkpoint(ex.ckpt, scene, min_visibility=min_vis, device="cpu")
         rt_res = evaluate_pipeline(Pipeline(ex.model_dir, splat="numpy"), scene, min_visibility=min_vis)
@@ -43,8 +42,8 @@ def test_runtime_iou_counts_match_torch(scene):
             assert abs(r["intersection"] - c["intersection"]) <= 2, name
 
 
-def test_eval_cli_runtime_path_writes_json(scene, tmp_path):
-    ex = exported()
+def test_eval_cli_runtime_path_writes_json(scene, tmp_path, exported):
+    ex = exported
     out = tmp_path / "res.json"
     res = runner.invoke(app, ["eval", "--model", str(ex.model_dir), "--data", str(scene), "--json", str(out),
                               "--min-visibility", "2", "--splat", "numpy"])
@@ -55,15 +54,15 @@ def test_eval_cli_runtime_path_writes_json(scene, tmp_path):
     assert "vehicle" in res.output and "runtime" in res.output
 
 
-def test_eval_cli_refuses_both_paths(scene):
-    ex = exported()
+def test_eval_cli_refuses_both_paths(scene, exported):
+    ex = exported
     res = runner.invoke(app, ["eval", "--model", str(ex.model_dir), "--ckpt", str(ex.ckpt), "--data", str(scene)])
     assert res.exit_code != 0
     assert isinstance(res.exception, UserError) and "either --ckpt" in str(res.exception)
 
 
-def test_demo_end_to_end_with_given_model(tmp_path):
-    ex = exported()
+def test_demo_end_to_end_with_given_model(tmp_path, exported):
+    ex = exported
     out = tmp_path / "demo"
     res = runner.invoke(app, ["demo", "--model", str(ex.model_dir), "--out", str(out), "--frames", "2"])
     assert res.exit_code == 0, res.output
