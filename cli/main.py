@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import sys
+import warnings
 
 import typer
 
 from gaussianbev import __version__
-from gaussianbev.runtime.errors import ParameterError, UserError
+from gaussianbev.runtime.errors import GbevWarning, ParameterError, UserError
 
 from . import bench_cmd, demo_cmd, eval_cmd, export_cmd, infer_cmd, nuscenes_cmd, synth_cmd, train_cmd
 
@@ -43,8 +44,20 @@ def flag_of(param: str) -> str:
     return "--" + param.replace("_", "-")
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Runtime warnings (`GbevWarning`) as one `warning:` line; others as Python shows them."""
+    if issubclass(category, GbevWarning):
+        typer.secho(f"warning: {message}", fg=typer.colors.YELLOW, err=True)
+    else:
+        _python_showwarning(message, category, filename, lineno, file, line)
+
+
+_python_showwarning = warnings.showwarning
+
+
 def main() -> None:
     """Console entry point: user mistakes become one line on stderr and exit code 2."""
+    warnings.showwarning = _show_warning
     try:
         app()
     except ParameterError as e:  # the runtime names its parameter (`threads`); a user typed the flag

@@ -22,3 +22,27 @@ class ParameterError(UserError, ValueError):
 
     def message_for(self, name: str) -> str:
         return self.template.replace("{name}", name)
+
+
+class GbevWarning(UserWarning):
+    """Something a user should know that does not stop the work (a camera folder the calibration
+    ignores, a cached file regenerated); the CLI prints it as one `warning:` line."""
+
+
+def warn(message: str) -> None:
+    """Warn once per message and call site (Python's default warning filter), without a traceback."""
+    import warnings
+
+    warnings.warn(message, GbevWarning, stacklevel=3)
+
+
+def install_hint(extra: str) -> str:
+    """How to install an optional extra, in one line.
+
+    The project is on no package index, so `pip install 'gaussianbev[train]'` does not resolve; a
+    checkout installs its extras from `.`, a wheel from its own file name.
+    """
+    from gaussianbev import __version__
+
+    return (f"install the {extra} extra: pip install -e '.[{extra}]' from a checkout, "
+            f"or pip install 'gaussianbev-{__version__}-py3-none-any.whl[{extra}]' from a wheel")

@@ -3,13 +3,17 @@ writing on a background thread, and the run's summary line.
 
 Rendering and PNG encoding are ~20 % of a tiny-preset frame, so they run on one writer thread while
 the next frame infers; at most `ahead` frames wait there, so memory stays bounded. Every file is
-written atomically (a killed run never leaves a half-written output), so "all outputs exist" is a
-sound test for a frame being done.
+written atomically (a killed run never leaves a half-written output) and carries the record of what
+made it (`provenance`), so a rerun skips a frame only when its files exist, decode and were made by
+the same settings.
 """
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
+import tempfile
 import time
 from collections import deque
 from collections.abc import Iterable, Iterator
@@ -18,7 +22,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import ParameterError, UserError
+from .provenance import RunRecord, existing_output, runtime_version
 from .result import FrameResult, Timings
+
+
+PER_FRAME_BYTES = 2 << 20  # a generous bound of one frame's PNG + npz, for the free-space preflight
 
 
 class OutputPlan:
@@ -32,6 +40,9 @@ class OutputPlan:
             if len(frame_ids) != 1:
                 raise ParameterError("out", f"{self.out}: {{name}} is a .png file but {len(frame_ids)} frames are "
                                             "selected; give a directory")
+            if self.out.is_dir():
+                raise UserError(f"{self.out}: is an existing directory, not a .png file (give another path, "
+                                "or the directory without the .png name)")
             self._files = {frame_ids[0]: [self.out] + ([self.out.with_suffix(".npz")] if save_npz else [])}
         else:
             if self.out.exists() and not self.out.is_dir():
@@ -43,14 +54,79 @@ class OutputPlan:
         return self._files[frame_id]
 
     def is_done(self, frame_id: str) -> bool:
+        """Whether every output file exists (see `state` for whether they are valid and by whom)."""
         return all(p.exists() for p in self._files[frame_id])
 
+    def state(self, frame_id: str, record: RunRecord) -> tuple[str, str]:
+        """("done" | "todo" | "differs", why) of a frame's existing outputs against this run's record.
 
-def _write(plan: OutputPlan, fr: FrameResult, mosaic: bool) -> FrameResult:
+        done: every file exists, decodes and carries `record`; todo: a file is missing or does not
+        decode (it is recomputed); differs: a valid file made by other settings (the reason says which).
+        """
+        for path in self._files[frame_id]:
+            status, made_by = existing_output(path)
+            if status == "missing":
+                return "todo", f"{path}: missing"
+            if status == "corrupt":
+                return "todo", f"{path}: does not decode"
+            if made_by is None:
+                return "differs", f"{path}: has no run record (made by an older gbev or another tool)"
+            diff = record.differences(made_by)
+            if diff:
+                return "differs", f"{path}: made with {', '.join(diff)}"
+        return "done", ""
+
+    def preflight(self, n_frames: int) -> None:
+        """UserError before any frame is computed when the outputs cannot be written: the directory cannot
+        be created or written, or the disk holds less than a generous estimate of what the run writes."""
+        folder = self.out.parent if self.out.suffix.lower() == ".png" else self.out
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            fd, probe = tempfile.mkstemp(prefix=".gbev-write-probe.", dir=folder)
+            os.close(fd)
+            os.unlink(probe)
+        except OSError as e:
+            raise UserError(f"{folder}: cannot write outputs there ({e.strerror or e})") from None
+        need = n_frames * PER_FRAME_BYTES // (1 if self.save_npz else 2)
+        free = shutil.disk_usage(folder).free
+        if free < need:
+            raise UserError(f"{folder}: {free / 2**20:.0f} MiB free, but {n_frames} frames need up to "
+                            f"{need / 2**20:.0f} MiB")
+
+
+def run_record(pipe, mosaic: bool) -> RunRecord:
+    """This run's record: the verified model files, threshold, splat backend, precision, picture layout."""
+    precision = getattr(pipe.manifest, "precision", None) or "float32"
+    return RunRecord(model=dict(pipe.manifest.files), threshold=pipe.threshold, splat=pipe.splat_backend,
+                     precision=precision if isinstance(precision, str) else json.dumps(precision, sort_keys=True),
+                     picture="bev+cameras" if mosaic else "bev", runtime=runtime_version())
+
+
+def plan_frames(plan: OutputPlan, frame_ids: list[str], record: RunRecord, overwrite: bool) -> tuple[list[int], int]:
+    """(positions in frame_ids to compute, count skipped as done). Without `overwrite`, outputs made by
+    other settings are refused (a UserError naming the first and what differs) before anything runs."""
+    if overwrite:
+        return list(range(len(frame_ids))), 0
+    todo, skipped, differs = [], 0, []
+    for i, fid in enumerate(frame_ids):
+        state, why = plan.state(fid, record)
+        if state == "done":
+            skipped += 1
+        elif state == "todo":
+            todo.append(i)
+        else:
+            differs.append(why)
+    if differs:
+        more = f" (and {len(differs) - 1} more frame(s))" if len(differs) > 1 else ""
+        raise ParameterError("overwrite", f"{differs[0]}{more}; pass {{name}} to recompute, or write elsewhere")
+    return todo, skipped
+
+
+def _write(plan: OutputPlan, fr: FrameResult, mosaic: bool, record: RunRecord | None) -> FrameResult:
     paths = plan.files(fr.frame_id)
-    fr.result.save_png(paths[0], fr.images if mosaic else None, title=f"BeV {fr.frame_id}")
+    fr.result.save_png(paths[0], fr.images if mosaic else None, title=f"BeV {fr.frame_id}", record=record)
     if plan.save_npz:
-        fr.result.save_npz(paths[1])
+        fr.result.save_npz(paths[1], record=record)
     return fr
 
 
@@ -61,9 +137,9 @@ def _done(fr: FrameResult) -> Future:
 
 
 def write_results(results: Iterable[FrameResult], plan: OutputPlan, mosaic: bool = True,
-                  ahead: int = 2) -> Iterator[FrameResult]:
-    """Write each good frame's outputs on a writer thread; yield every frame, in order, once its files
-    are written (a write that fails turns the frame into a failed one, with the reason)."""
+                  ahead: int = 2, record: RunRecord | None = None) -> Iterator[FrameResult]:
+    """Write each good frame's outputs (with `record` inside) on a writer thread; yield every frame, in
+    order, once its files are written (a write that fails turns the frame into a failed one, with the reason)."""
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="gbev-write") as writer:
         pending: deque[tuple[FrameResult, Future]] = deque()
 
@@ -77,7 +153,7 @@ def write_results(results: Iterable[FrameResult], plan: OutputPlan, mosaic: bool
                     yield fr
 
         for fr in results:
-            pending.append((fr, writer.submit(_write, plan, fr, mosaic) if fr.ok else _done(fr)))
+            pending.append((fr, writer.submit(_write, plan, fr, mosaic, record) if fr.ok else _done(fr)))
             yield from finished(ahead)
         yield from finished(0)
 

@@ -18,6 +18,7 @@ import numpy as np
 from .bev_grid import CLASSES, BevGrid
 from .errors import UserError
 from .fileio import atomic_write_bytes, encode_image, npz_bytes
+from .provenance import RunRecord, png_with_record, record_array
 
 STAGES = ("decode", "preprocess", "generator", "splat", "head", "postprocess")
 
@@ -82,20 +83,26 @@ class BevResult:
         gt_masks = gt.get("masks") if isinstance(gt, dict) else gt
         return render_frame(self.probs, self.grid, self.threshold, images, list(self.cameras) or None, gt_masks, title)
 
-    def npz_arrays(self) -> dict[str, np.ndarray]:
-        return {"probs": self.probs, "masks": self.masks.astype(np.uint8), "center": self.center,
-                "offset": self.offset, "grid": self.grid.as_array()}
+    def npz_arrays(self, record: RunRecord | None = None) -> dict[str, np.ndarray]:
+        arrays = {"probs": self.probs, "masks": self.masks.astype(np.uint8), "center": self.center,
+                  "offset": self.offset, "grid": self.grid.as_array()}
+        if record is not None:
+            arrays["run"] = record_array(record)
+        return arrays
 
-    def png_bytes(self, images=None, gt=None, title: str = "BeV") -> bytes:
-        return encode_image("frame.png", self.render(images, gt, title))
+    def png_bytes(self, images=None, gt=None, title: str = "BeV", record: RunRecord | None = None) -> bytes:
+        png = encode_image("frame.png", self.render(images, gt, title))
+        return png if record is None else png_with_record(png, record)
 
-    def save_png(self, path: str | os.PathLike, images=None, gt=None, title: str = "BeV") -> Path:
-        """Write `render(...)` as a PNG atomically (never a half-written file); UserError naming the path."""
-        return _write(path, self.png_bytes(images, gt, title))
+    def save_png(self, path: str | os.PathLike, images=None, gt=None, title: str = "BeV",
+                 record: RunRecord | None = None) -> Path:
+        """Write `render(...)` as a PNG atomically (never a half-written file); UserError naming the path.
+        `record` (what made it, `provenance.RunRecord`) goes into a tEXt chunk."""
+        return _write(path, self.png_bytes(images, gt, title, record))
 
-    def save_npz(self, path: str | os.PathLike) -> Path:
-        """probs, masks (uint8), center, offset and grid as a deterministic .npz, atomically."""
-        return _write(path, npz_bytes(self.npz_arrays()))
+    def save_npz(self, path: str | os.PathLike, record: RunRecord | None = None) -> Path:
+        """probs, masks (uint8), center, offset and grid (and `run`, the record) as a deterministic .npz, atomically."""
+        return _write(path, npz_bytes(self.npz_arrays(record)))
 
 
 @dataclass

@@ -16,9 +16,10 @@ import cv2
 import numpy as np
 
 from .bev_grid import BevGrid
-from .errors import UserError
+from .errors import UserError, warn
 from .fileio import atomic_write_bytes, read_json, write_image, write_npz
 from .geometry import pose_matrix, quat_to_matrix
+from .image_header import image_size
 
 FORMAT_TAG = "gaussianbev-scene/1"
 EGO_FRAME = "x forward, y left, z up; origin on the ground plane under the rear axle"
@@ -231,11 +232,21 @@ class SceneDir:
                     raise SceneFormatError(f"{p}: frame {p.stem} has two images for {cam.name}")
                 per_cam[cam.name] = p
         self.frame_ids = sorted(self._files)
+        self._warn_unlisted_cameras()
         self.incomplete = {f: [c for c in self.calib.names if c not in cams] for f, cams in self._files.items()}
         self.incomplete = {f: m for f, m in self.incomplete.items() if m}
         if strict and self.incomplete:
             f = sorted(self.incomplete)[0]
             raise SceneFormatError(f"{self.root / self.incomplete[f][0] / f}.*: frame {f} has no {self.incomplete[f][0]} image")
+
+    def _warn_unlisted_cameras(self) -> None:
+        """A folder of images beside the listed cameras is most likely a camera calib.json dropped."""
+        listed = set(self.calib.names) | {"gt"}
+        for p in sorted(self.root.iterdir()):
+            if p.is_dir() and p.name not in listed and not p.name.startswith(".") and any(
+                    q.suffix.lower() in IMAGE_EXTS for q in p.iterdir()):
+                warn(f"{p}: folder of images that {self.root / 'calib.json'} does not list as a camera "
+                     "(its images are not used)")
 
     @property
     def cameras(self) -> list[Camera]:
@@ -252,7 +263,16 @@ class SceneDir:
 
     def load_image(self, frame_id: str, camera: Camera) -> np.ndarray:
         path = self.image_path(frame_id, camera.name)
-        img = decode_image(path)
+        try:
+            raw = path.read_bytes()
+        except OSError as e:
+            raise SceneFormatError(f"{path}: cannot read image ({e.strerror})") from None
+        size = image_size(raw)
+        if size is not None and size != (camera.width, camera.height):  # refused before a possibly huge decode
+            raise SceneFormatError(
+                f"{path}: image is {size[0]}x{size[1]} but calib.json says {camera.width}x{camera.height}"
+            )
+        img = decode_image(path, raw)
         if img.shape[:2] != (camera.height, camera.width):
             raise SceneFormatError(
                 f"{path}: image is {img.shape[1]}x{img.shape[0]} but calib.json says {camera.width}x{camera.height}"

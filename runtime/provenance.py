@@ -1,0 +1,127 @@
+"""What made an output file, recorded inside it, so a rerun skips only what the same settings made.
+
+Every `gbev infer` PNG carries a `tEXt` chunk and every npz a `run` entry holding the same small JSON
+record (model sha256s, threshold, splat backend, precision, runtime version, picture layout). A rerun
+treats a frame as done only when its files exist, decode, and carry the record of the current run;
+a record that differs is reported field by field.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+RECORD_FORMAT = "gaussianbev-output/1"
+PNG_KEY = b"gaussianbev-run"
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def runtime_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("gaussianbev")
+    except Exception:  # noqa: BLE001 - not installed as a distribution (a source tree on sys.path)
+        return "unknown"
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """The settings that decide an output's bytes."""
+
+    model: dict  # ONNX file name -> sha256 (the verified manifest's `files`)
+    threshold: float
+    splat: str  # the backend that ran (numpy / numba)
+    precision: str  # of the graphs, e.g. "float32"
+    picture: str  # what the PNG shows: "bev" or "bev+cameras"
+    runtime: str = ""
+    format: str = RECORD_FORMAT
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True, separators=(",", ":"))
+
+    @classmethod
+    def from_json(cls, text: str) -> RunRecord | None:
+        try:
+            d = json.loads(text)
+            return cls(**{k: d[k] for k in cls.__dataclass_fields__})
+        except (ValueError, KeyError, TypeError):
+            return None
+
+    def differences(self, other: RunRecord) -> list[str]:
+        """`field old (now new)` for every field where `other` (what made a file) differs from this run."""
+        out = []
+        for k in ("model", "threshold", "splat", "precision", "picture", "runtime", "format"):
+            a, b = getattr(other, k), getattr(self, k)
+            if a != b:
+                out.append("a different model" if k == "model" else f"{k} {a} (now {b})")
+        return out
+
+
+def _chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+
+def png_with_record(png: bytes, record: RunRecord) -> bytes:
+    """The PNG with a tEXt chunk holding the record, inserted right after IHDR (decoders ignore it)."""
+    if not png.startswith(PNG_SIGNATURE):
+        raise ValueError("not a PNG")
+    end_ihdr = 8 + 8 + struct.unpack(">I", png[8:12])[0] + 4
+    return png[:end_ihdr] + _chunk(b"tEXt", PNG_KEY + b"\x00" + record.to_json().encode("latin-1")) + png[end_ihdr:]
+
+
+def png_record(data: bytes) -> RunRecord | None:
+    """The record in a PNG's tEXt chunk, or None (no record, not a PNG, or a damaged chunk list)."""
+    if not data.startswith(PNG_SIGNATURE):
+        return None
+    pos = 8
+    while pos + 12 <= len(data):
+        n = struct.unpack(">I", data[pos:pos + 4])[0]
+        kind = data[pos + 4:pos + 8]
+        body = data[pos + 8:pos + 8 + n]
+        if len(body) != n:
+            return None
+        if kind == b"tEXt" and body.startswith(PNG_KEY + b"\x00"):
+            crc = struct.unpack(">I", data[pos + 8 + n:pos + 12 + n])[0]
+            if crc != zlib.crc32(kind + body) & 0xFFFFFFFF:
+                return None
+            return RunRecord.from_json(body[len(PNG_KEY) + 1:].decode("latin-1"))
+        if kind in (b"IDAT", b"IEND"):
+            return None
+        pos += 12 + n
+    return None
+
+
+def record_array(record: RunRecord) -> np.ndarray:
+    """The record as an npz entry (a 0-d unicode array: loadable without pickle)."""
+    return np.array(record.to_json())
+
+
+def existing_output(path: Path) -> tuple[str, RunRecord | None]:
+    """("missing" | "corrupt" | "ok", its record) of an output file a previous run may have written."""
+    import cv2
+
+    try:
+        data = path.read_bytes()
+    except IsADirectoryError:
+        return "corrupt", None
+    except OSError:
+        return "missing", None
+    if path.suffix.lower() == ".png":
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+        return ("corrupt", None) if img is None else ("ok", png_record(data))
+    try:
+        import io
+
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            for name in z.files:
+                z[name]  # reads (and CRC-checks) every member
+            rec = RunRecord.from_json(str(z["run"])) if "run" in z.files else None
+    except Exception:  # noqa: BLE001 - numpy raises many types for damaged zips
+        return "corrupt", None
+    return "ok", rec
