@@ -84,9 +84,49 @@ def colorize_bev(
     out = np.round(img).astype(np.uint8)
     if ego:
         draw_ego(out, grid, scale)
+    if grid_step > 0 and min(h, w) >= LABEL_MIN_PIXELS:
+        _grid_labels(out, grid, scale, grid_step)
+        _scale_bar(out, grid_step, grid.resolution, scale)
     if legend:
         out = np.concatenate([out, legend_strip(w, [c for c in DRAW_ORDER if c in classes])], axis=0)
     return out
+
+
+LABEL_MIN_PIXELS = 200  # smaller maps have no room for grid labels
+LABEL_COLOR = (200, 200, 200)
+
+
+def _grid_labels(img: np.ndarray, grid: BevGrid, scale: int, step: float) -> None:
+    """Metres at the grid lines: forward distance x at the right edge, lateral y (L / R) at the top."""
+    h, w = img.shape[:2]
+    for x in np.arange(math.ceil(grid.x_min / step) * step, grid.x_max + 1e-9, step):
+        r = int(round(grid.to_pixels((x, 0.0))[1] * scale))
+        text = f"{x:+.0f} m" if round(x) else "0 m"
+        (tw, th), _ = cv2.getTextSize(text, FONT, 0.35, 1)
+        if th + 2 <= r - 2 and r < h - 2:
+            cv2.putText(img, text, (w - tw - 3, r - 3), FONT, 0.35, LABEL_COLOR, 1, cv2.LINE_AA)
+    for y in np.arange(math.ceil(grid.y_min / step) * step, grid.y_max + 1e-9, step):
+        c = int(round(grid.to_pixels((0.0, y))[0] * scale))
+        text = f"{abs(y):.0f} m {'L' if y > 0 else 'R'}" if round(y) else "0"
+        (tw, th), _ = cv2.getTextSize(text, FONT, 0.35, 1)
+        if 2 < c and c + tw + 3 < w - 40:  # keep clear of the x labels at the right edge
+            cv2.putText(img, text, (c + 3, th + 3), FONT, 0.35, LABEL_COLOR, 1, cv2.LINE_AA)
+
+
+def _scale_bar(img: np.ndarray, step: float, resolution: float, scale: int) -> None:
+    """A `step`-metre bar with its length written beside it, on a dark box at the bottom-left corner."""
+    length = int(round(step / resolution * scale))
+    text = f"{step:g} m"
+    (tw, th), _ = cv2.getTextSize(text, FONT, 0.4, 1)
+    h = img.shape[0]
+    x0, y = 8, h - 10
+    if x0 + length + tw + 14 > img.shape[1] // 2:
+        return  # a bar wider than half the map says nothing
+    cv2.rectangle(img, (x0 - 5, y - th - 6), (x0 + length + tw + 12, h - 3), (0, 0, 0), -1)
+    cv2.line(img, (x0, y), (x0 + length, y), (230, 230, 230), 2)
+    for x in (x0, x0 + length):
+        cv2.line(img, (x, y - 4), (x, y + 3), (230, 230, 230), 1)
+    cv2.putText(img, text, (x0 + length + 6, y + 3), FONT, 0.4, (230, 230, 230), 1, cv2.LINE_AA)
 
 
 def _grid_lines(img: np.ndarray, grid: BevGrid, scale: int, step: float) -> None:
@@ -200,6 +240,20 @@ def bev_scale(grid: BevGrid) -> int:
     return max(1, math.ceil(BEV_MIN_PIXELS / max(grid.shape)))
 
 
+SHORT_NAMES = {"vehicle": "veh", "pedestrian": "ped", "drivable_area": "drv", "lane_boundary": "lane"}
+
+
+def frame_iou_text(pred: np.ndarray, gt: np.ndarray, classes: tuple[str, ...] = CLASSES) -> str:
+    """This frame's IoU per class in percent (`-` where neither shows the class), e.g. `veh 45 ped - drv 88 lane 30`."""
+    parts = []
+    for i, name in enumerate(classes):
+        p, g = pred[i].astype(bool), gt[i] > 0
+        union = int((p | g).sum())
+        parts.append(f"{SHORT_NAMES.get(name, name)} {100.0 * (p & g).sum() / union:.0f}" if union else
+                     f"{SHORT_NAMES.get(name, name)} -")
+    return " ".join(parts)
+
+
 def render_frame(probs: np.ndarray, grid: BevGrid, threshold: float = 0.5, images: list[np.ndarray] | None = None,
                  names: list[str] | None = None, gt_masks: np.ndarray | None = None, title: str = "BeV") -> np.ndarray:
     """The picture of one result (`gbev infer`, `gbev demo`, `BevResult.render`): the predicted BeV, then the
@@ -209,7 +263,7 @@ def render_frame(probs: np.ndarray, grid: BevGrid, threshold: float = 0.5, image
     panels, titles = [bev], [title]
     if gt_masks is not None:
         panels.append(colorize_bev(gt_masks, grid, scale=scale))
-        titles.append("ground truth")
+        titles.append(f"truth: IoU {frame_iou_text(probs >= threshold, gt_masks)}")
     if images:
         rows = 1 if len(images) <= 3 else 2
         tile_h = max(16, bev.shape[0] // rows)

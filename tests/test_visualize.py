@@ -77,7 +77,8 @@ def test_camera_mosaic_places_the_nuscenes_cameras():
         r, c = where[name]
         assert tuple(mos[r * 45 + 40, c * 80 + 70]) == tuple(images[i][0, 0]), name
         label = mos[r * 45 + 4:r * 45 + 20, c * 80 + 4:c * 80 + 60]
-        assert (label == 255).all(axis=-1).any() and (label == 0).all(axis=-1).any()  # white text, dark box
+        # white text on a dark box (anti-aliased text peaks at 250 with OpenCV 4.11, at 255 with 4.12+)
+        assert (label >= 240).all(axis=-1).any() and (label == 0).all(axis=-1).any()
     five = camera_mosaic(images[:3] + images[4:], names[:3] + names[4:])  # no CAM_BACK
     assert five.shape == (90, 240, 3) and not five[45:, 80:160].any()
 
