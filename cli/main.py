@@ -4,15 +4,38 @@ from __future__ import annotations
 
 import sys
 import warnings
+from typing import Annotated
 
 import typer
+from typer.core import TyperCommand, TyperGroup
 
 from gaussianbev import __version__
 from gaussianbev.runtime.errors import GbevWarning, ParameterError, UserError
 
 from . import bench_cmd, demo_cmd, eval_cmd, export_cmd, infer_cmd, nuscenes_cmd, synth_cmd, train_cmd
 
+
+class _PlainHelp:
+    """Boolean flags (--help included) show as plain flags in rich help, without typer's `<bool>` type column."""
+
+    def get_params(self, ctx):
+        params = super().get_params(ctx)
+        for p in params:
+            if getattr(p, "is_flag", False) and p.metavar is None:
+                p.metavar = ""
+        return params
+
+
+class _Command(_PlainHelp, TyperCommand):
+    pass
+
+
+class _Group(_PlainHelp, TyperGroup):
+    pass
+
+
 app = typer.Typer(
+    cls=_Group,
     name="gbev",
     help="GaussianBeV: multi-camera bird's-eye-view segmentation. Train in torch, export to ONNX, "
     "run torch-free.",
@@ -30,13 +53,16 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _root(
-    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
+    version: Annotated[bool, typer.Option("--version", metavar="", callback=_version, is_eager=True,
+                                          help="Print the version and exit.")] = False,
 ) -> None:
     """GaussianBeV: multi-camera bird's-eye-view segmentation."""
 
 
 for _module in (synth_cmd, train_cmd, eval_cmd, export_cmd, infer_cmd, bench_cmd, demo_cmd, nuscenes_cmd):
     _module.register(app)
+for _info in app.registered_commands:
+    _info.cls = _Command if _info.cls in (None, TyperCommand) else _info.cls
 
 
 def flag_of(param: str) -> str:
