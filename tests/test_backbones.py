@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-import torch
+torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 from gaussianbev.runtime.errors import UserError
 
 from gaussianbev.backbones import BACKBONES, build_backbone, load_backbone_weights

@@ -6,10 +6,10 @@ import json
 from pathlib import Path
 
 import numpy as np
-import onnx
-import onnxruntime as ort
 import pytest
-import torch
+onnx = pytest.importorskip("onnx", reason="needs onnx (the train extra)")
+import onnxruntime as ort
+torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 
 from gaussianbev.checkpoint import CHECKPOINT_FORMAT, save_checkpoint
 from gaussianbev.config import ModelConfig

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-import torch
+torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 from gaussianbev.runtime import geometry as geo
 
 from gaussianbev.config import get_preset

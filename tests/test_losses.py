@@ -3,7 +3,7 @@
 import math
 
 import pytest
-import torch
+torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 
 from gaussianbev.losses import (
     BCE_FACTOR,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
-import torch
+torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 from gaussianbev.runtime import geometry as geo
 from gaussianbev.runtime.bev_grid import BevGrid
 from gaussianbev.runtime.errors import UserError

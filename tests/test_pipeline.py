@@ -8,21 +8,28 @@ import shutil
 import threading
 import time
 
+import importlib.util
+
 import numpy as np
 import pytest
-import torch
 
-from gaussianbev.rasterizer import rasterize_bev
-from gaussianbev.runtime.errors import UserError
-from gaussianbev.runtime.manifest import read_manifest
-from gaussianbev.runtime.ort_session import ProviderError, SessionConfig, resolve_providers, session_options
-from gaussianbev.runtime.pipeline import STAGES, Pipeline
-from gaussianbev.runtime.prefetch import prefetch
-from gaussianbev.runtime.preprocess import prepare_frame
-from gaussianbev.runtime.scene_format import Calib
+torch = pytest.importorskip("torch", reason="the torch model is the reference (gaussianbev[train])")
+
+from gaussianbev.rasterizer import rasterize_bev  # noqa: E402
+from gaussianbev.runtime.errors import UserError  # noqa: E402
+from gaussianbev.runtime.manifest import read_manifest  # noqa: E402
+from gaussianbev.runtime.ort_session import (  # noqa: E402
+    ProviderError, SessionConfig, resolve_providers, session_options,
+)
+from gaussianbev.runtime.pipeline import STAGES, Pipeline  # noqa: E402
+from gaussianbev.runtime.prefetch import prefetch  # noqa: E402
+from gaussianbev.runtime.preprocess import prepare_frame  # noqa: E402
+from gaussianbev.runtime.scene_format import Calib  # noqa: E402
+
+NO_NUMBA = pytest.mark.skipif(importlib.util.find_spec("numba") is None, reason="numba not installed (gaussianbev[fast])")
 
 
-@pytest.fixture(scope="module", params=["numpy", "numba"])
+@pytest.fixture(scope="module", params=["numpy", pytest.param("numba", marks=NO_NUMBA)])
 def setup(request, exported, tiny_config, random_model):
     ex = exported
     cfg = tiny_config()

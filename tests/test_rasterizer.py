@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-import torch
+torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 from gaussianbev.runtime.bev_grid import BevGrid, ego_to_pixel
 from gaussianbev.runtime.splat.contract import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
 

@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 import pytest
-import torch
+torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 from gaussianbev.runtime.bev_grid import BevGrid
 from gaussianbev.runtime.errors import UserError
 from gaussianbev.runtime.splat.workload import benchmark, bound_seconds, canonical_workload, matmul_rate

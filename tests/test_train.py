@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
+torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 from typer.testing import CliRunner
 
 from gaussianbev.cli.main import app
