@@ -13,14 +13,15 @@ import hashlib
 import inspect
 import json
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .splat import contract
 from .bev_grid import CLASSES, BevGrid
 from .errors import UserError
 from .fileio import atomic_write_bytes, read_json
 from .preprocess import IMAGENET_MEAN_RGB, IMAGENET_STD_RGB, plan_resize_crop
+from .splat import contract
 
 MANIFEST_FORMAT = "gaussianbev-model/1"
 MANIFEST_NAME = "manifest.json"
@@ -243,3 +244,98 @@ def read_manifest(model_dir: str | os.PathLike, verify: bool = True) -> Manifest
             if sha256_file(f) != digest:
                 raise ModelDirError(f"{f}: sha256 does not match {MANIFEST_NAME} (file modified or corrupt)")
     return m
+
+
+# The runtime feeds and reads every tensor as float32, in these layouts; None marks a dim the manifest
+# sets (checked below), "N" / "M" the camera / gaussian axes.
+_GRAPH_SHAPES = {
+    "generator": {"images": ("N", 3, None, None), "K": ("N", 3, 3), "cam2ego": ("N", 4, 4),
+                  "positions": ("M", 3), "scales": ("M", 3), "rotations": ("M", 4), "opacities": ("M", 1),
+                  "features": ("M", None)},
+    "head": {"bev": (1, None, None, None), "seg": (1, None, None, None), "center": (1, 1, None, None),
+             "offset": (1, 2, None, None)},
+}
+
+
+def _static(dim) -> int | None:
+    """A graph dim ORT declares as a fixed size, or None for a symbolic / unknown one."""
+    return dim if isinstance(dim, int) and not isinstance(dim, bool) and dim > 0 else None
+
+
+def _per_camera(dim, camera_dim) -> int | None:
+    """The k of an M axis declared as `k*<camera axis>` (or the static M over a static N), else None."""
+    if _static(dim) is not None and _static(camera_dim):
+        return dim // camera_dim if dim % camera_dim == 0 else -1
+    if isinstance(dim, str) and isinstance(camera_dim, str):
+        for a, b in (r"(\d+)", re.escape(camera_dim)), (re.escape(camera_dim), r"(\d+)"):
+            hit = re.fullmatch(rf"\s*{a}\s*\*\s*{b}\s*", dim)
+            if hit:
+                return int(hit.group(1))
+    return None
+
+
+def check_graphs(model_dir: str | os.PathLike, m: Manifest, generator, head) -> None:
+    """Refuse a manifest whose sizes disagree with the graphs' own declared shapes, naming the field.
+
+    The files' sha256s cover the ONNX graphs only, so an edited `bev_grid`, `embed_dim` or `input`
+    passes `read_manifest` and would otherwise fail on the first frame as an ONNX Runtime traceback
+    (or, for the BeV grid, splat into a map the head does not take). Only static dims are compared;
+    `generator` / `head` are sessions (anything with ORT's `get_inputs()` / `get_outputs()`).
+    """
+    path = Path(model_dir) / MANIFEST_NAME
+
+    def fail(text: str):
+        raise ModelDirError(f"{path}: {text}")
+
+    def hw(dims) -> str:
+        return "x".join(str(d) if _static(d) is not None else "?" for d in dims)
+
+    args = {}
+    for name, session, file in (("generator", generator, GENERATOR_FILE), ("head", head, HEAD_FILE)):
+        ins, outs = list(session.get_inputs()), list(session.get_outputs())
+        want_in, want_out = m.graphs[name]["inputs"], m.graphs[name]["outputs"]
+        if sorted(a.name for a in ins) != sorted(want_in):
+            fail(f"graphs.{name}.inputs are {list(want_in)} but {file} takes {[a.name for a in ins]}")
+        missing = [o for o in want_out if o not in {a.name for a in outs}]
+        if missing:
+            fail(f"graphs.{name}.outputs lists {missing[0]!r} but {file} outputs {[a.name for a in outs]}")
+        for kind, a in [("input", a) for a in ins] + [("output", a) for a in outs]:
+            if a.name not in _GRAPH_SHAPES[name]:
+                continue
+            want = _GRAPH_SHAPES[name][a.name]
+            if a.type != "tensor(float)":
+                fail(f"{file} {kind} {a.name!r} is {a.type} but the runtime {'feeds' if kind == 'input' else 'reads'} "
+                     f"float32 (input.dtype {m.input.dtype})")
+            if a.shape is None:
+                args[a.name] = [None] * len(want)  # rank unknown: nothing declared to compare
+                continue
+            shape = list(a.shape)
+            if len(shape) != len(want) or any(isinstance(w, int) and _static(d) not in (None, w)
+                                              for d, w in zip(shape, want)):
+                fail(f"{file} {kind} {a.name!r} has shape {shape}, the runtime uses "
+                     f"({', '.join(str(w) if w is not None else '?' for w in want)})")
+            args[a.name] = shape
+
+    images, bev = args["images"], args["bev"]
+    gh, gw = m.bev_grid.shape
+    if any(_static(d) not in (None, want) for d, want in zip(images[2:], (m.input.height, m.input.width))):
+        fail(f"input.height x input.width gives {m.input.height}x{m.input.width} images but {GENERATOR_FILE} "
+             f"takes {hw(images[2:])} (input 'images')")
+    c = args["features"][1]
+    if _static(c) not in (None, m.embed_dim):
+        fail(f"embed_dim gives {m.embed_dim} channels but {GENERATOR_FILE} outputs {c} (output 'features')")
+    for out in GENERATOR_OUTPUTS:
+        k = _per_camera(args[out][0], images[0])
+        if k is not None and k != m.num_gaussians_per_camera:
+            fh, fw = m.feature_hw
+            fail(f"feature_hw {fh}x{fw} gives {m.num_gaussians_per_camera} gaussians per camera but "
+                 f"{GENERATOR_FILE} outputs {k if k >= 0 else args[out][0]} per camera (output {out!r})")
+    if _static(bev[1]) not in (None, m.embed_dim):
+        fail(f"embed_dim gives {m.embed_dim} channels but {HEAD_FILE} takes {bev[1]} (input 'bev')")
+    if any(_static(d) not in (None, want) for d, want in zip(bev[2:], (gh, gw))):
+        fail(f"bev_grid gives a {gh}x{gw} BeV but {HEAD_FILE} takes {hw(bev[2:])} (input 'bev')")
+    if _static(args["seg"][1]) not in (None, len(m.classes)):
+        fail(f"classes lists {len(m.classes)} classes but {HEAD_FILE} outputs {args['seg'][1]} (output 'seg')")
+    for out in HEAD_OUTPUTS:
+        if any(_static(d) not in (None, want) for d, want in zip(args[out][2:], (gh, gw))):
+            fail(f"bev_grid gives a {gh}x{gw} BeV but {HEAD_FILE} outputs {hw(args[out][2:])} (output {out!r})")

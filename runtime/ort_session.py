@@ -12,23 +12,59 @@ Why each option:
   once and reloaded with optimizations off, which skips ~0.15 s of graph rewriting per process for
   the paper preset. It goes next to the ONNX file (`generator.ort-opt.onnx` + a `.json` key) when that
   dir is writable and holds no copy for another machine, else under the user cache dir; the key
-  (source sha256, onnxruntime version, CPU flags) decides whether a saved copy is valid.
+  (source sha256, onnxruntime version, CPU flags) decides whether a saved copy is meant for this
+  process, and the sha256 of the saved bytes (also in the key file) whether it is still what ORT
+  wrote: a copy that fails it is rewritten (or, where it cannot be, the source graph runs), with one
+  warning per file per process. The verified bytes are what ORT loads (no re-read after the check).
+- TensorRT engines are cached under `SessionConfig.cache_dir/<key>/`, the key covering the source
+  graph's full sha256, the onnxruntime and TensorRT versions, the provider list and options, so no
+  other model, version or option set can pick them up; a record of the engine files' sha256s is
+  checked before each session starts, and a file that fails it (or that no session of ours wrote)
+  is deleted so TensorRT rebuilds it.
 """
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import hashlib
 import json
+import logging
 import os
 import platform
 import tempfile
 from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
 
 import onnxruntime as ort
 from onnxruntime.capi import onnxruntime_pybind11_state as _ort_state
 
 from .errors import ParameterError, UserError
+
+log = logging.getLogger(__name__)
+_warned: set[tuple[str, str]] = set()
+
+
+def _warn_once(path: Path, problem: str, action: str) -> None:
+    """One line on stderr per file and problem per process (logging, not warnings: no source line, no
+    traceback, and an application that configures logging routes it)."""
+    if (str(path), problem) not in _warned:
+        _warned.add((str(path), problem))
+        log.warning("%s: %s; %s", path, problem, action)
+
+
+def _sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
 
 PROVIDER_NAMES = {
     "cpu": "CPUExecutionProvider",
@@ -119,11 +155,150 @@ def session_options(cfg: SessionConfig) -> ort.SessionOptions:
     return so
 
 
-def _provider_options(name: str, cfg: SessionConfig) -> dict:
+def _provider_options(name: str, cfg: SessionConfig, source_sha256: str, providers: list[str]) -> dict:
     if name == "TensorrtExecutionProvider" and cfg.cache_dir:
-        Path(cfg.cache_dir).mkdir(parents=True, exist_ok=True)
-        return {"trt_engine_cache_enable": "True", "trt_engine_cache_path": str(cfg.cache_dir)}
+        return tensorrt_options(cfg.cache_dir, source_sha256, providers)
     return {}
+
+
+# -- TensorRT engine cache --------------------------------------------------------------------------
+TENSORRT_OPTIONS = {"trt_engine_cache_enable": "True"}
+ENGINE_RECORD = "gaussianbev-engines.json"  # {name: {size, mtime_ns, sha256}} of the files in one cache dir
+ENGINE_RECORD_FORMAT = "gaussianbev-trt-cache/1"
+
+
+@functools.lru_cache(maxsize=1)
+def _tensorrt_version() -> str:
+    """The TensorRT that builds the engines: the pip wheel's version, else libnvinfer's own, else unknown."""
+    for dist in ("tensorrt", "tensorrt-cu12", "tensorrt-cu11", "tensorrt-libs", "tensorrt-cu12-libs"):
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            continue
+    for lib in ("libnvinfer.so.10", "libnvinfer.so.8", "libnvinfer.so"):
+        try:
+            return str(ctypes.CDLL(lib).getInferLibVersion())
+        except (OSError, AttributeError):
+            continue
+    return "unknown"
+
+
+def engine_cache_key(source_sha256: str, options: dict, providers: list[str]) -> str:
+    """What TensorRT engines depend on: the graph (full sha256), onnxruntime, TensorRT, the providers and
+    their options (less the cache path itself). A change of any gives another cache dir."""
+    text = json.dumps({
+        "source": source_sha256, "onnxruntime": ort.__version__, "tensorrt": _tensorrt_version(),
+        "providers": list(providers),
+        "options": {str(k): str(v) for k, v in options.items() if k != "trt_engine_cache_path"},
+    }, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def tensorrt_options(cache_dir: str | os.PathLike, source_sha256: str, providers: list[str]) -> dict:
+    """TensorRT provider options with the engine cache in `cache_dir/<key>/`, checked first (verify_engine_cache);
+    without the cache (engines built in memory) when that dir is unusable or holds a bad file it cannot delete."""
+    path = Path(cache_dir) / engine_cache_key(source_sha256, TENSORRT_OPTIONS, providers)[:24]
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        _warn_once(path, "TensorRT engine cache dir cannot be created", "building engines without a cache")
+        return {}
+    if not verify_engine_cache(path):
+        return {}
+    return {**TENSORRT_OPTIONS, "trt_engine_cache_path": str(path)}
+
+
+def _engine_files(cache: Path) -> dict[str, os.stat_result]:
+    """Every file in an engine cache dir but our record and its temp files: whatever is there, ORT may load."""
+    try:
+        entries = list(os.scandir(cache))
+    except OSError:
+        return {}
+    return {e.name: e.stat() for e in entries if e.is_file(follow_symlinks=False) and e.name != ENGINE_RECORD
+            and not e.name.startswith(f".{ENGINE_RECORD}.")}
+
+
+def _read_engine_record(cache: Path) -> dict:
+    try:
+        d = json.loads((cache / ENGINE_RECORD).read_text())
+        files = d["files"] if d.get("format") == ENGINE_RECORD_FORMAT else {}
+        return {str(k): dict(v) for k, v in files.items()}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+
+
+def verify_engine_cache(cache: str | os.PathLike) -> bool:
+    """Check every file in an engine cache dir against the record; delete those that fail or are unrecorded.
+
+    A deleted engine is rebuilt by TensorRT (slow, correct). False when a bad file cannot be deleted:
+    the caller then runs without the cache, so the bad file is never loaded.
+    """
+    cache = Path(cache)
+    record = _read_engine_record(cache)
+    usable = True
+    for name, st in sorted(_engine_files(cache).items()):
+        f = cache / name
+        entry = record.get(name)
+        try:
+            ok = entry is not None and st.st_size == entry.get("size") and _sha256_file(f) == entry.get("sha256")
+        except OSError:
+            ok = False
+        if ok:
+            continue
+        why = "not in the engine record" if entry is None else "does not match its sha256 in the engine record"
+        try:
+            f.unlink(missing_ok=True)
+            _warn_once(f, f"TensorRT engine cache file {why} (modified, corrupt or half-written)",
+                       "deleted it, TensorRT rebuilds it")
+        except OSError:
+            usable = False
+            _warn_once(f, f"TensorRT engine cache file {why} and cannot be deleted",
+                       "building engines without the cache")
+    return usable
+
+
+def record_engine_cache(cache: str | os.PathLike) -> None:
+    """Write the sha256 of every file now in an engine cache dir (unchanged files keep their digest); best effort."""
+    cache = Path(cache)
+    old = _read_engine_record(cache)
+    files = {}
+    try:
+        for name, st in sorted(_engine_files(cache).items()):
+            prev = old.get(name)
+            if prev and prev.get("size") == st.st_size and prev.get("mtime_ns") == st.st_mtime_ns and prev.get("sha256"):
+                digest = prev["sha256"]
+            else:
+                digest = _sha256_file(cache / name)
+            files[name] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": digest}
+        text = json.dumps({"format": ENGINE_RECORD_FORMAT, "onnxruntime": ort.__version__, "files": files}, indent=1)
+        fd, tmp = tempfile.mkstemp(prefix=f".{ENGINE_RECORD}.", suffix=".tmp", dir=cache)
+        with os.fdopen(fd, "w") as f:
+            f.write(text + "\n")
+        os.replace(tmp, cache / ENGINE_RECORD)
+    except OSError:
+        pass
+
+
+def _snapshot(cache: Path) -> tuple:
+    return tuple(sorted((n, st.st_size, st.st_mtime_ns) for n, st in _engine_files(cache).items()))
+
+
+def _record_engines_as_written(session: ort.InferenceSession, cache: Path) -> None:
+    """Record the engines ORT writes: after creation (static shapes build then) and after any run that
+    changed the dir (dynamic shapes build, or rebuild for a new profile, on a run)."""
+    record_engine_cache(cache)
+    state = {"seen": _snapshot(cache)}
+    run = session.run
+
+    def run_and_record(*args, **kwargs):
+        out = run(*args, **kwargs)
+        now = _snapshot(cache)
+        if now != state["seen"]:
+            record_engine_cache(cache)
+            state["seen"] = now
+        return out
+
+    session.run = run_and_record
 
 
 OPTIMIZED_SUFFIX = ".ort-opt.onnx"
@@ -148,35 +323,62 @@ def optimized_user_cache(key: str) -> Path:
     return base / "gaussianbev" / "ort-optimized" / key[:24]
 
 
-def _saved_key(opt: Path) -> str | None:
-    """The key of a saved optimized graph, or None when it is absent or incomplete."""
+def _read_saved(opt: Path, key: str) -> tuple[str, bytes | None]:
+    """("absent" | "other" (another key) | "damaged" | "ok", the graph's bytes when ok) of a saved copy.
+
+    Only a copy with this process's key is read and hashed; the bytes returned are the ones checked.
+    """
     try:
         meta = json.loads(opt.with_suffix(".json").read_text())
-        return meta["key"] if opt.stat().st_size == meta["size"] else None
+        saved_key, size, digest = meta["key"], meta["size"], meta["sha256"]
     except (OSError, ValueError, KeyError, TypeError):
-        return None
+        return "absent", None  # no key file, an incomplete one, or one from before sha256s were recorded
+    if saved_key != key:
+        return "other", None
+    try:
+        data = opt.read_bytes()
+    except OSError:
+        return "absent", None
+    if len(data) != size or _sha256_bytes(data) != digest:
+        return "damaged", None
+    return "ok", data
 
 
-def _optimized_paths(path: Path, key: str) -> tuple[Path | None, Path | None]:
-    """(a valid saved optimized graph, or None; where to save one, or None when nowhere is writable)."""
+def _optimized_paths(path: Path, key: str) -> tuple[bytes | None, Path | None]:
+    """(a verified saved optimized graph's bytes, or None; where to save one, or None when nowhere is writable)."""
     beside = path.with_name(path.stem + OPTIMIZED_SUFFIX)
     cached = optimized_user_cache(key) / beside.name
-    beside_key = _saved_key(beside)
-    for opt in (beside, cached):
-        if _saved_key(opt) == key:
-            return opt, None
-    if beside_key is None and os.access(path.parent, os.W_OK):
-        return None, beside  # never overwrite another machine's copy beside a shared model
-    try:
-        cached.parent.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return None, None
-    return None, cached if os.access(cached.parent, os.W_OK) else None
+    damaged = "saved optimized graph does not match the sha256 in its key file (modified or corrupt)"
+    beside_state, data = _read_saved(beside, key)
+    if data is not None:
+        return data, None
+    writable = os.access(path.parent, os.W_OK)
+    if beside_state == "damaged" and writable:
+        _warn_once(beside, damaged, "rewriting it")  # our key: ours to replace
+        return None, beside
+    cached_state, data = _read_saved(cached, key)
+    if data is not None:
+        if beside_state == "damaged":
+            _warn_once(beside, damaged, f"using {cached} instead")
+        return data, None
+    if beside_state == "absent" and writable:
+        target = beside  # never overwrite another machine's copy beside a shared model
+    else:
+        try:
+            cached.parent.mkdir(parents=True, exist_ok=True)
+            target = cached if os.access(cached.parent, os.W_OK) else None
+        except OSError:
+            target = None
+    for opt, state in ((beside, beside_state), (cached, cached_state)):
+        if state == "damaged":
+            action = ("rewriting it" if target == opt else f"writing a fresh copy to {target}" if target is not None
+                      else f"running {path.name} (nowhere writable to regenerate it)")
+            _warn_once(opt, damaged, action)
+    return None, target
 
 
-def _new_session(path, so, providers, cfg):
-    return ort.InferenceSession(str(path), sess_options=so, providers=providers,
-                                provider_options=[_provider_options(p, cfg) for p in providers])
+def _new_session(model, so, providers, provider_options):
+    return ort.InferenceSession(model, sess_options=so, providers=providers, provider_options=provider_options)
 
 
 def create_session(path: str | os.PathLike, cfg: SessionConfig = SessionConfig(),
@@ -184,11 +386,24 @@ def create_session(path: str | os.PathLike, cfg: SessionConfig = SessionConfig()
     """An InferenceSession for one ONNX file; UserError when the file or the provider is unusable.
 
     With the file's sha256 (as a verified manifest records it), CPU sessions reuse or save the
-    optimized graph; a saved graph that fails to load is ignored and the source graph used.
+    optimized graph, loading a saved one only after its own sha256 checked out; a saved graph that
+    still fails to load is ignored and the source graph used. TensorRT sessions get an engine cache
+    keyed by that sha256 (hashed here when not given) and checked against its record.
     """
     providers = resolve_providers(cfg.provider)
     path = Path(path)
     so = session_options(cfg)
+    trt_cache = None
+    if PROVIDER_NAMES["tensorrt"] in providers and cfg.cache_dir:
+        if source_sha256 is None:
+            try:
+                source_sha256 = _sha256_file(path)
+            except OSError:
+                source_sha256 = ""  # ORT names the missing file below
+        options = [_provider_options(p, cfg, source_sha256, providers) for p in providers]
+        trt_cache = next((Path(o["trt_engine_cache_path"]) for o in options if "trt_engine_cache_path" in o), None)
+    else:
+        options = [{} for _ in providers]
     cache = cfg.save_optimized and source_sha256 and providers == [PROVIDER_NAMES["cpu"]]
     key = optimized_key(source_sha256) if cache else ""
     saved, target = _optimized_paths(path, key) if cache else (None, None)
@@ -196,16 +411,19 @@ def create_session(path: str | os.PathLike, cfg: SessionConfig = SessionConfig()
         so_saved = session_options(cfg)
         so_saved.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
         try:
-            return _new_session(saved, so_saved, providers, cfg)
+            return _new_session(saved, so_saved, providers, options)
         except _LOAD_ERRORS:
-            target = None  # a damaged cache entry: run the source graph, leave the entry for a later fix
+            target = None  # verified bytes ORT cannot load: run the source graph, leave the entry for a later fix
     tmp = None
     if target is not None:
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-        os.close(fd)
-        so.optimized_model_filepath = tmp
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+            os.close(fd)
+            so.optimized_model_filepath = tmp
+        except OSError:
+            tmp = None
     try:
-        session = _new_session(path, so, providers, cfg)
+        session = _new_session(str(path), so, providers, options)
     except _LOAD_ERRORS as e:
         if tmp is not None:
             Path(tmp).unlink(missing_ok=True)
@@ -213,15 +431,20 @@ def create_session(path: str | os.PathLike, cfg: SessionConfig = SessionConfig()
         raise UserError(f"{path}: ONNX Runtime cannot load this model ({first})") from None
     if tmp is not None:
         _commit_optimized(Path(tmp), target, key)
+    if trt_cache is not None:
+        _record_engines_as_written(session, trt_cache)
     return session
 
 
 def _commit_optimized(tmp: Path, target: Path, key: str) -> None:
-    """Rename the graph ORT just wrote into place, then its key file (the commit marker); best effort."""
+    """Hash the graph ORT just wrote, rename it into place, then its key file (the commit marker); best effort."""
     try:
-        if tmp.stat().st_size > 0:
+        data = tmp.read_bytes()
+        if data:
+            target.with_suffix(".json").unlink(missing_ok=True)  # a reader in between sees no copy, not a bad one
             os.replace(tmp, target)
-            meta = json.dumps({"key": key, "size": target.stat().st_size, "onnxruntime": ort.__version__})
+            meta = json.dumps({"key": key, "size": len(data), "sha256": _sha256_bytes(data),
+                               "onnxruntime": ort.__version__})
             fd, tmp_meta = tempfile.mkstemp(prefix=f".{target.stem}.", suffix=".tmp", dir=target.parent)
             with os.fdopen(fd, "w") as f:
                 f.write(meta + "\n")

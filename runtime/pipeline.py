@@ -20,7 +20,15 @@ import numpy as np
 
 from .errors import ParameterError, UserError
 from .frames import FrameSource, open_source, select_frames
-from .manifest import GENERATOR_FILE, GENERATOR_OUTPUTS, HEAD_FILE, HEAD_OUTPUTS, Manifest, read_manifest
+from .manifest import (
+    GENERATOR_FILE,
+    GENERATOR_OUTPUTS,
+    HEAD_FILE,
+    HEAD_OUTPUTS,
+    Manifest,
+    check_graphs,
+    read_manifest,
+)
 from .options import DEFAULTS, check_choice, resolve_model_dir
 from .ort_session import SessionConfig, create_session
 from .prefetch import prefetch
@@ -91,6 +99,7 @@ class Pipeline:
         # the verified sha256s let the sessions reuse a saved optimized graph (ort_session)
         self.generator = create_session(self.model_dir / GENERATOR_FILE, cfg, self.manifest.files[GENERATOR_FILE])
         self.head = create_session(self.model_dir / HEAD_FILE, cfg, self.manifest.files[HEAD_FILE])
+        check_graphs(self.model_dir, self.manifest, self.generator, self.head)  # sizes the sha256s do not cover
         self.providers = self.generator.get_providers()
         self.splatter = get_splatter(splat)
         self.splat_backend = resolve_splat(splat)
