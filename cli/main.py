@@ -81,9 +81,22 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 _python_showwarning = warnings.showwarning
 
 
+def _log_warnings_as_lines() -> None:
+    """The runtime's logged warnings (e.g. a regenerated cache file) as the same `warning:` lines."""
+    import logging
+
+    logger = logging.getLogger("gaussianbev")
+    if not logger.handlers:
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("warning: %(message)s"))
+        handler.setLevel(logging.WARNING)
+        logger.addHandler(handler)
+
+
 def main() -> None:
     """Console entry point: user mistakes become one line on stderr and exit code 2."""
     warnings.showwarning = _show_warning
+    _log_warnings_as_lines()
     try:
         app()
     except ParameterError as e:  # the runtime names its parameter (`threads`); a user typed the flag
