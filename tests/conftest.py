@@ -153,6 +153,8 @@ def run_blocked():
 @pytest.fixture(scope="session")
 def exported(tmp_path_factory) -> Exported:
     """The tiny random model saved as `tiny.pt` (step 7) and exported beside it, once per test process."""
+    for mod in ("torch", "onnx", "onnxscript"):
+        pytest.importorskip(mod, reason="making the test model needs the train extra (torch, onnx, onnxscript)")
     from gaussianbev.checkpoint import save_checkpoint
     from gaussianbev.export.onnx_export import export_checkpoint
 
