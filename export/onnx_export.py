@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import logging
 import os
-import shutil
-import tempfile
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -42,6 +40,7 @@ from gaussianbev.runtime.manifest import (
     GENERATOR_FILE, GENERATOR_INPUTS, GENERATOR_OUTPUTS, HEAD_FILE, HEAD_INPUTS, HEAD_OUTPUTS, MANIFEST_NAME, InputSpec, Manifest,
     rasterizer_constants, read_manifest, write_manifest,
 )
+from gaussianbev.runtime.staging import staging_dir
 
 DEFAULT_OPSET = 18
 MIN_OPSET = 18  # the torch.export-based exporter emits opset >= 18 only
@@ -165,7 +164,7 @@ def _versions() -> dict:
 
 def export_model(model, cfg: ModelConfig, out_dir: str | os.PathLike, opset: int = DEFAULT_OPSET,
                  force: bool = False, source: dict | None = None, log=lambda msg: None) -> ExportReport:
-    """Export a GaussianBeV module into `out_dir` (written in a temp dir, renamed into place when verified)."""
+    """Export a GaussianBeV module into `out_dir` (written in a staging dir, renamed into place when verified)."""
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
     if not MIN_OPSET <= opset <= MAX_OPSET:
@@ -177,9 +176,9 @@ def export_model(model, cfg: ModelConfig, out_dir: str | os.PathLike, opset: int
     if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / MANIFEST_NAME).is_file():
         # --force replaces model directories only, never an arbitrary folder given by mistake
         raise ExportError(f"{out_dir}: not a model directory (no {MANIFEST_NAME}); refusing to replace it")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
-    try:
+    # umask modes (a deployable model others can read); removed on error or SIGTERM / SIGINT; an old
+    # model dir (--force) is moved aside only when the new one is verified and renamed in
+    with staging_dir(out_dir) as tmp:
         model = model.eval()
         gen = GeneratorExport(model.generator).eval()
         head = HeadExport(model.bev_head).eval()
@@ -247,23 +246,8 @@ def export_model(model, cfg: ModelConfig, out_dir: str | os.PathLike, opset: int
             manifest.versions["source"] = source
         write_manifest(tmp, manifest)
         read_manifest(tmp)  # what the runtime will do: parse and verify every sha256
-        _move_into_place(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     sizes = {f: (out_dir / f).stat().st_size for f in (GENERATOR_FILE, HEAD_FILE)}
     return ExportReport(out_dir, parity, time.perf_counter() - t_start, manifest, sizes)
-
-
-def _move_into_place(tmp: Path, out_dir: Path) -> None:
-    """Rename the finished temp dir onto `out_dir`; an old one (--force) is moved aside first, then removed."""
-    old = None
-    if out_dir.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".old", dir=out_dir.parent))
-        os.replace(out_dir, old / out_dir.name)
-    os.replace(tmp, out_dir)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
 
 
 def export_checkpoint(ckpt: str | os.PathLike, out_dir: str | os.PathLike | None = None, opset: int = DEFAULT_OPSET,

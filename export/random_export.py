@@ -11,10 +11,10 @@ import importlib.util
 import time
 from pathlib import Path
 
-from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.errors import UserError, install_hint
 
 EXPORT_MODULES = ("torch", "onnx", "onnxscript")
-INSTALL_HINT = "pip install 'gaussianbev[train]'"
+INSTALL_HINT = install_hint("train")
 
 
 def require_export_tools(what: str) -> None:

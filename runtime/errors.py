@@ -39,8 +39,8 @@ def warn(message: str) -> None:
 def install_hint(extra: str) -> str:
     """How to install an optional extra, in one line.
 
-    The project is on no package index, so `pip install 'gaussianbev[train]'` does not resolve; a
-    checkout installs its extras from `.`, a wheel from its own file name.
+    The project is on no package index, so naming the extra on the project name alone does not
+    resolve; a checkout installs its extras from `.`, a wheel from its own file name.
     """
     from gaussianbev import __version__
 

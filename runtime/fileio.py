@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import io
 import os
-import tempfile
+import secrets
 import zipfile
 from pathlib import Path
 
@@ -18,18 +18,53 @@ def _umask() -> int:
     return mask
 
 
-FILE_MODE = 0o666 & ~_umask()  # what open() would create
+def current_umask() -> int:
+    """The process umask, read from /proc where it can be: os.umask(0) (the fallback) briefly lets
+    files that other threads create in that instant be world-writable."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    return _umask()
+
+
+def file_mode() -> int:
+    """The mode open() creates a file with under the current umask."""
+    return 0o666 & ~current_umask()
+
+
+def dir_mode() -> int:
+    """The mode mkdir creates a directory with under the current umask."""
+    return 0o777 & ~current_umask()
+
+
+FILE_MODE = file_mode()  # what open() would create (umask at import; file_mode() follows later changes)
+DIR_MODE = dir_mode()  # what mkdir would create (umask at import; dir_mode() follows later changes)
+
+
+def _create_temp(directory: Path, prefix: str, suffix: str) -> tuple[int, str]:
+    """mkstemp, but created with 0o666 so the kernel applies the umask as open() would (mkstemp: 0600)."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_BINARY", 0)
+    for _ in range(100):
+        name = os.path.join(directory, f"{prefix}{secrets.token_hex(4)}{suffix}")
+        try:
+            return os.open(name, flags, 0o666), name
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{directory}: no unused temporary name {prefix}*{suffix}")
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write to a temp file in the same directory, then rename over `path` (mode as open() would give)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = _create_temp(path.parent, f".{path.name}.", ".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
-        os.chmod(tmp, FILE_MODE)  # mkstemp creates 0600
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -4,14 +4,13 @@ One scene dir per nuScenes scene: calibration is constant within a scene and dif
 scenes, and a scene dir has one calib.json. Frame ids are the keyframe's position in its scene
 (000000, 000001, ...); calib.json's meta maps them back to sample tokens. Images are copied byte for
 byte at full size, re-encoded when the source scales them. Each scene is written to a hidden
-temporary dir and renamed into place, so an interrupted run never leaves a half-written scene.
+temporary dir and renamed into place (runtime.staging), so an interrupted run never leaves a
+half-written scene, and a killed one's leftovers go on the next run.
 """
 
 from __future__ import annotations
 
 import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -20,6 +19,7 @@ from pathlib import Path
 from gaussianbev.runtime.errors import UserError
 from gaussianbev.runtime.fileio import atomic_write_bytes
 from gaussianbev.runtime.scene_format import write_calib, write_frame, write_gt
+from gaussianbev.runtime.staging import staging_dir
 
 from .adapter import NuScenesFrames
 
@@ -53,9 +53,7 @@ def convert_to_scene_dirs(frames: NuScenesFrames, out: str | os.PathLike, overwr
                                 f"at sample {frames.samples[i].token}; one scene dir needs one calibration")
         calib = frames.calib(idx[0])
         meta = dict(calib.meta, samples={f"{frames.samples[i].index:06d}": frames.samples[i].token for i in idx})
-        tmp = Path(tempfile.mkdtemp(prefix=f".{scene}.partial-", dir=out))
-        os.chmod(tmp, 0o755)
-        try:
+        with staging_dir(target) as tmp:  # removed on error or SIGTERM / SIGINT, renamed onto `target` at the end
             write_calib(tmp / "calib.json", replace(calib, meta=meta))
             for i in idx:
                 fid = f"{frames.samples[i].index:06d}"
@@ -73,10 +71,4 @@ def convert_to_scene_dirs(frames: NuScenesFrames, out: str | os.PathLike, overwr
                 n += 1
                 if on_frame:
                     on_frame(i)
-            if target.exists():
-                shutil.rmtree(target)
-            os.replace(tmp, target)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
     return {"scenes": len(targets), "frames": n, "seconds": time.perf_counter() - t0, "out": str(out)}

@@ -12,11 +12,11 @@ import json
 import os
 from pathlib import Path
 
-from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.errors import UserError, install_hint
 
 from .tables import LOCATIONS, TABLES
 
-INSTALL_HINT = "install gaussianbev[nuscenes] (pip install 'gaussianbev[nuscenes]', i.e. nuscenes-devkit==1.2.0)"
+INSTALL_HINT = f"{install_hint('nuscenes')} (nuscenes-devkit==1.2.0)"
 # nuScenes' own split names; v1.0-mini calls its two splits mini_train / mini_val.
 _MINI_SPLITS = {"train": "mini_train", "val": "mini_val"}
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.errors import UserError, install_hint
 from gaussianbev.runtime.fileio import atomic_write_bytes
 
 from .tables import MAP_CANVAS, make_token
@@ -95,7 +95,7 @@ def cut_dividers(roads) -> list[tuple[str, np.ndarray]]:
         from shapely.geometry import LineString, Polygon
         from shapely.ops import unary_union
     except ImportError:
-        raise UserError("writing a nuScenes map expansion needs shapely; install gaussianbev[nuscenes]") from None
+        raise UserError("writing a nuScenes map expansion needs shapely; " + install_hint("nuscenes")) from None
 
     polys = [Polygon(r.polygon()) for r in roads]
     out = []

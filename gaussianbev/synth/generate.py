@@ -2,16 +2,14 @@
 
 Frame i is a pure function of (seed, i, parameters): its random stream is SeedSequence([seed, i]),
 so output is byte-identical for a seed whatever the number of worker processes. The dir is built
-next to `out` under a temporary name and renamed into place at the end: an interrupted run never
-leaves a half-written scene dir.
+next to `out` under a temporary name and renamed into place at the end (runtime.staging): an
+interrupted run never leaves a half-written scene dir, and a killed one's leftovers go on the next run.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -24,6 +22,7 @@ import numpy as np
 from gaussianbev.runtime.bev_grid import BevGrid
 from gaussianbev.runtime.errors import UserError
 from gaussianbev.runtime.scene_format import Calib, write_calib, write_frame
+from gaussianbev.runtime.staging import staging_dir
 
 from .ground_truth import bev_ground_truth
 from .renderer import Frame, Renderer
@@ -121,11 +120,8 @@ def generate_scene_dir(
     if workers < 1:
         raise UserError(f"--workers must be at least 1, got {workers}")
     _prepare_out(out, overwrite)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
-    os.chmod(tmp, 0o755)
     t0 = time.perf_counter()
-    try:
+    with staging_dir(out) as tmp:  # umask modes; removed on error or SIGTERM / SIGINT, renamed onto `out` at the end
         write_calib(tmp / "calib.json", calib_for(params, seed, frames))
         jobs = [(str(tmp), seed, i, params) for i in range(frames)]
         if workers == 1 or frames == 1:
@@ -139,11 +135,5 @@ def generate_scene_dir(
                 for i in pool.map(_write_one, jobs, chunksize=1):
                     if on_frame:
                         on_frame(i)
-        if out.exists():
-            shutil.rmtree(out) if any(out.iterdir()) else out.rmdir()
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     seconds = time.perf_counter() - t0
     return {"frames": frames, "seconds": seconds, "fps": frames / seconds, "out": str(out)}

@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ..errors import ParameterError, UserError
+from ..errors import ParameterError, UserError, install_hint
 from .contract import SplatStats
 
 SPLAT_BACKENDS = ("numpy", "numba")
@@ -53,7 +53,7 @@ def get_splatter(name: str = "auto") -> Splatter:
     except ImportError:
         if name == "auto":
             return splat_bev
-        raise UserError("splatter backend 'numba' needs numba: install it with pip install 'gaussianbev[fast]'") from None
+        raise UserError("splatter backend 'numba' needs numba: " + install_hint("fast")) from None
     return splat_bev_numba
 
 
