@@ -42,7 +42,7 @@ def resolve_splat(name: str) -> str:
 
 
 def get_splatter(name: str = "auto") -> Splatter:
-    """`numpy`, `numba` (compiled, `pip install gaussianbev[fast]`) or `auto` (numba when installed)."""
+    """`numpy`, `numba` (compiled, the `fast` extra) or `auto` (numba when installed)."""
     _check(name)
     from .numpy_backend import splat_bev
 

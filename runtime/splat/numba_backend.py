@@ -1,4 +1,4 @@
-"""Compiled BeV splatter (numba, `pip install gaussianbev[fast]`): the `contract` as loops.
+"""Compiled BeV splatter (numba, the `fast` extra): the `contract` as loops.
 
 Same results and stats as `numpy_backend.splat_bev`, in the same three stages: `project` (per-gaussian
 hygiene + footprint, parallel), `bin_tiles` (a stable counting sort of the gaussians into 16x16 tile
