@@ -14,9 +14,9 @@ from typing import Annotated
 
 import typer
 
-from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.errors import UserError, install_hint
 
-TORCH_MISSING = "gbev eval --ckpt needs torch: pip install 'gaussianbev[train]'"
+TORCH_MISSING = "gbev eval --ckpt needs torch: " + install_hint("train")
 
 
 def print_iou_table(res: dict, title: str) -> None:

@@ -7,10 +7,10 @@ from typing import Annotated
 
 import typer
 
-from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.errors import UserError, install_hint
 
 DEFAULT_OPSET = 18  # mirrors export.onnx_export.DEFAULT_OPSET (not imported: that module loads torch)
-TORCH_MISSING = "gbev export needs torch: pip install 'gaussianbev[train]'"
+TORCH_MISSING = "gbev export needs torch: " + install_hint("train")
 
 
 # Boolean flags get metavar="": typer's rich help would otherwise give them a <bool> type column.
@@ -32,7 +32,7 @@ def export(
         import onnx  # noqa: F401
         import onnxscript  # noqa: F401
     except ImportError as e:
-        raise UserError(f"gbev export needs {e.name}: pip install 'gaussianbev[train]'") from None
+        raise UserError(f"gbev export needs {e.name}: {install_hint('train')}") from None
     from rich.console import Console
 
     from gaussianbev.export.onnx_export import export_checkpoint

@@ -7,9 +7,9 @@ from typing import Annotated
 
 import typer
 
-from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.errors import UserError, install_hint
 
-TORCH_MISSING = "gbev train needs torch: pip install 'gaussianbev[train]'"
+TORCH_MISSING = "gbev train needs torch: " + install_hint("train")
 
 
 def _input_size(value: str | None) -> tuple[int, int] | None:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from gaussianbev.runtime import bench as rb
-from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.errors import UserError, install_hint
 from gaussianbev.runtime.pipeline import STAGES, Pipeline
 
 STAT_FIELDS = set(rb.STAT_KEYS) | {"n"}
@@ -188,4 +188,4 @@ def test_bench_runs_without_torch(scene, tmp_path, exported, run_blocked):
     proc = run_blocked(body, *args)
     assert "CODE 0" in proc.stdout and "LOADED []" in proc.stdout, proc.stderr
     proc = run_blocked(body, *args, "--compare-torch")
-    assert "CODE 2" in proc.stdout and "--compare-torch needs torch: pip install 'gaussianbev[train]'" in proc.stderr
+    assert "CODE 2" in proc.stdout and "--compare-torch needs torch: " + install_hint("train") in proc.stderr

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 from gaussianbev.runtime.bev_grid import BevGrid
-from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.errors import UserError, install_hint
 from gaussianbev.runtime.splat.workload import benchmark, bound_seconds, canonical_workload, matmul_rate
 from gaussianbev.runtime.splat import get_splatter
 from gaussianbev.runtime.splat.numpy_backend import splat_bev
@@ -149,7 +149,7 @@ def test_numba_missing_gives_install_hint():
         "try:\n    get_splatter('numba')\nexcept UserError as e:\n    print(e)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.strip() == "splatter backend 'numba' needs numba: install it with pip install 'gaussianbev[fast]'"
+    assert out.strip() == "splatter backend 'numba' needs numba: " + install_hint("fast")
 
 
 @needs_numba

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import cv2
 
+from gaussianbev.runtime.errors import install_hint
+
 
 def test_infer_runs_without_torch(tmp_path, exported, write_scene, run_blocked):
     scene = tmp_path / "scene"
@@ -60,4 +62,4 @@ def test_export_without_torch_says_what_to_install(tmp_path, run_blocked):
         str(tmp_path / "model.pt"),
     )
     assert proc.returncode == 2
-    assert proc.stderr.strip() == "error: gbev export needs torch: pip install 'gaussianbev[train]'"
+    assert proc.stderr.strip() == "error: gbev export needs torch: " + install_hint("train")
