@@ -1,7 +1,9 @@
-"""`gbev infer`: run an exported model over a scene dir, torch-free, and write BeV PNGs (and npz).
+"""`gbev infer`: run an exported model over a scene dir (or a root of many), torch-free, and write BeV PNGs (and npz).
 
 A thin shell over `Pipeline.stream` and `runtime.outputs`: one frame selected and `--out x.png`
-writes that file, otherwise `--out` is a directory with `<frame_id>.png` (and `.npz`) per frame.
+writes that file, otherwise `--out` is a directory with `<frame_id>.png` (and `.npz`) per frame,
+under `<scene path relative to the root>/` when `--scene-dir` is a root of many scene dirs. With
+`--ray` the same planned frames run on Ray Data actors (`runtime.ray_infer`) that write the same files.
 """
 
 from __future__ import annotations
@@ -14,12 +16,53 @@ import typer
 from gaussianbev.runtime.options import CHOICES, DEFAULTS
 
 
+def open_frames(scene_dir: Path, frames: str | None):
+    """(frame source, selected source indices, multi): the scene dir itself, or every scene dir found at
+    any depth below a root without calib.json (frame ids `<scene rel path>/<frame id>`; `frames`
+    selects within each scene dir)."""
+    from gaussianbev.runtime.errors import ParameterError, UserError, warn
+    from gaussianbev.runtime.frames import SceneFrames, find_scene_dirs_recursive, open_source, select_frames
+    from gaussianbev.runtime.scene_format import SceneDir
+
+    dirs = [] if (scene_dir / "calib.json").is_file() else find_scene_dirs_recursive(scene_dir)
+    if not dirs:  # one scene dir (or the one-line error of a path that is none)
+        scene = SceneDir(scene_dir, strict=False)
+        if not scene.frame_ids:
+            raise UserError(f"{scene_dir}: scene dir has no frames (no images in the camera folders)")
+        selected = list(select_frames(frames, len(scene.frame_ids)))
+        if not selected:
+            raise ParameterError("frames", f"{{name}} {frames}: selects no frame of the {len(scene.frame_ids)} "
+                                           f"in {scene_dir}")
+        return open_source(scene), selected, False
+    src = SceneFrames(scene_dir, strict=False, qualified=True, recursive=True)
+    empty = [s.root for s in src.scenes if not s.frame_ids]
+    if empty:
+        more = f" (and {len(empty) - 1} more)" if len(empty) > 1 else ""
+        warn(f"{empty[0]}: scene dir has no frames{more}; skipped")
+    if not src.refs:
+        raise UserError(f"{scene_dir}: none of its {len(src.scenes)} scene dirs has frames")
+    selected, start = [], 0
+    for scene in src.scenes:  # refs are scene by scene, each scene's frame ids sorted
+        n = len(scene.frame_ids)
+        if n:
+            selected += [start + i for i in select_frames(frames, n)]
+        start += n
+    if not selected:
+        raise ParameterError("frames", f"{{name}} {frames}: selects no frame in any of the {len(src.scenes)} "
+                                       f"scene dirs under {scene_dir}")
+    return src, selected, True
+
+
 def infer(
-    scene_dir: Annotated[Path, typer.Option("--scene-dir", help="Scene dir with calib.json and one folder per camera.")],
+    scene_dir: Annotated[Path, typer.Option("--scene-dir", help="Scene dir with calib.json and one folder per camera, "
+                                            "or a root holding scene dirs at any depth (outputs go to "
+                                            "OUT/<scene path below the root>/<frame>.png).")],
     out: Annotated[Path, typer.Option("--out", help="Output .png (one frame) or directory (one PNG per frame).")],
     model: Annotated[Path | None, typer.Option("--model", help="Model directory written by `gbev export` "
                                                "(default: the shipped model).")] = None,
-    frames: Annotated[str | None, typer.Option("--frames", help="Frames A:B by index in sorted frame-id order.")] = None,
+    frames: Annotated[str | None, typer.Option("--frames", help="Frames A:B by index in sorted frame-id order; "
+                                               "under a root of many scene dirs, within each scene dir "
+                                               "(0:10 = the first 10 frames of every scene).")] = None,
     save_npz: Annotated[bool, typer.Option("--save-npz", metavar="", help="Also write probabilities and masks as .npz.")] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", metavar="", help="Recompute frames whose outputs exist. "
                                             "Without it, frames whose files exist, decode and were made by the same "
@@ -28,58 +71,120 @@ def infer(
     provider: Annotated[str, typer.Option("--provider", help="ONNX Runtime execution provider: "
                                           f"{', '.join(CHOICES['provider'])}.")] = DEFAULTS["provider"],
     threads: Annotated[int | None, typer.Option("--threads", min=1, help="ONNX Runtime threads "
-                                                "(default: the physical cores).")] = None,
+                                                "(default: the physical cores; with --ray see --threads-per-worker).")] = None,
     splat: Annotated[str, typer.Option("--splat", help=f"BeV splatter: {', '.join(CHOICES['splat'])} "
                                        "(auto = numba when installed).")] = DEFAULTS["splat"],
     mosaic: Annotated[bool, typer.Option("--mosaic/--no-mosaic", metavar="", help="Put the camera mosaic beside the BeV map.")] = True,
     threshold: Annotated[float, typer.Option("--threshold", help="Probability at which a cell counts as the "
                                              "class.")] = DEFAULTS["threshold"],
-    workers: Annotated[int, typer.Option("--decode-workers", min=0, help="Threads decoding upcoming frames "
-                                         "(0 = inline).")] = 2,
+    decode_workers: Annotated[int, typer.Option("--decode-workers", min=0, help="Threads decoding upcoming frames "
+                                                "(0 = inline; per Ray worker with --ray).")] = 2,
+    ray: Annotated[bool, typer.Option("--ray", metavar="", help="Run on Ray Data actors (gaussianbev[ray]); each "
+                                      "writes its frames to --out, which every Ray node must mount at the same "
+                                      "path, as the scene dirs. Same outputs, skip-done and summary.")] = False,
+    ray_address: Annotated[str | None, typer.Option("--ray-address", help="Ray cluster to join, e.g. HEAD:6379 "
+                                                    "(default: $RAY_ADDRESS, as `ray job submit` sets it; else a "
+                                                    "new local Ray instance with this machine's cores).")] = None,
+    workers: Annotated[int | None, typer.Option("--workers", min=1, help="Ray actors, each with its own model "
+                                                "(default: the cluster's CPUs / --threads-per-worker).")] = None,
+    threads_per_worker: Annotated[int | None, typer.Option("--threads-per-worker", min=1, help="CPUs each Ray actor "
+                                                           "reserves and ONNX Runtime threads it runs (default 1).")] = None,
 ) -> None:
-    """Predict BeV vehicle / pedestrian / drivable-area / lane-boundary maps for a scene dir."""
+    """Predict BeV vehicle / pedestrian / drivable-area / lane-boundary maps for a scene dir or a root of many."""
     from rich.console import Console
     from rich.markup import escape
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from gaussianbev.runtime.errors import ParameterError, UserError
-    from gaussianbev.runtime.frames import select_frames
+    from gaussianbev.runtime.errors import UserError
     from gaussianbev.runtime.options import check_choice, resolve_model_dir
-    from gaussianbev.runtime.outputs import OutputPlan, RunSummary, plan_frames, run_record, write_results
-    from gaussianbev.runtime.pipeline import Pipeline
-    from gaussianbev.runtime.scene_format import SceneDir
+    from gaussianbev.runtime.outputs import OutputPlan, RunSummary, plan_frames, write_results
 
+    if not ray:
+        given = [f for f, v in (("--ray-address", ray_address), ("--workers", workers),
+                                ("--threads-per-worker", threads_per_worker)) if v is not None]
+        if given:
+            raise UserError(f"{given[0]} needs --ray")
+    elif threads is not None:
+        raise UserError("--threads sets the local run's threads; with --ray give --threads-per-worker")
     check_choice("provider", provider)
     check_choice("splat", splat)
     model = resolve_model_dir(model)
-    scene = SceneDir(scene_dir, strict=False)
-    if not scene.frame_ids:
-        raise UserError(f"{scene_dir}: scene dir has no frames (no images in the camera folders)")
-    selected = list(select_frames(frames, len(scene.frame_ids)))
-    if not selected:
-        raise ParameterError("frames", f"{{name}} {frames}: selects no frame of the {len(scene.frame_ids)} in {scene_dir}")
-    ids = [scene.frame_ids[i] for i in selected]
+    if ray:
+        from gaussianbev.runtime import ray_infer
+
+        ray_infer.import_ray()  # the install hint before any work
+    src, selected, _multi = open_frames(scene_dir, frames)
+    ids = [src.frame_ids[i] for i in selected]
     plan = OutputPlan(out, ids, save_npz)
-    pipe = Pipeline.open(model, provider=provider, threads=threads, splat=splat, threshold=threshold)
-    record = run_record(pipe, mosaic)
+    if ray:
+        record = _planned_record(model, splat, threshold, mosaic)
+        pipe = None
+    else:
+        from gaussianbev.runtime.outputs import run_record
+        from gaussianbev.runtime.pipeline import Pipeline
+
+        pipe = Pipeline.open(model, provider=provider, threads=threads, splat=splat, threshold=threshold)
+        record = run_record(pipe, mosaic)
     todo_pos, skipped = plan_frames(plan, ids, record, overwrite)
     todo = [selected[i] for i in todo_pos]
     if todo:
         plan.preflight(len(todo))
     summary = RunSummary(skipped=skipped)
     err = Console(stderr=True)
+    stop_ray = None
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                   console=err, transient=True, disable=len(todo) <= 1) as progress:
         task = progress.add_task("infer", total=len(todo))
-        results = pipe.stream(scene, frames=todo, workers=workers, keep_images=mosaic)
-        for fr in write_results(results, plan, mosaic=mosaic, record=record):
-            summary.add(fr)
-            if not fr.ok:
-                progress.console.print(f"[red]frame {fr.frame_id}: {escape(fr.error)}[/red]", highlight=False, soft_wrap=True)
-            progress.update(task, advance=1, description=f"frame {fr.frame_id}")
+        if ray:
+            results, stop_ray = _ray_results(src, todo, model, plan, record, provider, splat, threshold, mosaic,
+                                             save_npz, decode_workers, ray_address, workers, threads_per_worker or 1)
+        else:
+            results = write_results(pipe.stream(src, frames=todo, workers=decode_workers, keep_images=mosaic), plan,
+                                    mosaic=mosaic, record=record)
+        try:
+            for fr in results:
+                summary.add(fr)
+                if not fr.ok:
+                    progress.console.print(f"[red]frame {fr.frame_id}: {escape(fr.error)}[/red]", highlight=False,
+                                           soft_wrap=True)
+                progress.update(task, advance=1, description=f"frame {fr.frame_id}")
+        finally:
+            if stop_ray is not None:
+                stop_ray()
+    if ray:  # rows come back in completion order: report failures in frame order, as the local run
+        position = {src.frame_ids[i]: k for k, i in enumerate(todo)}
+        summary.failed.sort(key=lambda f: position.get(f, len(position)))
     typer.echo(summary.line(redo="--overwrite to redo"))
     if summary.failed:
         raise typer.Exit(1)
+
+
+def _planned_record(model: Path, splat: str, threshold: float, mosaic: bool):
+    """The record a Ray run's outputs carry, from the verified manifest (no sessions on the driver: the
+    provider may exist on the workers only)."""
+    from gaussianbev.runtime.errors import ParameterError
+    from gaussianbev.runtime.manifest import read_manifest
+    from gaussianbev.runtime.outputs import record_for
+    from gaussianbev.runtime.splat import resolve_splat
+
+    if not 0.0 < threshold < 1.0:
+        raise ParameterError("threshold", f"{{name}} must be in (0, 1), got {threshold}")
+    return record_for(read_manifest(model), threshold, resolve_splat(splat), mosaic)
+
+
+def _ray_results(src, todo, model, plan, record, provider, splat, threshold, mosaic, save_npz, decode_workers,
+                 address, workers, threads):
+    """(FrameResults of the todo frames from Ray workers, a function that stops what this call started)."""
+    from gaussianbev.runtime import ray_infer
+
+    ray, started = ray_infer.connect(address)
+    tasks = [ray_infer.FrameTask(str(src.refs[i].scene.root.resolve()), src.refs[i].frame_id, src.frame_ids[i], k)
+             for k, i in enumerate(todo)]
+    options = ray_infer.WorkerOptions(out=str(plan.out.resolve()), save_npz=save_npz, mosaic=mosaic,
+                                      record=record.to_json(), provider=provider, threads=threads, splat=splat,
+                                      threshold=threshold, decode_workers=decode_workers)
+    results = ray_infer.run_frames(ray, tasks, model, options, workers, started)
+    return results, (ray.shutdown if started else None)
 
 
 def register(app: typer.Typer) -> None:

@@ -55,6 +55,45 @@ class FrameRef:
         """`<scene dir name>/<frame id>`: unique over the sorted scene dirs of one root."""
         return f"{self.scene.root.name}/{self.frame_id}"
 
+    @property
+    def rel_name(self) -> str:
+        """`<scene path relative to the root>/<frame id>` (the bare frame id when the root is the scene):
+        unique over every scene dir found below one root, however deep."""
+        rel = self.scene_rel.as_posix()
+        return self.frame_id if rel == "." else f"{rel}/{self.frame_id}"
+
+
+def find_scene_dirs_recursive(path: str | os.PathLike) -> list[Path]:
+    """Every scene dir (a folder holding calib.json) at or below `path`, in sorted relative-path order;
+    [] when there is none.
+
+    A scene dir's own subfolders (its cameras, gt/) are not searched; hidden folders (`.name`) are
+    skipped; folder symlinks are followed, each real folder once (no loops).
+    """
+    root = Path(path)
+    if not root.is_dir():
+        return []
+    found: list[Path] = []
+    seen: set[str] = set()
+
+    def walk(folder: Path) -> None:
+        real = os.path.realpath(folder)
+        if real in seen:
+            return
+        seen.add(real)
+        if (folder / "calib.json").is_file():
+            found.append(folder)
+            return
+        try:
+            subs = sorted(e.name for e in os.scandir(folder) if e.is_dir() and not e.name.startswith("."))
+        except OSError:
+            return  # unreadable folder: nothing found there
+        for name in subs:
+            walk(folder / name)
+
+    walk(root)  # depth-first over sorted names = sorted by relative path parts
+    return found
+
 
 class SceneFrames:
     """The frames of one scene dir or of a folder of scene dirs, scene by scene, frame ids sorted.
@@ -63,17 +102,26 @@ class SceneFrames:
     lists frames that miss a camera image too (they fail one by one when loaded, as `gbev infer`
     reports them). `frame_ids` are the bare frame ids for a single scene dir and
     `<scene>/<frame id>` for a folder of them, unless `qualified` says otherwise.
+
+    `recursive=True` finds the scene dirs at any depth below `path` (`find_scene_dirs_recursive`),
+    and qualified frame ids are `<scene path relative to path>/<frame id>` (`FrameRef.rel_name`).
     """
 
     def __init__(self, path: str | os.PathLike, require_gt: bool = False, strict: bool = True,
-                 qualified: bool | None = None):
+                 qualified: bool | None = None, recursive: bool = False):
         self.root = Path(path)
-        dirs = find_scene_dirs(self.root)
+        if recursive:
+            dirs = find_scene_dirs_recursive(self.root) if not (self.root / "calib.json").is_file() else [self.root]
+            if not dirs:
+                dirs = find_scene_dirs(self.root)  # raises the usual one-line error
+        else:
+            dirs = find_scene_dirs(self.root)
         self.scenes = [SceneDir(p, strict=strict) for p in dirs]
         self.refs = [FrameRef(s, s.root.relative_to(self.root), f) for s in self.scenes for f in s.frame_ids
                      if not require_gt or s.has_gt(f)]
         qualified = len(self.scenes) > 1 or dirs[0] != self.root if qualified is None else qualified
-        self.frame_ids = [r.name if qualified else r.frame_id for r in self.refs]
+        name = (lambda r: r.rel_name) if recursive else (lambda r: r.name)
+        self.frame_ids = [name(r) if qualified else r.frame_id for r in self.refs]
 
     def __len__(self) -> int:
         return len(self.refs)

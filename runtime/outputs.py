@@ -25,7 +25,6 @@ from .errors import ParameterError, UserError
 from .provenance import RunRecord, existing_output, runtime_version
 from .result import FrameResult, Timings
 
-
 PER_FRAME_BYTES = 2 << 20  # a generous bound of one frame's PNG + npz, for the free-space preflight
 
 
@@ -96,8 +95,14 @@ class OutputPlan:
 
 def run_record(pipe, mosaic: bool) -> RunRecord:
     """This run's record: the verified model files, threshold, splat backend, precision, picture layout."""
-    precision = getattr(pipe.manifest, "precision", None) or "float32"
-    return RunRecord(model=dict(pipe.manifest.files), threshold=pipe.threshold, splat=pipe.splat_backend,
+    return record_for(pipe.manifest, pipe.threshold, pipe.splat_backend, mosaic)
+
+
+def record_for(manifest, threshold: float, splat_backend: str, mosaic: bool) -> RunRecord:
+    """The record a Pipeline on `manifest` with these settings gives (`run_record`), without opening
+    its sessions: what a driver that only plans (`gbev infer --ray`) checks existing outputs against."""
+    precision = getattr(manifest, "precision", None) or "float32"
+    return RunRecord(model=dict(manifest.files), threshold=float(threshold), splat=splat_backend,
                      precision=precision if isinstance(precision, str) else json.dumps(precision, sort_keys=True),
                      picture="bev+cameras" if mosaic else "bev", runtime=runtime_version())
 

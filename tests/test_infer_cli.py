@@ -143,3 +143,73 @@ def test_parse_frames():
     assert list(range(10))[parse_frames("12", 10)] == []
     with pytest.raises(UserError):
         parse_frames("a:b", 10)
+
+
+@pytest.fixture(scope="module")
+def scene_root(tmp_path_factory, write_scene):
+    """A root of three scene dirs at two depths (a, b/x, b/y), plus a folder without a calib.json."""
+    root = tmp_path_factory.mktemp("root")
+    for rel, n in (("a", 3), ("b/x", 2), ("b/y", 2)):
+        write_scene(root / rel, n)
+    (root / "notes").mkdir()
+    (root / "notes" / "readme.txt").write_text("not a scene dir")
+    return root
+
+
+def test_root_of_scene_dirs_writes_by_relative_path_and_reruns(scene_root, model_dir, tmp_path, run_cli):
+    out = tmp_path / "out"
+    args = ["infer", "--scene-dir", scene_root, "--out", out, "--model", model_dir, "--save-npz", "--splat", "numpy"]
+    code, stdout, err = run_cli(args)
+    assert code == 0, err
+    assert stdout.startswith("7 frames in ") and "frames/s" in stdout
+    want = [f"{rel}/00000{i}.{e}" for rel, n in (("a", 3), ("b/x", 2), ("b/y", 2)) for i in range(n) for e in ("npz", "png")]
+    assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()) == sorted(want)
+    pipe = Pipeline(model_dir, splat="numpy")
+    for rel in ("a", "b/y"):  # each scene's frames are that scene's own results
+        sd = SceneDir(scene_root / rel)
+        with np.load(out / rel / "000001.npz") as z:
+            np.testing.assert_array_equal(z["probs"], pipe.run(sd.load_images("000001"), sd.calib).probs)
+    stamp = os.stat(out / "b/x/000000.png").st_mtime_ns
+    code, stdout, err = run_cli(args)  # rerun: every frame is done
+    assert code == 0 and stdout.startswith("0 frames in ") and "7 skipped" in stdout
+    assert os.stat(out / "b/x/000000.png").st_mtime_ns == stamp
+
+
+def test_root_of_scene_dirs_frames_select_within_each_scene_and_bad_frames(scene_root, model_dir, tmp_path, run_cli,
+                                                                            write_scene):
+    out = tmp_path / "out"
+    code, stdout, err = run_cli(["infer", "--scene-dir", scene_root, "--out", out, "--model", model_dir, "--frames", "1:",
+                                 "--splat", "numpy", "--no-mosaic"])
+    assert code == 0, err
+    assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*.png")) == [
+        "a/000001.png", "a/000002.png", "b/x/000001.png", "b/y/000001.png"]
+    code, _, err = run_cli(["infer", "--scene-dir", scene_root, "--out", out, "--model", model_dir, "--frames", "5:"])
+    assert code == 2 and "--frames 5:: selects no frame in any of the 3 scene dirs under" in err
+
+    root = tmp_path / "root"  # a bad image in one scene of a root: that frame fails, the others are written
+    write_scene(root / "s1", 2, ext=".jpg")
+    write_scene(root / "s2", 2, ext=".jpg")
+    bad = root / "s2" / "CAM_FRONT" / "000000.jpg"
+    bad.write_bytes(b"\xff\xd8 not a jpeg")
+    code, stdout, err = run_cli(["infer", "--scene-dir", root, "--out", tmp_path / "o2", "--model", model_dir,
+                                 "--splat", "numpy"])
+    assert code == 1
+    assert f"frame s2/000000: {bad}: not a decodable image" in err
+    assert stdout.startswith("3 frames in ") and "1 failed: s2/000000" in stdout
+    assert sorted(p.relative_to(tmp_path / "o2").as_posix() for p in (tmp_path / "o2").rglob("*.png")) == [
+        "s1/000000.png", "s1/000001.png", "s2/000001.png"]
+
+
+def test_ray_flags_without_ray_and_ray_not_installed(scene, model_dir, tmp_path, run_cli, monkeypatch):
+    base = ["infer", "--scene-dir", scene, "--out", tmp_path / "out", "--model", model_dir]
+    code, _, err = run_cli(base + ["--workers", "2"])
+    assert code == 2 and "--workers needs --ray" in err
+    code, _, err = run_cli(base + ["--ray", "--threads", "2"])
+    assert code == 2 and "with --ray give --threads-per-worker" in err
+    import sys
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError, as without the extra
+    code, _, err = run_cli(base + ["--ray"])
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "--ray needs Ray Data, which is not installed" in err and "pip install -e '.[ray]'" in err
+    assert not (tmp_path / "out").exists()

@@ -1,0 +1,289 @@
+"""`gbev infer --ray`: the same batch inference on a Ray cluster, through Ray Data (`gaussianbev[ray]`).
+
+No scheduler of our own: the driver plans (which frames, which are done, the run record) exactly as
+the local run does, then hands Ray Data a dataset of frame references (scene dir path, frame id,
+output name) and `map_batches` it through `InferWorker`, a stateful actor class: each actor opens the
+model dir once (`Pipeline.open`, sha256s verified against the manifest as locally) and writes its
+frames' outputs itself, with the local writer (`outputs.write_results`: atomic writes, the run
+record inside every file), to the output path every worker mounts at the same place. What comes
+back to the driver is one small row per frame: (name, ok, reason, timings).
+
+The model dir does not need a shared filesystem: the driver puts the bytes of `manifest.json` and
+the files it lists in Ray's object store once (`ray.put`); each actor writes them to a temporary
+dir of its own and opens that.
+
+Ray is imported inside the functions: the runtime stays importable (and torch-free) without it.
+Ray Data's pattern for batch inference with a model loaded once per actor: `map_batches` with a
+callable class and an `ActorPoolStrategy` (see docs/scale-out.md).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import shutil
+import socket
+import tempfile
+import weakref
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from .errors import ParameterError, UserError, install_hint
+from .manifest import MANIFEST_NAME, read_manifest
+from .provenance import RunRecord
+from .result import FrameResult, Timings
+
+MAX_BATCH = 16  # frames per map_batches call: small enough for a live progress bar, large enough
+# to spread Ray's per-call cost (and a killed job loses at most one batch per worker, uncommitted)
+
+
+@dataclass(frozen=True)
+class FrameTask:
+    """One frame for a worker: its scene dir (a path every worker reads at the same place), its frame
+    id there, its output name (`<scene rel path>/<frame id>`, or the bare frame id for one scene dir)
+    and its position in the run's plan."""
+
+    scene: str
+    frame: str
+    name: str
+    order: int
+
+
+@dataclass(frozen=True)
+class WorkerOptions:
+    """What each actor needs to do exactly what the local run would."""
+
+    out: str
+    save_npz: bool
+    mosaic: bool
+    record: str  # the driver's RunRecord as JSON: each actor checks its own against it
+    provider: str
+    threads: int
+    splat: str
+    threshold: float
+    decode_workers: int
+
+
+def import_ray():
+    """`ray` and `ray.data`, or a one-line UserError with the install hint."""
+    try:
+        import ray
+        import ray.data  # noqa: F401 - the Data library is the [data] part of ray
+    except ImportError:
+        raise UserError(f"--ray needs Ray Data, which is not installed; {install_hint('ray')}") from None
+    return ray
+
+
+def connect(address: str | None) -> tuple[object, bool]:
+    """(ray, whether this call started a local instance it must stop).
+
+    Joins an already initialised Ray as is; else `address` (a cluster's `HOST:PORT` or `ray://...`);
+    else `$RAY_ADDRESS` (what `ray job submit` sets for its job); else starts a local instance with
+    this machine's cores.
+    """
+    ray = import_ray()
+    if ray.is_initialized():
+        return ray, False
+    kwargs = dict(include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    try:
+        if address:
+            ray.init(address=address, **kwargs)
+        else:
+            ray.init(address="local", num_cpus=os.cpu_count() or 1, **kwargs)
+    except (ConnectionError, ValueError, RuntimeError) as e:
+        where = f"Ray at {address}" if address else "a local Ray instance"
+        text = str(e).strip().splitlines()
+        raise UserError(f"{where}: cannot start or join it ({text[0] if text else type(e).__name__})") from None
+    return ray, not address
+
+
+def model_bytes(model_dir: str | os.PathLike) -> dict[str, bytes]:
+    """manifest.json and the files it lists, verified (sha256s) and read: what the workers rebuild."""
+    model_dir = Path(model_dir)
+    manifest = read_manifest(model_dir)
+    return {name: (model_dir / name).read_bytes() for name in [MANIFEST_NAME, *sorted(manifest.files)]}
+
+
+def _record_mismatch(mine: RunRecord, planned: RunRecord) -> list[str]:
+    out = []
+    for k in ("model", "threshold", "splat", "precision", "picture", "runtime", "format"):
+        a, b = getattr(mine, k), getattr(planned, k)
+        if a != b:
+            out.append("another model" if k == "model" else f"{k} {a} here, {b} on the driver")
+    return out
+
+
+class _BatchFrames:
+    """The frames of one map_batches call as a FrameSource (scene dirs opened once per actor)."""
+
+    def __init__(self, tasks: list[tuple[str, str, str]], scenes):
+        self.tasks = tasks
+        self.frame_ids = [name for _, _, name in tasks]
+        self._scenes = scenes
+
+    def __len__(self) -> int:
+        return len(self.tasks)
+
+    def calib(self, i: int):
+        return self._scenes(self.tasks[i][0]).calib
+
+    def load_images(self, i: int):
+        scene, frame, _ = self.tasks[i]
+        return self._scenes(scene).load_images(frame)
+
+    def load_gt(self, i: int):
+        scene, frame, _ = self.tasks[i]
+        return self._scenes(scene).load_gt(frame)
+
+    def gt_where(self, i: int) -> str:
+        scene, frame, _ = self.tasks[i]
+        return str(self._scenes(scene).gt_path(frame))
+
+
+class InferWorker:
+    """The Ray Data actor: opens the model once, then infers and writes the frames of each batch.
+
+    A problem that makes every frame of this worker fail (the model does not verify, the provider is
+    missing on this node, its settings would give other outputs than the driver planned) is not
+    raised here - Ray would bury it in a traceback and retry - but returned on every row with
+    `fatal`, which the driver turns into one error line.
+    """
+
+    def __init__(self, model, options: WorkerOptions):
+        import ray
+
+        from .outputs import run_record
+
+        self.options = options
+        self.host = socket.gethostname()
+        self.fatal = ""
+        self._scene_cache: dict[str, object] = {}
+        self._scene_errors: dict[str, UserError] = {}
+        try:
+            files = ray.get(model[0])
+            tmp = tempfile.mkdtemp(prefix="gbev-model-")
+            self._cleanup = weakref.finalize(self, shutil.rmtree, tmp, ignore_errors=True)
+            for name, data in files.items():
+                (Path(tmp) / name).write_bytes(data)
+            from .pipeline import Pipeline
+
+            self.pipe = Pipeline.open(tmp, provider=options.provider, threads=options.threads, splat=options.splat,
+                                      threshold=options.threshold)
+            self.record = run_record(self.pipe, options.mosaic)
+            planned = RunRecord.from_json(options.record)
+            diff = _record_mismatch(self.record, planned) if planned is not None else ["no record from the driver"]
+            if diff:
+                self.fatal = (f"Ray worker on {self.host} would write other outputs than the driver planned "
+                              f"({', '.join(diff)}); install the same gaussianbev and extras on every node")
+        except (UserError, OSError) as e:
+            self.fatal = f"Ray worker on {self.host}: {e}"
+
+    def _scene(self, path: str):
+        from .scene_format import SceneDir
+
+        if path in self._scene_errors:
+            raise self._scene_errors[path]
+        scene = self._scene_cache.get(path)
+        if scene is None:
+            try:
+                scene = SceneDir(path, strict=False)
+            except UserError as e:
+                self._scene_errors[path] = e
+                raise
+            if len(self._scene_cache) >= 64:  # a long run visits thousands of scene dirs: keep a few
+                self._scene_cache.pop(next(iter(self._scene_cache)))
+            self._scene_cache[path] = scene
+        return scene
+
+    def __call__(self, batch: dict) -> dict:
+        from .outputs import OutputPlan, write_results
+
+        names = [str(x) for x in batch["name"]]
+        orders = [int(x) for x in batch["order"]]
+        worker = f"{self.host}:{os.getpid()}"
+        if self.fatal:
+            n = len(names)
+            return {"name": names, "order": orders, "ok": [False] * n, "reason": [self.fatal] * n,
+                    "fatal": [True] * n, "timings": ["{}"] * n, "worker": [worker] * n}
+        tasks = [(str(s), str(f), n) for s, f, n in zip(batch["scene"], batch["frame"], names)]
+        src = _BatchFrames(tasks, self._scene)
+        o = self.options
+        ok, reason, timings = {}, {}, {}
+        try:
+            plan = OutputPlan(o.out, names, o.save_npz)
+        except UserError as e:  # the output path is not a directory on this worker
+            plan, err = None, str(e)
+        if plan is None:
+            for name in names:
+                ok[name], reason[name], timings[name] = False, err, {}
+        else:
+            stream = self.pipe.stream(src, workers=o.decode_workers, keep_images=o.mosaic)
+            for fr in write_results(stream, plan, mosaic=o.mosaic, record=self.record):
+                ok[fr.frame_id], reason[fr.frame_id], timings[fr.frame_id] = fr.ok, fr.error or "", dict(fr.timings)
+        return {"name": names, "order": orders, "ok": [ok[n] for n in names], "reason": [reason[n] for n in names],
+                "fatal": [False] * len(names), "timings": [json.dumps(timings[n]) for n in names],
+                "worker": [worker] * len(names)}
+
+
+def _quiet_ray_data() -> None:
+    """Ray Data's INFO lines (execution plans, progress logging) off the console: the CLI has its own
+    progress bar and summary; Ray's full logs stay in its session log dir."""
+    for h in logging.getLogger("ray.data").handlers:
+        if type(h).__name__ == "PlainRayHandler" or (isinstance(h, logging.StreamHandler)
+                                                      and not isinstance(h, logging.FileHandler)):
+            h.setLevel(logging.ERROR)
+    import ray.data
+
+    ctx = ray.data.DataContext.get_current()
+    ctx.enable_progress_bars = False
+
+
+def cluster_cpus(ray) -> float:
+    return float(ray.cluster_resources().get("CPU", 0.0))
+
+
+def batch_size_for(n_frames: int, workers: int) -> int:
+    """Frames per map_batches call: at most MAX_BATCH, and at least ~4 calls per worker when there are
+    few frames (so that every worker gets some)."""
+    return max(1, min(MAX_BATCH, math.ceil(n_frames / (4 * max(1, workers)))))
+
+
+def run_frames(ray, tasks: list[FrameTask], model_dir: str | os.PathLike, options: WorkerOptions,
+               workers: int | None, started_here: bool) -> Iterator[FrameResult]:
+    """Run `tasks` on `workers` actors of `options.threads` CPUs each; yield one FrameResult per frame
+    (no BevResult: the outputs are already written), in completion order. A fatal worker problem raises
+    UserError (once, one line)."""
+    import ray.data
+
+    if not tasks:
+        return
+    threads = options.threads
+    cpus = cluster_cpus(ray)
+    if workers is None:
+        workers = max(1, int(cpus // threads))
+    elif started_here and workers * threads > cpus:
+        raise ParameterError("workers", f"{{name}} {workers} x {threads} thread(s) per worker needs {workers * threads} "
+                                        f"CPUs; the local Ray instance has {cpus:g}")
+    _quiet_ray_data()
+    model = ray.put(model_bytes(model_dir))
+    batch = batch_size_for(len(tasks), workers)
+    items = [{"scene": t.scene, "frame": t.frame, "name": t.name, "order": t.order} for t in tasks]
+    ds = ray.data.from_items(items, override_num_blocks=max(1, math.ceil(len(items) / batch)))
+    ds = ds.map_batches(
+        InferWorker,
+        fn_constructor_kwargs={"model": [model], "options": options},  # in a list: ray.get'ed by the actor
+        batch_size=batch,
+        batch_format="numpy",
+        compute=ray.data.ActorPoolStrategy(size=workers),
+        num_cpus=threads,
+    )
+    for row in ds.iter_rows():
+        if row["fatal"]:
+            raise UserError(str(row["reason"]))
+        t = json.loads(row["timings"]) if row["timings"] else {}
+        yield FrameResult(int(row["order"]), str(row["name"]), error=None if row["ok"] else str(row["reason"]),
+                          timings=Timings(**t))
