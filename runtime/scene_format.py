@@ -7,6 +7,7 @@ SceneFormatError whose message names the offending file, so the CLI can print on
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 from dataclasses import dataclass, field
@@ -26,6 +27,7 @@ EGO_FRAME = "x forward, y left, z up; origin on the ground plane under the rear 
 PIXEL_CONVENTION = "pixel (i, j) spans [j, j+1) x [i, i+1); K maps onto these continuous coordinates"
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
 QUAT_TOLERANCE = 1e-3
+MAX_IMAGE_SIDE = 1 << 20  # OpenCV's default limit on a decodable image's width and height
 _TOP_KEYS = {"format", "ego_frame", "pixel_convention", "bev_grid", "cameras", "meta"}
 _CAM_KEYS = {"name", "width", "height", "K", "translation", "rotation"}
 _GRID_KEYS = {"x_min", "x_max", "y_min", "y_max", "resolution"}
@@ -110,19 +112,53 @@ class Calib:
         return d
 
 
+def _show(value, limit: int = 60) -> str:
+    """repr of a user's value for a one-line message, shortened (a list may be huge or nest deeply)."""
+    try:
+        text = repr(value)
+    except (ValueError, RecursionError):  # an int over Python's 4300-digit str limit; deep nesting
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def _check_keys(d: dict, allowed: set[str], where: str, path: Path) -> None:
-    unknown = sorted(set(d) - allowed)
+    unknown = sorted((k for k in d if k not in allowed), key=str)
     if unknown:
-        raise SceneFormatError(f"{path}: unknown key '{unknown[0]}' in {where} (allowed: {', '.join(sorted(allowed))})")
+        raise SceneFormatError(
+            f"{path}: unknown key {_show(str(unknown[0]))} in {where} (allowed: {', '.join(sorted(allowed))})"
+        )
+
+
+def _nested_shape(value, max_depth: int) -> tuple[int, ...] | None:
+    """Shape of `value` as a regular nest of lists (at most `max_depth` deep) of JSON numbers, else None.
+
+    Breadth-first, so a deeply nested or huge value costs no recursion; booleans and strings are not numbers.
+    """
+    shape: list[int] = []
+    level = [value]
+    while level and all(isinstance(v, list) for v in level):
+        lengths = {len(v) for v in level}
+        if len(lengths) != 1 or len(shape) == max_depth:
+            return None
+        shape.append(lengths.pop())
+        level = [x for v in level for x in v]
+    return tuple(shape) if all(_is_number(v) for v in level) else None
 
 
 def _matrix(value, shape: tuple[int, ...], what: str, path: Path) -> np.ndarray:
+    got = _nested_shape(value, len(shape) + 1)
+    if got is None:
+        raise SceneFormatError(f"{path}: {what} must be a {list(shape)} list of numbers, got {_show(value)}")
+    if got != shape:
+        raise SceneFormatError(f"{path}: {what} has shape {list(got)}, expected {list(shape)}")
     try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise SceneFormatError(f"{path}: {what} is not numeric") from None
-    if arr.shape != shape:
-        raise SceneFormatError(f"{path}: {what} has shape {list(arr.shape)}, expected {list(shape)}")
+        arr = np.array(value, dtype=np.float64)
+    except OverflowError:  # an integer literal beyond float64
+        raise SceneFormatError(f"{path}: {what} has a number beyond the float64 range") from None
     if not np.all(np.isfinite(arr)):
         raise SceneFormatError(f"{path}: {what} contains non-finite values")
     return arr
@@ -137,25 +173,63 @@ def parse_camera(d: dict, path: Path, index: int) -> Camera:
     if missing:
         raise SceneFormatError(f"{path}: {where} lacks key '{missing[0]}'")
     name = d["name"]
-    if not isinstance(name, str) or not _FRAME_ID.match(name):
-        raise SceneFormatError(f"{path}: {where} has an invalid camera name {name!r}")
+    if not isinstance(name, str) or not _FRAME_ID.fullmatch(name):  # match: `$` passes a trailing newline
+        raise SceneFormatError(f"{path}: {where} has an invalid camera name {_show(name)}")
     where = f"camera {name}"
     w, h = d["width"], d["height"]
-    if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (w, h)):
-        raise SceneFormatError(f"{path}: {where} width/height must be positive integers, got {w!r}x{h!r}")
+    if not all(isinstance(v, int) and not isinstance(v, bool) and 0 < v <= MAX_IMAGE_SIDE for v in (w, h)):
+        raise SceneFormatError(
+            f"{path}: {where} width/height must be integers in 1..{MAX_IMAGE_SIDE}, got {_show(w)}x{_show(h)}"
+        )
     k = _matrix(d["K"], (3, 3), f"{where} K", path)
-    if abs(np.linalg.det(k)) < 1e-9 or k[0, 0] <= 0 or k[1, 1] <= 0:
+    with np.errstate(all="ignore"):  # entries near the float64 limit overflow the determinant: not a warning
+        det = np.linalg.det(k)
+    if not abs(det) >= 1e-9 or k[0, 0] <= 0 or k[1, 1] <= 0:  # `not >=`: a NaN determinant is refused too
         raise SceneFormatError(f"{path}: {where} K is singular or has non-positive focal lengths")
     if not np.allclose(k[2], [0.0, 0.0, 1.0]):
         raise SceneFormatError(f"{path}: {where} K last row must be [0, 0, 1], got {k[2].tolist()}")
     t = _matrix(d["translation"], (3,), f"{where} translation", path)
     q = _matrix(d["rotation"], (4,), f"{where} rotation", path)
-    norm = float(np.linalg.norm(q))
-    if abs(norm - 1.0) > QUAT_TOLERANCE:
+    with np.errstate(all="ignore"):
+        norm = float(np.linalg.norm(q))
+    if not abs(norm - 1.0) <= QUAT_TOLERANCE:
         raise SceneFormatError(
             f"{path}: {where} rotation quaternion has norm {norm:.6f}; it must be unit (within {QUAT_TOLERANCE})"
         )
     return Camera(name=name, width=w, height=h, K=k, translation=t, rotation=q / norm)
+
+
+def _parse_grid(g, path: Path) -> BevGrid:
+    if not isinstance(g, dict):
+        raise SceneFormatError(f"{path}: bev_grid must be an object")
+    _check_keys(g, _GRID_KEYS, "bev_grid", path)
+    values = {}
+    for key in ("x_min", "x_max", "y_min", "y_max", "resolution"):
+        if key not in g:
+            raise SceneFormatError(f"{path}: bev_grid lacks key '{key}'")
+        v = g[key]
+        if not _is_number(v):
+            raise SceneFormatError(f"{path}: bev_grid {key} must be a number, got {_show(v)}")
+        try:
+            values[key] = float(v)
+        except OverflowError:
+            raise SceneFormatError(f"{path}: bev_grid {key} has a number beyond the float64 range") from None
+        if not math.isfinite(values[key]):
+            raise SceneFormatError(f"{path}: bev_grid {key} is not finite")
+    try:
+        grid = BevGrid(**values)
+    except ValueError as e:
+        raise SceneFormatError(f"{path}: bad bev_grid: {e}") from None
+    except OverflowError:  # extent / resolution overflows to infinity
+        raise SceneFormatError(
+            f"{path}: bev_grid covers too many cells ({values['x_max'] - values['x_min']} m x "
+            f"{values['y_max'] - values['y_min']} m at {values['resolution']} m)"
+        ) from None
+    if grid.height < 1 or grid.width < 1:  # BevGrid takes an extent far below the resolution as 0 steps
+        raise SceneFormatError(
+            f"{path}: bev_grid has {grid.height}x{grid.width} cells; each extent must be at least the resolution"
+        )
+    return grid
 
 
 def parse_calib(d: dict, path: Path) -> Calib:
@@ -163,7 +237,7 @@ def parse_calib(d: dict, path: Path) -> Calib:
         raise SceneFormatError(f"{path}: top level must be a JSON object")
     _check_keys(d, _TOP_KEYS, "the top level", path)
     if d.get("format", FORMAT_TAG) != FORMAT_TAG:
-        raise SceneFormatError(f"{path}: format {d.get('format')!r} is not {FORMAT_TAG!r}")
+        raise SceneFormatError(f"{path}: format {_show(d.get('format'))} is not {FORMAT_TAG!r}")
     cams = d.get("cameras")
     if not isinstance(cams, list) or not cams:
         raise SceneFormatError(f"{path}: 'cameras' must be a non-empty list")
@@ -171,16 +245,7 @@ def parse_calib(d: dict, path: Path) -> Calib:
     names = [c.name for c in cameras]
     if len(set(names)) != len(names):
         raise SceneFormatError(f"{path}: duplicate camera names in {names}")
-    grid = None
-    if "bev_grid" in d:
-        g = d["bev_grid"]
-        if not isinstance(g, dict):
-            raise SceneFormatError(f"{path}: bev_grid must be an object")
-        _check_keys(g, _GRID_KEYS, "bev_grid", path)
-        try:
-            grid = BevGrid.from_dict(g)
-        except (KeyError, ValueError, TypeError) as e:
-            raise SceneFormatError(f"{path}: bad bev_grid: {e}") from None
+    grid = _parse_grid(d["bev_grid"], path) if "bev_grid" in d else None
     meta = d.get("meta", {})
     if not isinstance(meta, dict):
         raise SceneFormatError(f"{path}: meta must be an object")
@@ -191,7 +256,13 @@ def read_calib(path: str | os.PathLike) -> Calib:
     path = Path(path)
     if not path.is_file():
         raise SceneFormatError(f"{path}: calibration file not found")
-    d = read_json(path, SceneFormatError)
+    try:
+        d = read_json(path, SceneFormatError)
+    except SceneFormatError:
+        raise
+    except (ValueError, RecursionError) as e:  # json.loads: an int over 4300 digits; nesting past the limit
+        first = (str(e).splitlines() or [""])[0]
+        raise SceneFormatError(f"{path}: not valid JSON ({type(e).__name__}: {first})") from None
     return parse_calib(d, path)
 
 
