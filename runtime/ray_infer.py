@@ -271,8 +271,10 @@ def run_frames(ray, tasks: list[FrameTask], model_dir: str | os.PathLike, option
     _quiet_ray_data()
     model = ray.put(model_bytes(model_dir))
     batch = batch_size_for(len(tasks), workers)
+    blocks = math.ceil(len(tasks) / batch)
+    workers = min(workers, blocks)  # no idle actors (each loads the model) for a short list
     items = [{"scene": t.scene, "frame": t.frame, "name": t.name, "order": t.order} for t in tasks]
-    ds = ray.data.from_items(items, override_num_blocks=max(1, math.ceil(len(items) / batch)))
+    ds = ray.data.from_items(items, override_num_blocks=blocks)
     ds = ds.map_batches(
         InferWorker,
         fn_constructor_kwargs={"model": [model], "options": options},  # in a list: ray.get'ed by the actor
