@@ -7,16 +7,25 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from gaussianbev.runtime.bev_grid import CLASSES, BevGrid
 from gaussianbev.runtime.geometry import invert_pose, project_points
 from gaussianbev.runtime.scene_format import GT_KEYS, SceneDir, read_calib, write_calib
-
-from gaussianbev.synth import SynthParams, generate_scene_dir, make_frame, synthesize
+from gaussianbev.synth import SynthParams, frame_rng, generate_scene_dir, make_frame, renderer_for, synthesize
 from gaussianbev.synth.generate import calib_for
+from gaussianbev.synth.ground_truth import bev_ground_truth
 from gaussianbev.synth.renderer import GROUND, SKY, Renderer
 from gaussianbev.synth.rig import CAMERA_NAMES, make_rig
-from gaussianbev.synth.roads import Road, straight_points
-from gaussianbev.synth.world import Look, box_corners_2d, box_corners_3d, empty_world, make_vehicle
+from gaussianbev.synth.roads import Road, convex_cells, line_cells, polygon_cells, straight_points
+from gaussianbev.synth.world import (
+    Look,
+    World,
+    box_corners_2d,
+    box_corners_3d,
+    empty_world,
+    make_vehicle,
+    random_world,
+)
 
 SMALL = SynthParams(width=200, height=113)
 
@@ -236,3 +245,125 @@ def test_cli_refuses_a_non_empty_out_dir(tmp_path, monkeypatch, capsys):
     assert code == 0 and SceneDir(scene).calib.meta["seed"] == 3 and not (scene / "preview.png").exists()
     code, io = run("--out", str(tmp_path / "x"), "--frames", "0")
     assert code == 2 and "--frames must be at least 1" in io.err
+
+
+# ----------------------------------------------------------------------------------------------
+# The ground truth's cell rule (roads.py, docs/synthetic-world.md): NumPy only, exact at cell centres
+
+
+def _l1_to_segments(pc, pr, a, b):
+    """Brute force: least L1 distance from points (pc, pr) to segments a -> b, in cell units.
+
+    |p - s(t)|_1 is convex and piecewise linear in t, so its minimum is at an end of the segment or
+    where one coordinate difference vanishes."""
+    best = np.full(pc.shape, np.inf)
+    for (ac, ar), (bc, br) in zip(a, b):
+        best = np.minimum(best, np.minimum(np.abs(pc - ac) + np.abs(pr - ar), np.abs(pc - bc) + np.abs(pr - br)))
+        if bc != ac:
+            on = (min(ac, bc) <= pc) & (pc <= max(ac, bc))
+            best = np.where(on, np.minimum(best, np.abs(pr - (ar + (pc - ac) * ((br - ar) / (bc - ac))))), best)
+        if br != ar:
+            on = (min(ar, br) <= pr) & (pr <= max(ar, br))
+            best = np.where(on, np.minimum(best, np.abs(pc - (ac + (pr - ar) * ((bc - ac) / (br - ar))))), best)
+    return best
+
+
+def _rule(grid: BevGrid, pts: np.ndarray, polygon: bool) -> np.ndarray:
+    """The documented rule, cell by cell: the cell's diamond (|du| + |dv| <= 1/2 around its centre)
+    meets the closed polygon (centre inside, even-odd, or an edge within L1 distance 1/2) / polyline."""
+    px = grid.to_pixels(pts) - 0.5  # cell centres on integers
+    pr, pc = np.meshgrid(np.arange(grid.height, dtype=float), np.arange(grid.width, dtype=float), indexing="ij")
+    a, b = (px, np.roll(px, -1, axis=0)) if polygon else (px[:-1], px[1:])
+    hit = _l1_to_segments(pc, pr, a, b) <= 0.5
+    if polygon:
+        inside = np.zeros(grid.shape, bool)
+        for (ac, ar), (bc, br) in zip(a, b):
+            if ar != br:
+                inside ^= (min(ar, br) <= pr) & (pr < max(ar, br)) & (ac + (pr - ar) * (bc - ac) / (br - ar) > pc)
+        hit |= inside
+    return hit
+
+
+def test_cell_rule_matches_brute_force_including_ties():
+    grid = BevGrid(-10, 10, -12, 12, 0.5)
+    rng = np.random.default_rng(3)
+    for t in range(60):
+        if t % 3 == 0:  # vertices on a quarter-cell lattice: centres exactly on edges, L1 distances exactly 1/2
+            poly = rng.integers(-48, 48, (int(rng.integers(3, 8)), 2)) * 0.25
+        elif t % 3 == 1:
+            poly = rng.uniform(-14, 14, (int(rng.integers(3, 10)), 2))
+        else:  # a box footprint, also through the convex path the world layout uses
+            poly = box_corners_2d(np.r_[rng.uniform(-12, 12, 2), 0, rng.uniform(0.1, 6, 2), 1, rng.uniform(-4, 4)])
+            assert np.array_equal(convex_cells(grid, poly), _rule(grid, poly, True)), poly
+        assert np.array_equal(polygon_cells(grid, [poly]), _rule(grid, poly, True)), poly
+        line = poly[: max(2, len(poly) - 1)]
+        assert np.array_equal(line_cells(grid, [line]), _rule(grid, line, False)), line
+    # a line exactly along a cell border covers both cells beside it (ties are inclusive)
+    cols = np.nonzero(line_cells(grid, [np.array([[-3.0, 0.5], [3.0, 0.5]])]).any(axis=0))[0]
+    assert cols.tolist() == [22, 23]
+
+
+def test_gt_of_a_hand_made_road_cell_by_cell():
+    """A straight road x in [-3, 3], y in [-1.5, 1.7] (centre line y = 0.1) on a 20 x 20 grid."""
+    grid = BevGrid(-5, 5, -5, 5, 0.5)
+    road = Road(straight_points(np.array([0.0, 0.1]), np.array([1.0, 0.0]), -3.0, 3.0), 1, 1, 1.6,
+                center_line="solid", edge_lines=False)
+    world = World(roads=[road])
+    gt = bev_ground_truth(world, grid, np.zeros(0), np.zeros((6, 2, 2)))
+    xs, ys = grid.cell_centers()
+    x, y = xs[:, None], ys[None, :]
+    res = grid.resolution
+    # drivable: the rectangle grown by the half-cell diamond (L1 distance <= res / 2 from its centre)
+    out_x, out_y = np.maximum(np.abs(x) - 3.0, 0), np.maximum(np.abs(y - 0.1) - 1.6, 0)
+    drivable = out_x + out_y <= res / 2 + 1e-9
+    assert np.array_equal(gt["masks"][CLASSES.index("drivable_area")] > 0, drivable)
+    # rows 3 / 16 (x = +-3.25, exactly half a cell out: a tie, covered) hold the 6 cells with y inside;
+    # rows 4-15 add y = 1.75 (0.1 cell out) and y = -1.75 (a tie); (3.25, 1.75) is 0.6 cells out in L1
+    assert drivable.sum(axis=1).tolist() == [0] * 3 + [6] + [8] * 12 + [6] + [0] * 3
+    assert np.nonzero(drivable[4])[0].tolist() == list(range(6, 14))
+    # lane boundary: the centre line (one cell wide: |y - 0.1| = 0.15 m < res / 2 only at y = 0.25)
+    # plus the road edges, drivable cells with a non-drivable 4-neighbour inside the grid
+    line = np.maximum(np.abs(x) - 3.0, 0) + np.abs(y - 0.1) <= res / 2
+    pad = np.pad(drivable, 1, constant_values=True)
+    ring = drivable & ~(pad[:-2, 1:-1] & pad[2:, 1:-1] & pad[1:-1, :-2] & pad[1:-1, 2:])
+    assert np.nonzero(line.any(axis=0))[0].tolist() == [9] and line.sum() == 12
+    assert np.array_equal(gt["masks"][CLASSES.index("lane_boundary")] > 0, line | ring)
+
+
+def test_lane_dividers_stop_at_junctions():
+    grid = BevGrid(-20, 20, -20, 20, 0.5)
+    main = Road(straight_points(np.array([0.0, 0.0]), np.array([1.0, 0.0]), -30.0, 30.0), 2, 2, 3.5)
+    cross = Road(straight_points(np.array([5.0, 0.0]), np.array([0.0, 1.0]), -30.0, 30.0), 1, 1, 3.5)
+    gt = bev_ground_truth(World(roads=[main, cross]), grid, np.zeros(0), np.zeros((6, 2, 2)))
+    lanes = gt["masks"][CLASSES.index("lane_boundary")] > 0
+    both = polygon_cells(grid, [main.polygon()]) & polygon_cells(grid, [cross.polygon()])
+    assert both.sum() > 150 and not lanes[both].any()
+    assert lanes.sum() > 300 and not (lanes & ~(gt["masks"][CLASSES.index("drivable_area")] > 0)).any()
+
+
+def test_ground_truth_and_layout_use_no_opencv(monkeypatch):
+    """World layout and every GT array are NumPy only: with all of cv2's functions raising they come
+    out the same as `make_frame`'s; only the images (rendering, between the two) use cv2."""
+    import cv2
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("OpenCV called while building the world layout or the ground truth")
+
+    _, _, want = make_frame(4, 0, SMALL)
+    renderer = renderer_for(SMALL.width, SMALL.height)
+    names = [n for n in dir(cv2) if not n.startswith("_") and callable(getattr(cv2, n))
+             and not isinstance(getattr(cv2, n), type)]
+    assert {"fillPoly", "polylines", "line", "erode", "dilate"} <= set(names)
+    rng = frame_rng(4, 0)
+    with monkeypatch.context() as m:
+        for n in names:
+            m.setattr(cv2, n, refuse)
+        world = random_world(rng, len(renderer.cameras))
+    frame = renderer.render(world, rng)  # the images: cv2 allowed
+    with monkeypatch.context() as m:
+        for n in names:
+            m.setattr(cv2, n, refuse)
+        gt = bev_ground_truth(world, SMALL.grid, frame.visibility, frame.depth)
+    assert set(gt) == set(want) and len(world.objects) > 0
+    for k in want:
+        assert np.array_equal(gt[k], want[k]), k

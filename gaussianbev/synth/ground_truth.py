@@ -1,9 +1,12 @@
 """Ground truth of a synthetic frame on a BeV grid, in the arrays of `runtime.scene_format.GT_KEYS`.
 
-Map layers come from the road polygons (roads.py), objects from their boxes: a vehicle covers the
-cells whose centres lie inside its footprint (its bottom corners), a pedestrian at least the cell
-under its centre. Centre heatmap and offsets follow Simple-BEV / PointBeV: a gaussian around each
-object's centre, and per object cell the (row, column) vector to that centre.
+Map layers come from the road polygons (roads.map_layers), objects from their boxes: a vehicle
+covers the cells whose centres lie inside its footprint (its bottom corners), a pedestrian at least
+the cell under its centre. Centre heatmap and offsets follow Simple-BEV / PointBeV: a gaussian
+around each object's centre, and per object cell the (row, column) vector to that centre.
+
+Everything here is NumPy arithmetic on the world (no OpenCV), with the exact cell rules written in
+roads.py and docs/synthetic-world.md: the ground truth does not change with the OpenCV version.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ import numpy as np
 
 from gaussianbev.runtime.bev_grid import CLASSES, BevGrid
 
-from .roads import drivable_mask, lane_boundary_mask
+from .roads import map_layers
 from .world import World
 
 CENTER_SIGMA = 1.5  # cells
@@ -45,9 +48,9 @@ def footprint_cells(box: np.ndarray, grid: BevGrid, min_half: float = 0.0):
 def bev_ground_truth(world: World, grid: BevGrid, visibility: np.ndarray, depth: np.ndarray) -> dict[str, np.ndarray]:
     h, w = grid.shape
     masks = np.zeros((len(CLASSES), h, w), np.uint8)
-    drivable = drivable_mask(world.roads, grid)
-    masks[CLASSES.index("drivable_area")] = drivable > 0
-    masks[CLASSES.index("lane_boundary")] = lane_boundary_mask(world.roads, grid, drivable)
+    drivable, lanes = map_layers(world.roads, grid)
+    masks[CLASSES.index("drivable_area")] = drivable
+    masks[CLASSES.index("lane_boundary")] = lanes
     instance = np.zeros((h, w), np.int32)
     vis_map = np.zeros((h, w), np.uint8)
     center = np.zeros((h, w), np.float32)

@@ -15,7 +15,16 @@ import numpy as np
 
 from gaussianbev.runtime.bev_grid import BevGrid
 
-from .roads import Crosswalk, Road, arc_points, drivable_mask, fill_polys, sidewalk_mask, straight_points
+from .roads import (
+    Crosswalk,
+    Road,
+    arc_points,
+    convex_window,
+    drivable_mask,
+    polygon_cells,
+    sidewalk_mask,
+    straight_points,
+)
 
 # Part materials: how the renderer paints the faces of a box.
 BODY, CABIN, BUS, VAN, CARGO, PED, HEAD, BUILDING, POLE, TRUNK, CROWN, WALL = range(12)
@@ -170,33 +179,31 @@ def make_tree(x, y, yaw, trunk_h, crown, green) -> Thing:
 
 
 class Occupancy:
-    """A metric raster of what the layout has already used, to keep things from overlapping."""
+    """A metric raster of what the layout has already used, to keep things from overlapping.
+
+    Footprints (convex) cover cells by the NumPy cell rule of roads.py (`convex_window`), as do the
+    drivable, sidewalk and crossing layers here, so the layout, and with it every object of the
+    ground truth, does not depend on the OpenCV version.
+    """
 
     def __init__(self, grid: BevGrid):
         self.grid = grid
-        self.used = np.zeros(grid.shape, np.uint8)
+        self.used = np.zeros(grid.shape, bool)
 
     def _window(self, poly: np.ndarray):
-        uv = self.grid.to_pixels(poly)
-        c0, r0 = np.floor(uv.min(axis=0)).astype(int) - 1
-        c1, r1 = np.ceil(uv.max(axis=0)).astype(int) + 2
-        h, w = self.grid.shape
-        c0, r0, c1, r1 = max(c0, 0), max(r0, 0), min(c1, w), min(r1, h)
-        if c1 <= c0 or r1 <= r0:
-            return None, None
-        sub = self.grid.window(slice(r0, r1), slice(c0, c1))
-        return (slice(r0, r1), slice(c0, c1)), fill_polys(np.zeros(sub.shape, np.uint8), sub, [poly])
+        win = convex_window(self.grid, poly)
+        return (None, None) if win is None else (win[:2], win[2])
 
     def overlaps(self, poly: np.ndarray, layer: np.ndarray | None = None) -> bool:
         win, m = self._window(poly)
         if win is None:
             return True
         src = self.used if layer is None else layer
-        return bool(np.any(src[win][m > 0]))
+        return bool(np.any(src[win][m]))
 
     def inside(self, poly: np.ndarray, layer: np.ndarray) -> bool:
         win, m = self._window(poly)
-        return win is not None and bool(np.all(layer[win][m > 0]))
+        return win is not None and bool(np.all(layer[win][m]))
 
     def mark(self, poly: np.ndarray) -> None:
         win, m = self._window(poly)
@@ -360,7 +367,7 @@ def random_world(rng: np.random.Generator, n_cameras: int = 6) -> World:
     occ = Occupancy(g)
     occ.mark(EGO_FOOTPRINT)
     statics: list[Thing] = []
-    reserved = np.maximum(drivable, sidewalk)
+    reserved = drivable | sidewalk
     _place_statics(rng, roads, occ, reserved, drivable, statics)
 
     objects: list[Thing] = []
@@ -394,8 +401,7 @@ def random_world(rng: np.random.Generator, n_cameras: int = 6) -> World:
 
     # Pedestrians on sidewalks and zebra crossings.
     n_peds = int(rng.choice([0, rng.integers(1, 8), rng.integers(5, 26)], p=[0.15, 0.45, 0.4]))
-    walk = sidewalk.copy()
-    fill_polys(walk, g, [c.band() for c in crosswalks])
+    walk = sidewalk | polygon_cells(g, [c.band() for c in crosswalks])
     xs, ys = g.cell_centers()
     rr, cc = np.nonzero(walk)
     near = np.hypot(xs[rr], ys[cc]) < OBJECT_RANGE - 10
