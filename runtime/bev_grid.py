@@ -12,6 +12,8 @@ pictures) evaluates it through `BevGrid.pixel_map`, so they all round alike.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import asdict, dataclass
 from typing import NamedTuple
 
@@ -42,6 +44,9 @@ class PixelMap(NamedTuple):
                          [-1.0 / self.res, 0.0, self.v0 / self.res]])
 
 
+MAX_CELLS = 1 << 16  # cells along one side: far beyond any BeV map, well inside int and float ranges
+
+
 @dataclass(frozen=True)
 class BevGrid:
     x_min: float = -50.0
@@ -54,7 +59,12 @@ class BevGrid:
         if not (self.x_max > self.x_min and self.y_max > self.y_min and self.resolution > 0):
             raise ValueError(f"invalid BeV grid {self}")
         for extent in (self.x_max - self.x_min, self.y_max - self.y_min):
-            if abs(extent / self.resolution - round(extent / self.resolution)) > 1e-6:
+            cells = extent / self.resolution
+            if not math.isfinite(cells) or cells > MAX_CELLS:
+                raise ValueError(f"BeV extent {extent} m at {self.resolution} m cells gives too many cells")
+            if round(cells) < 1:
+                raise ValueError(f"BeV extent {extent} m at {self.resolution} m cells gives no whole cell")
+            if abs(cells - round(cells)) > 1e-6:
                 raise ValueError(f"BeV extent {extent} m is not a multiple of the resolution {self.resolution} m")
 
     @property

@@ -111,3 +111,6 @@ def read_json(path: Path, error: type[Exception]):
         return json.loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise error(f"{path}: not valid JSON ({e})") from None
+    except (ValueError, RecursionError) as e:  # an int over Python's 4300-digit limit; nesting past the stack
+        first = (str(e).splitlines() or [""])[0][:200]
+        raise error(f"{path}: not valid JSON ({type(e).__name__}: {first})") from None

@@ -256,14 +256,7 @@ def read_calib(path: str | os.PathLike) -> Calib:
     path = Path(path)
     if not path.is_file():
         raise SceneFormatError(f"{path}: calibration file not found")
-    try:
-        d = read_json(path, SceneFormatError)
-    except SceneFormatError:
-        raise
-    except (ValueError, RecursionError) as e:  # json.loads: an int over 4300 digits; nesting past the limit
-        first = (str(e).splitlines() or [""])[0]
-        raise SceneFormatError(f"{path}: not valid JSON ({type(e).__name__}: {first})") from None
-    return parse_calib(d, path)
+    return parse_calib(read_json(path, SceneFormatError), path)
 
 
 def write_calib(path: str | os.PathLike, calib: Calib) -> None:

@@ -364,11 +364,11 @@ def test_camera_field_regressions(tmp_path, field, value, pattern):
 @pytest.mark.parametrize("grid, pattern", [
     # was OverflowError: cannot convert float infinity to integer
     ({"x_min": float("-inf"), "x_max": float("inf")}, r"bev_grid x_min is not finite"),
-    ({"x_min": -1e308, "x_max": 1e308}, r"bev_grid covers too many cells"),
-    ({"resolution": 1e-308}, r"bev_grid covers too many cells"),
+    ({"x_min": -1e308, "x_max": 1e308}, r"bev_grid.* too many cells"),
+    ({"resolution": 1e-308}, r"bev_grid.* too many cells"),
     # were accepted as grids of 0 cells (BevGrid rounds 2 m / 1e308 m, and 5e-324 m / 0.5 m, to 0 steps)
-    ({"resolution": 1e308}, r"bev_grid has 0x0 cells; each extent must be at least the resolution"),
-    ({"x_min": 0, "x_max": 5e-324}, r"bev_grid has 0x4 cells"),
+    ({"resolution": 1e308}, r"bev_grid.* gives no whole cell"),
+    ({"x_min": 0, "x_max": 5e-324}, r"bev_grid.* gives no whole cell"),
     # was OverflowError: int too large to convert to float
     ({"y_max": 10**400}, r"bev_grid y_max has a number beyond the float64 range"),
     # were accepted through float("...") / float(True)
@@ -540,7 +540,6 @@ def _set(path: tuple, value):
 MANIFEST_TRACEBACKS = [
     pytest.param(_set(("embed_dim",), float("inf")), id="embed_dim-Infinity-OverflowError"),
     pytest.param(_set(("opset",), 1e400), id="opset-1e400-OverflowError"),
-    pytest.param(_set(("bev_grid", "x_max"), float("inf")), id="bev_grid.x_max-Infinity-OverflowError"),
     pytest.param(_set(("rasterizer", "T_MIN"), 10**400), id="rasterizer.T_MIN-huge-int-OverflowError"),
     pytest.param(_set(("rasterizer",), []), id="rasterizer-list-AttributeError"),
     pytest.param(_set(("files",), "x"), id="files-string-AttributeError"),
@@ -556,12 +555,20 @@ def test_manifest_field_regressions(tmp_path, edit):
     _manifest_outcome(_write_model_dir(tmp_path / "model", edit(copy.deepcopy(SHIPPED_MANIFEST)), graphs=False))
 
 
-@pytest.mark.xfail(reason="runtime/fileio.py read_json: json.loads' ValueError (int over 4300 digits) and "
-                          "RecursionError (deep nesting) are not caught, so read_manifest gives a traceback",
-                   raises=(ValueError, RecursionError), strict=True)
+# was a traceback: fileio.read_json let json.loads' ValueError (int over 4300 digits) and RecursionError through
 @pytest.mark.parametrize("text", ["1" * 5000, "[" * 100_000 + "]" * 100_000], ids=["4300-digits", "deep"])
 def test_manifest_json_reader_regressions(tmp_path, text):
     _manifest_outcome(_write_model_dir(tmp_path / "model", text.encode(), graphs=False))
+
+
+# were a traceback (OverflowError) and an accepted 0-cell grid: BevGrid now refuses both itself
+@pytest.mark.parametrize("edit", [
+    pytest.param(_set(("bev_grid", "x_max"), float("inf")), id="bev_grid.x_max-Infinity"),
+    pytest.param(_set(("bev_grid", "resolution"), 1e308), id="bev_grid-0x0-cells"),
+])
+def test_manifest_bev_grid_regressions(tmp_path, edit):
+    with pytest.raises(UserError, match="bev_grid|BeV"):
+        Manifest.from_dict(edit(copy.deepcopy(SHIPPED_MANIFEST)), tmp_path / "manifest.json")
 
 
 @pytest.mark.xfail(reason="runtime/manifest.py read_manifest: a 'files' name with a newline is printed raw in "
@@ -580,7 +587,6 @@ MANIFEST_WRONGLY_ACCEPTED = [
     pytest.param(_set(("input", "height"), -112), id="input.height-negative"),
     pytest.param(_set(("embed_dim",), 0), id="embed_dim-0"),
     pytest.param(_set(("feature_hw",), [-14, -30]), id="feature_hw-negative"),
-    pytest.param(_set(("bev_grid", "resolution"), 1e308), id="bev_grid-0x0-cells"),
 ]
 
 
