@@ -12,7 +12,17 @@ from typer.core import TyperCommand, TyperGroup
 from gaussianbev import __version__
 from gaussianbev.runtime.errors import GbevWarning, ParameterError, UserError
 
-from . import bench_cmd, demo_cmd, eval_cmd, export_cmd, infer_cmd, nuscenes_cmd, synth_cmd, train_cmd
+from . import (
+    bench_cmd,
+    demo_cmd,
+    eval_cmd,
+    export_cmd,
+    infer_cmd,
+    nuscenes_cmd,
+    quantize_cmd,
+    synth_cmd,
+    train_cmd,
+)
 
 
 class _PlainHelp:
@@ -59,7 +69,7 @@ def _root(
     """GaussianBeV: multi-camera bird's-eye-view segmentation."""
 
 
-for _module in (synth_cmd, train_cmd, eval_cmd, export_cmd, infer_cmd, bench_cmd, demo_cmd, nuscenes_cmd):
+for _module in (synth_cmd, train_cmd, eval_cmd, export_cmd, infer_cmd, bench_cmd, demo_cmd, quantize_cmd, nuscenes_cmd):
     _module.register(app)
 for _info in app.registered_commands:
     _info.cls = _Command if _info.cls in (None, TyperCommand) else _info.cls

@@ -28,6 +28,11 @@ MANIFEST_NAME = "manifest.json"
 GENERATOR_FILE = "generator.onnx"
 HEAD_FILE = "head.onnx"
 
+# Numerics of a graph (`Manifest.precision`): float32 as exported, or INT8 QDQ (`gbev quantize`).
+PRECISION_FLOAT = "float32"
+PRECISION_INT8 = "int8"
+PRECISIONS = (PRECISION_FLOAT, PRECISION_INT8)
+
 # Graph interfaces (names are part of the format: the runtime feeds and reads them by name).
 GENERATOR_INPUTS = ("images", "K", "cam2ego")
 GENERATOR_OUTPUTS = ("positions", "scales", "rotations", "opacities", "features")
@@ -124,7 +129,19 @@ class Manifest:
     )
     parity: dict = field(default_factory=dict)
     model_card: dict = field(default_factory=dict)  # training data, steps, IoU (docs/model-card.md)
+    # {graph: "float32" | "int8"}; empty = every graph float32 (manifests written before `gbev quantize`)
+    precision: dict = field(default_factory=dict)
+    quantization: dict = field(default_factory=dict)  # method, calibration set, validation IoU (gbev quantize)
     format: str = MANIFEST_FORMAT
+
+    def graph_precision(self, graph: str) -> str:
+        """The numerics of one graph: "float32" unless the manifest records otherwise."""
+        return str(self.precision.get(graph, PRECISION_FLOAT))
+
+    @property
+    def precisions(self) -> dict[str, str]:
+        """{graph: precision} of both graphs, float32 where the manifest records nothing."""
+        return {g: self.graph_precision(g) for g in ("generator", "head")}
 
     @property
     def num_gaussians_per_camera(self) -> int:
@@ -147,6 +164,8 @@ class Manifest:
             "config": self.config,
             "parity": self.parity,
             **({"model_card": self.model_card} if self.model_card else {}),
+            **({"precision": dict(self.precision)} if self.precision else {}),
+            **({"quantization": self.quantization} if self.quantization else {}),
         }
 
     @classmethod
@@ -176,6 +195,8 @@ class Manifest:
                 graphs=dict(d["graphs"]),
                 parity=dict(d.get("parity", {})),
                 model_card=dict(d.get("model_card", {})),
+                precision={str(k): str(v) for k, v in dict(d.get("precision", {})).items()},
+                quantization=dict(d.get("quantization", {})),
             )
         except (KeyError, TypeError, ValueError, IndexError) as e:
             raise ModelDirError(f"{path}: malformed manifest ({type(e).__name__}: {e})") from None
@@ -189,6 +210,10 @@ class Manifest:
                 f"{path}: rasterizer constants {m.rasterizer} differ from this runtime's splatter {ours}; "
                 "the model was trained for another splatting contract"
             )
+        for graph, prec in m.precision.items():
+            if graph not in ("generator", "head") or prec not in PRECISIONS:
+                raise ModelDirError(f"{path}: precision {graph!r}: {prec!r} is not one of {list(PRECISIONS)} "
+                                    "for graph generator or head")
         why = m.input.runtime_mismatch()
         if why:
             raise ModelDirError(f"{path}: unsupported {why}")

@@ -1,0 +1,83 @@
+"""`gbev quantize`: a model dir -> an INT8 (QDQ) model dir calibrated on the user's frames (torch-free).
+
+The work is `gaussianbev.export.quantize.quantize_model`; this module parses options and prints.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from gaussianbev.runtime.options import CHOICES, DEFAULTS
+
+_DEFAULTS_NOTE = "(default: the configuration measured best on the shipped model, docs/performance.md)"
+
+
+# Keyword-only, so that the required --calib-data and --out can follow --model in the help.
+def quantize(
+    *,
+    model: Annotated[Path | None, typer.Option("--model", "-m", help="Float model directory (default: the shipped "
+                                               "model).")] = None,
+    calib_data: Annotated[Path, typer.Option("--calib-data", help="Scene dir (or folder of scene dirs) to "
+                                             "calibrate on: frames like those the model will see.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="The quantized model directory to write.")],
+    frames: Annotated[int, typer.Option("--frames", "-n", help="Calibration frames, spread over --calib-data "
+                                        "(default 16).")] = 16,
+    graphs: Annotated[str, typer.Option("--graphs", help="Graphs to quantize: generator, head or "
+                                        "generator,head.")] = "generator,head",
+    method: Annotated[str, typer.Option("--method", help="Calibration: minmax, entropy or percentile "
+                                        f"{_DEFAULTS_NOTE}.")] = "minmax",
+    keep_float: Annotated[str | None, typer.Option("--keep-float", help="Comma-separated node groups left float, "
+                                                   "e.g. generator.out,generator.decode,head.out "
+                                                   f"{_DEFAULTS_NOTE}; 'none' for none.")] = None,
+    op_types: Annotated[str | None, typer.Option("--op-types", help="Only quantize these op types (e.g. Conv; "
+                                                 "default: all ONNX Runtime quantizes).")] = None,
+    val_data: Annotated[Path | None, typer.Option("--val-data", help="Scene dirs with ground truth, never used for "
+                                                  "calibration: IoU of float vs quantized goes into the "
+                                                  "manifest.")] = None,
+    val_frames: Annotated[int | None, typer.Option("--val-frames", help="Validate on this many frames of "
+                                                   "--val-data (default: all).")] = None,
+    threads: Annotated[int | None, typer.Option("--threads", min=1, help="ONNX Runtime threads (default: physical "
+                                                "cores).")] = None,
+    splat: Annotated[str, typer.Option("--splat", help=f"Splatter backend: {', '.join(CHOICES['splat'])}.")] = DEFAULTS["splat"],
+    list_groups: Annotated[bool, typer.Option("--list-groups", help="Print the node groups of --model's graphs "
+                                              "and exit.")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing --out.")] = False,
+) -> None:
+    """INT8 static quantization (ONNX Runtime QDQ, per-channel weights) calibrated on real frames."""
+    from rich.console import Console
+
+    from gaussianbev.export import quantize as qz
+
+    console = Console()
+    qz.require_quantize_tools()
+    if list_groups:
+        import onnx
+
+        from gaussianbev.runtime.manifest import read_manifest
+        from gaussianbev.runtime.options import resolve_model_dir
+
+        src = resolve_model_dir(model)
+        read_manifest(src)
+        for g, f in qz.GRAPHS.items():
+            console.print(f"{g}: {', '.join(qz.all_groups(onnx.load(str(src / f), load_external_data=False), g))}",
+                          highlight=False)
+        return
+    keep = None if keep_float is None else (() if keep_float.strip().lower() == "none" else qz.parse_list(keep_float))
+    if val_frames is not None and val_frames < 1:
+        from gaussianbev.runtime.errors import ParameterError
+
+        raise ParameterError("val_frames", f"{{name}} must be >= 1, got {val_frames}")
+    with console.status("quantizing") as status:
+        rep = qz.quantize_model(model, calib_data, out, frames=frames, graphs=qz.parse_graphs(graphs), method=method,
+                                keep_float=keep, op_types=qz.parse_list(op_types) or None, val_data=val_data,
+                                val_frames=val_frames, threads=threads, splat=splat, force=force,
+                                log=lambda s: status.update(s))
+    for line in qz.describe(rep):
+        console.print(line, highlight=False)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("quantize")(quantize)

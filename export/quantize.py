@@ -1,0 +1,496 @@
+"""`gbev quantize`: ONNX Runtime static INT8 quantization (QDQ) of a model directory's graphs.
+
+Torch-free: it needs the base install plus `onnx` (ONNX Runtime's quantization tooling reads and
+writes ONNX protos with it), i.e. `gaussianbev[quantize]`. The calibration data are real frames of the
+user's scene dirs through the runtime's own stages (`Pipeline.preprocess` for the generator's inputs;
+the float generator and the splatter for the head's BeV maps), so the activation ranges are those the
+deployed model sees. The result is a model directory like any other (`manifest.json` verified, every
+verb takes it with `--model`); its manifest records the precision of each graph, the calibration set
+(frame count, sha256 of its frame list and of the images read), the method, what stayed float, and,
+with validation data, the IoU of the quantized model next to the float model's.
+
+Which parts stay float is a measured choice (docs/performance.md, "Low precision"). Nodes are
+addressed by *groups* derived from the exporter's per-node module scopes
+(`pkg.torch.onnx.name_scopes`, falling back to the conv weights' names):
+
+- `generator.backbone.features.K` (one EfficientNet stage; `generator.backbone.layerK` for ResNets),
+  `generator.neck`, `generator.<name>_head` (the six gaussian heads), `head.encoder.<stem|layerK|upK>`,
+  `head.heads.<segmentation|center|offset>`;
+- `<graph>.out`: the last conv of each head, whose raw outputs are decoded (eqs. 1-6 in the
+  generator, the logits in the BeV head); `<block>.out` for one head;
+- `generator.decode`: the decoding tail (eqs. 1-6: the arithmetic on the heads' outputs that is not
+  inside a module);
+- `generator.silu` (SiLU activations), `generator.se` (squeeze-excitation blocks).
+
+A selector matches a group and everything under it (`generator.backbone` = every stage).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from gaussianbev.runtime.errors import ParameterError, UserError, install_hint
+from gaussianbev.runtime.manifest import (
+    GENERATOR_FILE,
+    HEAD_FILE,
+    MANIFEST_NAME,
+    PRECISION_FLOAT,
+    PRECISION_INT8,
+    Manifest,
+    ModelDirError,
+    read_manifest,
+    write_manifest,
+)
+
+GRAPHS = {"generator": GENERATOR_FILE, "head": HEAD_FILE}
+METHODS = ("minmax", "entropy", "percentile")
+QUANTIZE_FORMAT = "gaussianbev-quantize/1"
+INSTALL_HINT = install_hint("quantize")
+
+# The configuration chosen by measurement on the shipped default model (docs/performance.md, "Low
+# precision"): both graphs in INT8 except the generator's decoding tail (its heads' last convs and the
+# eqs. 1-6 arithmetic) and the BeV head's output convs (the logits), MinMax calibration.
+DEFAULT_GRAPHS = ("generator", "head")
+DEFAULT_METHOD = "minmax"
+DEFAULT_KEEP_FLOAT = ("generator.out", "generator.decode", "head.out")
+DEFAULT_FRAMES = 16
+
+
+def require_quantize_tools() -> None:
+    """UserError naming the missing package when ONNX Runtime's quantization tooling cannot run."""
+    for mod in ("onnx", "onnxruntime.quantization"):
+        try:
+            found = importlib.util.find_spec(mod) is not None
+        except ImportError:
+            found = False
+        if not found:
+            raise UserError(f"gbev quantize needs {mod.split('.')[0]}: {INSTALL_HINT}")
+
+
+# -- node groups ------------------------------------------------------------------------------------
+_SCOPES = "pkg.torch.onnx.name_scopes"
+_CLASSES = "pkg.torch.onnx.class_hierarchy"
+
+
+def _module_path(node, weights: dict[str, str]) -> str:
+    """The deepest module scope of a node (`generator.backbone.features.3.1.block.0`), or the graph name."""
+    meta = {p.key: p.value for p in node.metadata_props}
+    if _SCOPES in meta:
+        try:
+            scopes = json.loads(meta[_SCOPES].replace("'", '"'))
+        except ValueError:
+            scopes = []
+        mods = [s for s in scopes if isinstance(s, str) and s.split(".")[0] in GRAPHS]
+        if mods:
+            return max(mods, key=len)
+    if node.op_type == "Conv" and len(node.input) > 1 and node.input[1] in weights:
+        return weights[node.input[1]]
+    return ""
+
+
+def _block(graph: str, path: str) -> str:
+    """The group a module path belongs to (one stage of the backbone, the neck, one head...)."""
+    parts = path.split(".")
+    if parts[0] != graph or len(parts) == 1:
+        return f"{graph}.decode" if graph == "generator" else f"{graph}.other"
+    rest = parts[1:]
+    if rest[0] == "backbone":
+        n = 3 if len(rest) > 2 and rest[1] == "features" else 2
+        return ".".join([graph, *rest[:n]])
+    if rest[0] == "encoder":  # the LSS BevEncode: stem (conv1, bn1, relu, ...), layer1-3, up1-2
+        stage = rest[1] if len(rest) > 1 and rest[1].startswith(("layer", "up")) else "stem"
+        return f"{graph}.encoder.{stage}"
+    if rest[0] == "heads":
+        return ".".join([graph, *rest[:2]])
+    return ".".join([graph, rest[0]])
+
+
+def node_groups(model, graph: str) -> dict[str, list[str]]:
+    """{node name: [its groups]} of a graph exported by `gbev export` (see the module docstring)."""
+    weights = {n.input[1]: n.input[1].rsplit(".", 1)[0] for n in model.graph.node
+               if n.op_type == "Conv" and len(n.input) > 1}
+    out: dict[str, list[str]] = {}
+    last_conv: dict[str, str] = {}
+    for node in model.graph.node:
+        path = _module_path(node, weights)
+        block = _block(graph, path)
+        labels = [block]
+        classes = {p.key: p.value for p in node.metadata_props}.get(_CLASSES, "")
+        if "SqueezeExcitation" in classes:
+            labels.append(f"{graph}.se")
+        if "SiLU" in classes.rsplit("SqueezeExcitation", 1)[-1] or (node.op_type in ("Sigmoid", "Mul")
+                                                                   and path.rsplit(".", 1)[-1].startswith("silu")):
+            labels.append(f"{graph}.silu")
+        out[node.name] = labels
+        is_head = block.endswith("_head") or ".heads." in block
+        if node.op_type == "Conv" and is_head:
+            last_conv[block] = node.name
+    for block, name in last_conv.items():
+        out[name] += [f"{block}.out", f"{graph}.out"]
+    return out
+
+
+def all_groups(model, graph: str) -> list[str]:
+    """Every group name of a graph, sorted (the selectors `--keep-float` accepts)."""
+    return sorted({g for labels in node_groups(model, graph).values() for g in labels})
+
+
+def _matches(label: str, selector: str) -> bool:
+    return label == selector or label.startswith(selector + ".")
+
+
+def select_nodes(groups: dict[str, list[str]], selectors: Iterable[str]) -> list[str]:
+    """Names of the nodes any of whose groups matches a selector."""
+    sel = list(selectors)
+    return [name for name, labels in groups.items() if any(_matches(lab, s) for lab in labels for s in sel)]
+
+
+def check_selectors(selectors: Sequence[str], known: dict[str, list[str]], param: str = "keep_float") -> None:
+    """ParameterError for a selector that matches no group of any graph."""
+    for s in selectors:
+        graph = s.split(".")[0]
+        if graph not in known or not any(_matches(g, s) for g in known[graph]):
+            choices = ", ".join(g for gs in known.values() for g in gs)
+            raise ParameterError(param, f"{{name}} {s!r} matches no node group (groups: {choices})")
+
+
+# -- calibration data -------------------------------------------------------------------------------
+@dataclass
+class Calibration:
+    """The calibration frames run through the runtime: generator feeds and (float) BeV maps."""
+
+    data: str
+    frame_names: list[str]
+    generator_feeds: list[dict[str, np.ndarray]]
+    bev: list[np.ndarray]
+    images_sha256: str
+    seconds: float
+
+    def record(self) -> dict:
+        names = "\n".join(self.frame_names) + "\n"
+        return {"data": self.data, "frames": len(self.frame_names),
+                "frame_list_sha256": hashlib.sha256(names.encode()).hexdigest(),
+                "images_sha256": self.images_sha256, "first_frames": self.frame_names[:3],
+                "generator_inputs": "Pipeline.preprocess of each frame (the runtime's resize/crop/normalise)",
+                "head_inputs": "the float generator's gaussians splatted by the runtime's splatter"}
+
+
+def spread(n_total: int, n: int | None) -> list[int]:
+    """`n` frame indices spread evenly over `n_total` frames (all of them for None or n >= n_total)."""
+    if n is None or n >= n_total:
+        return list(range(n_total))
+    return sorted({int(round(v)) for v in np.linspace(0, n_total - 1, n)})
+
+
+def calibration_source(data: str | os.PathLike):
+    """The frames of `data` (a scene dir or a folder of them) as a SceneFrames; UserError when there are none."""
+    from gaussianbev.runtime.frames import SceneFrames
+
+    path = Path(data)
+    if not path.exists():
+        raise UserError(f"{path}: calibration data not found")
+    src = SceneFrames(path, strict=True, qualified=True)
+    if not len(src):
+        raise UserError(f"{path}: no frames to calibrate on (scene dirs with calib.json and camera images)")
+    return src
+
+
+def collect_calibration(pipe, data, frames: int | None, need_bev: bool = True,
+                        log: Callable[[str], None] = lambda s: None) -> Calibration:
+    """Calibration inputs of `frames` frames (spread over the scene dirs of `data`, a path or the
+    `calibration_source` of one) through `pipe`: its preprocessing, and for the head its float
+    generator and splatter."""
+    if frames is not None and frames < 1:
+        raise ParameterError("frames", f"{{name}} must be >= 1, got {frames}")
+    src = calibration_source(data) if isinstance(data, (str, os.PathLike)) else data
+    path = Path(src.root)
+    t0 = time.perf_counter()
+    indices = spread(len(src), frames)
+    h = hashlib.sha256()
+    feeds, bevs, names = [], [], []
+    for j, i in enumerate(indices):
+        name = src.frame_ids[i]
+        try:
+            calib = src.calib(i)
+            if not calib.cameras:
+                raise UserError(f"{src.refs[i].scene.root}: calibration lists 0 cameras")
+            images = src.load_images(i)
+            for img in images:
+                h.update(np.ascontiguousarray(img).tobytes())
+            x, k, c2e = pipe.preprocess(images, calib)
+        except UserError as e:
+            raise UserError(f"calibration frame {name}: {str(e).strip().splitlines()[0]}") from None
+        feeds.append({"images": x, "K": k, "cam2ego": c2e})
+        if need_bev:
+            bev, _ = pipe.splat(pipe.gaussians(x, k, c2e))
+            bevs.append(bev[None].astype(np.float32))
+        names.append(name)
+        log(f"calibration frame {j + 1}/{len(indices)}: {name}")
+    return Calibration(str(path), names, feeds, bevs, h.hexdigest(), time.perf_counter() - t0)
+
+
+class _Reader:
+    """ONNX Runtime's CalibrationDataReader over a list of feeds."""
+
+    def __init__(self, feeds: list[dict[str, np.ndarray]]):
+        self.feeds = feeds
+        self.i = 0
+
+    def get_next(self):
+        if self.i >= len(self.feeds):
+            return None
+        self.i += 1
+        return self.feeds[self.i - 1]
+
+    def rewind(self):
+        self.i = 0
+
+
+# -- one graph --------------------------------------------------------------------------------------
+@dataclass
+class GraphQuantization:
+    graph: str
+    method: str
+    keep_float: list[str]
+    op_types: list[str] | None
+    nodes_excluded: int
+    nodes_total: int
+    quantized_ops: dict[str, int] = field(default_factory=dict)
+    seconds: float = 0.0
+
+    def record(self) -> dict:
+        return {"method": self.method, "keep_float": list(self.keep_float), "op_types": self.op_types,
+                "nodes_kept_float": self.nodes_excluded, "nodes": self.nodes_total,
+                "quantized_ops": dict(sorted(self.quantized_ops.items())), "seconds": round(self.seconds, 2)}
+
+
+def _calib_method(method: str):
+    from onnxruntime.quantization import CalibrationMethod
+
+    return {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy,
+            "percentile": CalibrationMethod.Percentile}[method]
+
+
+# Calibrator options, fixed so a manifest's method name means one thing (ORT's defaults, written out).
+CALIB_OPTIONS = {"percentile": {"CalibPercentile": 99.999, "CalibNumBins": 2048},
+                 "entropy": {"CalibNumBins": 128, "CalibNumQuantizedBins": 128}, "minmax": {}}
+ACTIVATION_TYPE, WEIGHT_TYPE = "QUInt8", "QInt8"  # u8s8: VNNI / AMX-INT8 kernels of MLAS (no saturation here)
+
+
+def quantize_graph(src: str | os.PathLike, dst: str | os.PathLike, graph: str, feeds: list[dict[str, np.ndarray]],
+                   method: str = DEFAULT_METHOD, keep_float: Sequence[str] = (),
+                   op_types: Sequence[str] | None = None) -> GraphQuantization:
+    """QDQ-quantize one ONNX graph (per-channel INT8 weights, UINT8 activations) calibrated on `feeds`."""
+    import onnx
+    from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
+
+    if method not in METHODS:
+        raise ParameterError("method", f"{{name}} {method!r}: choose from {', '.join(METHODS)}")
+    t0 = time.perf_counter()
+    model = onnx.load(str(src))
+    groups = node_groups(model, graph)
+    mine = [s for s in keep_float if s.split(".")[0] == graph]
+    exclude = select_nodes(groups, mine)
+    kwargs = {}
+    if op_types:
+        kwargs["op_types_to_quantize"] = list(op_types)
+    quantize_static(
+        str(src), str(dst), _Reader(feeds), quant_format=QuantFormat.QDQ, per_channel=True,
+        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, calibrate_method=_calib_method(method),
+        nodes_to_exclude=exclude, extra_options=dict(CALIB_OPTIONS[method]), **kwargs,
+    )
+    q = onnx.load(str(dst), load_external_data=False)
+    consumers: dict[str, list[str]] = {}
+    for n in q.graph.node:
+        for name in n.input:
+            consumers.setdefault(name, []).append(n.op_type)
+    dq_out = {n.output[0] for n in q.graph.node if n.op_type == "DequantizeLinear"}
+    ops: dict[str, int] = {}
+    for n in q.graph.node:
+        if n.op_type not in ("QuantizeLinear", "DequantizeLinear") and n.input and n.input[0] in dq_out:
+            ops[n.op_type] = ops.get(n.op_type, 0) + 1
+    return GraphQuantization(graph, method, mine, list(op_types) if op_types else None, len(exclude),
+                             len(model.graph.node), ops, time.perf_counter() - t0)
+
+
+# -- the model directory ----------------------------------------------------------------------------
+@dataclass
+class QuantizeReport:
+    out_dir: Path
+    precision: dict[str, str]
+    quantization: dict
+    seconds: float
+
+
+def parse_graphs(text: str | Sequence[str]) -> tuple[str, ...]:
+    names = [s.strip() for s in (text.split(",") if isinstance(text, str) else text) if s.strip()]
+    bad = [n for n in names if n not in GRAPHS]
+    if bad or not names:
+        raise ParameterError("graphs", f"{{name}} {','.join(names) if names else text!r}: "
+                                       f"a comma-separated subset of {', '.join(GRAPHS)}")
+    return tuple(dict.fromkeys(names))
+
+
+def parse_list(text: str | Sequence[str] | None) -> tuple[str, ...]:
+    if text is None:
+        return ()
+    return tuple(s.strip() for s in (text.split(",") if isinstance(text, str) else text) if s.strip())
+
+
+def _relative_checkpoint(m: Manifest, src: Path, out: Path) -> None:
+    """Point `versions.source.checkpoint` at the float model's checkpoint from the new dir's parent
+    (how `gbev bench --compare-torch` finds it), when that checkpoint exists."""
+    source = dict(m.versions.get("source") or {})
+    name = source.get("checkpoint")
+    if not name:
+        return
+    ckpt = (src.parent / name).resolve()
+    if not ckpt.is_file():
+        ckpt = (src / name).resolve()  # a checkpoint kept inside the float dir (the shipped default model)
+    if ckpt.is_file():
+        source["checkpoint"] = os.path.relpath(ckpt, out.resolve().parent)
+        m.versions = {**m.versions, "source": source}
+
+
+def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLike, out: str | os.PathLike,
+                   frames: int | None = DEFAULT_FRAMES, graphs: Sequence[str] = DEFAULT_GRAPHS,
+                   method: str = DEFAULT_METHOD, keep_float: Sequence[str] | None = None,
+                   op_types: Sequence[str] | None = None, val_data: str | os.PathLike | None = None,
+                   val_frames: int | None = None, threads: int | None = None, splat: str = "auto",
+                   force: bool = False, log: Callable[[str], None] = lambda s: None) -> QuantizeReport:
+    """Quantize the float graphs of a model dir into a new model dir `out` (see the module docstring).
+
+    keep_float: group selectors left float (None = DEFAULT_KEEP_FLOAT); op_types: the op types to
+    quantize (None = all ONNX Runtime quantizes). With `val_data` (scene dirs with ground truth) the
+    float and the quantized model are both evaluated there and the IoUs go into the manifest.
+    """
+    require_quantize_tools()
+    import onnx
+    import onnxruntime as ort
+
+    from gaussianbev.runtime.options import resolve_model_dir
+    from gaussianbev.runtime.pipeline import Pipeline
+
+    t0 = time.perf_counter()
+    graphs = parse_graphs(graphs)
+    if method not in METHODS:
+        raise ParameterError("method", f"{{name}} {method!r}: choose from {', '.join(METHODS)}")
+    keep = tuple(DEFAULT_KEEP_FLOAT if keep_float is None else keep_float)
+    src = resolve_model_dir(model)
+    out = Path(out)
+    if out.exists() and not force:
+        raise UserError(f"{out}: exists (pass --force to replace it)")
+    if out.resolve() == src.resolve():
+        raise UserError(f"{out}: is the source model dir; write the quantized model elsewhere")
+    if val_data is not None and not Path(val_data).exists():
+        raise UserError(f"{val_data}: validation data not found")
+    manifest = read_manifest(src)  # one-line ModelDirError for a dir without its graphs, or a modified one
+    for g in graphs:
+        if manifest.graph_precision(g) != PRECISION_FLOAT:
+            raise ModelDirError(f"{src / MANIFEST_NAME}: graph '{g}' is already {manifest.graph_precision(g)}; "
+                                "quantize the float model dir")
+    if frames is not None and frames < 1:
+        raise ParameterError("frames", f"{{name}} must be >= 1, got {frames}")
+    known = {g: all_groups(onnx.load(str(src / GRAPHS[g]), load_external_data=False), g) for g in GRAPHS}
+    check_selectors(keep, known)
+    source = calibration_source(calib_data)  # before the sessions open: a bad path fails at once
+    pipe = Pipeline.open(src, threads=threads, splat=splat)
+    log(f"calibrating on {calib_data}")
+    calib = collect_calibration(pipe, source, frames, need_bev="head" in graphs, log=log)
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        reports = {}
+        for g, file in GRAPHS.items():
+            if g in graphs:
+                log(f"quantizing {file} ({method}, {len(calib.frame_names)} frames)")
+                feeds = calib.generator_feeds if g == "generator" else [{"bev": b} for b in calib.bev]
+                reports[g] = quantize_graph(src / file, tmp / file, g, feeds, method, keep, op_types)
+            else:
+                shutil.copyfile(src / file, tmp / file)
+        m = read_manifest(src)
+        precision = {g: (PRECISION_INT8 if g in graphs else manifest.graph_precision(g)) for g in GRAPHS}
+        m.precision = precision
+        _relative_checkpoint(m, src, out)
+        m.versions = {**m.versions, "quantization": {"onnxruntime": ort.__version__, "onnx": onnx.__version__}}
+        m.quantization = {
+            "format": QUANTIZE_FORMAT, "tool": "onnxruntime.quantization.quantize_static", "quant_format": "QDQ",
+            "per_channel": True, "activation_type": ACTIVATION_TYPE, "weight_type": WEIGHT_TYPE, "method": method,
+            "calibrator_options": CALIB_OPTIONS[method],
+            "source_model": {"dir": str(src), "files": dict(manifest.files)},
+            "graphs": {g: r.record() for g, r in reports.items()},
+            "calibration": calib.record(),
+        }
+        write_manifest(tmp, m)
+        quant = Pipeline(tmp, threads=threads, splat=splat)  # verified and shape-checked like any model dir
+        if val_data is not None:
+            log(f"validating float and quantized models on {val_data}")
+            m.quantization["validation"] = validate(pipe, quant, val_data, val_frames)
+            write_manifest(tmp, m)
+        del quant
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return QuantizeReport(out, precision, m.quantization, time.perf_counter() - t0)
+
+
+def validate(float_pipe, quant_pipe, val_data: str | os.PathLike, frames: int | None = None) -> dict:
+    """IoU (threshold 0.5, all objects) of the float and the quantized model on the same frames, and the drop."""
+    from gaussianbev.runtime.evaluation import Evaluator, frames_with_gt
+
+    source = frames_with_gt(val_data)
+    idx = spread(len(source), frames)
+    res, ms = {}, {}
+    for key, pipe in (("float", float_pipe), ("quantized", quant_pipe)):
+        ev = Evaluator(source, pipe.grid, 0, pipe.threshold)
+        compute = []
+        for fr in pipe.stream(source, frames=idx, with_gt=True):
+            ev.add(fr)
+            compute.append(fr.timings.compute)
+        res[key] = {k: (None if v != v else round(float(v), 3)) for k, v in ev.acc.iou().items()}
+        ms[key] = round(1e3 * float(np.median(compute)), 2)
+    drop = {k: (None if res["float"][k] is None or res["quantized"][k] is None
+                else round(res["float"][k] - res["quantized"][k], 3)) for k in res["float"]}
+    names = "\n".join(source.frame_ids[i] for i in idx) + "\n"
+    return {"data": str(val_data), "frames": len(idx), "frame_list_sha256": hashlib.sha256(names.encode()).hexdigest(),
+            "threshold": float(quant_pipe.threshold), "min_visibility": 0, "iou_float": res["float"],
+            "iou_quantized": res["quantized"], "iou_drop": drop, "compute_ms_p50": ms,
+            "note": "compute = end to end minus decode, median over the frames, measured while validating"}
+
+
+def describe(rep: QuantizeReport) -> list[str]:
+    """Lines for people: the precision per graph, the calibration, the validation IoUs."""
+    q = rep.quantization
+    c = q["calibration"]
+    lines = [f"wrote {rep.out_dir} in {rep.seconds:.0f} s: "
+             + ", ".join(f"{g} {p}" for g, p in rep.precision.items()),
+             f"calibration: {c['frames']} frames of {c['data']} (frame list sha256 {c['frame_list_sha256'][:12]}), "
+             f"method {q['method']}, QDQ per-channel {q['weight_type']} weights / {q['activation_type']} activations"]
+    for g, r in q["graphs"].items():
+        kept = ", ".join(r["keep_float"]) or "nothing"
+        lines.append(f"{g}: {sum(r['quantized_ops'].values())} ops on INT8 inputs "
+                     f"({', '.join(f'{k} {v}' for k, v in r['quantized_ops'].items())}); kept float: {kept}")
+    v = q.get("validation")
+    if v:
+        def fmt(d):
+            return ", ".join(f"{k} {'-' if x is None else f'{x:.1f}'}" for k, x in d.items())
+        lines += [f"validation on {v['frames']} frames of {v['data']} (IoU %, threshold {v['threshold']}):",
+                  f"  float     {fmt(v['iou_float'])}  ({v['compute_ms_p50']['float']:.1f} ms/frame compute)",
+                  f"  quantized {fmt(v['iou_quantized'])}  ({v['compute_ms_p50']['quantized']:.1f} ms/frame compute)",
+                  f"  drop      {fmt(v['iou_drop'])}"]
+    return lines
