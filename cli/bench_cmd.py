@@ -45,6 +45,19 @@ def _torch_eager(pipe, ckpt: Path | None):
                             "sigmoid) in inference_mode, interleaved with the runtime"}
 
 
+def _torch_bf16(fn) -> tuple:
+    """The same torch model under bfloat16 autocast (generator and BeV head; rasterizer in float32)."""
+    import torch
+
+    bf = fn.with_bf16()
+    cpu_bf16 = getattr(torch.backends.mkldnn, "is_available", lambda: False)()
+    return bf, {"threads": bf.threads, "autocast": "torch.autocast('cpu', dtype=torch.bfloat16)",
+                "onednn": bool(cpu_bf16),
+                "measures": "decode + preprocess + torch eager under bfloat16 autocast (generator and BeV head; "
+                            "the rasterizer and the sigmoid in float32), interleaved with the runtime and torch "
+                            "float32"}
+
+
 def _write_json(path: Path, rep: dict) -> None:
     import json
 
@@ -77,7 +90,9 @@ def bench(
     spin: Annotated[bool | None, typer.Option("--spin/--no-spin", help="ONNX Runtime worker spinning "
                                               "(default: the pipeline's default).")] = None,
     compare_torch: Annotated[bool, typer.Option("--compare-torch", help="Also time torch eager on the same weights "
-                                                "and inputs.")] = False,
+                                                "and inputs, in float32 and under bfloat16 autocast.")] = False,
+    torch_bf16: Annotated[bool, typer.Option("--torch-bf16/--no-torch-bf16", help="With --compare-torch, also "
+                                             "time torch under bfloat16 autocast (default: on).")] = True,
     splat_only: Annotated[bool, typer.Option("--splat-only", help="Time the splatter alone on the canonical "
                                              "workload.")] = False,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the --splat-only workload.")] = 0,
@@ -106,7 +121,7 @@ def bench(
         console.print(splat_line(rep), highlight=False)
     else:
         rep = _bench_pipeline(console, rb, command, model, preset, ckpt, scene_dir, loop, threads, splat, provider,
-                              spin, compare_torch)
+                              spin, compare_torch, torch_bf16)
         print_pipeline(console, rep)
         console.print(pipeline_line(rep), highlight=False)
     if json_out:
@@ -114,7 +129,7 @@ def bench(
 
 
 def _bench_pipeline(console, rb, command, model, preset, ckpt, scene_dir, loop, threads, splat, provider, spin,
-                    compare_torch) -> dict:
+                    compare_torch, torch_bf16=True) -> dict:
     from gaussianbev.export.random_export import require_export_tools
     from gaussianbev.runtime.pipeline import Pipeline
     from gaussianbev.runtime.scene_format import SceneDir
@@ -147,8 +162,12 @@ def _bench_pipeline(console, rb, command, model, preset, ckpt, scene_dir, loop, 
         if not scene.frame_ids:
             raise UserError(f"{scene_dir}: scene dir has no frames")
         torch_fn, meta = _torch_eager(pipe, ckpt) if compare_torch else (None, None)
-        with console.status(f"timing {'runtime and torch eager, interleaved' if torch_fn else 'the runtime'}"):
-            return rb.pipeline_bench_report(pipe, scene, loop, command, weights, label, torch_fn, meta)
+        bf16_fn, bf16_meta = _torch_bf16(torch_fn) if compare_torch and torch_bf16 else (None, None)
+        what = ("runtime, torch eager float32" + (" and torch bf16 autocast" if bf16_fn else "") + ", interleaved"
+                if torch_fn else "the runtime")
+        with console.status(f"timing {what}"):
+            return rb.pipeline_bench_report(pipe, scene, loop, command, weights, label, torch_fn, meta,
+                                            torch_bf16_fn=bf16_fn, torch_bf16_meta=bf16_meta)
 
 
 def register(app: typer.Typer) -> None:

@@ -25,10 +25,13 @@ def print_pipeline(console, rep: dict) -> None:
     table.add_row("compute (no decode)", *_fmt_stats(rep["compute"]), "")
     if "torch" in rep:
         table.add_row("torch eager e2e", *_fmt_stats(rep["torch"]["e2e"]), "", style="yellow")
+    if "torch_bf16" in rep:
+        table.add_row("torch bf16 e2e", *_fmt_stats(rep["torch_bf16"]["e2e"]), "", style="yellow")
     console.print(table)
     mach = rep["machine"]
     rows = [
         ("model", f"{m['dir']} ({m['preset']}, weights {m['weights']})"),
+        ("precision", precision_text(m)),
         ("input", f"{m['cameras']} cameras {m['camera_wh'][0]}x{m['camera_wh'][1]} -> network {m['input_hw'][1]}x{m['input_hw'][0]}"),
         ("gaussians", (f"{m['gaussians']:,} (C = {m['embed_dim']}), BeV {m['bev_hw'][0]}x{m['bev_hw'][1]}, "
                        f"{rep['splat_stats'].get('pairs_composited', 0):,} pairs composited")),
@@ -77,6 +80,12 @@ def print_splat(console, rep: dict) -> None:
                       f"suffers too: --threads 1 gives the cleanest figure", highlight=False)
 
 
+def precision_text(model: dict) -> str:
+    """`generator int8, head float32` (reports written before precisions were recorded: float32)."""
+    prec = model.get("precision") or {"generator": "float32", "head": "float32"}
+    return ", ".join(f"{g} {p}" for g, p in prec.items())
+
+
 def pipeline_line(rep: dict) -> str:
     """The one-line summary of a pipeline report."""
     line = (f"{rep['model']['preset']}: end to end p50 {rep['e2e']['p50']:.1f} ms ({rep['fps']:.2f} fps), "
@@ -85,6 +94,10 @@ def pipeline_line(rep: dict) -> str:
     if "torch" in rep:
         t = rep["torch"]
         line += (f"; torch eager p50 {t['e2e']['p50']:.1f} ms: speedup {t['speedup_p50']:.2f}x at p50, "
+                 f"{t['speedup_mean']:.2f}x on means")
+    if "torch_bf16" in rep:
+        t = rep["torch_bf16"]
+        line += (f"; torch bf16 autocast p50 {t['e2e']['p50']:.1f} ms: speedup {t['speedup_p50']:.2f}x at p50, "
                  f"{t['speedup_mean']:.2f}x on means")
     return line
 

@@ -6,7 +6,10 @@ checkpoint stays next to the export so `--compare-torch` runs the very same weig
 `TorchEager` is what the speedup is measured against: the same checkpoint in torch eager mode,
 `eval()`, `torch.inference_mode()`, the same thread count, computing exactly what the runtime
 computes (generator -> torch rasterizer -> BeV head -> sigmoid; the early heads, which only feed
-training losses, are skipped).
+training losses, are skipped). With `bf16=True` the generator and the BeV head run under
+`torch.autocast("cpu", dtype=torch.bfloat16)` (oneDNN convolutions on AVX-512-BF16 / AMX where the
+CPU has them: the one line a torch user would add); the rasterizer runs in float32 on the gaussians
+cast back to float32 (it rejects bfloat16 inputs), and the sigmoid of the float32-cast logits.
 """
 
 from __future__ import annotations
@@ -17,12 +20,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from gaussianbev.runtime.errors import UserError
 
 from gaussianbev.checkpoint import load_checkpoint, load_model, save_checkpoint
 from gaussianbev.config import get_preset
 from gaussianbev.model import build_model
 from gaussianbev.rasterizer import rasterize_bev
+from gaussianbev.runtime.errors import UserError
 
 from .onnx_export import export_model
 
@@ -54,20 +57,33 @@ def export_random_preset(preset: str, root: str | os.PathLike, log=lambda msg: N
 class TorchEager:
     """A checkpoint as a torch eager model that maps preprocessed arrays to class probabilities."""
 
-    def __init__(self, ckpt: str | os.PathLike, threads: int):
-        model, cfg, _ = load_model(ckpt)
+    def __init__(self, ckpt: str | os.PathLike, threads: int, bf16: bool = False, model=None):
+        if model is None:
+            model, cfg, _ = load_model(ckpt)
+        else:
+            model, cfg = model
         torch.set_num_threads(int(threads))
         self.model = model.eval()
         self.cfg = cfg
+        self.bf16 = bool(bf16)
         self.threads = torch.get_num_threads()
+
+    def with_bf16(self) -> TorchEager:
+        """The same weights (one model in memory) under bfloat16 autocast."""
+        return TorchEager(None, self.threads, bf16=True, model=(self.model, self.cfg))
+
+    def _autocast(self):
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16)
 
     def __call__(self, images: np.ndarray, k: np.ndarray, cam2ego: np.ndarray) -> np.ndarray:
         """images (N,3,H,W) normalised, K (N,3,3), cam2ego (N,4,4) -> probabilities (4, H_B, W_B)."""
         with torch.inference_mode():
-            g, _ = self.model.generator(torch.from_numpy(images), torch.from_numpy(k), torch.from_numpy(cam2ego))
-            bev = rasterize_bev(*g, self.cfg.bev)
-            seg, _, _ = self.model.bev_head(bev[None])
-            return torch.sigmoid(seg[0]).numpy()
+            with self._autocast():
+                g, _ = self.model.generator(torch.from_numpy(images), torch.from_numpy(k), torch.from_numpy(cam2ego))
+            bev = rasterize_bev(*(t.float() for t in g), self.cfg.bev)
+            with self._autocast():
+                seg, _, _ = self.model.bev_head(bev[None])
+            return torch.sigmoid(seg[0].float()).numpy()
 
 
 def checkpoint_matches(ckpt: str | os.PathLike, config: dict) -> bool:

@@ -124,14 +124,18 @@ class PipelineSamples:
     stages: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in STAGES})
     e2e: list[float] = field(default_factory=list)  # wall time of one streamed frame (decode .. postprocess)
     torch: list[float] = field(default_factory=list)  # decode + preprocess + torch eager forward
+    torch_bf16: list[float] = field(default_factory=list)  # the same under bfloat16 autocast
     last: object = None  # the last BevResult
     torch_probs: np.ndarray | None = None
+    torch_bf16_probs: np.ndarray | None = None
 
 
 def pipeline_bench(pipe: Pipeline, source: SceneDir | FrameSource, loop: Loop,
-                   torch_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None) -> PipelineSamples:
+                   torch_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
+                   torch_bf16_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
+                   ) -> PipelineSamples:
     """Drain `pipe.stream` over the source's frames (cycled, decoded inline so decode is timed each
-    iteration); with `torch_fn`, interleave it.
+    iteration); with `torch_fn` (and `torch_bf16_fn`), interleave them: one iteration of each per round.
 
     The torch side of an iteration decodes the same frame with the same code and preprocesses it
     with the same function, then calls torch_fn(images, K, cam2ego) -> probs: both sides are timed
@@ -150,20 +154,27 @@ def pipeline_bench(pipe: Pipeline, source: SceneDir | FrameSource, loop: Loop,
         e2e = time.perf_counter() - t0
         if not fr.ok:
             raise UserError(f"frame {fr.frame_id}: {fr.error}")
-        if torch_fn is not None:
-            t1 = time.perf_counter()
-            x, k, cam2ego = pipe.preprocess(src.load_images(fr.index), src.calib(fr.index))
-            probs = torch_fn(x, k, cam2ego)
-            t_torch = time.perf_counter() - t1
+        torch_runs = []
+        for fn in (torch_fn, torch_bf16_fn):
+            if fn is not None:
+                t1 = time.perf_counter()
+                x, k, cam2ego = pipe.preprocess(src.load_images(fr.index), src.calib(fr.index))
+                probs = fn(x, k, cam2ego)
+                torch_runs.append((time.perf_counter() - t1, probs))
+            else:
+                torch_runs.append(None)
         if i < 0:
             return
         for name in STAGES:
             s.stages[name].append(fr.timings[name])
         s.e2e.append(e2e)
         s.last = fr.result
-        if torch_fn is not None:
-            s.torch.append(t_torch)
-            s.torch_probs = probs
+        if torch_runs[0] is not None:
+            s.torch.append(torch_runs[0][0])
+            s.torch_probs = torch_runs[0][1]
+        if torch_runs[1] is not None:
+            s.torch_bf16.append(torch_runs[1][0])
+            s.torch_bf16_probs = torch_runs[1][1]
 
     loop.run(step)
     return s
@@ -187,6 +198,15 @@ def pipeline_report(s: PipelineSamples) -> dict:
             "e2e": t, "speedup_p50": t["p50"] / e2e["p50"], "speedup_mean": t["mean"] / e2e["mean"],
             "max_abs_diff_probs": float(np.max(np.abs(s.torch_probs - s.last.probs))),
         }
+    if s.torch_bf16:
+        t = summarize(s.torch_bf16)
+        out["torch_bf16"] = {
+            "e2e": t, "speedup_p50": t["p50"] / e2e["p50"], "speedup_mean": t["mean"] / e2e["mean"],
+            "max_abs_diff_probs": float(np.max(np.abs(s.torch_bf16_probs - s.last.probs))),
+        }
+        if s.torch_probs is not None:
+            out["torch_bf16"]["max_abs_diff_probs_vs_torch"] = float(np.max(np.abs(s.torch_bf16_probs - s.torch_probs)))
+            out["torch"]["bf16_speedup_p50"] = out["torch"]["e2e"]["p50"] / t["p50"]  # torch fp32 / torch bf16
     return out
 
 
@@ -230,14 +250,17 @@ def base_report(command: list[str]) -> dict:
 
 
 def pipeline_bench_report(pipe: Pipeline, scene: SceneDir, loop: Loop, command: list[str], weights: str = "checkpoint",
-                          scene_label: str | None = None, torch_fn=None, torch_meta: dict | None = None) -> dict:
-    """The `gaussianbev-bench/1` pipeline report: time the pipeline (and torch_fn, interleaved) on `scene`.
+                          scene_label: str | None = None, torch_fn=None, torch_meta: dict | None = None,
+                          torch_bf16_fn=None, torch_bf16_meta: dict | None = None) -> dict:
+    """The `gaussianbev-bench/1` pipeline report: time the pipeline (and torch_fn, torch_bf16_fn,
+    interleaved) on `scene`.
 
     `weights` says where the model's weights come from ("checkpoint", "random"); `torch_meta` is merged
-    into the report's `torch` section (threads, checkpoint, what it measures).
+    into the report's `torch` section (threads, checkpoint, what it measures), `torch_bf16_meta` into
+    `torch_bf16` (the same under bfloat16 autocast).
     """
     splat_threads = set_splat_threads(pipe.splat_backend, pipe.threads)
-    samples = pipeline_bench(pipe, scene, loop, torch_fn)
+    samples = pipeline_bench(pipe, scene, loop, torch_fn, torch_bf16_fn)
     res = samples.last
     cam = scene.calib.cameras[0]
     m = pipe.manifest
@@ -247,7 +270,7 @@ def pipeline_bench_report(pipe: Pipeline, scene: SceneDir, loop: Loop, command: 
         "model": {"dir": str(pipe.model_dir), "preset": m.config.get("name", "?"), "weights": weights,
                   "input_hw": list(pipe.input_hw), "cameras": len(scene.calib.cameras), "camera_wh": [cam.width, cam.height],
                   "gaussians": res.num_gaussians, "embed_dim": m.embed_dim, "bev_hw": list(m.bev_grid.shape),
-                  "backbone": m.config.get("backbone")},
+                  "backbone": m.config.get("backbone"), "precision": m.precisions},
         "settings": {"provider": pipe.session_config.provider, "providers": list(pipe.providers), "threads": pipe.threads,
                      "splat_threads": splat_threads, "splat": pipe.splat_backend,
                      "allow_spinning": pipe.session_config.allow_spinning, "warmup": loop.warmup, "iters": loop.iters,
@@ -259,6 +282,8 @@ def pipeline_bench_report(pipe: Pipeline, scene: SceneDir, loop: Loop, command: 
     }
     if "torch" in rep and torch_meta:
         rep["torch"].update(torch_meta)
+    if "torch_bf16" in rep and torch_bf16_meta:
+        rep["torch_bf16"].update(torch_bf16_meta)
     return rep
 
 

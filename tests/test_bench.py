@@ -189,3 +189,41 @@ def test_bench_runs_without_torch(scene, tmp_path, exported, run_blocked):
     assert "CODE 0" in proc.stdout and "LOADED []" in proc.stdout, proc.stderr
     proc = run_blocked(body, *args, "--compare-torch")
     assert "CODE 2" in proc.stdout and "--compare-torch needs torch: " + install_hint("train") in proc.stderr
+
+
+def test_compare_torch_times_bf16_autocast_too(scene, tmp_path, exported, run_cli):
+    out = tmp_path / "bf16.json"
+    code, text, err = run_cli(["bench", "--model", exported.model_dir, "--scene-dir", scene, "--iters", 3, "--warmup", 1,
+                               "--splat", "numpy", "--compare-torch", "--json", out])
+    assert code == 0, err
+    rep = json.loads(out.read_text())
+    t, b = rep["torch"], rep["torch_bf16"]
+    check_stats(b["e2e"], 3)
+    # the float32 fields keep their names; bf16 is a section of its own with the same fields
+    assert {"e2e", "speedup_p50", "speedup_mean", "max_abs_diff_probs", "threads"} <= set(t) & set(b)
+    assert b["speedup_p50"] == pytest.approx(b["e2e"]["p50"] / rep["e2e"]["p50"])
+    assert b["speedup_mean"] == pytest.approx(b["e2e"]["mean"] / rep["e2e"]["mean"])
+    assert t["bf16_speedup_p50"] == pytest.approx(t["e2e"]["p50"] / b["e2e"]["p50"])
+    assert b["threads"] == t["threads"] == rep["settings"]["threads"] and "bfloat16" in b["autocast"]
+    # bfloat16 keeps ~3 significant digits: the probabilities move, but not by much
+    assert 0 < b["max_abs_diff_probs"] < 0.2 and b["max_abs_diff_probs_vs_torch"] < 0.2
+    assert rep["model"]["precision"] == {"generator": "float32", "head": "float32"}
+    assert "torch bf16" in text and "generator float32, head float32" in text
+    code, _, err = run_cli(["bench", "--model", exported.model_dir, "--scene-dir", scene, "--iters", 1, "--warmup", 0,
+                            "--splat", "numpy", "--compare-torch", "--no-torch-bf16", "--json", out])
+    assert code == 0, err
+    rep = json.loads(out.read_text())
+    assert "torch" in rep and "torch_bf16" not in rep and "bf16_speedup_p50" not in rep["torch"]
+
+
+def test_bench_prints_the_precision_of_each_graph(scene, tmp_path, exported, run_cli):
+    pytest.importorskip("onnx")
+    from gaussianbev.export.quantize import quantize_model
+
+    q = quantize_model(exported.model_dir, scene, tmp_path / "head_int8", frames=1, graphs=["head"], splat="numpy").out_dir
+    out = tmp_path / "q.json"
+    code, text, err = run_cli(["bench", "--model", q, "--scene-dir", scene, "--iters", 1, "--warmup", 0,
+                               "--splat", "numpy", "--json", out])
+    assert code == 0, err
+    assert "generator float32, head int8" in text
+    assert json.loads(out.read_text())["model"]["precision"] == {"generator": "float32", "head": "int8"}
