@@ -135,7 +135,9 @@ def infer(
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                   console=err, transient=True, disable=len(todo) <= 1) as progress:
         task = progress.add_task("infer", total=len(todo))
-        if ray:
+        if ray and not todo:  # nothing to compute: no Ray to start
+            results = iter(())
+        elif ray:
             results, stop_ray = _ray_results(src, todo, model, plan, record, provider, splat, threshold, mosaic,
                                              save_npz, decode_workers, ray_address, workers, threads_per_worker or 1)
         else:

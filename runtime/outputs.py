@@ -113,8 +113,14 @@ def plan_frames(plan: OutputPlan, frame_ids: list[str], record: RunRecord, overw
     if overwrite:
         return list(range(len(frame_ids))), 0
     todo, skipped, differs = [], 0, []
-    for i, fid in enumerate(frame_ids):
-        state, why = plan.state(fid, record)
+    # decoding existing outputs (~15 ms per mosaic PNG) is most of a rerun's planning: threads (OpenCV and
+    # zlib release the GIL) over a root of many scene dirs
+    threads = min(8, os.cpu_count() or 1) if len(frame_ids) >= 16 else 1
+    states: list[tuple[str, str]] = []
+    with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="gbev-plan") as pool:
+        for start in range(0, len(frame_ids), 4096):  # bounded: a fleet has millions of frames
+            states += pool.map(lambda fid: plan.state(fid, record), frame_ids[start:start + 4096])
+    for i, (state, why) in enumerate(states):
         if state == "done":
             skipped += 1
         elif state == "todo":

@@ -17,6 +17,9 @@ ray = pytest.importorskip("ray", reason="gbev infer --ray needs the ray extra (p
                                         ".ci/run installs it")
 pytest.importorskip("ray.data", reason="gbev infer --ray needs Ray Data (the ray extra installs ray[data])")
 
+# Ray Data's own DataContext warns about its deprecated fields when it is first built
+pytestmark = pytest.mark.filterwarnings("ignore:.*deprecated.*:DeprecationWarning")
+
 SCENES = (("a", 3), ("b/x", 2), ("b/y", 3))
 
 
