@@ -79,7 +79,7 @@ def infer(
                                              "class.")] = DEFAULTS["threshold"],
     decode_workers: Annotated[int, typer.Option("--decode-workers", min=0, help="Threads decoding upcoming frames "
                                                 "(0 = inline; per Ray worker with --ray).")] = 2,
-    ray: Annotated[bool, typer.Option("--ray", metavar="", help="Run on Ray Data actors (gaussianbev[ray]); each "
+    ray: Annotated[bool, typer.Option("--ray", metavar="", help="Run on Ray Data actors (needs the ray extra); each "
                                       "writes its frames to --out, which every Ray node must mount at the same "
                                       "path, as the scene dirs. Same outputs, skip-done and summary.")] = False,
     ray_address: Annotated[str | None, typer.Option("--ray-address", help="Ray cluster to join, e.g. HEAD:6379 "
