@@ -16,43 +16,6 @@ import typer
 from gaussianbev.runtime.options import CHOICES, DEFAULTS
 
 
-def open_frames(scene_dir: Path, frames: str | None):
-    """(frame source, selected source indices, multi): the scene dir itself, or every scene dir found at
-    any depth below a root without calib.json (frame ids `<scene rel path>/<frame id>`; `frames`
-    selects within each scene dir)."""
-    from gaussianbev.runtime.errors import ParameterError, UserError, warn
-    from gaussianbev.runtime.frames import SceneFrames, find_scene_dirs_recursive, open_source, select_frames
-    from gaussianbev.runtime.scene_format import SceneDir
-
-    dirs = [] if (scene_dir / "calib.json").is_file() else find_scene_dirs_recursive(scene_dir)
-    if not dirs:  # one scene dir (or the one-line error of a path that is none)
-        scene = SceneDir(scene_dir, strict=False)
-        if not scene.frame_ids:
-            raise UserError(f"{scene_dir}: scene dir has no frames (no images in the camera folders)")
-        selected = list(select_frames(frames, len(scene.frame_ids)))
-        if not selected:
-            raise ParameterError("frames", f"{{name}} {frames}: selects no frame of the {len(scene.frame_ids)} "
-                                           f"in {scene_dir}")
-        return open_source(scene), selected, False
-    src = SceneFrames(scene_dir, strict=False, qualified=True, recursive=True)
-    empty = [s.root for s in src.scenes if not s.frame_ids]
-    if empty:
-        more = f" (and {len(empty) - 1} more)" if len(empty) > 1 else ""
-        warn(f"{empty[0]}: scene dir has no frames{more}; skipped")
-    if not src.refs:
-        raise UserError(f"{scene_dir}: none of its {len(src.scenes)} scene dirs has frames")
-    selected, start = [], 0
-    for scene in src.scenes:  # refs are scene by scene, each scene's frame ids sorted
-        n = len(scene.frame_ids)
-        if n:
-            selected += [start + i for i in select_frames(frames, n)]
-        start += n
-    if not selected:
-        raise ParameterError("frames", f"{{name}} {frames}: selects no frame in any of the {len(src.scenes)} "
-                                       f"scene dirs under {scene_dir}")
-    return src, selected, True
-
-
 def infer(
     scene_dir: Annotated[Path, typer.Option("--scene-dir", help="Scene dir with calib.json and one folder per camera, "
                                             "or a root holding scene dirs at any depth (outputs go to "
@@ -96,8 +59,9 @@ def infer(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from gaussianbev.runtime.errors import UserError
+    from gaussianbev.runtime.frames import open_scene_or_root
     from gaussianbev.runtime.options import check_choice, resolve_model_dir
-    from gaussianbev.runtime.outputs import OutputPlan, RunSummary, plan_frames, write_results
+    from gaussianbev.runtime.outputs import OutputPlan, RunSummary, plan_frames, planned_record, write_results
 
     if not ray:
         given = [f for f, v in (("--ray-address", ray_address), ("--workers", workers),
@@ -113,11 +77,11 @@ def infer(
         from gaussianbev.runtime import ray_infer
 
         ray_infer.import_ray()  # the install hint before any work
-    src, selected, _multi = open_frames(scene_dir, frames)
+    src, selected = open_scene_or_root(scene_dir, frames)
     ids = [src.frame_ids[i] for i in selected]
     plan = OutputPlan(out, ids, save_npz)
     if ray:
-        record = _planned_record(model, splat, threshold, mosaic)
+        record = planned_record(model, splat, threshold, mosaic)
         pipe = None
     else:
         from gaussianbev.runtime.outputs import run_record
@@ -138,8 +102,9 @@ def infer(
         if ray and not todo:  # nothing to compute: no Ray to start
             results = iter(())
         elif ray:
-            results, stop_ray = _ray_results(src, todo, model, plan, record, provider, splat, threshold, mosaic,
-                                             save_npz, decode_workers, ray_address, workers, threads_per_worker or 1)
+            results, stop_ray = ray_infer.results(src, todo, model, plan, record, provider, splat, threshold,
+                                                  mosaic, save_npz, decode_workers, ray_address, workers,
+                                                  threads_per_worker or 1)
         else:
             results = write_results(pipe.stream(src, frames=todo, workers=decode_workers, keep_images=mosaic), plan,
                                     mosaic=mosaic, record=record)
@@ -159,34 +124,6 @@ def infer(
     typer.echo(summary.line(redo="--overwrite to redo"))
     if summary.failed:
         raise typer.Exit(1)
-
-
-def _planned_record(model: Path, splat: str, threshold: float, mosaic: bool):
-    """The record a Ray run's outputs carry, from the verified manifest (no sessions on the driver: the
-    provider may exist on the workers only)."""
-    from gaussianbev.runtime.errors import ParameterError
-    from gaussianbev.runtime.manifest import read_manifest
-    from gaussianbev.runtime.outputs import record_for
-    from gaussianbev.runtime.splat import resolve_splat
-
-    if not 0.0 < threshold < 1.0:
-        raise ParameterError("threshold", f"{{name}} must be in (0, 1), got {threshold}")
-    return record_for(read_manifest(model), threshold, resolve_splat(splat), mosaic)
-
-
-def _ray_results(src, todo, model, plan, record, provider, splat, threshold, mosaic, save_npz, decode_workers,
-                 address, workers, threads):
-    """(FrameResults of the todo frames from Ray workers, a function that stops what this call started)."""
-    from gaussianbev.runtime import ray_infer
-
-    ray, started = ray_infer.connect(address)
-    tasks = [ray_infer.FrameTask(str(src.refs[i].scene.root.resolve()), src.refs[i].frame_id, src.frame_ids[i], k)
-             for k, i in enumerate(todo)]
-    options = ray_infer.WorkerOptions(out=str(plan.out.resolve()), save_npz=save_npz, mosaic=mosaic,
-                                      record=record.to_json(), provider=provider, threads=threads, splat=splat,
-                                      threshold=threshold, decode_workers=decode_workers)
-    results = ray_infer.run_frames(ray, tasks, model, options, workers, started)
-    return results, (ray.shutdown if started else None)
 
 
 def register(app: typer.Typer) -> None:

@@ -15,7 +15,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from .errors import ParameterError, UserError
+from .errors import ParameterError, UserError, warn
 from .scene_format import Calib, SceneDir, find_scene_dirs
 
 
@@ -123,6 +123,15 @@ class SceneFrames:
         name = (lambda r: r.rel_name) if recursive else (lambda r: r.name)
         self.frame_ids = [name(r) if qualified else r.frame_id for r in self.refs]
 
+    @classmethod
+    def of_scene(cls, scene: SceneDir, require_gt: bool = False) -> SceneFrames:
+        """The frames of an already opened scene dir (bare frame ids), without listing it again."""
+        src = cls.__new__(cls)
+        src.root, src.scenes = scene.root, [scene]
+        src.refs = [FrameRef(scene, Path("."), f) for f in scene.frame_ids if not require_gt or scene.has_gt(f)]
+        src.frame_ids = [r.frame_id for r in src.refs]
+        return src
+
     def __len__(self) -> int:
         return len(self.refs)
 
@@ -157,11 +166,7 @@ def open_source(source: str | os.PathLike | SceneDir | FrameSource, require_gt: 
                 strict: bool = False) -> FrameSource:
     """A FrameSource for a path (scene dir or folder of them), a `SceneDir`, or a FrameSource as is."""
     if isinstance(source, SceneDir):
-        src = SceneFrames.__new__(SceneFrames)
-        src.root, src.scenes = source.root, [source]
-        src.refs = [FrameRef(source, Path("."), f) for f in source.frame_ids if not require_gt or source.has_gt(f)]
-        src.frame_ids = [r.frame_id for r in src.refs]
-        return src
+        return SceneFrames.of_scene(source, require_gt)
     if isinstance(source, (str, os.PathLike)):
         return SceneFrames(source, require_gt=require_gt, strict=strict)
     if isinstance(source, FrameSource):
@@ -199,3 +204,39 @@ def select_frames(frames: str | slice | Sequence[int] | None, n: int) -> list[in
     if bad:
         raise UserError(f"frame index {bad[0]} is out of range for {n} frames")
     return out
+
+
+def open_scene_or_root(scene_dir: str | os.PathLike, frames: str | None = None) -> tuple[FrameSource, list[int]]:
+    """(frame source, selected source indices) of `gbev infer`'s --scene-dir: the scene dir itself, or
+    every scene dir found at any depth below a root without calib.json (frame ids `<scene rel
+    path>/<frame id>`; `frames` selects within each scene dir). Frames missing a camera image are
+    listed (they fail one by one when run)."""
+    scene_dir = Path(scene_dir)
+
+    dirs = [] if (scene_dir / "calib.json").is_file() else find_scene_dirs_recursive(scene_dir)
+    if not dirs:  # one scene dir (or the one-line error of a path that is none)
+        scene = SceneDir(scene_dir, strict=False)
+        if not scene.frame_ids:
+            raise UserError(f"{scene_dir}: scene dir has no frames (no images in the camera folders)")
+        selected = list(select_frames(frames, len(scene.frame_ids)))
+        if not selected:
+            raise ParameterError("frames", f"{{name}} {frames}: selects no frame of the {len(scene.frame_ids)} "
+                                           f"in {scene_dir}")
+        return open_source(scene), selected
+    src = SceneFrames(scene_dir, strict=False, qualified=True, recursive=True)
+    empty = [s.root for s in src.scenes if not s.frame_ids]
+    if empty:
+        more = f" (and {len(empty) - 1} more)" if len(empty) > 1 else ""
+        warn(f"{empty[0]}: scene dir has no frames{more}; skipped")
+    if not src.refs:
+        raise UserError(f"{scene_dir}: none of its {len(src.scenes)} scene dirs has frames")
+    selected, start = [], 0
+    for scene in src.scenes:  # refs are scene by scene, each scene's frame ids sorted
+        n = len(scene.frame_ids)
+        if n:
+            selected += [start + i for i in select_frames(frames, n)]
+        start += n
+    if not selected:
+        raise ParameterError("frames", f"{{name}} {frames}: selects no frame in any of the {len(src.scenes)} "
+                                       f"scene dirs under {scene_dir}")
+    return src, selected

@@ -107,6 +107,17 @@ def record_for(manifest, threshold: float, splat_backend: str, mosaic: bool) -> 
                      picture="bev+cameras" if mosaic else "bev", runtime=runtime_version())
 
 
+def planned_record(model_dir, splat: str, threshold: float, mosaic: bool) -> RunRecord:
+    """The record a run with these settings would give, from the verified manifest alone (no sessions:
+    a driver that only plans, as `gbev infer --ray`, may lack the workers' execution provider)."""
+    from .manifest import read_manifest
+    from .splat import resolve_splat
+
+    if not 0.0 < threshold < 1.0:
+        raise ParameterError("threshold", f"{{name}} must be in (0, 1), got {threshold}")
+    return record_for(read_manifest(model_dir), threshold, resolve_splat(splat), mosaic)
+
+
 def plan_frames(plan: OutputPlan, frame_ids: list[str], record: RunRecord, overwrite: bool) -> tuple[list[int], int]:
     """(positions in frame_ids to compute, count skipped as done). Without `overwrite`, outputs made by
     other settings are refused (a UserError naming the first and what differs) before anything runs."""

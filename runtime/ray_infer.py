@@ -289,3 +289,17 @@ def run_frames(ray, tasks: list[FrameTask], model_dir: str | os.PathLike, option
         t = json.loads(row["timings"]) if row["timings"] else {}
         yield FrameResult(int(row["order"]), str(row["name"]), error=None if row["ok"] else str(row["reason"]),
                           timings=Timings(**t))
+
+
+def results(src, todo: list[int], model_dir, plan, record: RunRecord, provider: str, splat: str, threshold: float,
+            mosaic: bool, save_npz: bool, decode_workers: int, address: str | None, workers: int | None,
+            threads: int):
+    """(FrameResults of the `todo` frames of `src`, run and written by Ray workers; a function that stops
+    the Ray instance this call started, or None)."""
+    ray, started = connect(address)
+    tasks = [FrameTask(str(src.refs[i].scene.root.resolve()), src.refs[i].frame_id, src.frame_ids[i], k)
+             for k, i in enumerate(todo)]
+    options = WorkerOptions(out=str(plan.out.resolve()), save_npz=save_npz, mosaic=mosaic, record=record.to_json(),
+                            provider=provider, threads=threads, splat=splat, threshold=threshold,
+                            decode_workers=decode_workers)
+    return run_frames(ray, tasks, model_dir, options, workers, started), (ray.shutdown if started else None)
