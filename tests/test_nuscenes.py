@@ -21,18 +21,17 @@ import pytest
 pytest.importorskip("nuscenes")
 pytest.importorskip("shapely")
 
-from gaussianbev.runtime.bev_grid import CLASSES, BevGrid
-from gaussianbev.runtime.errors import UserError
-from gaussianbev.runtime.geometry import invert_pose, transform_points
-from gaussianbev.runtime.scene_format import SceneDir, decode_image
-
 from gaussianbev.nuscenes.adapter import NuScenesFrames
 from gaussianbev.nuscenes.convert import convert_to_scene_dirs
 from gaussianbev.nuscenes.tables import CAMERA_CHANNELS
 from gaussianbev.nuscenes.writer import SceneSpec, write_nuscenes
+from gaussianbev.runtime.bev_grid import CLASSES, BevGrid
+from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.geometry import invert_pose, transform_points
+from gaussianbev.runtime.scene_format import SceneDir, decode_image
 from gaussianbev.synth import SynthParams, make_frame
 from gaussianbev.synth.rig import make_rig
-from gaussianbev.synth.roads import fill_polys
+from gaussianbev.synth.roads import region_cells
 
 W, H = 192, 108
 MOTION = (0.8, 0.1, np.radians(1.5))  # ego motion from the exposures to the sweep, scene 2
@@ -135,6 +134,15 @@ def test_ground_truth_equals_the_synthetic_worlds(frames, frames_cam_ref, datase
         ious = _compare_masks(gt["masks"], ref["masks"], f"frame {i}")
         for name in ("vehicle", "pedestrian", "drivable_area"):
             assert ious[name] == 1.0, (i, ious)
+        # Lane boundaries: the same cell rule on both sides, so every synthetic cell is found. The map
+        # writer cuts a divider where another road's polygon begins, the synthetic GT drops the cells
+        # that polygon covers: the cut line still meets the diamond of the cell around its end (a
+        # few cells per junction, all covered by the other road).
+        lane = CLASSES.index("lane_boundary")
+        extra = (gt["masks"][lane] > 0) & ~(ref["masks"][lane] > 0)
+        assert not ((ref["masks"][lane] > 0) & ~(gt["masks"][lane] > 0)).any(), i
+        assert not (extra & ~(gt["masks"][CLASSES.index("drivable_area")] > 0)).any(), i
+        assert extra.sum() <= 8 and ious["lane_boundary"] >= 0.995, (i, extra.sum(), ious)
         assert ref["masks"][1].sum() > 0 and ref["masks"][0].sum() > 100
         np.testing.assert_array_equal(gt["instance"], ref["instance"])
         np.testing.assert_array_equal(gt["visibility"], ref["visibility"])
@@ -218,7 +226,7 @@ def test_lidar_projection_matches_the_devkits_map_pointcloud_to_image(frames, da
 
 
 def test_map_layers_match_the_devkits_map_geometry(frames, dataset):
-    """Drivable area from NuScenesMap.get_map_geom (the devkit's patch frame) rasterised our way."""
+    """Drivable area from NuScenesMap.get_map_geom (the devkit's patch frame) rasterised by the cell rule."""
     s = frames.samples[0]
     nmap = frames.map_layers_of(s.location)
     from gaussianbev.nuscenes.devkit import open_map
@@ -227,13 +235,29 @@ def test_map_layers_match_the_devkits_map_geometry(frames, dataset):
     yaw = np.degrees(np.arctan2(s.ref_pose[1, 0], s.ref_pose[0, 0]))
     geom = api.get_map_geom((s.ref_pose[0, 3], s.ref_pose[1, 3], 104.0, 104.0), yaw, ["drivable_area"])[0][1]
     grid = BevGrid()
-    ref = np.zeros(grid.shape, np.uint8)
+    ref = np.zeros(grid.shape, bool)
     for mp in geom:
         for p in mp.geoms:
-            fill_polys(ref, grid, [np.asarray(p.exterior.coords)])
+            ref |= region_cells(grid, [np.asarray(p.exterior.coords)] + [np.asarray(h.coords) for h in p.interiors])
     drivable, dividers = nmap.rasterize(s.ref_pose, grid)
-    assert (ref > 0).sum() > 1000 and dividers.any()
-    np.testing.assert_array_equal(drivable > 0, ref > 0)
+    assert ref.sum() > 1000 and dividers.any()
+    np.testing.assert_array_equal(drivable > 0, ref)
+
+
+def test_map_ground_truth_draws_nothing_with_opencv(frames, dataset, monkeypatch):
+    """Drivable area, dividers and road edges come from the NumPy cell rule alone (issue 12): with
+    cv2's drawing and morphology calls made to fail, a fresh adapter gives the same lane masks."""
+    want = [frames.load_gt(i)["masks"] for i in range(len(frames))]
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the map ground truth called OpenCV")
+
+    for name in ("fillPoly", "fillConvexPoly", "polylines", "line", "erode", "dilate", "morphologyEx",
+                 "subtract", "max", "min", "bitwise_or", "bitwise_and"):
+        monkeypatch.setattr(cv2, name, refuse)
+    fresh = NuScenesFrames(dataset[0], VERSION, depth=False)
+    for i in range(len(fresh)):
+        np.testing.assert_array_equal(fresh.load_gt(i)["masks"], want[i])
 
 
 def test_splits_and_scene_selection(dataset):
@@ -262,7 +286,7 @@ def test_clear_errors(dataset, tmp_path, monkeypatch):
     assert len(NuScenesFrames(copy, VERSION, "train")) == 2  # scenes elsewhere need no singapore map
     for name in ("nuscenes", "nuscenes.nuscenes"):  # as if the devkit were not installed
         monkeypatch.setitem(sys.modules, name, None)
-    with pytest.raises(UserError, match=r"install gaussianbev\[nuscenes\]"):
+    with pytest.raises(UserError, match=r"needs nuscenes-devkit.*install the nuscenes extra: pip install -e '\.\[nuscenes\]'"):
         NuScenesFrames(root, VERSION)
 
 
@@ -298,8 +322,9 @@ def test_convert_to_scene_dirs(frames, dataset, tmp_path):
 
 
 def test_cli_converts_and_reports_errors(dataset, tmp_path):
-    from gaussianbev.cli.main import app
     from typer.testing import CliRunner
+
+    from gaussianbev.cli.main import app
 
     runner = CliRunner()
     out = tmp_path / "cli"

@@ -3,9 +3,12 @@
 The layer geometry comes from the devkit (`NuScenesMap.explorer.extract_polygon / extract_line` of
 the drivable_area, road_divider and lane_divider records), is indexed once per location (an STRtree,
 so a sample costs milliseconds instead of a scan over every record), moved into the ego frame of the
-sample and rasterised with the synthetic world's own drawing code (`synth.roads.fill_polys` /
-`draw_lines`: fixed-point cv2, cell centres at +0.5, lines one cell wide). Road edges are the
-synthetic world's rule too: the inner one-cell ring of the drivable area.
+sample and rasterised with the synthetic world's own ground-truth rule (`synth.roads.region_cells` /
+`line_cells` / `inner_ring`: NumPy only, exact at cell centres, so the masks do not depend on the
+OpenCV version; docs/synthetic-world.md, "The cell rule"). Each drivable polygon (exterior and holes
+together) covers the cells whose diamond it meets, polygons are united; a divider covers the cells
+its polyline meets, one cell wide. Road edges are the synthetic world's rule too: the inner one-cell
+ring of the drivable area (cells beyond the grid count as road).
 
 We do not use `get_map_mask`: it rounds vertices to whole pixels (a half-cell shift against our
 convention), flips rows, and its line path iterates MultiLineStrings, which shapely 2 forbids.
@@ -13,11 +16,10 @@ convention), flips rows, and its line path iterates MultiLineStrings, which shap
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from gaussianbev.runtime.bev_grid import BevGrid
-from gaussianbev.synth.roads import draw_lines, fill_polys
+from gaussianbev.synth.roads import inner_ring, line_cells, region_cells
 
 from .tables import yaw_of
 
@@ -26,12 +28,13 @@ PATCH_MARGIN = 2.0  # metres of geometry kept beyond the grid, so clipping never
 
 
 def road_edges(drivable: np.ndarray) -> np.ndarray:
-    """The inner one-cell ring of a drivable mask (erosion treats outside the grid as road).
+    """The inner one-cell ring of a drivable mask (uint8 0/1): its cells with a 4-neighbour inside the
+    grid that is not drivable (outside the grid counts as road).
 
-    Same rule as `synth.roads.lane_boundary_mask`, so nuScenes and synthetic lane boundaries mean
-    the same thing.
+    Same rule as `synth.roads.map_layers` (`inner_ring`), so nuScenes and synthetic lane boundaries
+    mean the same thing.
     """
-    return cv2.subtract(drivable, cv2.erode(drivable, cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))))
+    return inner_ring(np.asarray(drivable) > 0).astype(np.uint8)
 
 
 def lane_boundary_mask(drivable: np.ndarray, dividers: np.ndarray, with_road_edges: bool = True) -> np.ndarray:
@@ -104,20 +107,19 @@ class MapLayers:
     def rasterize(self, ego_pose: np.ndarray, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
         """(drivable, dividers) uint8 masks (255 = set) on `grid` in the ego frame of `ego_pose` (4x4 ego->global)."""
         patch, affine = self._patch(ego_pose, grid)
-        drivable = np.zeros(grid.shape, np.uint8)
+        drivable = np.zeros(grid.shape, bool)
         if self._poly_tree is not None:
             for i in self._poly_tree.query(patch, predicate="intersects"):
                 for part in _parts(self.polygons[i].intersection(patch), "Polygon"):
-                    # Per polygon: exterior filled, its own holes cleared, then OR (another polygon may cover a hole).
-                    m = fill_polys(np.zeros(grid.shape, np.uint8), grid, [self._to_ego(part.exterior.coords, affine)])
-                    holes = [self._to_ego(h.coords, affine) for h in part.interiors]
-                    if holes:
-                        fill_polys(m, grid, holes, value=0)
-                    cv2.max(drivable, m, dst=drivable)
-        dividers = np.zeros(grid.shape, np.uint8)
+                    # Per polygon: exterior and its own holes together (even-odd), then OR (another
+                    # polygon may cover a hole).
+                    rings = [self._to_ego(part.exterior.coords, affine)]
+                    rings += [self._to_ego(h.coords, affine) for h in part.interiors]
+                    drivable |= region_cells(grid, rings)
+        dividers = np.zeros(grid.shape, bool)
         if self._line_tree is not None:
             segs = []
             for i in self._line_tree.query(patch, predicate="intersects"):
                 segs.extend(self._to_ego(p.coords, affine) for p in _parts(self.lines[i].intersection(patch), "LineString"))
-            draw_lines(dividers, grid, [s for s in segs if len(s) >= 2], grid.resolution)
-        return drivable, dividers
+            dividers = line_cells(grid, [s for s in segs if len(s) >= 2])
+        return drivable.astype(np.uint8) * 255, dividers.astype(np.uint8) * 255
