@@ -8,10 +8,9 @@ Any metric raster here is described by a `BevGrid` (row 0 = +x, column 0 = +y).
 Two rasterisers, on purpose:
 
 - `fill_polys` / `draw_lines`: fixed-point cv2 drawing (anti-aliased for the camera textures,
-  ground.py). Their exact pixels depend on the OpenCV version; they only paint images (and
-  nuscenes.map_layers, which calls them itself).
+  ground.py). Their exact pixels depend on the OpenCV version; they only paint images.
 - `polygon_cells` / `region_cells` / `line_cells` / `inner_ring`: NumPy only, an exact rule at cell centres. The
-  ground truth and the world layout (where objects may stand) use these, so neither depends on
+  ground truth (here and in nuscenes.map_layers) and the world layout (where objects may stand) use these, so neither depends on
   OpenCV. The rule, in cell units (cell (i, j) centred at (u, v) = (j + 0.5, i + 0.5)): the cell's
   *diamond* is the closed square with corners at the midpoints of its sides,
   {p : |p_u - u| + |p_v - v| <= 1/2}. A cell is covered by a polygon iff the closed polygon meets
