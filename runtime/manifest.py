@@ -10,6 +10,7 @@ Pure Python (json + hashlib): `gbev export` writes it, `Pipeline` reads it.
 from __future__ import annotations
 
 import hashlib
+import math
 import inspect
 import json
 import os
@@ -134,6 +135,21 @@ class Manifest:
     quantization: dict = field(default_factory=dict)  # method, calibration set, validation IoU (gbev quantize)
     format: str = MANIFEST_FORMAT
 
+    def unusable(self) -> str | None:
+        """Why parsed values cannot describe a model (NaN, non-positive sizes, wrong lengths), or None."""
+        inp = self.input
+        if len(inp.mean) != 3 or len(inp.std) != 3:
+            return f"input mean and std must have 3 values each, got {len(inp.mean)} and {len(inp.std)}"
+        values = [*inp.mean, *inp.std, inp.crop_x, inp.crop_y, *self.rasterizer.values()]
+        if not all(math.isfinite(v) for v in values):
+            return "input mean/std/crop and rasterizer constants must be finite numbers"
+        sizes = {"input.height": inp.height, "input.width": inp.width, "embed_dim": self.embed_dim,
+                 "feature_hw[0]": self.feature_hw[0], "feature_hw[1]": self.feature_hw[1]}
+        for name, v in sizes.items():
+            if v < 1:
+                return f"{name} must be a positive integer, got {v}"
+        return None
+
     def graph_precision(self, graph: str) -> str:
         """The numerics of one graph: "float32" unless the manifest records otherwise."""
         return str(self.precision.get(graph, PRECISION_FLOAT))
@@ -180,6 +196,12 @@ class Manifest:
         missing = [k for k in _REQUIRED if k not in d]
         if missing:
             raise ModelDirError(f"{path}: manifest lacks key '{missing[0]}'")
+        for key in ("input", "bev_grid", "rasterizer", "versions", "files", "config", "graphs"):
+            if not isinstance(d[key], dict):
+                raise ModelDirError(f"{path}: {key} must be an object, got {type(d[key]).__name__}")
+        for key in ("parity", "model_card", "precision", "quantization"):
+            if not isinstance(d.get(key, {}), dict):
+                raise ModelDirError(f"{path}: {key} must be an object, got {type(d[key]).__name__}")
         try:
             m = cls(
                 input=InputSpec.from_dict(d["input"]),
@@ -198,8 +220,12 @@ class Manifest:
                 precision={str(k): str(v) for k, v in dict(d.get("precision", {})).items()},
                 quantization=dict(d.get("quantization", {})),
             )
-        except (KeyError, TypeError, ValueError, IndexError) as e:
-            raise ModelDirError(f"{path}: malformed manifest ({type(e).__name__}: {e})") from None
+        except (KeyError, TypeError, ValueError, IndexError, OverflowError, AttributeError) as e:
+            text = (str(e).splitlines() or [""])[0][:200]
+            raise ModelDirError(f"{path}: malformed manifest ({type(e).__name__}: {text})") from None
+        bad = m.unusable()
+        if bad:
+            raise ModelDirError(f"{path}: {bad}")
         if m.num_gaussians_per_camera != d["num_gaussians_per_camera"]:
             raise ModelDirError(f"{path}: num_gaussians_per_camera does not match feature_hw {list(m.feature_hw)}")
         if m.classes != CLASSES:
@@ -222,12 +248,13 @@ class Manifest:
             "head": (HEAD_FILE, HEAD_INPUTS, HEAD_OUTPUTS),
         }
         for name in m.files:
-            if Path(name).name != name or name in (".", "..", MANIFEST_NAME):
+            if Path(name).name != name or name in (".", "..", MANIFEST_NAME) or not name.isprintable():
                 raise ModelDirError(f"{path}: 'files' entry {name!r} is not a plain file name of the model directory")
         for name, (file, inputs, outputs) in expected.items():
             g = m.graphs.get(name)
-            if not isinstance(g, dict) or g.get("file") != file or tuple(g.get("inputs", ())) != inputs \
-                    or tuple(g.get("outputs", ())) != outputs:
+            if not isinstance(g, dict) or g.get("file") != file or not isinstance(g.get("inputs"), list) \
+                    or not isinstance(g.get("outputs"), list) or tuple(g["inputs"]) != inputs \
+                    or tuple(g["outputs"]) != outputs:
                 raise ModelDirError(f"{path}: graph '{name}' interface differs from {file} {list(inputs)} -> {list(outputs)}")
             if file not in m.files:
                 raise ModelDirError(f"{path}: 'files' has no sha256 for {file}")

@@ -7,8 +7,7 @@ bare ValueError, or a numpy RuntimeWarning. Inputs: random JSON values, non-JSON
 NaN/Infinity literals (Python's json reads them), huge numbers, nested lists of wrong shapes, wrong
 types for every field, missing and extra keys, and valid documents with one to three fields mutated.
 
-Manifest bugs found here are not fixed in this change (runtime/manifest.py has another owner): their
-tests are `xfail(strict=True)` and name the bug, so they fail loudly (XPASS) once it is fixed.
+Every bug these found has a plain regression test with its minimal example.
 """
 
 from __future__ import annotations
@@ -522,10 +521,10 @@ def test_manifest_round_trip(tmp_path):
     assert again == m
 
 
-# The manifest bugs (runtime/manifest.py, not fixed here), each as the minimal mutation of the shipped
-# manifest that shows it. `Manifest.from_dict` converts fields with int()/float()/.items() inside a
-# try that catches KeyError/TypeError/ValueError/IndexError only, checks `graphs` outside it, and never
-# checks ranges; `read_json` (runtime/fileio.py) lets ValueError/RecursionError of json.loads through.
+# The manifest bugs these found (now fixed in runtime/manifest.py), each as the minimal mutation of the
+# shipped manifest that showed it: conversions that raised OverflowError / AttributeError outside the
+# caught types, `graphs` checked outside the try, no range checks (NaN, non-positive sizes, short
+# mean/std), a file name with a newline printed raw.
 
 def _set(path: tuple, value):
     def edit(doc):
@@ -548,8 +547,6 @@ MANIFEST_TRACEBACKS = [
 ]
 
 
-@pytest.mark.xfail(reason="runtime/manifest.py: Manifest.from_dict lets this through as a traceback (see the id)",
-                   raises=(OverflowError, AttributeError, TypeError), strict=True)
 @pytest.mark.parametrize("edit", MANIFEST_TRACEBACKS)
 def test_manifest_field_regressions(tmp_path, edit):
     _manifest_outcome(_write_model_dir(tmp_path / "model", edit(copy.deepcopy(SHIPPED_MANIFEST)), graphs=False))
@@ -571,8 +568,6 @@ def test_manifest_bev_grid_regressions(tmp_path, edit):
         Manifest.from_dict(edit(copy.deepcopy(SHIPPED_MANIFEST)), tmp_path / "manifest.json")
 
 
-@pytest.mark.xfail(reason="runtime/manifest.py read_manifest: a 'files' name with a newline is printed raw in "
-                          "'listed in manifest.json but missing', a two-line message", raises=AssertionError, strict=True)
 def test_manifest_file_name_with_newline(tmp_path):
     root = tmp_path / "model"
     doc = _stand_in_manifest(root)
@@ -590,9 +585,6 @@ MANIFEST_WRONGLY_ACCEPTED = [
 ]
 
 
-@pytest.mark.xfail(reason="runtime/manifest.py: Manifest.from_dict checks no sign, NaN, mean/std length or "
-                          "empty BeV grid, so it accepts an unusable manifest",
-                   raises=AssertionError, strict=True)
 @pytest.mark.parametrize("edit", MANIFEST_WRONGLY_ACCEPTED)
 def test_manifest_wrongly_accepted(tmp_path, edit):
     m = _manifest_outcome(_write_model_dir(tmp_path / "model", edit(copy.deepcopy(SHIPPED_MANIFEST)), graphs=False))
@@ -600,9 +592,6 @@ def test_manifest_wrongly_accepted(tmp_path, edit):
         _check_valid_manifest(m)
 
 
-@pytest.mark.xfail(reason="runtime/manifest.py: random field values give OverflowError / AttributeError / "
-                          "TypeError tracebacks (test_manifest_field_regressions lists them)",
-                   raises=(OverflowError, AttributeError, TypeError, ValueError, RecursionError), strict=True)
 @PROPERTY
 @given(doc=mutated(SHIPPED_MANIFEST))
 @example(doc=_set(("rasterizer",), [])(copy.deepcopy(SHIPPED_MANIFEST)))
@@ -610,8 +599,6 @@ def test_mutated_manifests_give_manifest_or_model_dir_error(tmp_path, doc):
     _manifest_outcome(_write_model_dir(tmp_path / "model", doc, graphs=False))
 
 
-@pytest.mark.xfail(reason="runtime/manifest.py: accepts NaN constants, non-positive sizes, short mean/std and "
-                          "0-cell grids (test_manifest_wrongly_accepted lists them)", raises=AssertionError, strict=True)
 @PROPERTY
 @given(doc=mutated(SHIPPED_MANIFEST))
 @example(doc=_set(("rasterizer", "ALPHA_MAX"), float("nan"))(copy.deepcopy(SHIPPED_MANIFEST)))
