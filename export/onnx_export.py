@@ -37,8 +37,18 @@ from gaussianbev.config import ModelConfig
 from gaussianbev.generator import GeneratorExport
 from gaussianbev.runtime.errors import UserError
 from gaussianbev.runtime.manifest import (
-    GENERATOR_FILE, GENERATOR_INPUTS, GENERATOR_OUTPUTS, HEAD_FILE, HEAD_INPUTS, HEAD_OUTPUTS, MANIFEST_NAME, InputSpec, Manifest,
-    rasterizer_constants, read_manifest, write_manifest,
+    GENERATOR_FILE,
+    GENERATOR_INPUTS,
+    GENERATOR_OUTPUTS,
+    HEAD_FILE,
+    HEAD_INPUTS,
+    HEAD_OUTPUTS,
+    MANIFEST_NAME,
+    InputSpec,
+    Manifest,
+    rasterizer_constants,
+    read_manifest,
+    write_manifest,
 )
 from gaussianbev.runtime.staging import staging_dir
 

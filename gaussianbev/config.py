@@ -43,7 +43,7 @@ class ModelConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
+    def from_dict(cls, d: dict) -> ModelConfig:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
@@ -55,7 +55,7 @@ class ModelConfig:
             d["classes"] = tuple(d["classes"])
         return cls(**d)
 
-    def with_(self, **kw) -> "ModelConfig":
+    def with_(self, **kw) -> ModelConfig:
         return replace(self, **kw)
 
 

@@ -13,7 +13,6 @@ pictures) evaluates it through `BevGrid.pixel_map`, so they all round alike.
 from __future__ import annotations
 
 import math
-
 from dataclasses import asdict, dataclass
 from typing import NamedTuple
 
@@ -100,7 +99,7 @@ class BevGrid:
         return BevGrid(self.x_max - rows.stop * res, self.x_max - rows.start * res,
                        self.y_max - cols.stop * res, self.y_max - cols.start * res, res)
 
-    def crop_of(self, other: "BevGrid") -> tuple[slice, slice] | None:
+    def crop_of(self, other: BevGrid) -> tuple[slice, slice] | None:
         """Rows/columns of `other` (a finer or equal grid) that this grid covers, when it is an exact crop."""
         if abs(other.resolution - self.resolution) > 1e-9:
             return None
@@ -117,14 +116,14 @@ class BevGrid:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "BevGrid":
+    def from_dict(cls, d: dict) -> BevGrid:
         return cls(**{k: float(d[k]) for k in ("x_min", "x_max", "y_min", "y_max", "resolution")})
 
     def as_array(self) -> np.ndarray:
         return np.array([self.x_min, self.x_max, self.y_min, self.y_max, self.resolution], dtype=np.float64)
 
     @classmethod
-    def from_array(cls, a: np.ndarray) -> "BevGrid":
+    def from_array(cls, a: np.ndarray) -> BevGrid:
         a = [float(v) for v in np.asarray(a).ravel()]
         return cls(*a)
 

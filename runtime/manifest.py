@@ -10,9 +10,9 @@ Pure Python (json + hashlib): `gbev export` writes it, `Pipeline` reads it.
 from __future__ import annotations
 
 import hashlib
-import math
 import inspect
 import json
+import math
 import os
 import re
 from dataclasses import dataclass, field

@@ -22,11 +22,11 @@ from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
+
+from gaussianbev.config import ModelConfig
 from gaussianbev.export.onnx_export import sample_inputs
 from gaussianbev.runtime.manifest import read_manifest
 from gaussianbev.runtime.ort_session import SessionConfig, session_options
-
-from gaussianbev.config import ModelConfig
 
 
 def profile(path: Path, arrays: tuple[np.ndarray, ...], threads: int, runs: int, prefix: str) -> list[dict]:
@@ -63,6 +63,7 @@ def torch_times(ckpt: Path, threads: int, runs: int, inputs, bev: np.ndarray) ->
     import time
 
     import torch
+
     from gaussianbev.export.bench_torch import TorchEager
 
     model = TorchEager(ckpt, threads).model

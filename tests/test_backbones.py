@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import pytest
-torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
-from gaussianbev.runtime.errors import UserError
 
+torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 from gaussianbev.backbones import BACKBONES, build_backbone, load_backbone_weights
 from gaussianbev.efficientnet import StochasticDepth
 from gaussianbev.neck import SimpleBevNeck
+from gaussianbev.runtime.errors import UserError
 
 # torchvision's published parameter counts (the `num_params` of each ImageNet weights entry).
 TORCHVISION_PARAMS = {

@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from gaussianbev.runtime.options import default_model_dir
 from gaussianbev.cli.main import app
 from gaussianbev.runtime.manifest import read_manifest
+from gaussianbev.runtime.options import default_model_dir
 
 runner = CliRunner()
 MODEL = default_model_dir()

@@ -7,8 +7,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 onnx = pytest.importorskip("onnx", reason="needs onnx (the train extra)")
 import onnxruntime as ort
+
 torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 
 from gaussianbev.checkpoint import CHECKPOINT_FORMAT, save_checkpoint

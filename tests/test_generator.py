@@ -6,9 +6,8 @@ import math
 
 import numpy as np
 import pytest
-torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
-from gaussianbev.runtime import geometry as geo
 
+torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 from gaussianbev.config import get_preset
 from gaussianbev.generator import (
     GaussianGenerator,
@@ -24,6 +23,7 @@ from gaussianbev.quaternion import (
     quat_rotate,
     quat_to_matrix,
 )
+from gaussianbev.runtime import geometry as geo
 
 D = torch.float64
 

@@ -3,6 +3,7 @@
 import math
 
 import pytest
+
 torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 
 from gaussianbev.losses import (
@@ -20,7 +21,9 @@ def test_bce_pos_weight_and_ignored_pixels():
     logits = torch.tensor([[[[0.0, 2.0], [-1.0, 5.0]]]])
     target = torch.tensor([[[[1.0, 0.0], [1.0, 0.0]]]])
     valid = torch.tensor([[[[1.0, 1.0], [1.0, 0.0]]]])  # the last pixel is ignored
-    sp = lambda x: math.log1p(math.exp(x))
+    def sp(x):
+        return math.log1p(math.exp(x))
+
     expect = (POS_WEIGHT * sp(-0.0) + sp(2.0) + POS_WEIGHT * sp(1.0)) / 3
     assert bce_loss(logits, target, valid).item() == pytest.approx(expect, rel=1e-6)
     # changing the ignored pixel changes nothing

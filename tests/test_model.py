@@ -5,16 +5,16 @@ from __future__ import annotations
 import math
 
 import pytest
-torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
-from gaussianbev.runtime import geometry as geo
-from gaussianbev.runtime.bev_grid import BevGrid
-from gaussianbev.runtime.errors import UserError
 
+torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 from gaussianbev.bev_head import BevEncode, BevHead
 from gaussianbev.checkpoint import load_checkpoint, save_checkpoint
 from gaussianbev.config import get_preset
 from gaussianbev.model import GaussianBeV, build_model
 from gaussianbev.rasterizer import rasterize_bev
+from gaussianbev.runtime import geometry as geo
+from gaussianbev.runtime.bev_grid import BevGrid
+from gaussianbev.runtime.errors import UserError
 
 GRID = BevGrid(-8.0, 8.0, -8.0, 8.0, 0.5)  # 32 x 32
 H, W = 32, 64

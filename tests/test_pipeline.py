@@ -3,12 +3,11 @@ model-directory checks, ORT session options and the decode prefetcher."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import shutil
 import threading
 import time
-
-import importlib.util
 
 import numpy as np
 import pytest
@@ -19,7 +18,10 @@ from gaussianbev.rasterizer import rasterize_bev  # noqa: E402
 from gaussianbev.runtime.errors import UserError  # noqa: E402
 from gaussianbev.runtime.manifest import read_manifest  # noqa: E402
 from gaussianbev.runtime.ort_session import (  # noqa: E402
-    ProviderError, SessionConfig, resolve_providers, session_options,
+    ProviderError,
+    SessionConfig,
+    resolve_providers,
+    session_options,
 )
 from gaussianbev.runtime.pipeline import STAGES, Pipeline  # noqa: E402
 from gaussianbev.runtime.prefetch import prefetch  # noqa: E402

@@ -6,11 +6,11 @@ import math
 
 import numpy as np
 import pytest
+
 torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
+from gaussianbev.rasterizer import rasterize_bev
 from gaussianbev.runtime.bev_grid import BevGrid, ego_to_pixel
 from gaussianbev.runtime.splat.contract import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
-
-from gaussianbev.rasterizer import rasterize_bev
 
 
 def reference_splat(positions, scales, rotations, opacities, features, grid: BevGrid) -> np.ndarray:

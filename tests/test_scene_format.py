@@ -179,7 +179,7 @@ def test_non_finite_k_in_json_text(scene):
     def edit(d):
         d["cameras"][1]["K"][0][0] = float("inf")
 
-    path = _edit_calib(scene, edit)
+    _edit_calib(scene, edit)
     with pytest.raises(SceneFormatError, match="camera CAM_1 K contains non-finite values"):
         SceneDir(scene)
 

@@ -9,14 +9,14 @@ import sys
 
 import numpy as np
 import pytest
+
 torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
+from gaussianbev.rasterizer import rasterize_bev
 from gaussianbev.runtime.bev_grid import BevGrid
 from gaussianbev.runtime.errors import UserError, install_hint
-from gaussianbev.runtime.splat.workload import benchmark, bound_seconds, canonical_workload, matmul_rate
 from gaussianbev.runtime.splat import get_splatter
 from gaussianbev.runtime.splat.numpy_backend import splat_bev
-
-from gaussianbev.rasterizer import rasterize_bev
+from gaussianbev.runtime.splat.workload import benchmark, bound_seconds, canonical_workload, matmul_rate
 
 HAS_NUMBA = importlib.util.find_spec("numba") is not None
 needs_numba = pytest.mark.skipif(not HAS_NUMBA, reason="numba not installed (gaussianbev[fast])")

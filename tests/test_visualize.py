@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from gaussianbev.runtime.bev_grid import CLASSES, BevGrid
 from gaussianbev.runtime.visualize import (
     BACKGROUND,

@@ -32,7 +32,6 @@ import numpy as np
 
 from ..bev_grid import BevGrid
 
-
 LOWPASS = 0.3  # px^2 added to the 2D covariance diagonal (3DGS anti-aliasing low-pass)
 EIG_FLOOR = 0.1  # floor under the eigenvalue discriminant, as in 3DGS
 RADIUS_SIGMAS = 3.0  # radius = ceil(3 sqrt(lambda_max))

@@ -41,9 +41,27 @@ if not numba.config.CACHE_DIR:  # numba was imported before this module, without
     numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]  # it reads the setting lazily, per function
 
 from ..bev_grid import BevGrid, ego_to_pixel
-from .contract import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, EXP_LO, LOWPASS, RADIUS_SIGMAS, T_MIN
-from .contract import COL_CON_A, COL_CON_B, COL_CON_C, COL_OPACITY, COL_POWER_FLOOR, COL_RADIUS, COL_U, COL_V
-from .contract import RECORD_COLS, SplatStats, as_inputs, output_buffer
+from .contract import (
+    ALPHA_MAX,
+    ALPHA_MIN,
+    COL_CON_A,
+    COL_CON_B,
+    COL_CON_C,
+    COL_OPACITY,
+    COL_POWER_FLOOR,
+    COL_RADIUS,
+    COL_U,
+    COL_V,
+    EIG_FLOOR,
+    EXP_LO,
+    LOWPASS,
+    RADIUS_SIGMAS,
+    RECORD_COLS,
+    T_MIN,
+    SplatStats,
+    as_inputs,
+    output_buffer,
+)
 
 TILE = 16  # tile side in cells; a tile row is one vector of LANES cells
 LANES = TILE

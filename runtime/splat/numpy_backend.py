@@ -27,9 +27,27 @@ from functools import lru_cache
 import numpy as np
 
 from ..bev_grid import BevGrid, ego_to_pixel
-from .contract import (ALPHA_MAX, ALPHA_MIN, COL_CON_A, COL_CON_B, COL_CON_C, COL_OPACITY, COL_POWER_FLOOR,
-                       COL_RADIUS, COL_U, COL_V, EIG_FLOOR, EXP_LO, LOWPASS, RADIUS_SIGMAS, RECORD_COLS,
-                       T_MIN, SplatStats, as_inputs, output_buffer)
+from .contract import (
+    ALPHA_MAX,
+    ALPHA_MIN,
+    COL_CON_A,
+    COL_CON_B,
+    COL_CON_C,
+    COL_OPACITY,
+    COL_POWER_FLOOR,
+    COL_RADIUS,
+    COL_U,
+    COL_V,
+    EIG_FLOOR,
+    EXP_LO,
+    LOWPASS,
+    RADIUS_SIGMAS,
+    RECORD_COLS,
+    T_MIN,
+    SplatStats,
+    as_inputs,
+    output_buffer,
+)
 
 TILE = 8
 CHUNK_ELEMS = 1 << 18  # (pixel, candidate) pairs per chunk: keeps the temporaries in cache
