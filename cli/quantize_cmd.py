@@ -32,8 +32,9 @@ def quantize(
     keep_float: Annotated[str | None, typer.Option("--keep-float", help="Comma-separated node groups left float, "
                                                    "e.g. generator.out,generator.decode,head.out "
                                                    f"{_DEFAULTS_NOTE}; 'none' for none.")] = None,
-    op_types: Annotated[str | None, typer.Option("--op-types", help="Only quantize these op types (e.g. Conv; "
-                                                 "default: all ONNX Runtime quantizes).")] = None,
+    op_types: Annotated[str | None, typer.Option("--op-types", help="Only quantize these op types: Conv for both "
+                                                 "graphs, head.Conv for one; 'all' for every op type ONNX Runtime "
+                                                 f"quantizes {_DEFAULTS_NOTE}.")] = None,
     val_data: Annotated[Path | None, typer.Option("--val-data", help="Scene dirs with ground truth, never used for "
                                                   "calibration: IoU of float vs quantized goes into the "
                                                   "manifest.")] = None,
@@ -44,6 +45,8 @@ def quantize(
     splat: Annotated[str, typer.Option("--splat", help=f"Splatter backend: {', '.join(CHOICES['splat'])}.")] = DEFAULTS["splat"],
     list_groups: Annotated[bool, typer.Option("--list-groups", help="Print the node groups of --model's graphs "
                                               "and exit.")] = False,
+    compact: Annotated[bool, typer.Option("--compact", help="Smaller files: drop the exporter's per-node debug "
+                                          "metadata and shorten internal tensor names (same numbers).")] = False,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing --out.")] = False,
 ) -> None:
     """INT8 static quantization (ONNX Runtime QDQ, per-channel weights) calibrated on real frames."""
@@ -72,8 +75,9 @@ def quantize(
         raise ParameterError("val_frames", f"{{name}} must be >= 1, got {val_frames}")
     with console.status("quantizing") as status:
         rep = qz.quantize_model(model, calib_data, out, frames=frames, graphs=qz.parse_graphs(graphs), method=method,
-                                keep_float=keep, op_types=qz.parse_list(op_types) or None, val_data=val_data,
-                                val_frames=val_frames, threads=threads, splat=splat, force=force,
+                                keep_float=keep, op_types=None if op_types is None else
+                                (() if op_types.strip().lower() == "all" else qz.parse_list(op_types)), val_data=val_data,
+                                val_frames=val_frames, threads=threads, splat=splat, force=force, compact=compact,
                                 log=lambda s: status.update(s))
     for line in qz.describe(rep):
         console.print(line, highlight=False)

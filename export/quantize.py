@@ -27,10 +27,14 @@ A selector matches a group and everything under it (`generator.backbone` = every
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib.util
+import io
 import json
+import logging
 import os
+import re
 import shutil
 import tempfile
 import time
@@ -41,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from gaussianbev.runtime.errors import ParameterError, UserError, install_hint
+from gaussianbev.runtime.fileio import dir_mode
 from gaussianbev.runtime.manifest import (
     GENERATOR_FILE,
     HEAD_FILE,
@@ -64,6 +69,11 @@ INSTALL_HINT = install_hint("quantize")
 DEFAULT_GRAPHS = ("generator", "head")
 DEFAULT_METHOD = "minmax"
 DEFAULT_KEEP_FLOAT = ("generator.out", "generator.decode", "head.out")
+# Op types to quantize, `<graph>.<op>` for one graph or `<op>` for both; a graph none names quantizes
+# every op type ONNX Runtime can. The BeV head: Conv only (its Add / InstanceNormalization / Resize in
+# QDQ cost more than they gain); the generator: all (Conv alone is slower than float: SiLU and
+# squeeze-excitation between INT8 convs need their own Q/DQ pairs).
+DEFAULT_OP_TYPES = ("head.Conv",)
 DEFAULT_FRAMES = 16
 
 
@@ -176,12 +186,14 @@ class Calibration:
     bev: list[np.ndarray]
     images_sha256: str
     seconds: float
+    scene_meta: dict = field(default_factory=dict)  # the first scene dir's calib.json `meta` (its generator, seed)
 
     def record(self) -> dict:
         names = "\n".join(self.frame_names) + "\n"
         return {"data": self.data, "frames": len(self.frame_names),
                 "frame_list_sha256": hashlib.sha256(names.encode()).hexdigest(),
                 "images_sha256": self.images_sha256, "first_frames": self.frame_names[:3],
+                **({"scene_meta": self.scene_meta} if self.scene_meta else {}),
                 "generator_inputs": "Pipeline.preprocess of each frame (the runtime's resize/crop/normalise)",
                 "head_inputs": "the float generator's gaussians splatted by the runtime's splatter"}
 
@@ -237,7 +249,16 @@ def collect_calibration(pipe, data, frames: int | None, need_bev: bool = True,
             bevs.append(bev[None].astype(np.float32))
         names.append(name)
         log(f"calibration frame {j + 1}/{len(indices)}: {name}")
-    return Calibration(str(path), names, feeds, bevs, h.hexdigest(), time.perf_counter() - t0)
+    meta = src.calib(indices[0]).meta
+    scene_meta = {k: meta[k] for k in ("generator", "version", "seed") if k in meta} if isinstance(meta, dict) else {}
+    return Calibration(str(path), names, feeds, bevs, h.hexdigest(), time.perf_counter() - t0, scene_meta)
+
+
+def per_camera(feeds: list[dict[str, np.ndarray]]) -> list[dict[str, np.ndarray]]:
+    """Generator feeds one camera at a time: the same values reach every tensor (the generator treats the
+    cameras as a batch; nothing mixes them), at 1/N of the calibrator's memory (the paper preset's
+    activations are GBs per 6-camera frame)."""
+    return [{k: v[i:i + 1] for k, v in f.items()} for f in feeds for i in range(f["images"].shape[0])]
 
 
 class _Reader:
@@ -275,6 +296,25 @@ class GraphQuantization:
                 "quantized_ops": dict(sorted(self.quantized_ops.items())), "seconds": round(self.seconds, 2)}
 
 
+def graph_op_types(op_types: Sequence[str] | None, graph: str) -> list[str] | None:
+    """The op types of `op_types` (`Conv` for every graph, `head.Conv` for one) that apply to `graph`,
+    or None (every op type ONNX Runtime quantizes) when none does."""
+    mine = []
+    for t in op_types or ():
+        g, _, op = t.rpartition(".")
+        if not g or g == graph:
+            mine.append(op)
+    return mine or None
+
+
+def check_op_types(op_types: Sequence[str] | None) -> None:
+    for t in op_types or ():
+        g, _, op = t.rpartition(".")
+        if (g and g not in GRAPHS) or not re.fullmatch(r"[A-Z][A-Za-z0-9]*", op):
+            raise ParameterError("op_types", f"{{name}} {t!r}: an ONNX op type (Conv), or <graph>.<op type> "
+                                             f"for one graph ({', '.join(GRAPHS)})")
+
+
 def _calib_method(method: str):
     from onnxruntime.quantization import CalibrationMethod
 
@@ -282,10 +322,98 @@ def _calib_method(method: str):
             "percentile": CalibrationMethod.Percentile}[method]
 
 
-# Calibrator options, fixed so a manifest's method name means one thing (ORT's defaults, written out).
-CALIB_OPTIONS = {"percentile": {"CalibPercentile": 99.999, "CalibNumBins": 2048},
-                 "entropy": {"CalibNumBins": 128, "CalibNumQuantizedBins": 128}, "minmax": {}}
+# Calibrator options (ORT's `create_calibrator` names), fixed so a manifest's method name means one thing.
+# Percentile: ORT's defaults. Entropy: 2048 histogram bins searched for the 128-bin quantized
+# distribution closest in KL divergence (TensorRT's setting); ORT's default of 128 bins for both leaves
+# one candidate threshold, the full range (measured: the same IoU to the last pixel as minmax), and
+# quantize_static passes no bin counts through, so they are set on the calibrator (_CalibratorOptions).
+# MinMax: not CalibMaxIntermediateOutputs (ORT 1.32 drops the collected outputs when it is reached).
+CALIB_OPTIONS = {"percentile": {"num_bins": 2048, "percentile": 99.999},
+                 "entropy": {"num_bins": 2048, "num_quantized_bins": 128},
+                 "minmax": {}}
 ACTIVATION_TYPE, WEIGHT_TYPE = "QUInt8", "QInt8"  # u8s8: VNNI / AMX-INT8 kernels of MLAS (no saturation here)
+
+
+class _NarrowRangeHistograms:
+    """ONNX Runtime 1.32's percentile collector raises numpy's "Too many bins for data range" on a tensor
+    whose values span fewer float32 steps than it has bins (measured: the generator's quaternion norms,
+    all 1 +- 2e-7, in its decoding tail). While active, such a tensor is retried with one 0 appended:
+    its histogram then spans [0, max], which leaves the symmetric percentile threshold (~max) as it was."""
+
+    def __enter__(self):
+        from onnxruntime.quantization import calibrate
+
+        self.cls = getattr(calibrate, "HistogramCollector", None)
+        self.orig = getattr(self.cls, "collect_absolute_value", None)
+        if self.orig is None:
+            return self
+        orig = self.orig
+
+        def collect_absolute_value(collector, name_to_arr):
+            for k, v in name_to_arr.items():
+                try:
+                    orig(collector, {k: v})
+                except ValueError:
+                    arrs = v if isinstance(v, list) else [v]
+                    orig(collector, {k: np.concatenate([np.asarray(a).ravel() for a in arrs]
+                                                       + [np.zeros(1, np.asarray(arrs[0]).dtype)])})
+
+        self.cls.collect_absolute_value = collect_absolute_value
+        return self
+
+    def __exit__(self, *exc):
+        if self.orig is not None:
+            self.cls.collect_absolute_value = self.orig
+        return False
+
+
+class _CalibratorOptions:
+    """`quantize_static` passes no histogram bin counts to its calibrator (ORT 1.32): while active, ONNX
+    Runtime's `create_calibrator` gets `options` (CALIB_OPTIONS of the method) added to its extra_options.
+    (Feeding the histogram calibrators one feed at a time to bound their memory does not work: their
+    histogram merging explodes when a later feed widens a range by orders of magnitude. They keep every
+    tensor of every feed: fine for the tiny preset, GBs per frame for the paper preset, where MinMax, which
+    reduces each tensor to its min and max inside the calibration graph, is the practical method.)"""
+
+    def __init__(self, options: dict | None = None):
+        self.options = dict(options or {})
+
+    def __enter__(self):
+        import importlib
+
+        # the module (onnxruntime.quantization also exports a function named `quantize`)
+        self.mod = importlib.import_module("onnxruntime.quantization.quantize")
+        self.orig = getattr(self.mod, "create_calibrator", None)
+        if self.orig is None or not self.options:
+            self.orig = None
+            return self
+        orig, options = self.orig, self.options
+
+        def create_calibrator(*args, **kwargs):
+            kwargs["extra_options"] = {**(kwargs.get("extra_options") or {}), **options}
+            return orig(*args, **kwargs)
+
+        self.mod.create_calibrator = create_calibrator
+        return self
+
+    def __exit__(self, *exc):
+        if self.orig is not None:
+            self.mod.create_calibrator = self.orig
+        return False
+
+
+@contextlib.contextmanager
+def _quiet_tooling():
+    """ONNX Runtime's quantization tooling prints progress and logs advice on the root logger (e.g. to run
+    its pre-processing, which would rename the nodes the groups address): kept out of the user's terminal."""
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            yield
+    finally:
+        root.setLevel(level)
 
 
 def quantize_graph(src: str | os.PathLike, dst: str | os.PathLike, graph: str, feeds: list[dict[str, np.ndarray]],
@@ -303,13 +431,15 @@ def quantize_graph(src: str | os.PathLike, dst: str | os.PathLike, graph: str, f
     mine = [s for s in keep_float if s.split(".")[0] == graph]
     exclude = select_nodes(groups, mine)
     kwargs = {}
+    op_types = graph_op_types(op_types, graph)
     if op_types:
         kwargs["op_types_to_quantize"] = list(op_types)
-    quantize_static(
-        str(src), str(dst), _Reader(feeds), quant_format=QuantFormat.QDQ, per_channel=True,
-        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, calibrate_method=_calib_method(method),
-        nodes_to_exclude=exclude, extra_options=dict(CALIB_OPTIONS[method]), **kwargs,
-    )
+    with _NarrowRangeHistograms(), _CalibratorOptions(CALIB_OPTIONS[method]), _quiet_tooling():
+        quantize_static(
+            str(src), str(dst), _Reader(feeds), quant_format=QuantFormat.QDQ, per_channel=True,
+            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, calibrate_method=_calib_method(method),
+            nodes_to_exclude=exclude, **kwargs,
+        )
     q = onnx.load(str(dst), load_external_data=False)
     consumers: dict[str, list[str]] = {}
     for n in q.graph.node:
@@ -320,8 +450,40 @@ def quantize_graph(src: str | os.PathLike, dst: str | os.PathLike, graph: str, f
     for n in q.graph.node:
         if n.op_type not in ("QuantizeLinear", "DequantizeLinear") and n.input and n.input[0] in dq_out:
             ops[n.op_type] = ops.get(n.op_type, 0) + 1
-    return GraphQuantization(graph, method, mine, list(op_types) if op_types else None, len(exclude),
+    return GraphQuantization(graph, method, mine, op_types, len(exclude),
                              len(model.graph.node), ops, time.perf_counter() - t0)
+
+
+def compact_graph(path: str | os.PathLike) -> tuple[int, int]:
+    """Rewrite an ONNX file without the exporter's per-node debug metadata (stack traces, module scopes),
+    without value_info, and with short names for every tensor and node but the graph's inputs and
+    outputs (the interface the runtime feeds by name): the same computation in a smaller file (the
+    shipped INT8 default model must fit the package's size budget). Returns (bytes before, after)."""
+    import onnx
+
+    path = Path(path)
+    before = path.stat().st_size
+    m = onnx.load(str(path))
+    g = m.graph
+    interface = {v.name for v in g.input} | {v.name for v in g.output}
+    names: dict[str, str] = {}
+
+    def short(x: str) -> str:
+        if not x or x in interface:
+            return x
+        return names.setdefault(x, f"t{len(names):x}")
+
+    for j, n in enumerate(g.node):
+        del n.metadata_props[:]
+        n.doc_string = ""
+        n.name = f"n{j:x}"
+        n.input[:] = [short(x) for x in n.input]
+        n.output[:] = [short(x) for x in n.output]
+    for t in g.initializer:
+        t.name = short(t.name)
+    del g.value_info[:]
+    onnx.save(m, str(path))
+    return before, path.stat().st_size
 
 
 # -- the model directory ----------------------------------------------------------------------------
@@ -368,12 +530,14 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
                    method: str = DEFAULT_METHOD, keep_float: Sequence[str] | None = None,
                    op_types: Sequence[str] | None = None, val_data: str | os.PathLike | None = None,
                    val_frames: int | None = None, threads: int | None = None, splat: str = "auto",
-                   force: bool = False, log: Callable[[str], None] = lambda s: None) -> QuantizeReport:
+                   force: bool = False, compact: bool = False,
+                   log: Callable[[str], None] = lambda s: None) -> QuantizeReport:
     """Quantize the float graphs of a model dir into a new model dir `out` (see the module docstring).
 
     keep_float: group selectors left float (None = DEFAULT_KEEP_FLOAT); op_types: the op types to
-    quantize (None = all ONNX Runtime quantizes). With `val_data` (scene dirs with ground truth) the
+    quantize, `Conv` or `head.Conv` (None = DEFAULT_OP_TYPES; () = all ONNX Runtime quantizes). With `val_data` (scene dirs with ground truth) the
     float and the quantized model are both evaluated there and the IoUs go into the manifest.
+    `compact` rewrites the quantized graphs with `compact_graph` (smaller files, same numbers).
     """
     require_quantize_tools()
     import onnx
@@ -387,6 +551,8 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
     if method not in METHODS:
         raise ParameterError("method", f"{{name}} {method!r}: choose from {', '.join(METHODS)}")
     keep = tuple(DEFAULT_KEEP_FLOAT if keep_float is None else keep_float)
+    op_types = tuple(DEFAULT_OP_TYPES if op_types is None else op_types)
+    check_op_types(op_types)
     src = resolve_model_dir(model)
     out = Path(out)
     if out.exists() and not force:
@@ -411,13 +577,16 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    os.chmod(tmp, dir_mode())  # mkdtemp's 0700 would make the renamed model dir private
     try:
         reports = {}
         for g, file in GRAPHS.items():
             if g in graphs:
                 log(f"quantizing {file} ({method}, {len(calib.frame_names)} frames)")
-                feeds = calib.generator_feeds if g == "generator" else [{"bev": b} for b in calib.bev]
+                feeds = per_camera(calib.generator_feeds) if g == "generator" else [{"bev": b} for b in calib.bev]
                 reports[g] = quantize_graph(src / file, tmp / file, g, feeds, method, keep, op_types)
+                if compact:
+                    compact_graph(tmp / file)
             else:
                 shutil.copyfile(src / file, tmp / file)
         m = read_manifest(src)
@@ -428,9 +597,11 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
         m.quantization = {
             "format": QUANTIZE_FORMAT, "tool": "onnxruntime.quantization.quantize_static", "quant_format": "QDQ",
             "per_channel": True, "activation_type": ACTIVATION_TYPE, "weight_type": WEIGHT_TYPE, "method": method,
+            "keep_float": list(keep), "op_types": list(op_types),
             "calibrator_options": CALIB_OPTIONS[method],
             "source_model": {"dir": str(src), "files": dict(manifest.files)},
             "graphs": {g: r.record() for g, r in reports.items()},
+            "compact": bool(compact),
             "calibration": calib.record(),
         }
         write_manifest(tmp, m)
@@ -467,7 +638,10 @@ def validate(float_pipe, quant_pipe, val_data: str | os.PathLike, frames: int | 
     drop = {k: (None if res["float"][k] is None or res["quantized"][k] is None
                 else round(res["float"][k] - res["quantized"][k], 3)) for k in res["float"]}
     names = "\n".join(source.frame_ids[i] for i in idx) + "\n"
+    meta = source.calib(idx[0]).meta if len(idx) else {}
+    scene_meta = {k: meta[k] for k in ("generator", "version", "seed") if k in meta} if isinstance(meta, dict) else {}
     return {"data": str(val_data), "frames": len(idx), "frame_list_sha256": hashlib.sha256(names.encode()).hexdigest(),
+            **({"scene_meta": scene_meta} if scene_meta else {}),
             "threshold": float(quant_pipe.threshold), "min_visibility": 0, "iou_float": res["float"],
             "iou_quantized": res["quantized"], "iou_drop": drop, "compute_ms_p50": ms,
             "note": "compute = end to end minus decode, median over the frames, measured while validating"}

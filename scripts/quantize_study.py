@@ -48,6 +48,9 @@ def configs(groups: dict[str, list[str]]) -> list[dict]:
         {"name": "G -decode -out -se", "graphs": ["generator"], "keep": DECODE + ["generator.se"]},
         {"name": "G -decode -out -silu -se", "graphs": ["generator"], "keep": DECODE + ["generator.silu", "generator.se"]},
         {"name": "G Conv only -decode -out", "graphs": ["generator"], "keep": DECODE, "op_types": ["Conv"]},
+        {"name": "G Conv+SiLU -decode -out", "graphs": ["generator"], "keep": DECODE, "op_types": ["Conv", "Sigmoid", "Mul"]},
+        {"name": "G Conv+SiLU+Add -decode -out", "graphs": ["generator"], "keep": DECODE,
+         "op_types": ["Conv", "Sigmoid", "Mul", "Add"]},
     ]
     c += [{"name": f"G only {b.split('.', 1)[1]}", "graphs": ["generator"], "keep": alone(gen_blocks, b, DECODE)}
           for b in gen_blocks]
@@ -61,7 +64,7 @@ def configs(groups: dict[str, list[str]]) -> list[dict]:
           for b in head_blocks]
     for method in qz.METHODS:
         c.append({"name": f"both default {method}", "graphs": ["generator", "head"], "keep": list(qz.DEFAULT_KEEP_FLOAT),
-                  "method": method})
+                  "method": method, "op_types": list(qz.DEFAULT_OP_TYPES) or None})
     return c
 
 
@@ -120,19 +123,35 @@ def main() -> None:
         want = [w.strip() for w in args.only.split(",")]
         todo = [c for c in todo if any(c["name"] == w or c["name"].startswith(w) for w in want)]
     rows = []
+
+    def save():
+        if args.json:
+            from gaussianbev.runtime.bench import machine_info
+
+            args.json.write_text(json.dumps({"command": sys.argv, "float_iou": float_iou, "rows": rows, "groups": groups,
+                                             "calibration": calib.record(), "threads": args.threads,
+                                             "machine": machine_info(), "seconds": time.perf_counter() - t0},
+                                            indent=1) + "\n")
+
     with tempfile.TemporaryDirectory(prefix="gbev-qstudy-") as tmp:
         for n, c in enumerate(todo):
             d = Path(tmp) / f"m{n}"
             d.mkdir()
             method = c.get("method", qz.DEFAULT_METHOD)
             rec = {}
-            for g, f in qz.GRAPHS.items():
-                if g in c["graphs"]:
-                    feed_list = calib.generator_feeds if g == "generator" else [{"bev": b} for b in calib.bev]
-                    r = qz.quantize_graph(src / f, d / f, g, feed_list, method, c["keep"], c.get("op_types"))
-                    rec[g] = r.record()
-                else:
-                    (d / f).write_bytes((src / f).read_bytes())
+            try:
+                for g, f in qz.GRAPHS.items():
+                    if g in c["graphs"]:
+                        feed_list = qz.per_camera(calib.generator_feeds) if g == "generator" else [{"bev": b} for b in calib.bev]
+                        r = qz.quantize_graph(src / f, d / f, g, feed_list, method, c["keep"], c.get("op_types"))
+                        rec[g] = r.record()
+                    else:
+                        (d / f).write_bytes((src / f).read_bytes())
+            except Exception as e:  # a calibrator that fails on this graph is a result too
+                rows.append({**c, "method": method, "error": f"{type(e).__name__}: {e}"})
+                print(f"{c['name']}: FAILED {type(e).__name__}: {e}", file=sys.stderr, flush=True)
+                save()
+                continue
             m = read_manifest(src)
             m.precision = {g: ("int8" if g in c["graphs"] else "float32") for g in qz.GRAPHS}
             write_manifest(d, m)
@@ -147,25 +166,24 @@ def main() -> None:
                    "times": times, "quantize": rec}
             rows.append(row)
             tm = "; ".join(f"{g} {t['float']['wall_ms']:.1f} -> {t['int8']['wall_ms']:.1f} ms" for g, t in times.items())
+            qs = "+".join(f"{v['seconds']:.0f}" for v in rec.values())
             print(f"{c['name']}: drop veh {row['drop']['vehicle']:.2f} driv {row['drop']['drivable_area']:.2f} "
-                  f"lane {row['drop']['lane_boundary']:.2f}; {tm}", file=sys.stderr, flush=True)
+                  f"lane {row['drop']['lane_boundary']:.2f}; {tm}; quantized in {qs} s", file=sys.stderr, flush=True)
+            save()
     print("| configuration | graph ms float -> int8 (wall, speedup; CPU speedup) | vehicle | drivable | lane | drop (v / d / l) |")
     print("|---|---|---:|---:|---:|---|")
     print(f"| float | - | {float_iou['vehicle']:.2f} | {float_iou['drivable_area']:.2f} | "
           f"{float_iou['lane_boundary']:.2f} | - |")
     for r in rows:
+        if "error" in r:
+            print(f"| {r['name']} ({r['method']}) | failed: {r['error'][:80]} | | | | |")
+            continue
         tm = "; ".join(f"{g} {t['float']['wall_ms']:.1f} -> {t['int8']['wall_ms']:.1f} ({t['speedup_wall']:.2f}x; "
                        f"{t['speedup_cpu']:.2f}x)" for g, t in r["times"].items())
         i, dr = r["iou"], r["drop"]
         print(f"| {r['name']} ({r['method']}) | {tm} | {i['vehicle']:.2f} | {i['drivable_area']:.2f} | "
               f"{i['lane_boundary']:.2f} | {dr['vehicle']:+.2f} / {dr['drivable_area']:+.2f} / {dr['lane_boundary']:+.2f} |")
-    if args.json:
-        from gaussianbev.runtime.bench import machine_info
-
-        args.json.write_text(json.dumps({"command": sys.argv, "float_iou": float_iou, "rows": rows, "groups": groups,
-                                         "calibration": calib.record(), "threads": args.threads,
-                                         "machine": machine_info(), "seconds": time.perf_counter() - t0},
-                                        indent=1) + "\n")
+    save()
 
 
 if __name__ == "__main__":
