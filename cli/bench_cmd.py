@@ -87,6 +87,9 @@ def bench(
     splat: Annotated[str, typer.Option("--splat", help=f"BeV splatter: {', '.join(CHOICES['splat'])}.")] = DEFAULTS["splat"],
     provider: Annotated[str, typer.Option("--provider", help="ONNX Runtime provider: "
                                           f"{', '.join(CHOICES['provider'])}.")] = DEFAULTS["provider"],
+    engine: Annotated[str, typer.Option("--engine", help="What runs the graphs: "
+                                        f"{', '.join(CHOICES['engine'])} (openvino: bfloat16 on AMX CPUs, the "
+                                        "openvino extra).")] = DEFAULTS["engine"],
     spin: Annotated[bool | None, typer.Option("--spin/--no-spin", help="ONNX Runtime worker spinning "
                                               "(default: the pipeline's default).")] = None,
     compare_torch: Annotated[bool, typer.Option("--compare-torch", help="Also time torch eager on the same weights "
@@ -108,6 +111,7 @@ def bench(
 
     check_choice("splat", splat)
     check_choice("provider", provider)
+    check_choice("engine", engine)
     loop = rb.Loop(warmup=warmup, iters=iters, duration=duration)
     console = Console()
     command = ["gbev", *sys.argv[1:]]
@@ -121,7 +125,7 @@ def bench(
         console.print(splat_line(rep), highlight=False)
     else:
         rep = _bench_pipeline(console, rb, command, model, preset, ckpt, scene_dir, loop, threads, splat, provider,
-                              spin, compare_torch, torch_bf16)
+                              spin, compare_torch, torch_bf16, engine)
         print_pipeline(console, rep)
         console.print(pipeline_line(rep), highlight=False)
     if json_out:
@@ -129,7 +133,7 @@ def bench(
 
 
 def _bench_pipeline(console, rb, command, model, preset, ckpt, scene_dir, loop, threads, splat, provider, spin,
-                    compare_torch, torch_bf16=True) -> dict:
+                    compare_torch, torch_bf16=True, engine="onnxruntime") -> dict:
     from gaussianbev.export.random_export import require_export_tools
     from gaussianbev.runtime.pipeline import Pipeline
     from gaussianbev.runtime.scene_format import SceneDir
@@ -149,7 +153,7 @@ def _bench_pipeline(console, rb, command, model, preset, ckpt, scene_dir, loop, 
             ckpt, model = _export_random(preset, Path(tmp), console)
             weights = "random"
         session = {} if spin is None else {"allow_spinning": spin}
-        pipe = Pipeline.open(model, provider=provider, threads=threads, splat=splat, **session)
+        pipe = Pipeline.open(model, provider=provider, threads=threads, splat=splat, engine=engine, **session)
         label = str(scene_dir)
         if scene_dir is None:
             from gaussianbev.synth import generate_scene_dir

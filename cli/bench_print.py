@@ -35,7 +35,7 @@ def print_pipeline(console, rep: dict) -> None:
         ("input", f"{m['cameras']} cameras {m['camera_wh'][0]}x{m['camera_wh'][1]} -> network {m['input_hw'][1]}x{m['input_hw'][0]}"),
         ("gaussians", (f"{m['gaussians']:,} (C = {m['embed_dim']}), BeV {m['bev_hw'][0]}x{m['bev_hw'][1]}, "
                        f"{rep['splat_stats'].get('pairs_composited', 0):,} pairs composited")),
-        ("provider", ", ".join(st["providers"])),
+        ("provider", ", ".join(st["providers"]) + (f" (engine {st['engine']})" if st.get("engine") else "")),
         ("threads", f"ONNX Runtime {st['threads']}, splatter {st['splat_threads'] or '-'}"
                     + (f", torch {rep['torch']['threads']}" if "torch" in rep else "")
                     + f"; spinning {'on' if st['allow_spinning'] else 'off'}"),

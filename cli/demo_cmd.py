@@ -2,7 +2,9 @@
 
 Generates a few seeded synthetic frames, streams them through the shipped default model, writes per
 frame a PNG (predicted BeV | ground truth | cameras, `BevResult.render`) and prints per-class IoU
-and fps.
+and fps. `--precision int8` runs the shipped INT8 twin of the default model
+(runtime/default_model_int8/, `gbev quantize` of the float one; docs/model-card.md); the last lines
+say which model ran and the precision of each of its graphs.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import typer
 from gaussianbev.runtime.options import CHOICES, DEFAULTS
 
 DEMO_SEED = 424242  # never used for training data (docs/model-card.md lists the training seeds)
+DEMO_PRECISION = "float32"
 
 
 def register(app: typer.Typer) -> None:
@@ -27,8 +30,12 @@ def demo(
     frames: Annotated[int, typer.Option("--frames", "-n", min=1, help="Synthetic frames to generate and segment.")] = 4,
     seed: Annotated[int, typer.Option("--seed", "-s", help="Seed of the synthetic frames.")] = DEMO_SEED,
     model: Annotated[Path | None, typer.Option("--model", "-m", help="Model directory (default: the shipped "
-                                               "model).")] = None,
+                                               "model of --precision).")] = None,
+    precision: Annotated[str, typer.Option("--precision", help="Which shipped model runs without --model: "
+                                           f"{', '.join(CHOICES['precision'])} (default: {DEMO_PRECISION}).")] = DEMO_PRECISION,
     splat: Annotated[str, typer.Option("--splat", help=f"Splatter backend: {', '.join(CHOICES['splat'])}.")] = DEFAULTS["splat"],
+    engine: Annotated[str, typer.Option("--engine", help=f"What runs the graphs: {', '.join(CHOICES['engine'])} "
+                                        "(openvino: bfloat16 on AMX CPUs, the openvino extra).")] = DEFAULTS["engine"],
     threads: Annotated[int | None, typer.Option("--threads", help="ONNX Runtime threads (default: physical "
                                                 "cores).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an earlier demo in --out.")] = False,
@@ -40,13 +47,16 @@ def demo(
 
     from gaussianbev.runtime.errors import UserError
     from gaussianbev.runtime.evaluation import Evaluator, frames_with_gt
+    from gaussianbev.runtime.options import check_choice, resolve_model_dir
     from gaussianbev.runtime.pipeline import Pipeline
     from gaussianbev.synth import SynthParams, generate_scene_dir
 
     console = Console()
+    check_choice("precision", precision)
+    check_choice("engine", engine)
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise UserError(f"{out}: exists and is not empty (pass --overwrite to replace the demo there)")
-    pipe = Pipeline.open(model, threads=threads, splat=splat)
+    pipe = Pipeline.open(resolve_model_dir(model, precision), threads=threads, splat=splat, engine=engine)
     scene_dir = out / "scene"
     with console.status(f"generating {frames} synthetic frames (seed {seed})"):
         # ground truth drawn directly on the model's grid: exact, no crop or resampling
@@ -68,9 +78,13 @@ def demo(
         table.add_column(name, justify="right")
     table.add_row(*(f"{v:.1f}" if not math.isnan(v) else "-" for v in iou.values()))
     console.print(table)
+    which = ("the shipped default model" + (" (INT8)" if model is None and precision == "int8" else "")
+             if model is None else "model")
     console.print(
-        f"model {pipe.model_dir} ({pipe.manifest.config.get('name', '?')} preset), splat backend "
-        f"{pipe.splat_backend}: {len(source) / compute:.2f} frames/s "
-        f"({1000 * compute / len(source):.0f} ms per frame, decode excluded)"
+        f"ran {which} {pipe.model_dir} ({pipe.manifest.config.get('name', '?')} preset; "
+        + ", ".join(f"{g} {p}" for g, p in pipe.manifest.precisions.items())
+        + f"; engine {pipe.engine}), splat backend {pipe.splat_backend}: {len(source) / compute:.2f} frames/s "
+        f"({1000 * compute / len(source):.0f} ms per frame, decode excluded)",
+        highlight=False,
     )
     console.print(f"wrote {len(source)} PNGs to {out}/")

@@ -272,6 +272,7 @@ def pipeline_bench_report(pipe: Pipeline, scene: SceneDir, loop: Loop, command: 
                   "gaussians": res.num_gaussians, "embed_dim": m.embed_dim, "bev_hw": list(m.bev_grid.shape),
                   "backbone": m.config.get("backbone"), "precision": m.precisions},
         "settings": {"provider": pipe.session_config.provider, "providers": list(pipe.providers), "threads": pipe.threads,
+                     "engine": getattr(pipe, "engine", "onnxruntime"),
                      "splat_threads": splat_threads, "splat": pipe.splat_backend,
                      "allow_spinning": pipe.session_config.allow_spinning, "warmup": loop.warmup, "iters": loop.iters,
                      "duration": loop.duration, "decode": "images read from disk and decoded every iteration (page-cached reads)",

@@ -16,9 +16,12 @@ from .splat import SPLAT_CHOICES
 CHOICES: dict[str, tuple[str, ...]] = {
     "provider": PROVIDER_CHOICES,  # cpu, cuda, tensorrt, auto (the best available)
     "splat": SPLAT_CHOICES,  # numpy, numba, auto (numba when installed)
+    "precision": ("float32", "int8"),  # which shipped default model (int8: `gbev quantize` of the float one)
+    "engine": ("onnxruntime", "openvino"),  # what runs the graphs (openvino: optional extra, bf16 on AMX)
 }
-DEFAULTS = {"provider": "cpu", "splat": "auto", "threshold": 0.5}
+DEFAULTS = {"provider": "cpu", "splat": "auto", "threshold": 0.5, "precision": "float32", "engine": "onnxruntime"}
 DEFAULT_MODEL_DIR = Path(__file__).parent / "default_model"
+DEFAULT_MODEL_DIRS = {"float32": DEFAULT_MODEL_DIR, "int8": Path(__file__).parent / "default_model_int8"}
 
 
 def check_choice(param: str, value: str) -> str:
@@ -28,17 +31,22 @@ def check_choice(param: str, value: str) -> str:
     return value
 
 
-def default_model_dir() -> Path | None:
-    """The model shipped inside the package (runtime/default_model/), when this install has one."""
-    return DEFAULT_MODEL_DIR if (DEFAULT_MODEL_DIR / "manifest.json").is_file() else None
+def default_model_dir(precision: str = "float32") -> Path | None:
+    """The model shipped inside the package (runtime/default_model/, or its INT8 twin
+    runtime/default_model_int8/ for precision "int8"), when this install has it."""
+    d = DEFAULT_MODEL_DIRS[check_choice("precision", precision)]
+    return d if (d / "manifest.json").is_file() else None
 
 
-def resolve_model_dir(model) -> Path:
-    """`model` as a Path, or the shipped default model for None; ParameterError when there is none."""
+def resolve_model_dir(model, precision: str = "float32") -> Path:
+    """`model` as a Path, or the shipped default model of `precision` for None; ParameterError when there is none."""
     if model is not None:
         return Path(model)
-    d = default_model_dir()
+    d = default_model_dir() if precision == "float32" else default_model_dir(precision)
     if d is None:
+        if precision != "float32":
+            raise ParameterError("precision", f"{{name}} {precision}: no {precision} default model is shipped with "
+                                              "this installation (see `gbev quantize`)")
         raise ParameterError("model", "{name} is required: no default model is shipped with this installation "
                                       "(see `gbev export`)")
     return d

@@ -64,15 +64,16 @@ class Pipeline:
     @classmethod
     def open(cls, model: str | os.PathLike | None = None, provider: str = DEFAULTS["provider"],
              threads: int | None = None, splat: str = DEFAULTS["splat"], threshold: float = DEFAULTS["threshold"],
-             **session) -> Pipeline:
+             engine: str = DEFAULTS["engine"], **session) -> Pipeline:
         """Open a model dir (None = the model shipped with this install), verified against its manifest.
 
         provider: cpu, cuda, tensorrt or auto; threads: ONNX Runtime (and numba) threads, None = the
         physical cores; splat: numpy, numba or auto; threshold: probability at which a cell is the
         class. `allow_spinning` / `save_optimized` tune the ONNX Runtime sessions (`ort_session`).
+        engine: onnxruntime, or openvino (bfloat16 on AMX CPUs; `ov_session`, the openvino extra).
         """
         return cls(resolve_model_dir(model), provider=provider, threads=threads, splat=splat, threshold=threshold,
-                   **session)
+                   engine=engine, **session)
 
     def __init__(
         self,
@@ -83,8 +84,10 @@ class Pipeline:
         threshold: float = DEFAULTS["threshold"],
         allow_spinning: bool = False,
         save_optimized: bool = True,
+        engine: str = DEFAULTS["engine"],
     ):
         check_choice("provider", provider)
+        check_choice("engine", engine)
         check_choice("splat", splat)
         if not 0.0 < threshold < 1.0:
             raise ParameterError("threshold", f"{{name}} must be in (0, 1), got {threshold}")
@@ -97,8 +100,15 @@ class Pipeline:
                             cache_dir=str(tensorrt_cache_dir(self.manifest)), save_optimized=save_optimized)
         self.session_config = cfg
         # the verified sha256s let the sessions reuse a saved optimized graph (ort_session)
-        self.generator = create_session(self.model_dir / GENERATOR_FILE, cfg, self.manifest.files[GENERATOR_FILE])
-        self.head = create_session(self.model_dir / HEAD_FILE, cfg, self.manifest.files[HEAD_FILE])
+        self.engine = engine
+        if engine == "openvino":
+            from .ov_session import OpenVinoSession
+
+            self.generator = OpenVinoSession(self.model_dir / GENERATOR_FILE, cfg.intra_op_threads)
+            self.head = OpenVinoSession(self.model_dir / HEAD_FILE, cfg.intra_op_threads)
+        else:
+            self.generator = create_session(self.model_dir / GENERATOR_FILE, cfg, self.manifest.files[GENERATOR_FILE])
+            self.head = create_session(self.model_dir / HEAD_FILE, cfg, self.manifest.files[HEAD_FILE])
         check_graphs(self.model_dir, self.manifest, self.generator, self.head)  # sizes the sha256s do not cover
         self.providers = self.generator.get_providers()
         self.splatter = get_splatter(splat)

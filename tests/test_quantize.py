@@ -219,3 +219,43 @@ def test_manifest_precision_is_checked(exported, tmp_path):
     (d / "manifest.json").write_text(json.dumps(man))
     with pytest.raises(ModelDirError, match="precision"):
         read_manifest(d)
+
+
+def test_openvino_engine_runs_the_same_model(exported, quantized, frames):
+    pytest.importorskip("openvino", reason="the OpenVINO engine is the openvino extra")
+    scene = SceneDir(frames / "val")
+    images = scene.load_images(scene.frame_ids[0])
+    ref = Pipeline.open(exported.model_dir, threads=2, splat="numpy").run(images, scene.calib).probs
+    ov = Pipeline.open(exported.model_dir, threads=2, splat="numpy", engine="openvino")
+    assert ov.providers[0].startswith("OpenVINO") and ov.engine == "openvino"
+    d = np.abs(ov.run(images, scene.calib).probs - ref)
+    assert d.max() <= MAX_PROB_DIFF and d.mean() <= MEAN_PROB_DIFF, (d.max(), d.mean())  # bf16 on AMX, f32 elsewhere
+    # the INT8 QDQ dir too (OpenVINO reads QDQ graphs)
+    d = np.abs(Pipeline.open(quantized.out_dir, threads=2, splat="numpy", engine="openvino").run(images, scene.calib).probs
+               - ref)
+    assert d.max() <= 2 * MAX_PROB_DIFF, d.max()
+
+
+def test_engine_choice_is_checked(exported):
+    from gaussianbev.runtime.errors import ParameterError
+
+    with pytest.raises(ParameterError, match="engine 'tvm': choose from onnxruntime, openvino"):
+        Pipeline.open(exported.model_dir, engine="tvm")
+
+
+def test_shipped_int8_default_model_fits_and_records_its_validation():
+    from gaussianbev.runtime.options import DEFAULT_MODEL_DIRS, default_model_dir
+
+    if default_model_dir("int8") is None:
+        pytest.skip("no INT8 default model in runtime/default_model_int8/")
+    total = sum(p.stat().st_size for d in DEFAULT_MODEL_DIRS.values() for p in d.iterdir()
+                if not p.name.startswith(".") and "ort-opt" not in p.name)
+    assert total < 20e6, total  # both shipped model dirs together
+    m = read_manifest(default_model_dir("int8"))
+    assert m.precisions == {"generator": "int8", "head": "int8"}
+    assert m.config == read_manifest(default_model_dir()).config
+    v = m.quantization["validation"]
+    assert v["frames"] == 60 and v["scene_meta"]["seed"] == 1000
+    assert m.quantization["calibration"]["scene_meta"]["seed"] not in (1, 1000)  # never a train / val seed
+    for cls in ("vehicle", "drivable_area", "lane_boundary"):
+        assert v["iou_drop"][cls] <= 1.0, v
