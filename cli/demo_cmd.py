@@ -18,7 +18,9 @@ import typer
 from gaussianbev.runtime.options import CHOICES, DEFAULTS
 
 DEMO_SEED = 424242  # never used for training data (docs/model-card.md lists the training seeds)
-DEMO_PRECISION = "float32"
+# The shipped INT8 model when this install has it: measured faster than the float one (docs/performance.md)
+# and within 1.0 IoU point of it per class on the model card's validation split (docs/model-card.md).
+DEMO_PRECISION = "int8"
 
 
 def register(app: typer.Typer) -> None:
@@ -31,8 +33,9 @@ def demo(
     seed: Annotated[int, typer.Option("--seed", "-s", help="Seed of the synthetic frames.")] = DEMO_SEED,
     model: Annotated[Path | None, typer.Option("--model", "-m", help="Model directory (default: the shipped "
                                                "model of --precision).")] = None,
-    precision: Annotated[str, typer.Option("--precision", help="Which shipped model runs without --model: "
-                                           f"{', '.join(CHOICES['precision'])} (default: {DEMO_PRECISION}).")] = DEMO_PRECISION,
+    precision: Annotated[str | None, typer.Option("--precision", help="Which shipped model runs without --model: "
+                                                  f"{', '.join(CHOICES['precision'])} (default: {DEMO_PRECISION} where "
+                                                  "installed, else float32).")] = None,
     splat: Annotated[str, typer.Option("--splat", help=f"Splatter backend: {', '.join(CHOICES['splat'])}.")] = DEFAULTS["splat"],
     engine: Annotated[str, typer.Option("--engine", help=f"What runs the graphs: {', '.join(CHOICES['engine'])} "
                                         "(openvino: bfloat16 on AMX CPUs, the openvino extra).")] = DEFAULTS["engine"],
@@ -47,11 +50,13 @@ def demo(
 
     from gaussianbev.runtime.errors import UserError
     from gaussianbev.runtime.evaluation import Evaluator, frames_with_gt
-    from gaussianbev.runtime.options import check_choice, resolve_model_dir
+    from gaussianbev.runtime.options import check_choice, default_model_dir, resolve_model_dir
     from gaussianbev.runtime.pipeline import Pipeline
     from gaussianbev.synth import SynthParams, generate_scene_dir
 
     console = Console()
+    if precision is None:
+        precision = DEMO_PRECISION if model is None and default_model_dir(DEMO_PRECISION) is not None else "float32"
     check_choice("precision", precision)
     check_choice("engine", engine)
     if out.exists() and any(out.iterdir()) and not overwrite:
@@ -78,8 +83,7 @@ def demo(
         table.add_column(name, justify="right")
     table.add_row(*(f"{v:.1f}" if not math.isnan(v) else "-" for v in iou.values()))
     console.print(table)
-    which = ("the shipped default model" + (" (INT8)" if model is None and precision == "int8" else "")
-             if model is None else "model")
+    which = (f"the shipped default model ({precision})" if model is None else "model")
     console.print(
         f"ran {which} {pipe.model_dir} ({pipe.manifest.config.get('name', '?')} preset; "
         + ", ".join(f"{g} {p}" for g, p in pipe.manifest.precisions.items())
