@@ -117,7 +117,9 @@ def test_a_worker_that_cannot_open_the_model_fails_in_one_line(ray_address, root
         pytest.skip("this onnxruntime ships CUDA")
     code, stdout, err = run_cli(["infer", "--scene-dir", root / "b", "--model", model_dir, "--out", tmp_path / "o",
                                  "--ray", "--provider", "cuda", "--workers", "1"])
-    assert code == 2 and stdout == ""
+    # Ray's raylet may print its own note about the killed actor (ANSI-coloured, "(raylet) ..."): not ours
+    ours = [ln for ln in stdout.splitlines() if "(raylet)" not in ln]
+    assert code == 2 and ours == []
     lines = [ln for ln in err.splitlines() if ln.startswith("error: ")]
     assert len(lines) == 1 and "Ray worker on " in lines[0]
     assert "execution provider 'cuda' (CUDAExecutionProvider) is not available" in lines[0]
