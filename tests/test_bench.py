@@ -227,3 +227,16 @@ def test_bench_prints_the_precision_of_each_graph(scene, tmp_path, exported, run
     assert code == 0, err
     assert "generator float32, head int8" in text
     assert json.loads(out.read_text())["model"]["precision"] == {"generator": "float32", "head": "int8"}
+
+
+def test_bench_engine_openvino_is_recorded(scene, tmp_path, exported, run_cli):
+    pytest.importorskip("openvino", reason="the OpenVINO engine is the openvino extra")
+    out = tmp_path / "ov.json"
+    code, text, err = run_cli(["bench", "--model", exported.model_dir, "--scene-dir", scene, "--iters", 1, "--warmup", 0,
+                               "--splat", "numpy", "--engine", "openvino", "--json", out])
+    assert code == 0, err
+    rep = json.loads(out.read_text())
+    assert rep["settings"]["engine"] == "openvino" and rep["settings"]["providers"][0].startswith("OpenVINO")
+    assert "engine openvino" in text
+    code, _, err = run_cli(["bench", "--model", exported.model_dir, "--engine", "tvm"])
+    assert code == 2 and "--engine 'tvm'" in err
