@@ -20,9 +20,9 @@ def quantize(
     *,
     model: Annotated[Path | None, typer.Option("--model", "-m", help="Float model directory (default: the shipped "
                                                "model).")] = None,
-    calib_data: Annotated[Path, typer.Option("--calib-data", help="Scene dir (or folder of scene dirs) to "
-                                             "calibrate on: frames like those the model will see.")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="The quantized model directory to write.")],
+    calib_data: Annotated[Path | None, typer.Option("--calib-data", help="Scene dir (or folder of scene dirs) to "
+                                             "calibrate on: frames like those the model will see.")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="The quantized model directory to write.")] = None,
     frames: Annotated[int, typer.Option("--frames", "-n", help="Calibration frames, spread over --calib-data "
                                         "(default 16).")] = 16,
     graphs: Annotated[str, typer.Option("--graphs", help="Graphs to quantize: generator, head or "
@@ -53,6 +53,7 @@ def quantize(
     from rich.console import Console
 
     from gaussianbev.export import quantize as qz
+    from gaussianbev.runtime.errors import UserError
 
     console = Console()
     qz.require_quantize_tools()
@@ -63,11 +64,16 @@ def quantize(
         from gaussianbev.runtime.options import resolve_model_dir
 
         src = resolve_model_dir(model)
-        read_manifest(src)
+        if read_manifest(src).quantization.get("compact"):
+            raise UserError(f"{src}: its graphs were written --compact (no module scopes left): list the groups "
+                            "of the float model dir it was quantized from")
         for g, f in qz.GRAPHS.items():
             console.print(f"{g}: {', '.join(qz.all_groups(onnx.load(str(src / f), load_external_data=False), g))}",
                           highlight=False)
         return
+    for value, flag in ((calib_data, "--calib-data"), (out, "--out")):
+        if value is None:
+            raise UserError(f"gbev quantize needs {flag} (or --list-groups)")
     keep = None if keep_float is None else (() if keep_float.strip().lower() == "none" else qz.parse_list(keep_float))
     if val_frames is not None and val_frames < 1:
         from gaussianbev.runtime.errors import ParameterError
