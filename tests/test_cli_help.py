@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-VERBS = ["", "synth", "train", "eval", "export", "infer", "bench", "demo", "nuscenes-to-scene-dir"]
+VERBS = ["", "synth", "train", "eval", "export", "infer", "bench", "demo", "quantize", "nuscenes-to-scene-dir"]
 
 
 @pytest.mark.parametrize("verb", VERBS)
