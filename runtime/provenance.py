@@ -30,6 +30,9 @@ def runtime_version() -> str:
         return "unknown"
 
 
+FIELDS = ("model", "threshold", "splat", "precision", "picture", "runtime", "format")  # in message order
+
+
 @dataclass(frozen=True)
 class RunRecord:
     """The settings that decide an output's bytes."""
@@ -53,14 +56,13 @@ class RunRecord:
         except (ValueError, KeyError, TypeError):
             return None
 
+    def differing(self, other: RunRecord) -> list[tuple[str, object, object]]:
+        """(field, other's value, this record's value) for every field where the two differ."""
+        return [(k, getattr(other, k), getattr(self, k)) for k in FIELDS if getattr(other, k) != getattr(self, k)]
+
     def differences(self, other: RunRecord) -> list[str]:
         """`field old (now new)` for every field where `other` (what made a file) differs from this run."""
-        out = []
-        for k in ("model", "threshold", "splat", "precision", "picture", "runtime", "format"):
-            a, b = getattr(other, k), getattr(self, k)
-            if a != b:
-                out.append("a different model" if k == "model" else f"{k} {a} (now {b})")
-        return out
+        return ["a different model" if k == "model" else f"{k} {a} (now {b})" for k, a, b in self.differing(other)]
 
 
 def _chunk(kind: bytes, data: bytes) -> bytes:

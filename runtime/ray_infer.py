@@ -109,12 +109,9 @@ def model_bytes(model_dir: str | os.PathLike) -> dict[str, bytes]:
 
 
 def _record_mismatch(mine: RunRecord, planned: RunRecord) -> list[str]:
-    out = []
-    for k in ("model", "threshold", "splat", "precision", "picture", "runtime", "format"):
-        a, b = getattr(mine, k), getattr(planned, k)
-        if a != b:
-            out.append("another model" if k == "model" else f"{k} {a} here, {b} on the driver")
-    return out
+    """What differs between this worker's record and the driver's, worded for the worker's side."""
+    return ["another model" if k == "model" else f"{k} {a} here, {b} on the driver"
+            for k, a, b in planned.differing(mine)]
 
 
 class _BatchFrames:
