@@ -24,6 +24,18 @@ def _input_size(value: str | None) -> tuple[int, int] | None:
     return h, w
 
 
+def _pos_weight(value: str, n_classes: int) -> list[float]:
+    try:
+        weights = [float(v) for v in value.split(",")]
+    except ValueError:
+        raise UserError(f"--pos-weight must be numbers separated by commas, got {value!r}") from None
+    if len(weights) == 1:
+        weights *= n_classes
+    if len(weights) != n_classes or min(weights) <= 0:
+        raise UserError(f"--pos-weight {value}: give one positive weight or {n_classes} (one per class)")
+    return weights
+
+
 # Boolean flags get metavar="": typer's rich help would otherwise give them a <bool> type column.
 # Help strings say "(default: ...)": rich help reads "[default: ...]" as markup and drops it.
 def train(
@@ -57,6 +69,11 @@ def train(
         help="Stop (checkpointed) after this many total steps; continue with --resume.")] = None,
     backbone_weights: Annotated[Path | None, typer.Option("--backbone-weights",
         help="torchvision state dict (.pth) to initialise the image backbone.")] = None,
+    init: Annotated[Path | None, typer.Option("--init",
+        help="Checkpoint whose model weights start this run (fine-tuning; same architecture).")] = None,
+    pos_weight: Annotated[str | None, typer.Option("--pos-weight",
+        help="BCE positive weight: one number, or one per class (vehicle,pedestrian,drivable,lane); "
+             "default: the preset's.")] = None,
     threads: Annotated[int | None, typer.Option("--threads", help="torch CPU threads per process.")] = None,
     device: Annotated[str | None, typer.Option("--device",
         help="cpu or cuda (default: cuda when available).")] = None,
@@ -80,6 +97,12 @@ def train(
         metavar="", help="Ablation: early BeV heads and their loss.")] = None,
     lambda_depth: Annotated[float | None, typer.Option("--lambda-depth",
         help="Weight of the depth loss.")] = None,
+    lift: Annotated[str | None, typer.Option("--lift",
+        help="View transform: gaussian (GaussianBeV) or projection (Simple-BEV-style bilinear baseline, "
+             "training and torch evaluation only).")] = None,
+    precision: Annotated[str, typer.Option("--precision",
+        help="fp32, bf16 (autocast: convs and matmuls in bfloat16; AMX / AVX-512-BF16 CPUs) or fp16 "
+             "(CUDA, with a gradient scaler). Decoding, rasterizer and losses stay float32.")] = "fp32",
     progress: Annotated[bool, typer.Option("--progress/--no-progress", metavar="",
         help="Show a progress bar.")] = True,
     version: Annotated[str, typer.Option("--version",
@@ -92,35 +115,46 @@ def train(
         import torch  # noqa: F401
     except ImportError:
         raise UserError(TORCH_MISSING) from None
-    from gaussianbev.config import get_preset
+    from gaussianbev.config import LIFTS, get_preset
     from gaussianbev.runtime.bev_grid import BevGrid
     from gaussianbev.train import TrainOptions
     from gaussianbev.train import train as run_training
 
+    try:
+        base = get_preset(preset)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    if lift is not None and lift not in LIFTS:
+        raise UserError(f"--lift must be one of {', '.join(LIFTS)}, got {lift!r}")
     over: dict = {}
     hw = _input_size(input_size)
     if hw is not None:
         over["input_h"], over["input_w"] = hw
     if bev_range is not None:
         try:
-            res = get_preset(preset).bev.resolution
+            res = base.bev.resolution
             over["bev"] = BevGrid(-bev_range, bev_range, -bev_range, bev_range, res).to_dict()
         except ValueError as e:
             raise UserError(f"--bev-range {bev_range}: {e}") from None
     for key, value in (("bev_backbone", bev_backbone), ("rotation_head", rotation_head),
                        ("offset_head", offset_head), ("depth_supervision", depth_supervision),
-                       ("early_supervision", early_supervision), ("lambda_depth", lambda_depth)):
+                       ("early_supervision", early_supervision), ("lambda_depth", lambda_depth), ("lift", lift)):
         if value is not None:
             over[key] = value
+    if pos_weight is not None:
+        over["pos_weight"] = _pos_weight(pos_weight, len(base.classes))
+    if init is not None and not init.is_file():
+        raise UserError(f"{init}: checkpoint not found")
     if backbone_weights is not None and not backbone_weights.is_file():
         raise UserError(f"{backbone_weights}: backbone weights not found")
     opts = TrainOptions(
         data=str(data), out=str(out), preset=preset, val_data=str(val_data) if val_data else None,
         steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, weight_decay=weight_decay, workers=workers,
         seed=seed, resume=resume, overwrite=overwrite, val_every=val_every, log_every=log_every,
-        backbone_weights=str(backbone_weights) if backbone_weights else None, threads=threads,
+        backbone_weights=str(backbone_weights) if backbone_weights else None, init=str(init) if init else None,
+        threads=threads,
         augment=augment, min_visibility=min_visibility, device=device, stop_after=stop_after,
-        progress=progress, config_overrides=over, nuscenes_version=version, split=split,
+        progress=progress, precision=precision, config_overrides=over, nuscenes_version=version, split=split,
     )
     for name, value in (("--batch-size", batch_size), ("--val-every", val_every), ("--log-every", log_every)):
         if value < 1:

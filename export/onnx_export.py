@@ -265,6 +265,9 @@ def export_checkpoint(ckpt: str | os.PathLike, out_dir: str | os.PathLike | None
     """Load a checkpoint (CheckpointError for unusable files or weights that do not fit) and export it."""
     ckpt = Path(ckpt)
     model, cfg, rest = load_model(ckpt)
+    if cfg.lift != "gaussian":  # ProjectionBeV has no generator: nothing the runtime could run
+        raise ExportError(f"{ckpt}: {cfg.lift}-lift models are for training and torch evaluation; "
+                          "gbev export needs a gaussian-lift model")
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(ckpt)
     if out_dir.exists() and not force:  # refuse before spending time on the export
         raise ExportError(f"{out_dir}: already exists (use --force to replace it)")

@@ -6,6 +6,8 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 from .runtime.bev_grid import CLASSES, BevGrid
 
+LIFTS = ("gaussian", "projection")  # ModelConfig.lift
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -29,8 +31,23 @@ class ModelConfig:
     depth_supervision: bool = True
     early_supervision: bool = True
     lambda_depth: float = 1.0
+    # BCE positive weight per class (CLASSES order). Simple-BEV's 2.13 for every class left the
+    # pedestrians (0.03 % of cells) at probability ~0.003 on their own cells: docs/training.md.
+    pos_weight: tuple[float, ...] = (2.13, 2.13, 2.13, 2.13)
     classes: tuple[str, ...] = CLASSES
     scale_init: float = 0.5  # metres; bias of the scale head so initial gaussians cover a few cells
+    # View transform: "gaussian" (GaussianBeV) or "projection" (Simple-BEV's bilinear projection lift,
+    # projection_lift.py: a baseline for training and torch evaluation; no depth head, no export).
+    lift: str = "gaussian"
+    # Projection lift only: voxel centres at lift_z_levels evenly spaced heights, the centres of equal
+    # slabs of [lift_z_min, lift_z_max] in metres (ego frame, z up, ground at z = 0).
+    lift_z_min: float = -1.0
+    lift_z_max: float = 3.0
+    lift_z_levels: int = 8
+
+    def __post_init__(self) -> None:
+        if self.lift not in LIFTS:
+            raise ValueError(f"unknown lift '{self.lift}' (choose from {', '.join(LIFTS)})")
 
     @property
     def feature_hw(self) -> tuple[int, int]:
@@ -40,6 +57,7 @@ class ModelConfig:
         d = asdict(self)
         d["bev"] = self.bev.to_dict()
         d["classes"] = list(self.classes)
+        d["pos_weight"] = list(self.pos_weight)
         return d
 
     @classmethod
@@ -51,8 +69,9 @@ class ModelConfig:
         d = dict(d)
         if "bev" in d:
             d["bev"] = BevGrid.from_dict(d["bev"])
-        if "classes" in d:
-            d["classes"] = tuple(d["classes"])
+        for key in ("classes", "pos_weight"):
+            if key in d:
+                d[key] = tuple(d[key])
         return cls(**d)
 
     def with_(self, **kw) -> ModelConfig:

@@ -17,6 +17,8 @@ import math
 import torch
 from torch import nn
 
+from .precision import float32_region
+
 # (expand_ratio, kernel, stride, in_channels, out_channels, num_layers) of B0, scaled per variant.
 _B0_STAGES = (
     (1, 3, 1, 32, 16, 1),
@@ -46,10 +48,22 @@ def make_divisible(v: float, divisor: int = 8) -> int:
     return new_v
 
 
+class DepthwiseConv2d(nn.Conv2d):
+    """A grouped conv that stays float32 under autocast: oneDNN's bfloat16 backward of strided
+    depthwise convs measured 4x slower than float32 here (121 vs 26-33 ms per step), and these convs
+    are memory-bound, so bfloat16 saves nothing on them. Same parameters and state-dict keys."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        ctx, (x,) = float32_region(x)
+        with ctx:
+            return super().forward(x)
+
+
 def conv_bn_act(cin: int, cout: int, k: int, stride: int = 1, groups: int = 1, act: bool = True) -> nn.Sequential:
     """torchvision's Conv2dNormActivation: conv (no bias) `.0`, BN `.1`, SiLU `.2`."""
+    conv = DepthwiseConv2d if groups > 1 else nn.Conv2d
     layers: list[nn.Module] = [
-        nn.Conv2d(cin, cout, k, stride, (k - 1) // 2, groups=groups, bias=False),
+        conv(cin, cout, k, stride, (k - 1) // 2, groups=groups, bias=False),
         nn.BatchNorm2d(cout),
     ]
     if act:

@@ -21,6 +21,7 @@ from torch import nn
 from .backbones import build_backbone
 from .config import ModelConfig
 from .neck import SimpleBevNeck
+from .precision import float32_region
 from .quaternion import matrix_to_quat, quat_from_z_to, quat_multiply, quat_normalize
 
 FEATURE_STRIDE = 8  # input pixels per feature pixel (backbone stride-8 output, Simple-BEV neck)
@@ -156,20 +157,24 @@ class GaussianGenerator(nn.Module):
 
     def forward(self, images: torch.Tensor, k: torch.Tensor, cam2ego: torch.Tensor) -> tuple[Gaussians, torch.Tensor]:
         feats = self.image_features(images)
-        offset = self.offset_head(feats) if self.offset_head is not None else None
-        allo = F.normalize(self.rotation_head(feats), dim=1) if self.rotation_head is not None else None
-        return decode_gaussians(
-            disparity=torch.sigmoid(self.disparity_head(feats)),
-            offset=offset,
-            allo_rotation=allo,
-            scale=self.scale_head(feats).abs(),
-            opacity=torch.sigmoid(self.opacity_head(feats)),
-            embedding=self.embedding_head(feats),
-            k=k,
-            cam2ego=cam2ego,
-            ref_focal=self.ref_focal,
-            disparity_eps=self.disparity_eps,
-        )
+        heads = (self.disparity_head(feats), self.offset_head(feats) if self.offset_head is not None else None,
+                 self.rotation_head(feats) if self.rotation_head is not None else None, self.scale_head(feats),
+                 self.opacity_head(feats), self.embedding_head(feats), k, cam2ego)
+        # The decoding (eqs. 1-6) stays float32 under mixed-precision training (see precision.py).
+        ctx, (disp, offset, rot, scale, opac, emb, k, cam2ego) = float32_region(*heads)
+        with ctx:
+            return decode_gaussians(
+                disparity=torch.sigmoid(disp),
+                offset=offset,
+                allo_rotation=F.normalize(rot, dim=1) if rot is not None else None,
+                scale=scale.abs(),
+                opacity=torch.sigmoid(opac),
+                embedding=emb,
+                k=k,
+                cam2ego=cam2ego,
+                ref_focal=self.ref_focal,
+                disparity_eps=self.disparity_eps,
+            )
 
 
 class GeneratorExport(nn.Module):

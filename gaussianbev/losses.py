@@ -1,6 +1,7 @@
 """Training losses: L = L_sem + L_sem^early + lambda_depth L_depth (paper eq. 9).
 
-L_sem (eq. 7) is Simple-BEV's / FIERY's: BCE on the segmentation logits (pos_weight 2.13),
+L_sem (eq. 7) is Simple-BEV's / FIERY's: BCE on the segmentation logits (pos_weight 2.13, or one
+per class: `ModelConfig.pos_weight`),
 balanced MSE on sigmoid(centerness) and L1 on offsets over object pixels, balanced by learned
 uncertainty weights (Kendall et al.) as in Simple-BEV:
   10 e^-w_seg L_bce + 0.5 w_seg + 0.5 e^-w_ctr L_ctr + 0.5 w_ctr + 0.5 e^-w_off L_off + 0.5 w_off.
@@ -25,9 +26,13 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp_min(1.0)
 
 
-def bce_loss(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, pos_weight: float = POS_WEIGHT) -> torch.Tensor:
-    """Per-pixel BCE over all classes, averaged over valid pixels (ignored pixels weigh 0)."""
-    pw = torch.tensor(pos_weight, dtype=logits.dtype, device=logits.device)
+def bce_loss(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor,
+             pos_weight: float | tuple[float, ...] = POS_WEIGHT) -> torch.Tensor:
+    """Per-pixel BCE over all classes, averaged over valid pixels (ignored pixels weigh 0).
+    `pos_weight`: one for all classes, or one per class (channel)."""
+    pw = torch.as_tensor(pos_weight, dtype=logits.dtype, device=logits.device)
+    if pw.ndim == 1:
+        pw = pw.view(-1, 1, 1)
     per_pixel = F.binary_cross_entropy_with_logits(logits, target, reduction="none", pos_weight=pw)
     return masked_mean(per_pixel, valid)
 
@@ -72,8 +77,9 @@ class GaussianBeVLoss(nn.Module):
     """The training objective for a model output dict and a batch from `gaussianbev.data.collate`."""
 
     def __init__(self, early_supervision: bool = True, depth_supervision: bool = True, lambda_depth: float = 1.0,
-                 object_channels: tuple[int, ...] = (0, 1)) -> None:
+                 object_channels: tuple[int, ...] = (0, 1), pos_weight: float | tuple[float, ...] = POS_WEIGHT) -> None:
         super().__init__()
+        self.pos_weight = tuple(pos_weight) if isinstance(pos_weight, (tuple, list)) else float(pos_weight)
         self.main = UncertaintyWeights()
         self.early = UncertaintyWeights() if early_supervision else None
         self.depth_supervision = depth_supervision
@@ -82,7 +88,10 @@ class GaussianBeVLoss(nn.Module):
 
     @classmethod
     def from_config(cls, cfg) -> GaussianBeVLoss:
-        return cls(cfg.early_supervision, cfg.depth_supervision, cfg.lambda_depth)
+        """The loss of `cfg`. A projection lift (Simple-BEV baseline) has no depth head, so its depth term is off
+        whatever `cfg.depth_supervision` says: `gbev train --lift projection` works with the presets as they are."""
+        depth = cfg.depth_supervision and cfg.lift != "projection"
+        return cls(cfg.early_supervision, depth, cfg.lambda_depth, pos_weight=tuple(cfg.pos_weight))
 
     def semantic(self, seg, center, offset, batch, weights: UncertaintyWeights) -> tuple[torch.Tensor, dict]:
         """Eq. 7 for one set of heads; components returned detached for logging."""
@@ -91,7 +100,7 @@ class GaussianBeVLoss(nn.Module):
         valid_all = valid.amin(dim=1, keepdim=True)  # cells valid for every class
         objects = masks[:, self.object_channels].amax(dim=1, keepdim=True) * valid[:, self.object_channels].amin(
             dim=1, keepdim=True)
-        l_bce = bce_loss(seg, masks, valid)
+        l_bce = bce_loss(seg, masks, valid, self.pos_weight)
         l_ctr = balanced_mse_loss(torch.sigmoid(center), batch["center"], valid_all * inst)
         l_off = offset_loss(offset, batch["offset"], objects * inst)
         total = weights(l_bce, l_ctr, l_off)

@@ -26,6 +26,7 @@ from .data import Augmentation, SceneDataset, collate
 from .distributed import DistInfo, all_reduce_sum, barrier, init_distributed, replica_max_abs_diff, shutdown
 from .evaluate import evaluate_model
 from .losses import GaussianBeVLoss
+from .precision import autocast, check_precision, grad_scaler
 from .runtime.bev_grid import BevGrid
 from .runtime.errors import UserError
 from .runtime.fileio import atomic_write_bytes
@@ -35,8 +36,8 @@ ONE_CYCLE_PCT_START = 0.05  # warm-up fraction of PointBeV's / Simple-BEV's one-
 GRAD_CLIP = 5.0  # Simple-BEV clips the gradient norm at 5
 
 # Options that define the optimisation trajectory: a resumed run takes them from its checkpoint.
-_TRAJECTORY = ("preset", "config_overrides", "steps", "epochs", "batch_size", "lr", "weight_decay", "seed",
-               "augment", "min_visibility", "grad_clip")
+_TRAJECTORY = ("preset", "config_overrides", "steps", "epochs", "batch_size", "lr", "weight_decay", "seed", "init",
+               "augment", "min_visibility", "grad_clip", "precision")
 
 
 @dataclass
@@ -57,12 +58,14 @@ class TrainOptions:
     val_every: int = 500  # steps between validations (and checkpoints)
     log_every: int = 10
     backbone_weights: str | None = None
+    init: str | None = None  # start from this checkpoint's model weights (fine-tuning; same architecture)
     threads: int | None = None
     augment: bool = True
     min_visibility: int = 0  # ignore objects below this visibility token in training and validation
     grad_clip: float = GRAD_CLIP
     device: str | None = None
     stop_after: int | None = None  # leave after this many total steps (checkpointed), resume later
+    precision: str = "fp32"  # fp32, bf16 (autocast; CPU AMX / AVX-512-BF16) or fp16 (CUDA); see precision.py
     progress: bool = True
     config_overrides: dict = field(default_factory=dict)  # ModelConfig fields (bev as a dict)
     nuscenes_version: str = "v1.0-trainval"  # only for --data nuscenes:/root
@@ -87,6 +90,8 @@ def model_config(opts: TrainOptions) -> ModelConfig:
     over = dict(opts.config_overrides)
     if "bev" in over and isinstance(over["bev"], dict):
         over["bev"] = BevGrid.from_dict(over["bev"])
+    if "pos_weight" in over:
+        over["pos_weight"] = tuple(over["pos_weight"])
     try:
         return cfg.with_(**over)
     except TypeError as e:
@@ -96,14 +101,18 @@ def model_config(opts: TrainOptions) -> ModelConfig:
 class TrainStep(nn.Module):
     """Model + loss as one module, so DDP synchronises the uncertainty weights' gradients too."""
 
-    def __init__(self, model: nn.Module, criterion: GaussianBeVLoss) -> None:
+    def __init__(self, model: nn.Module, criterion: GaussianBeVLoss, precision: str = "fp32") -> None:
         super().__init__()
         self.model = model
         self.criterion = criterion
+        self.precision = precision
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
-        out = self.model(batch["images"], batch["intrinsics"], batch["cam2ego"])
-        return self.criterion(out, batch)
+        device = str(batch["images"].device)
+        with autocast(self.precision, device):
+            out = self.model(batch["images"], batch["intrinsics"], batch["cam2ego"])
+        # losses and uncertainty weights in float32, outside autocast (precision.py)
+        return self.criterion({k: v.float() for k, v in out.items()}, batch)
 
 
 class EpochBatches:
@@ -243,8 +252,16 @@ def _train(opts: TrainOptions, out: Path, info: DistInfo) -> dict:
     from .model import build_model
 
     model = build_model(cfg, None if resume_payload else opts.backbone_weights)
+    if opts.init and resume_payload is None:
+        _, init_state, _ = load_checkpoint(opts.init)
+        load_weights(model, init_state, opts.init)
+    # NHWC: oneDNN's convolutions and their backward run faster in it here, in float32 and more so in
+    # bfloat16 (scripts/train_step_bench.py: 1.08 vs 1.30 s/step fp32, 0.80 vs 1.04 bf16, tiny preset)
+    model = model.to(memory_format=torch.channels_last)
     criterion = GaussianBeVLoss.from_config(cfg)
-    step_module = TrainStep(model, criterion).to(info.device)
+    check_precision(opts.precision, info.device)
+    step_module = TrainStep(model, criterion, opts.precision).to(info.device)
+    scaler = grad_scaler(opts.precision, info.device)
     optimizer = torch.optim.AdamW(step_module.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
     sched_steps = max(total, 4)  # OneCycleLR needs >= 2 steps in each phase
     scheduler = torch.optim.lr_scheduler.OneCycleLR(
@@ -260,6 +277,8 @@ def _train(opts: TrainOptions, out: Path, info: DistInfo) -> dict:
         scheduler.load_state_dict(rest["scheduler"])
         torch.set_rng_state(rest["rng"])
         step, best = int(rest["step"]), float(rest.get("best", -math.inf))
+        if scaler is not None and "scaler" in rest:
+            scaler.load_state_dict(rest["scaler"])
     runner: nn.Module = step_module
     if info.enabled:
         runner = nn.parallel.DistributedDataParallel(
@@ -278,7 +297,7 @@ def _train(opts: TrainOptions, out: Path, info: DistInfo) -> dict:
         save_checkpoint(
             path, model.state_dict(), cfg, step=step, best=best, optimizer=optimizer.state_dict(),
             scheduler=scheduler.state_dict(), loss=criterion.state_dict(), rng=torch.get_rng_state(),
-            train_options=opts.to_dict(),
+            train_options=opts.to_dict(), **({"scaler": scaler.state_dict()} if scaler is not None else {}),
         )
 
     def validate() -> dict | None:
@@ -315,11 +334,19 @@ def _train(opts: TrainOptions, out: Path, info: DistInfo) -> dict:
             for batch in loader:
                 loss, logs = runner(_to(batch, info.device))
                 optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                if opts.grad_clip:
-                    torch.nn.utils.clip_grad_norm_(step_module.parameters(), opts.grad_clip)
                 lr = optimizer.param_groups[0]["lr"]
-                optimizer.step()
+                if scaler is None:
+                    loss.backward()
+                    if opts.grad_clip:
+                        torch.nn.utils.clip_grad_norm_(step_module.parameters(), opts.grad_clip)
+                    optimizer.step()
+                else:  # fp16: scaled backward, unscale before clipping, skip steps with inf gradients
+                    scaler.scale(loss).backward()
+                    scaler.unscale_(optimizer)
+                    if opts.grad_clip:
+                        torch.nn.utils.clip_grad_norm_(step_module.parameters(), opts.grad_clip)
+                    scaler.step(optimizer)
+                    scaler.update()
                 if scheduler.last_epoch < sched_steps - 1:  # stepping past the end extrapolates the line
                     scheduler.step()
                 step += 1

@@ -1,0 +1,127 @@
+"""A Simple-BEV-style projection lift: the parameter-free bilinear baseline to GaussianBeV's gaussians.
+
+Simple-BEV (Harley et al., "Simple-BEV: What Really Matters for Multi-Sensor BEV Perception?",
+ICRA 2023, Sec. 3) lifts image features without any depth estimate: every voxel centre p of a 3D grid
+over the BeV area is projected into every camera,
+  p_cam = ego2cam p = cam2ego^-1 p,    (u, v, 1)^T ~ K p_cam,
+the camera's feature map is sampled bilinearly at (u, v), and the samples are averaged over the
+cameras that see the voxel (p_cam.z > eps and (u, v) inside the image); a voxel no camera sees is 0.
+The (C, Z, H, W) volume is reshaped to (C * Z, H, W) and a learned conv collapses the height.
+
+Here the voxel columns are exactly the model's BeV cells (`BevGrid.cell_centers`), so the lift's map
+lines up with the rasterizer's and with the ground truth, and `lift_z_levels` slabs evenly split
+[lift_z_min, lift_z_max] (ego frame, z up, ground at z = 0). Pixel conventions are generator.py's:
+K maps camera points onto continuous input pixels (pixel j spans [j, j + 1)); feature pixel (r, c)
+is centred on input pixel (8c + 4, 8r + 4), so feature coordinates are f = (p - 4) / 8.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .generator import FEATURE_STRIDE
+from .precision import float32_region
+from .runtime.bev_grid import BevGrid
+
+MIN_DEPTH = 0.1  # metres along the camera's optical axis: nearer (or behind) a camera does not see a voxel
+
+
+def height_levels(z_min: float, z_max: float, levels: int) -> np.ndarray:
+    """Centres (levels,) of `levels` equal slabs of [z_min, z_max]: one voxel layer each."""
+    if not (levels >= 1 and z_max > z_min):
+        raise ValueError(f"projection lift heights: need lift_z_levels >= 1 and lift_z_max > lift_z_min, got "
+                         f"{levels} levels over [{z_min}, {z_max}]")
+    step = (z_max - z_min) / levels
+    return z_min + (np.arange(levels) + 0.5) * step
+
+
+def voxel_centers(grid: BevGrid, z_levels) -> torch.Tensor:
+    """Ego-frame voxel centres (Z, H, W, 3): BeV cell (row, column) centres x the heights `z_levels`.
+
+    Row 0 is the forward edge (+x), column 0 the left edge (+y), as in every BeV map of the project.
+    """
+    xs, ys = grid.cell_centers()
+    z = np.asarray(z_levels, dtype=np.float64)
+    zz, xx, yy = np.meshgrid(z, xs, ys, indexing="ij")
+    return torch.from_numpy(np.stack([xx, yy, zz], axis=-1).astype(np.float32))
+
+
+def project_points(points_ego: torch.Tensor, k: torch.Tensor, cam2ego: torch.Tensor,
+                   image_hw: tuple[int, int] | None = None,
+                   min_depth: float = MIN_DEPTH) -> tuple[torch.Tensor, torch.Tensor]:
+    """Input-pixel coordinates (N, P, 2) of ego points (P, 3) in N cameras, and which camera sees which (N, P).
+
+    K (N, 3, 3), cam2ego (N, 4, 4). Seen = camera depth > min_depth and, with `image_hw`, the pixel
+    inside the image [0, W) x [0, H). Coordinates of unseen points are finite but meaningless
+    (the depth is clamped to min_depth before the division), so callers must mask them.
+    """
+    ego2cam = torch.linalg.inv(cam2ego)  # (N, 4, 4)
+    p_cam = torch.einsum("nij,pj->npi", ego2cam[:, :3, :3], points_ego) + ego2cam[:, None, :3, 3]
+    proj = torch.einsum("nij,npj->npi", k, p_cam)  # (N, P, 3): (z u, z v, z)
+    depth = proj[..., 2]
+    uv = proj[..., :2] / depth.clamp_min(min_depth)[..., None]
+    visible = p_cam[..., 2] > min_depth
+    if image_hw is not None:
+        h, w = image_hw
+        visible = visible & (uv[..., 0] >= 0) & (uv[..., 0] < w) & (uv[..., 1] >= 0) & (uv[..., 1] < h)
+    return uv, visible
+
+
+def sample_features(feats: torch.Tensor, uv: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+    """Bilinear samples (N, C, P) of feature maps (N, C, H_F, W_F) at input pixels uv (N, P, 2); 0 where unseen.
+
+    Feature coordinates f = (p - 4) / 8 (pixel-centre convention), then grid_sample's normalised
+    coordinates with align_corners=True: x_n = 2 f_x / (W_F - 1) - 1. The half feature pixel between
+    the outermost feature centres and the image edge takes the edge feature (padding "border"), so
+    an image point is never blended with zeros.
+    """
+    _, _, h_f, w_f = feats.shape
+    half = FEATURE_STRIDE / 2
+    f = (uv - half) / FEATURE_STRIDE
+    norm = torch.stack([2 * f[..., 0] / max(w_f - 1, 1) - 1, 2 * f[..., 1] / max(h_f - 1, 1) - 1], dim=-1)
+    norm = torch.where(visible[..., None], norm, torch.zeros_like(norm))  # keep grid_sample's inputs tame
+    s = F.grid_sample(feats, norm[:, None], mode="bilinear", padding_mode="border", align_corners=True)[:, :, 0]
+    return torch.where(visible[:, None], s, torch.zeros_like(s))
+
+
+class ProjectionLift(nn.Module):
+    """Image features (B, N, C_F, H_F, W_F) + calibration -> BeV map (B, C, H, W), Simple-BEV's way.
+
+    Height collapse: one 1x1 conv (C_F * Z -> C) + BatchNorm + ReLU (Simple-BEV's compressor is a
+    conv-norm-activation on the reshaped volume too). The geometry, the sampling and the camera
+    average run in float32 under mixed precision (precision.py); the collapse conv runs in autocast.
+    """
+
+    def __init__(self, grid: BevGrid, z_levels, in_channels: int, out_channels: int,
+                 min_depth: float = MIN_DEPTH) -> None:
+        super().__init__()
+        self.grid = grid
+        self.min_depth = float(min_depth)
+        centers = voxel_centers(grid, z_levels)
+        self.z = centers.shape[0]
+        # Not persistent: derived from the config, so checkpoints hold only learned weights.
+        self.register_buffer("voxels", centers.reshape(-1, 3), persistent=False)
+        self.collapse = nn.Sequential(nn.Conv2d(in_channels * self.z, out_channels, 1, bias=False),
+                                      nn.BatchNorm2d(out_channels), nn.ReLU(inplace=True))
+
+    def volume(self, feats: torch.Tensor, k: torch.Tensor, cam2ego: torch.Tensor,
+               image_hw: tuple[int, int]) -> torch.Tensor:
+        """The camera-averaged voxel features (B, C_F, Z, H, W), float32."""
+        b, n, c = feats.shape[:3]
+        h, w = self.grid.shape
+        ctx, (feats, k, cam2ego, voxels) = float32_region(feats, k, cam2ego, self.voxels)
+        with ctx:
+            uv, visible = project_points(voxels, k.flatten(0, 1), cam2ego.flatten(0, 1), image_hw, self.min_depth)
+            samples = sample_features(feats.flatten(0, 1), uv, visible)  # (B*N, C, P)
+            total = samples.reshape(b, n, c, -1).sum(dim=1)
+            seen = visible.reshape(b, n, -1).sum(dim=1).clamp_min(1).to(total.dtype)  # cameras per voxel
+            return (total / seen[:, None]).reshape(b, c, self.z, h, w)
+
+    def forward(self, feats: torch.Tensor, k: torch.Tensor, cam2ego: torch.Tensor,
+                image_hw: tuple[int, int]) -> torch.Tensor:
+        vol = self.volume(feats, k, cam2ego, image_hw)
+        b, c, z, h, w = vol.shape
+        return self.collapse(vol.reshape(b, c * z, h, w))
