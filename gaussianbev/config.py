@@ -107,6 +107,9 @@ PRESETS: dict[str, ModelConfig] = {
         embed_dim=32,
         head_hidden=32,
         bev_width=32,  # half of LSS's BevEncode
+        # pedestrians (0.05 % of this grid's cells) weighted 10: at 2.13 they never rose above p ~ 0.004
+        # on their own cells (docs/training.md, "Pedestrians")
+        pos_weight=(2.13, 10.0, 2.13, 2.13),
         ref_focal=18.0,  # synthetic rig at 240 px wide: f_n ~ 180 px
         bev=BevGrid(-25.0, 25.0, -25.0, 25.0, 0.5),
     ),

@@ -230,6 +230,7 @@ def _train(opts: TrainOptions, out: Path, info: DistInfo) -> dict:
     else:
         cfg = model_config(opts)
 
+    check_precision(opts.precision, info.device)
     torch.manual_seed(opts.seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
     augment = Augmentation() if opts.augment else Augmentation.none()
@@ -259,7 +260,6 @@ def _train(opts: TrainOptions, out: Path, info: DistInfo) -> dict:
     # bfloat16 (scripts/train_step_bench.py: 1.08 vs 1.30 s/step fp32, 0.80 vs 1.04 bf16, tiny preset)
     model = model.to(memory_format=torch.channels_last)
     criterion = GaussianBeVLoss.from_config(cfg)
-    check_precision(opts.precision, info.device)
     step_module = TrainStep(model, criterion, opts.precision).to(info.device)
     scaler = grad_scaler(opts.precision, info.device)
     optimizer = torch.optim.AdamW(step_module.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)

@@ -103,6 +103,8 @@ def main() -> None:
                  "val": {"seed": vm.get("seed"), "frames": vm.get("frames")}},
         "training": {"steps": info["step"], "batch_size": opts.get("batch_size"), "lr": opts.get("lr"),
                      "threads": opts.get("threads"), "seed": opts.get("seed"),
+                     "precision": opts.get("precision", "fp32"),
+                     "pos_weight": json.loads((model_dir / "manifest.json").read_text())["config"].get("pos_weight"),
                      "wall_seconds": round(log["wall_seconds"], 1), "machine": "2-core CPU, no GPU"},
         "iou": results,
         "torch_runtime_max_abs_iou_diff": agreement,
@@ -147,8 +149,9 @@ reproduces the ONNX files from it). The same card is stored in `manifest.json` u
   {d['train']['seed']} ({d['train']['frames']} frames), validation split seed {d['val']['seed']}
   ({d['val']['frames']} frames, a seed training never saw).
 - Training: {t['steps']} steps, batch {t['batch_size']}, AdamW one-cycle peak lr {t['lr']}, seed
-  {t['seed']}, {t['threads']} torch threads, {t['wall_seconds'] / 60:.0f} min wall time on this
-  {t['machine']} (shared with other jobs while it ran).
+  {t['seed']}, {t['threads']} torch threads, precision {t.get('precision', 'fp32')} (`gbev train --precision`),
+  BCE positive weights {t.get('pos_weight') or 2.13} (vehicle, pedestrian, drivable area, lane boundary),
+  {t['wall_seconds'] / 60:.0f} min wall time on this {t['machine']} (shared with other jobs while it ran).
 - Reproduce from scratch: `{card['reproduce']}`.
 
 ## IoU on the validation split (threshold 0.5, intersection / union over the split)

@@ -1,7 +1,9 @@
-"""Seconds per training step of the tiny preset in float32 vs bfloat16 autocast, interleaved in one
+"""Seconds per training step in float32 vs bfloat16 autocast (and NHWC vs NCHW), interleaved in one
 process (the machine is shared: only same-run ratios mean anything). Needs the training extras.
 
-    python scripts/train_step_bench.py --data DIR [--rounds 8] [--threads 2] [--channels-last]
+    python scripts/train_step_bench.py --data DIR [--rounds 8] [--threads 2] [--runs fp32:nchw,fp32,bf16:nchw,bf16]
+
+A run is PRECISION[:LAYOUT]: fp32 or bf16, nhwc (channels-last, what `gbev train` uses) or nchw.
 """
 
 from __future__ import annotations
@@ -26,8 +28,7 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=8)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--precisions", default="fp32,bf16")
-    ap.add_argument("--channels-last", action="store_true")
+    ap.add_argument("--runs", default="fp32:nchw,fp32,bf16:nchw,bf16")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     cfg = model_config(TrainOptions(data=args.data, out="", preset=args.preset))
@@ -35,13 +36,14 @@ def main() -> None:
     bs = args.batch_size
     batches = [collate([ds[(i * bs + j) % len(ds)] for j in range(bs)]) for i in range(args.rounds + 2)]
     runs = {}
-    for prec in args.precisions.split(","):
+    for run in args.runs.split(","):
+        prec, _, layout = run.partition(":")
         torch.manual_seed(0)
         model = build_model(cfg)
-        if args.channels_last:
+        if (layout or "nhwc") == "nhwc":
             model = model.to(memory_format=torch.channels_last)
         step = TrainStep(model, GaussianBeVLoss.from_config(cfg), prec)
-        runs[prec] = (step, torch.optim.AdamW(step.parameters(), 1e-3), [])
+        runs[f"{prec}:{layout or 'nhwc'}"] = (step, torch.optim.AdamW(step.parameters(), 1e-3), [])
 
     def one(prec: str, batch: dict) -> float:
         step, opt, _ = runs[prec]
@@ -58,11 +60,10 @@ def main() -> None:
             if i >= 2:  # two warm-up steps
                 times.append(dt)
     med = {p: statistics.median(t) for p, (_, _, t) in runs.items()}
-    base = med.get("fp32", next(iter(med.values())))
+    base_name = next(iter(med))
     print(json.dumps({"threads": args.threads, "batch_size": bs, "rounds": args.rounds,
-                      "channels_last": args.channels_last,
                       "sec_per_step": {p: round(v, 3) for p, v in med.items()},
-                      "speedup_vs_fp32": {p: round(base / v, 2) for p, v in med.items()}}))
+                      f"speedup_vs_{base_name}": {p: round(med[base_name] / v, 2) for p, v in med.items()}}))
 
 
 if __name__ == "__main__":

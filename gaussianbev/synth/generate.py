@@ -29,7 +29,7 @@ from .renderer import Frame, Renderer
 from .rig import DEFAULT_HEIGHT, DEFAULT_WIDTH, make_rig
 from .world import World, random_world
 
-SYNTH_VERSION = "2"  # 2: ground truth and layout rasterised in NumPy (OpenCV-independent)
+SYNTH_VERSION = "3"  # 2: NumPy ground truth and layout (OpenCV-independent); 3: pedestrian groups
 
 
 @dataclass(frozen=True)

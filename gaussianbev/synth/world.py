@@ -45,6 +45,8 @@ CLOTHES = np.array([(0.15, 0.15, 0.15), (0.5, 0.3, 0.1), (0.2, 0.2, 0.6), (0.7, 
 SKIN = np.array([(0.55, 0.65, 0.85), (0.35, 0.45, 0.65), (0.2, 0.28, 0.4)])
 EGO_FOOTPRINT = np.array([[-2.0, -1.6], [5.5, -1.6], [5.5, 1.6], [-2.0, 1.6]])  # ego + margin, kept free
 OBJECT_RANGE = 72.0  # metres: vehicles and pedestrians are placed within this distance of the ego
+PED_GROUPS_P = (0.1, 0.4, 0.5)  # no people / 1-9 groups / 6-20 groups in a frame
+PED_GROUP_SIZE_P = (0.5, 0.3, 0.12, 0.08)  # groups of 1, 2, 3, 4 people (mean 1.8)
 
 
 @dataclass
@@ -399,29 +401,51 @@ def random_world(rng: np.random.Generator, n_cameras: int = 6) -> World:
         occ.mark(fp)
         objects.append(v)
 
-    # Pedestrians on sidewalks and zebra crossings.
-    n_peds = int(rng.choice([0, rng.integers(1, 8), rng.integers(5, 26)], p=[0.15, 0.45, 0.4]))
+    # Pedestrians on sidewalks and zebra crossings, alone or in small groups walking together
+    # (synth version 3; version 2 placed 0-25 independent people, 1.6 of them inside +-25 m).
     walk = sidewalk | polygon_cells(g, [c.band() for c in crosswalks])
     xs, ys = g.cell_centers()
     rr, cc = np.nonzero(walk)
     near = np.hypot(xs[rr], ys[cc]) < OBJECT_RANGE - 10
     rr, cc = rr[near], cc[near]
-    placed = 0
-    for _ in range(4 * n_peds):
-        if placed >= n_peds or len(rr) == 0:
-            break
-        k = int(rng.integers(len(rr)))
-        x, y = xs[rr[k]] + rng.uniform(-0.1, 0.1), ys[cc[k]] + rng.uniform(-0.1, 0.1)
-        ped = make_pedestrian(x, y, float(rng.uniform(-np.pi, np.pi)), float(rng.uniform(1.5, 1.9)),
+    n_groups = int(rng.choice([0, rng.integers(1, 10), rng.integers(6, 21)], p=PED_GROUPS_P))
+
+    def place(x: float, y: float, heading: float) -> bool:
+        i, j = int((g.x_max - x) // g.resolution), int((g.y_max - y) // g.resolution)
+        if not (0 <= i < g.height and 0 <= j < g.width and walk[i, j]):
+            return False
+        ped = make_pedestrian(x, y, heading, float(rng.uniform(1.5, 1.9)),
                               CLOTHES[int(rng.integers(len(CLOTHES)))] * rng.uniform(0.8, 1.2),
                               CLOTHES[int(rng.integers(len(CLOTHES)))] * rng.uniform(0.8, 1.2),
                               SKIN[int(rng.integers(len(SKIN)))])
         fp = ped.footprint(0.15)
         if occ.overlaps(fp):
-            continue
+            return False
         occ.mark(fp)
         objects.append(ped)
-        placed += 1
+        return True
+
+    for _ in range(n_groups):
+        size = 1 + int(rng.choice(len(PED_GROUP_SIZE_P), p=PED_GROUP_SIZE_P))
+        heading = float(rng.uniform(-np.pi, np.pi))
+        last = None
+        for _ in range(4 if len(rr) else 0):  # a free spot for the group's first member
+            k = int(rng.integers(len(rr)))
+            anchor = np.array([xs[rr[k]], ys[cc[k]]]) + rng.uniform(-0.1, 0.1, 2)
+            if place(anchor[0], anchor[1], heading + float(rng.normal(0, 0.3))):
+                last = anchor
+                break
+        if last is None:
+            continue
+        for _ in range(size - 1):
+            # the next member beside or behind one already placed, 0.7-1.3 m away, same way roughly
+            for _ in range(4):
+                ang = heading + float(rng.choice([np.pi / 2, -np.pi / 2, np.pi])) + float(rng.normal(0, 0.2))
+                r = float(rng.uniform(0.7, 1.3))
+                xy = last + r * np.array([np.cos(ang), np.sin(ang)])
+                if place(xy[0], xy[1], heading + float(rng.normal(0, 0.3))):
+                    last = xy
+                    break
     return World(roads, crosswalks, objects, statics, random_look(rng, n_cameras))
 
 
