@@ -60,6 +60,9 @@ class TorchEager:
     def __init__(self, ckpt: str | os.PathLike, threads: int, bf16: bool = False, model=None):
         if model is None:
             model, cfg, _ = load_model(ckpt)
+            if getattr(cfg, "lift", "gaussian") != "gaussian":
+                raise UserError(f"{ckpt}: a {cfg.lift}-lift model has no runtime twin to compare; "
+                                "gbev bench --ckpt needs a gaussian-lift model")
         else:
             model, cfg = model
         torch.set_num_threads(int(threads))

@@ -1,0 +1,72 @@
+"""Tables of docs/ablation.md from finished `gbev train` runs named ROW-seedS (scripts/ablation.sh):
+per row the mean and spread over seeds of each class IoU (last weights, i.e. equal steps; threshold
+0.5; all objects and visibility > 40 %), median seconds per step and trainable parameters.
+
+    python scripts/ablation_table.py --runs build/ablation/runs --val-data build/ablation/val [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import statistics
+from pathlib import Path
+
+
+def run_summary(run: Path, val: Path) -> dict:
+    from gaussianbev.checkpoint import load_model
+    from gaussianbev.evaluate import evaluate_checkpoint
+
+    log = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    steps = [r for r in log if "sec_per_step" in r]
+    model, cfg, rest = load_model(run / "last.pt")
+    iou = {vis: evaluate_checkpoint(run / "last.pt", val, min_visibility=vis, device="cpu")["iou"] for vis in (0, 2)}
+    return {"run": run.name, "step": int(rest["step"]), "lift": cfg.lift,
+            "sec_per_step": statistics.median(r["sec_per_step"] for r in steps[1:] or steps),
+            "params": sum(p.numel() for p in model.parameters()), "iou": iou}
+
+
+def _cell(values: list[float]) -> str:
+    if len(values) == 1:
+        return f"{values[0]:.1f}"
+    return f"{statistics.mean(values):.1f} ± {(max(values) - min(values)) / 2:.1f}"
+
+
+def tables(rows: dict[str, list[dict]]) -> str:
+    classes = list(next(iter(rows.values()))[0]["iou"][0])
+    out = []
+    for vis, title in ((0, "all objects"), (2, "visibility > 40 %")):
+        out.append(f"IoU, {title} (mean ± half-range over seeds; last weights)\n")
+        out.append("| row | seeds | steps | " + " | ".join(classes) + " | sec/step | parameters |")
+        out.append("|---|---|---|" + "---|" * len(classes) + "---|---|")
+        for name, runs in rows.items():
+            cells = [_cell([r["iou"][vis][c] for r in runs]) for c in classes]
+            out.append(f"| {name} | {len(runs)} | {runs[0]['step']} | " + " | ".join(cells)
+                       + f" | {statistics.median(r['sec_per_step'] for r in runs):.2f} | {runs[0]['params'] / 1e6:.2f} M |")
+        out.append("")
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=Path, required=True)
+    ap.add_argument("--val-data", type=Path, required=True)
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+    rows: dict[str, list[dict]] = {}
+    for run in sorted(args.runs.iterdir()):
+        m = re.fullmatch(r"(.+)-seed(\d+)", run.name)
+        log = run / "metrics.jsonl"
+        if not m or not log.is_file() or '"final"' not in log.read_text():
+            continue
+        rows.setdefault(m.group(1), []).append(run_summary(run, args.val_data))
+    if not rows:
+        raise SystemExit(f"{args.runs}: no finished runs named ROW-seedS")
+    print(tables(rows))
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
