@@ -101,8 +101,9 @@ def train(
         help="View transform: gaussian (GaussianBeV) or projection (Simple-BEV-style bilinear baseline, "
              "training and torch evaluation only).")] = None,
     precision: Annotated[str, typer.Option("--precision",
-        help="fp32, bf16 (autocast: convs and matmuls in bfloat16; AMX / AVX-512-BF16 CPUs) or fp16 "
-             "(CUDA, with a gradient scaler). Decoding, rasterizer and losses stay float32.")] = "fp32",
+        help="auto (bf16 where the CPU or GPU has native bfloat16, else fp32), fp32, bf16 (autocast: convs "
+             "and matmuls in bfloat16) or fp16 (CUDA, with a gradient scaler). Decoding, rasterizer and "
+             "losses stay float32.")] = "auto",
     progress: Annotated[bool, typer.Option("--progress/--no-progress", metavar="",
         help="Show a progress bar.")] = True,
     version: Annotated[str, typer.Option("--version",

@@ -20,15 +20,33 @@ import torch
 
 from .runtime.errors import UserError
 
-PRECISIONS = ("fp32", "bf16", "fp16")
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 _DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
+_CPU_BF16_FLAGS = ("avx512_bf16", "amx_bf16")  # /proc/cpuinfo flags of native bfloat16 arithmetic
+
+
+def native_bf16(device: str) -> bool:
+    """Whether bfloat16 runs natively here: a CUDA GPU that supports it, or a CPU with AVX-512-BF16 /
+    AMX (elsewhere oneDNN emulates it, slower than float32)."""
+    if device.startswith("cuda"):
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line for line in f if line.startswith("flags")), "").split()
+    except OSError:
+        return False
+    return any(flag in flags for flag in _CPU_BF16_FLAGS)
 
 
 def check_precision(precision: str, device: str) -> str:
+    """The precision a run uses: `auto` is bf16 where it is native (quality measured equal to fp32 at
+    equal steps, docs/training.md), else fp32."""
     if precision not in PRECISIONS:
         raise UserError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
     if precision == "fp16" and not device.startswith("cuda"):
         raise UserError("--precision fp16 needs a CUDA device (on CPU use bf16)")
+    if precision == "auto":
+        return "bf16" if native_bf16(device) else "fp32"
     return precision
 
 

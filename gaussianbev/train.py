@@ -65,7 +65,7 @@ class TrainOptions:
     grad_clip: float = GRAD_CLIP
     device: str | None = None
     stop_after: int | None = None  # leave after this many total steps (checkpointed), resume later
-    precision: str = "fp32"  # fp32, bf16 (autocast; CPU AMX / AVX-512-BF16) or fp16 (CUDA); see precision.py
+    precision: str = "auto"  # auto (bf16 where native, else fp32), fp32, bf16 or fp16 (CUDA); precision.py
     progress: bool = True
     config_overrides: dict = field(default_factory=dict)  # ModelConfig fields (bev as a dict)
     nuscenes_version: str = "v1.0-trainval"  # only for --data nuscenes:/root
@@ -193,6 +193,8 @@ def _check_out_dir(opts: TrainOptions) -> Path:
 def _resumed_options(opts: TrainOptions, saved: dict) -> TrainOptions:
     d = opts.to_dict()
     d.update({k: saved[k] for k in _TRAJECTORY if k in saved})
+    if "precision" not in saved:
+        d["precision"] = "fp32"  # checkpoints from before --precision trained in float32
     return TrainOptions.from_dict(d)
 
 
@@ -230,7 +232,7 @@ def _train(opts: TrainOptions, out: Path, info: DistInfo) -> dict:
     else:
         cfg = model_config(opts)
 
-    check_precision(opts.precision, info.device)
+    opts.precision = check_precision(opts.precision, info.device)  # "auto" resolved, recorded as run
     torch.manual_seed(opts.seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
     augment = Augmentation() if opts.augment else Augmentation.none()

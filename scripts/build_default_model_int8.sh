@@ -4,9 +4,8 @@
 # frames of a synthetic split no model ever trained or validated on (seed 5000) and validated on the
 # model card's validation split (seed 1000, 60 frames), whose IoUs go into its manifest. Torch-free,
 # ~3 minutes on 2 cores. Needs the quantize extra: pip install -e ".[quantize]".
-# The synthetic world's version is recorded in the manifest (calibration.scene_meta): the shipped
-# INT8 model was calibrated and validated on version 1 frames, the version the model card's figures
-# were measured on.
+# The synthetic world's version is recorded in the manifest (calibration.scene_meta); the shipped
+# INT8 model was calibrated and validated on the version the float model's card was measured on.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK="${WORK:-build/default_model_int8}"

@@ -134,7 +134,7 @@ def test_init_starts_from_a_checkpoint(toy, tmp_path):
 
 @pytest.mark.parametrize("args, message", [
     (["--precision", "fp16", "--device", "cpu"], "--precision fp16 needs a CUDA device"),
-    (["--precision", "half"], "--precision must be one of fp32, bf16, fp16"),
+    (["--precision", "half"], "--precision must be one of auto, fp32, bf16, fp16"),
     (["--pos-weight", "2,x"], "--pos-weight must be numbers"),
     (["--pos-weight", "1,2"], "give one positive weight or 4"),
     (["--init", "nope.pt"], "nope.pt: checkpoint not found"),
@@ -144,6 +144,15 @@ def test_bad_training_flags_are_one_line_errors(toy, tmp_path, run_cli, args, me
                             "--no-progress", *args])
     assert code != 0 and message in err and "Traceback" not in err, err
     assert len(err.strip().splitlines()) == 1, err
+
+
+def test_auto_precision_is_bf16_exactly_where_the_cpu_has_native_bfloat16():
+    from gaussianbev.precision import check_precision
+
+    cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    native = any(f in cpuinfo.split() for f in ("avx512_bf16", "amx_bf16"))
+    assert check_precision("auto", "cpu") == ("bf16" if native else "fp32")
+    assert check_precision("fp32", "cpu") == "fp32"
 
 
 def test_bf16_cli_run_trains_and_records_its_precision(toy, tmp_path, run_cli):
