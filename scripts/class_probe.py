@@ -15,6 +15,7 @@ import torch
 from gaussianbev.checkpoint import load_model
 from gaussianbev.data import Augmentation, SceneDataset, collate
 from gaussianbev.runtime.bev_grid import CLASSES
+from gaussianbev.runtime.metrics import IoUAccumulator
 
 THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.5)
 
@@ -24,7 +25,7 @@ def probe(ckpt: str, data: str, cls: int, frames: int, batch: int = 2) -> dict:
     model.eval()
     ds = SceneDataset(data, (cfg.input_h, cfg.input_w), cfg.bev, Augmentation.none(), 0)
     n = min(frames, len(ds))
-    inter, union = np.zeros(len(THRESHOLDS)), np.zeros(len(THRESHOLDS))
+    accs = [IoUAccumulator(classes=(CLASSES[cls],), threshold=t) for t in THRESHOLDS]
     on, off = [], []
     with torch.no_grad():
         for i in range(0, n, batch):
@@ -35,12 +36,10 @@ def probe(ckpt: str, data: str, cls: int, frames: int, batch: int = 2) -> dict:
             if gt.any():
                 on.append(p[gt].mean().item())
             off.append(p[valid & ~gt].mean().item())
-            for k, t in enumerate(THRESHOLDS):
-                pred = (p >= t) & valid
-                inter[k] += (pred & gt).sum().item()
-                union[k] += (pred | (gt & valid)).sum().item()
+            for acc in accs:
+                acc.update(p[:, None].numpy(), gt[:, None].numpy(), ~valid[:, None].numpy())
     return {"ckpt": ckpt, "frames": n, "p_on_class": float(np.mean(on)) if on else float("nan"),
-            "p_elsewhere": float(np.mean(off)), "iou": {t: 100 * i / max(u, 1) for t, i, u in zip(THRESHOLDS, inter, union)}}
+            "p_elsewhere": float(np.mean(off)), "iou": {t: acc.result()["iou"][CLASSES[cls]] for t, acc in zip(THRESHOLDS, accs)}}
 
 
 def main() -> None:

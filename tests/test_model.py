@@ -24,11 +24,12 @@ def small_cfg(**kw):
     return get_preset("tiny").with_(bev=GRID, input_h=H, input_w=W, **kw)
 
 
-def rig(b: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+def rig(b: int, n: int, pitch: float = 0.3) -> tuple[torch.Tensor, torch.Tensor]:
+    """n cameras in a ring 1.5 m up, looking out and `pitch` rad down; K for the W x H input."""
     f = 0.6 * W
     k = torch.tensor([[f, 0.0, W / 2], [0.0, f, H / 2], [0.0, 0.0, 1.0]]).expand(b, n, 3, 3).contiguous()
     t = torch.stack([
-        torch.tensor(geo.pose_matrix([1.0, 0.0, 1.5], geo.matrix_to_quat(geo.camera_rotation(2 * math.pi * i / n, 0.3))),
+        torch.tensor(geo.pose_matrix([1.0, 0.0, 1.5], geo.matrix_to_quat(geo.camera_rotation(2 * math.pi * i / n, pitch))),
                      dtype=torch.float32)
         for i in range(n)
     ]).expand(b, n, 4, 4).contiguous()

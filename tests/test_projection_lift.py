@@ -25,6 +25,7 @@ from gaussianbev.synth.rig import CameraSpec, make_camera
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_data import write_toy_scene
+from test_model import rig
 
 torch.set_num_threads(1)
 H, W = 32, 64  # network input; 4 x 8 feature map
@@ -122,14 +123,7 @@ def test_cameras_that_do_not_see_a_voxel_contribute_nothing():
 
 
 def _six_camera_rig(b: int, n: int = 6):
-    f = 0.6 * W
-    k = torch.tensor([[f, 0.0, W / 2], [0.0, f, H / 2], [0.0, 0.0, 1.0]]).expand(b, n, 3, 3).contiguous()
-    t = torch.stack([
-        torch.tensor(geo.pose_matrix([1.0, 0.0, 1.5], geo.matrix_to_quat(geo.camera_rotation(2 * math.pi * i / n, 0.1))),
-                     dtype=torch.float32)
-        for i in range(n)
-    ]).expand(b, n, 4, 4).contiguous()
-    return k, t
+    return rig(b, n, pitch=0.1)
 
 
 def test_config_lift_choices_and_loss_depth_rule(tiny_config):
