@@ -33,6 +33,8 @@ class GaussianBeV(nn.Module):
         self.bev_head = BevHead(cfg)
         # Early supervision (Sec. 3.4): the same Simple-BEV heads straight on the rasterizer output.
         self.early_heads = SimpleBevHeads(cfg.embed_dim, len(cfg.classes)) if cfg.early_supervision else None
+        # How to composite, not what: "auto" (numba on CPU when installed), "torch" or "numba"; same maps.
+        self.rasterizer_backend = "auto"
 
     def forward(self, images: torch.Tensor, k: torch.Tensor, cam2ego: torch.Tensor) -> dict[str, torch.Tensor]:
         """images (B, N, 3, H, W) normalised, K (B, N, 3, 3) in input pixels, cam2ego (B, N, 4, 4)."""
@@ -41,7 +43,8 @@ class GaussianBeV(nn.Module):
         per_sample = gaussians.positions.shape[0] // b  # (camera, row, column) order keeps samples contiguous
         ctx, gaussians = float32_region(*gaussians)  # compositing stays float32 (precision.py)
         with ctx:
-            bev = torch.stack([rasterize_bev(*(t[i * per_sample:(i + 1) * per_sample] for t in gaussians), self.grid)
+            bev = torch.stack([rasterize_bev(*(t[i * per_sample:(i + 1) * per_sample] for t in gaussians), self.grid,
+                                             backend=self.rasterizer_backend)
                                for i in range(b)])
         seg, center, offset = self.bev_head(bev)
         out = {"seg": seg, "center": center, "offset": offset,

@@ -177,13 +177,35 @@ class _CompositeTiles(torch.autograd.Function):
         return None, None, None, d_u, d_v, d_a, d_b, d_c, d_opac, d_feats
 
 
+def _compiled_kernel(backend: str, feats: torch.Tensor):
+    """The numba compositing Function for `backend` ("auto", "torch" or "numba"), or None for torch."""
+    if backend not in ("auto", "torch", "numba"):
+        raise ValueError(f"rasterizer backend must be auto, torch or numba, got {backend!r}")
+    if backend == "torch":
+        return None
+    usable = feats.device.type == "cpu" and feats.dtype == torch.float32
+    if backend == "numba" and not usable:
+        raise ValueError(f"the numba rasterizer needs float32 CPU tensors, got {feats.dtype} on {feats.device}")
+    if not usable:
+        return None
+    try:
+        from .composite_kernel import CompositeTilesKernel
+    except ImportError:  # numba is the `fast` extra
+        if backend == "numba":
+            raise
+        return None
+    return CompositeTilesKernel
+
+
 def composite(u, v, con_a, con_b, con_c, radius, opac, feats, bins, grid: BevGrid, tile: int,
-              chunk_elems: int) -> torch.Tensor:
+              chunk_elems: int, backend: str = "auto") -> torch.Tensor:
     """The (C, H, W) map of projected gaussians (in compositing order) from their `bin_tiles` lists.
 
-    Chunks of tiles with similar list lengths, each one `_CompositeTiles` call (autograd through
-    the gathers), so memory stays at one chunk's temporaries.
+    torch: chunks of tiles with similar list lengths, each one `_CompositeTiles` call (autograd
+    through the gathers), so memory stays at one chunk's temporaries. numba (float32 on CPU, the
+    default there when numba is installed): all tiles in one compiled call (composite_kernel.py).
     """
+    kernel = _compiled_kernel(backend, feats)
     tiles, padded, counts, ntx = bins
     h, w = grid.shape
     c = feats.shape[-1]
@@ -197,6 +219,13 @@ def composite(u, v, con_a, con_b, con_c, radius, opac, feats, bins, grid: BevGri
     canvas = feats.new_zeros((nty * ntx, tile * tile, c))
     offs = torch.arange(tile, device=dev, dtype=dt) + 0.5
     radius = radius.to(dt)
+    if kernel is not None:  # all tiles in one call; the kernel gathers and keeps no per-pair temporaries
+        tid = tiles[:n_active]
+        rows = (tid // ntx).to(dt)[:, None] * tile + offs
+        cols = (tid % ntx).to(dt)[:, None] * tile + offs
+        res = kernel.apply(rows, cols, padded[:n_active, : counts_cpu[0]], counts[:n_active], radius, u, v,
+                           con_a, con_b, con_c, opac, feats)
+        return _untile(canvas.index_copy(0, tid, res), grid, tile, ntx)
     i, results, ids = 0, [], []
     while i < n_active:
         k = counts_cpu[i]
@@ -208,12 +237,17 @@ def composite(u, v, con_a, con_b, con_c, radius, opac, feats, bins, grid: BevGri
         rows = (tid // ntx).to(dt)[:, None] * tile + offs
         cols = (tid % ntx).to(dt)[:, None] * tile + offs
         rad = torch.where(valid_k, radius[idx], torch.full_like(radius[idx], -1.0))
-        res = _CompositeTiles.apply(rows, cols, rad, u[idx], v[idx], con_a[idx], con_b[idx], con_c[idx],
-                                    opac[idx], feats[idx])
-        results.append(res)
+        results.append(_CompositeTiles.apply(rows, cols, rad, u[idx], v[idx], con_a[idx], con_b[idx], con_c[idx],
+                                             opac[idx], feats[idx]))
         ids.append(tid)
         i = j
-    canvas = canvas.index_copy(0, torch.cat(ids), torch.cat(results))
+    return _untile(canvas.index_copy(0, torch.cat(ids), torch.cat(results)), grid, tile, ntx)
+
+
+def _untile(canvas, grid: BevGrid, tile: int, ntx: int) -> torch.Tensor:
+    """(tiles, T*T, C) in row-major tile order -> the (C, H, W) map."""
+    h, w = grid.shape
+    nty, c = -(-h // tile), canvas.shape[-1]
     img = canvas.reshape(nty, ntx, tile, tile, c).permute(4, 0, 2, 1, 3).reshape(c, nty * tile, ntx * tile)
     return img[:, :h, :w]
 
@@ -227,12 +261,15 @@ def rasterize_bev(
     grid: BevGrid,
     tile: int = 8,
     chunk_elems: int = 1 << 20,
+    backend: str = "auto",
 ) -> torch.Tensor:
     """Splat M gaussians (positions (M,3) ego metres, scales (M,3) metres, rotations (M,4) w,x,y,z,
     opacities (M,1) or (M,), features (M,C)) into the (C, H, W) BeV map of `grid`.
 
     Differentiable w.r.t. all five inputs (height only orders the gaussians). `tile` and `chunk_elems`
     (pixel-candidate pairs per chunk) only trade speed for memory; the result does not depend on them.
+    `backend`: "auto" composites with the compiled kernel for float32 CPU tensors when numba is
+    installed (same results to float32 rounding), else in torch; "torch" or "numba" force one.
     """
     if positions.shape[0] == 0:
         return features.new_zeros((features.shape[-1],) + grid.shape)
@@ -241,4 +278,4 @@ def rasterize_bev(
     opac, feats = opacities.reshape(-1)[order], features[order]
     u, v, con_a, con_b, con_c, radius, valid = project(pos, sca, rot, grid)
     bins = bin_tiles(u.detach(), v.detach(), radius, valid, grid, tile)
-    return composite(u, v, con_a, con_b, con_c, radius, opac, feats, bins, grid, tile, chunk_elems)
+    return composite(u, v, con_a, con_b, con_c, radius, opac, feats, bins, grid, tile, chunk_elems, backend)

@@ -2,8 +2,10 @@
 process (the machine is shared: only same-run ratios mean anything). Needs the training extras.
 
     python scripts/train_step_bench.py --data DIR [--rounds 8] [--threads 2] [--runs fp32:nchw,fp32,bf16:nchw,bf16]
+    python scripts/train_step_bench.py --data DIR --runs bf16:nhwc:torch,bf16:nhwc:numba
 
-A run is PRECISION[:LAYOUT]: fp32 or bf16, nhwc (channels-last, what `gbev train` uses) or nchw.
+A run is PRECISION[:LAYOUT[:SPLAT]]: fp32 or bf16; nhwc (channels-last, what `gbev train` uses) or
+nchw; the rasterizer's compositing backend, auto (the default: numba when installed), torch or numba.
 """
 
 from __future__ import annotations
@@ -37,13 +39,14 @@ def main() -> None:
     batches = [collate([ds[(i * bs + j) % len(ds)] for j in range(bs)]) for i in range(args.rounds + 2)]
     runs = {}
     for run in args.runs.split(","):
-        prec, _, layout = run.partition(":")
+        prec, layout, splat = (run.split(":") + ["", ""])[:3]
         torch.manual_seed(0)
         model = build_model(cfg)
+        model.rasterizer_backend = splat or "auto"
         if (layout or "nhwc") == "nhwc":
             model = model.to(memory_format=torch.channels_last)
         step = TrainStep(model, GaussianBeVLoss.from_config(cfg), prec)
-        runs[f"{prec}:{layout or 'nhwc'}"] = (step, torch.optim.AdamW(step.parameters(), 1e-3), [])
+        runs[f"{prec}:{layout or 'nhwc'}:{splat or 'auto'}"] = (step, torch.optim.AdamW(step.parameters(), 1e-3), [])
 
     def one(prec: str, batch: dict) -> float:
         step, opt, _ = runs[prec]
