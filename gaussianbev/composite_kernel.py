@@ -3,10 +3,9 @@
 The torch compositing evaluates every (cell, candidate) pair of a chunk as dense temporaries, forward
 and again in its backward; on a CPU that was a quarter of a training step. Here each tile walks its
 candidate list cell by cell, front to back, stops at the 3DGS transmittance floor, and its backward
-replays the same walk in reverse. Same inputs, rule and outputs as `rasterizer._CompositeTiles` (held
-to it in tests/test_composite_kernel.py); one tile per thread and per-tile gradient rows, so results
-do not depend on the thread count. Autograd scatters the per-(tile, candidate) gradients through the
-gathers, as for the torch path.
+replays the same walk in reverse. Same rule and outputs as `rasterizer._CompositeTiles` (held to it
+in tests/test_composite_kernel.py). One tile per thread, per-tile gradient rows summed per gaussian
+in a fixed order: results do not depend on the thread count and runs repeat bit for bit.
 """
 
 from __future__ import annotations
@@ -21,12 +20,11 @@ import torch
 os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(
     os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "gaussianbev", "numba"))
 
-# numba's OpenMP workers (its own libgomp, not torch's) otherwise spin after each parallel region and
-# steal the cores from the torch ops that follow; torch's pool, loaded above, keeps its setting.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
 import numba  # noqa: E402
 from numba import njit, prange  # noqa: E402
+
+if not numba.config.CACHE_DIR:  # numba was imported before, without NUMBA_CACHE_DIR (it reads it lazily)
+    numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
 
 from .runtime.splat.contract import ALPHA_MAX, ALPHA_MIN, T_MIN  # noqa: E402
 
@@ -38,7 +36,7 @@ _AMAX, _AMIN = np.float32(ALPHA_MAX), np.float32(ALPHA_MIN)
 @njit(cache=True, inline="always")
 def _alpha(dx, dy, rad, a, b, c, opac):
     """(alpha, e, raw) of one candidate at one cell; alpha 0 where the contract skips it."""
-    if abs(dx) > rad or abs(dy) > rad:  # the per-cell square rule (padding has rad = -1)
+    if abs(dx) > rad or abs(dy) > rad:  # the per-cell square rule
         return _F0, _F0, _F0
     power = -_HALF * (a * dx * dx + c * dy * dy) - b * dx * dy
     if power > _F0:

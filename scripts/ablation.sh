@@ -5,7 +5,8 @@
 #   STEPS=4000 SEEDS="0 1" ROWS="gaussian projection" bash scripts/ablation.sh
 # Rows: gaussian (the model as shipped), projection (Simple-BEV-style lift), no_early (no early
 # supervision), no_depth (no depth loss), no_offset (no 3D offset), no_rotation (identity rotation).
-# A finished run (its metrics.jsonl has the final line) is kept, so an interrupted sweep resumes by
+# TRAIN / VAL point at existing splits instead (e.g. build/default_model/{train,val}, made by
+# scripts/build_default_model.sh with the same seeds and sizes). A finished run (its metrics.jsonl has the final line) is kept, so an interrupted sweep resumes by
 # running the same command again. Each 4000-step row is ~60 min on 2 CPU cores (bf16).
 # Needs the training extras: pip install torch==2.13.0 && pip install -e ".[train,fast]"
 set -euo pipefail
@@ -16,9 +17,11 @@ SEEDS="${SEEDS:-0 1}"
 ROWS="${ROWS:-gaussian projection no_early no_depth no_offset no_rotation}"
 THREADS="${THREADS:-2}"
 PRECISION="${PRECISION:-bf16}"
+TRAIN="${TRAIN:-$WORK/train}"
+VAL="${VAL:-$WORK/val}"
 mkdir -p "$WORK"
-[ -f "$WORK/train/calib.json" ] || gbev synth --out "$WORK/train" --frames 800 --seed 1 --workers 2 --overwrite
-[ -f "$WORK/val/calib.json" ] || gbev synth --out "$WORK/val" --frames 60 --seed 1000 --workers 2 --overwrite
+[ -f "$TRAIN/calib.json" ] || gbev synth --out "$TRAIN" --frames 800 --seed 1 --workers 2 --overwrite
+[ -f "$VAL/calib.json" ] || gbev synth --out "$VAL" --frames 60 --seed 1000 --workers 2 --overwrite
 flags() {
   case "$1" in
     gaussian) echo "" ;;
@@ -35,9 +38,9 @@ for seed in $SEEDS; do
     out="$WORK/runs/$row-seed$seed"
     if [ -f "$out/metrics.jsonl" ] && grep -q '"final"' "$out/metrics.jsonl"; then continue; fi
     # shellcheck disable=SC2046
-    gbev train --data "$WORK/train" --val-data "$WORK/val" --preset tiny --out "$out" --overwrite \
+    gbev train --data "$TRAIN" --val-data "$VAL" --preset tiny --out "$out" --overwrite \
       --steps "$STEPS" --batch-size 2 --lr 1e-3 --threads "$THREADS" --workers 1 --seed "$seed" \
       --val-every 500 --log-every 20 --precision "$PRECISION" --no-progress $(flags "$row")
   done
 done
-python scripts/ablation_table.py --runs "$WORK/runs" --val-data "$WORK/val"
+python scripts/ablation_table.py --runs "$WORK/runs" --val-data "$VAL"
