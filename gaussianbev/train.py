@@ -12,8 +12,10 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
+import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -190,6 +192,16 @@ def _check_out_dir(opts: TrainOptions) -> Path:
     return out
 
 
+def _after_torchrun_restart(opts: TrainOptions) -> TrainOptions:
+    """`torchrun --max-restarts N` restarts the workers with the same command line: a restarted worker
+    resumes from the last.pt its run wrote (the one before it with --overwrite is removed at start)."""
+    restarts = int(os.environ.get("TORCHELASTIC_RESTART_COUNT") or 0)
+    if restarts > 0 and not opts.resume and (Path(opts.out) / "last.pt").is_file():
+        print(f"torchrun restart {restarts}: resuming from {Path(opts.out) / 'last.pt'}", file=sys.stderr, flush=True)
+        return replace(opts, resume=True)
+    return opts
+
+
 def _resumed_options(opts: TrainOptions, saved: dict) -> TrainOptions:
     d = opts.to_dict()
     d.update({k: saved[k] for k in _TRAJECTORY if k in saved})
@@ -211,6 +223,7 @@ def _total_steps(opts: TrainOptions, steps_per_epoch: int) -> int:
 
 def train(opts: TrainOptions) -> dict:
     """Run (or resume) a training; returns a summary dict. Works alone and under torchrun."""
+    opts = _after_torchrun_restart(opts)
     out = _check_out_dir(opts)
     if opts.threads:
         torch.set_num_threads(int(opts.threads))
@@ -289,8 +302,9 @@ def _train(opts: TrainOptions, out: Path, info: DistInfo) -> dict:
     metrics_path = out / "metrics.jsonl"
     if info.is_main:
         out.mkdir(parents=True, exist_ok=True)
-        if not opts.resume and metrics_path.exists():
-            metrics_path.unlink()  # --overwrite: a fresh log
+        if not opts.resume:  # --overwrite: a fresh log, and no earlier run's checkpoint for a restart to resume
+            for old in (metrics_path, out / "last.pt", out / "best.pt"):
+                old.unlink(missing_ok=True)
         atomic_write_bytes(out / "config.json", (json.dumps(
             {"model": cfg.to_dict(), "train": opts.to_dict(), "world_size": info.world_size}, indent=2) + "\n").encode())
     barrier(info)

@@ -86,6 +86,24 @@ def test_resume_continues_exactly_like_an_uninterrupted_run(toy, tmp_path):
         train(_opts(toy, tmp_path / "fresh", steps=2, resume=True))
 
 
+def test_torchrun_restart_resumes_instead_of_refusing_or_starting_over(toy, tmp_path, monkeypatch, capsys):
+    """`torchrun --max-restarts` reruns the same command line: the restart continues from last.pt."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "best.pt").write_bytes(b"an earlier run's")  # --overwrite clears it, so a restart cannot resume it
+    assert train(_opts(toy, run, steps=6, val_data=None, overwrite=True, stop_after=3))["step"] == 3  # then "dies"
+    assert not (run / "best.pt").exists() or (run / "best.pt").read_bytes() != b"an earlier run's"
+    monkeypatch.setenv("TORCHELASTIC_RESTART_COUNT", "1")
+    summary = train(_opts(toy, run, steps=6, val_data=None, overwrite=True))  # the same command, restarted
+    assert summary["step"] == 6
+    assert f"torchrun restart 1: resuming from {run / 'last.pt'}" in capsys.readouterr().err
+    assert json.loads((run / "config.json").read_text())["train"]["resume"] is True  # resumed, not started over
+    assert [r["step"] for r in _log(run) if "total" in r] == [1, 2, 3, 4, 5, 6]  # one log, continued
+    monkeypatch.setenv("TORCHELASTIC_RESTART_COUNT", "0")
+    with pytest.raises(UserError, match="already holds a checkpoint"):  # a first attempt still refuses
+        train(_opts(toy, run, steps=6, val_data=None))
+
+
 DDP_SCRIPT = textwrap.dedent("""
     import json, os, sys
     from gaussianbev.train import TrainOptions, train
