@@ -12,21 +12,16 @@ from __future__ import annotations
 
 import contextlib
 import math
-import os
 
+import numba
 import numpy as np
 import torch
+from numba import njit, prange
 
-os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(
-    os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "gaussianbev", "numba"))
-
-import numba  # noqa: E402
-from numba import njit, prange  # noqa: E402
-
-if not numba.config.CACHE_DIR:  # numba was imported before, without NUMBA_CACHE_DIR (it reads it lazily)
-    numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
-
-from .runtime.splat.contract import ALPHA_MAX, ALPHA_MIN, T_MIN  # noqa: E402
+# Importing the runtime's numba backend points numba's compile cache at the user cache dir (its module
+# docstring says why), whether numba was imported before it or not: this kernel shares that cache.
+from .runtime.splat import numba_backend  # noqa: F401
+from .runtime.splat.contract import ALPHA_MAX, ALPHA_MIN, T_MIN
 
 # float32 constants keep the loops in float32, the torch path's arithmetic (numba freezes globals).
 _F0, _F1, _HALF = np.float32(0.0), np.float32(1.0), np.float32(0.5)
@@ -49,28 +44,45 @@ def _alpha(dx, dy, rad, a, b, c, opac):
     return alpha, e, raw
 
 
+@njit(cache=True, inline="always")
+def _walk(y, x, t, idx, counts, rad, u, v, ca, cb, cc, opac, ks, al, tx):
+    """One cell's front-to-back walk of tile t's list: the composited candidates (positions in the
+    list) in ks, their alphas in al and the transmittance in front of each in tx; returns how many."""
+    n = 0
+    trans = _F1
+    for k in range(counts[t]):
+        g = idx[t, k]
+        alpha, _, _ = _alpha(x - u[g], y - v[g], rad[g], ca[g], cb[g], cc[g], opac[g])
+        if alpha == _F0:
+            continue
+        nxt = trans * (_F1 - alpha)
+        if nxt < T_MIN:  # the 3DGS stop: this one and all behind it are dropped
+            break
+        ks[n], al[n], tx[n] = k, alpha, trans
+        n += 1
+        trans = nxt
+    return n
+
+
 @njit(cache=True, parallel=True)
 def _forward(rows, cols, idx, counts, rad, u, v, ca, cb, cc, opac, feats, out):
     nb, tr = rows.shape
     tc = cols.shape[1]
     nc = feats.shape[1]
+    kmax = idx.shape[1]
     for t in prange(nb):
+        ks = np.empty(kmax, np.int64)
+        al = np.empty(kmax, np.float32)
+        tx = np.empty(kmax, np.float32)
         for r in range(tr):
             for q in range(tc):
                 p = r * tc + q
-                trans = _F1
-                for k in range(counts[t]):
-                    g = idx[t, k]
-                    alpha, _, _ = _alpha(cols[t, q] - u[g], rows[t, r] - v[g], rad[g], ca[g], cb[g], cc[g], opac[g])
-                    if alpha == _F0:
-                        continue
-                    nxt = trans * (_F1 - alpha)
-                    if nxt < T_MIN:  # the 3DGS stop: this one and all behind it are dropped
-                        break
-                    w = alpha * trans
+                n = _walk(rows[t, r], cols[t, q], t, idx, counts, rad, u, v, ca, cb, cc, opac, ks, al, tx)
+                for i in range(n):
+                    g = idx[t, ks[i]]
+                    w = al[i] * tx[i]
                     for ch in range(nc):
                         out[t, p, ch] += w * feats[g, ch]
-                    trans = nxt
 
 
 @njit(cache=True, parallel=True)
@@ -87,19 +99,7 @@ def _backward_tiles(rows, cols, idx, counts, rad, u, v, ca, cb, cc, opac, feats,
         for r in range(tr):
             for q in range(tc):
                 p = r * tc + q
-                n = 0
-                trans = _F1
-                for k in range(counts[t]):
-                    g = idx[t, k]
-                    alpha, _, _ = _alpha(cols[t, q] - u[g], rows[t, r] - v[g], rad[g], ca[g], cb[g], cc[g], opac[g])
-                    if alpha == _F0:
-                        continue
-                    nxt = trans * (_F1 - alpha)
-                    if nxt < T_MIN:
-                        break
-                    ks[n], al[n], tx[n] = k, alpha, trans
-                    n += 1
-                    trans = nxt
+                n = _walk(rows[t, r], cols[t, q], t, idx, counts, rad, u, v, ca, cb, cc, opac, ks, al, tx)
                 # out = sum_k alpha_k T_k f_k, T_k = prod_{j<k} (1 - alpha_j) (the 3DGS gradient):
                 # dL/dalpha_k = T_k g.f_k - sum_{j>k} alpha_j T_j g.f_j / (1 - alpha_k)
                 behind = _F0
