@@ -70,7 +70,7 @@ def train(
     backbone_weights: Annotated[Path | None, typer.Option("--backbone-weights",
         help="torchvision state dict (.pth) to initialise the image backbone.")] = None,
     init: Annotated[Path | None, typer.Option("--init",
-        help="Checkpoint whose model weights start this run (fine-tuning; same architecture).")] = None,
+        help="Checkpoint whose model weights (and learned loss weights) start this run (fine-tuning; same architecture).")] = None,
     pos_weight: Annotated[str | None, typer.Option("--pos-weight",
         help="BCE positive weight: one number, or one per class (vehicle,pedestrian,drivable,lane); "
              "default: the preset's.")] = None,

@@ -268,13 +268,20 @@ def _train(opts: TrainOptions, out: Path, info: DistInfo) -> dict:
     from .model import build_model
 
     model = build_model(cfg, None if resume_payload else opts.backbone_weights)
+    init_loss = None
     if opts.init and resume_payload is None:
-        _, init_state, _ = load_checkpoint(opts.init)
+        _, init_state, init_rest = load_checkpoint(opts.init)
         load_weights(model, init_state, opts.init)
+        init_loss = init_rest.get("loss")
     # NHWC: oneDNN's convolutions and their backward run faster in it here, in float32 and more so in
     # bfloat16 (scripts/train_step_bench.py: 1.08 vs 1.30 s/step fp32, 0.80 vs 1.04 bf16, tiny preset)
     model = model.to(memory_format=torch.channels_last)
     criterion = GaussianBeVLoss.from_config(cfg)
+    if init_loss is not None and set(init_loss) == set(criterion.state_dict()):
+        # A fine-tune keeps the learned uncertainty weights (eq. 7's lambdas): reset to 0 they take
+        # thousands of steps to come back (the default model's centre term sits at -2.2) and
+        # meanwhile re-balance the tasks. A weights-only checkpoint (a shipped model.pt) starts them at 0.
+        criterion.load_state_dict(init_loss)
     step_module = TrainStep(model, criterion, opts.precision).to(info.device)
     scaler = grad_scaler(opts.precision, info.device)
     optimizer = torch.optim.AdamW(step_module.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)

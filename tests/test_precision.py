@@ -132,6 +132,27 @@ def test_init_starts_from_a_checkpoint(toy, tmp_path):
         assert np.allclose(base[key].numpy(), tuned[key].numpy(), atol=1e-6) == close
 
 
+def test_init_keeps_the_learned_loss_weights_when_the_terms_match(toy, tmp_path):
+    """Eq. 7's uncertainty weights travel with --init; reset to 0 they re-balance the tasks for
+    thousands of steps. A checkpoint without them (weights only) starts them at 0."""
+    first = tmp_path / "first"
+    train(_opts(toy, first, steps=1, val_data=None))
+    payload = torch.load(first / "last.pt", weights_only=True)
+    learned = {k: torch.tensor(-2.0 + 0.5 * i) for i, k in enumerate(payload["loss"])}
+    payload["loss"] = learned
+    torch.save(payload, first / "learned.pt")
+    same = tmp_path / "same"
+    train(_opts(toy, same, steps=1, lr=1e-9, val_data=None, init=str(first / "learned.pt")))
+    got = torch.load(same / "last.pt", weights_only=True)["loss"]
+    assert {k: round(float(v), 4) for k, v in got.items()} == {k: round(float(v), 4) for k, v in learned.items()}
+    shipped = {k: v for k, v in payload.items() if k != "loss"}  # e.g. a shipped model.pt: weights only
+    torch.save(shipped, first / "shipped.pt")
+    fresh = tmp_path / "fresh"
+    train(_opts(toy, fresh, steps=1, lr=1e-9, val_data=None, init=str(first / "shipped.pt")))
+    got = torch.load(fresh / "last.pt", weights_only=True)["loss"]
+    assert set(got) == set(learned) and all(abs(float(v)) < 1e-6 for v in got.values())
+
+
 @pytest.mark.parametrize("args, message", [
     (["--precision", "fp16", "--device", "cpu"], "--precision fp16 needs a CUDA device"),
     (["--precision", "half"], "--precision must be one of auto, fp32, bf16, fp16"),
