@@ -6,7 +6,12 @@ reproduces the shipped ONNX files), and `docs/model-card.md`. The IoU figures ar
 with the torch model (the `gbev eval --ckpt` path) and the runtime (the `gbev eval --model` path),
 with and without the visibility filter, on a validation split whose seed training never used.
 
-Usage: python scripts/ship_default_model.py --run RUN_DIR --train-data DIR --val-data DIR
+A model trained in stages (a run, then fine-tuning runs started with `--init` from the one before)
+gives one `--run` per stage, in order: the card lists every stage and joins their validation curves;
+the last stage's weights are shipped. The INT8 section is added by scripts/model_card_int8.py (run by
+scripts/build_default_model_int8.sh), since the INT8 model is rebuilt after this one.
+
+Usage: python scripts/ship_default_model.py --run RUN_DIR [--run RUN_DIR ...] --train-data DIR --val-data DIR
 """
 
 from __future__ import annotations
@@ -22,6 +27,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 DEST = REPO / "runtime" / "default_model"
 CARD = REPO / "docs" / "model-card.md"
+# issue 15's bar for the default model: validation split, all objects, threshold 0.5
+TARGETS = {"vehicle": 45.0, "pedestrian": 10.0, "drivable_area": 88.0, "lane_boundary": 35.0}
 
 
 def slim_checkpoint(run: Path, out: Path) -> dict:
@@ -55,13 +62,35 @@ def _run_log(run: Path) -> dict:
     return {"final": final, "wall_seconds": wall, "val_history": [d for d in lines if "val" in d and "step" in d]}
 
 
+def _stages(runs: list[Path]) -> tuple[list[dict], list[dict], float]:
+    """Each stage's options and steps, the validation history on one step axis, the summed wall time."""
+    import torch
+
+    stages, history, offset, wall = [], [], 0, 0.0
+    for i, run in enumerate(runs):
+        rest = torch.load(run / "last.pt", map_location="cpu", weights_only=True)
+        opts, steps = rest.get("train_options", {}), int(rest["step"])
+        cfg = json.loads((run / "config.json").read_text())
+        log = _run_log(run)
+        stages.append({"run": str(run), "steps": steps, "lr": opts.get("lr"), "batch_size": opts.get("batch_size"),
+                       "seed": opts.get("seed"), "threads": opts.get("threads"),
+                       "precision": opts.get("precision", "fp32"), "init": opts.get("init"),
+                       "pos_weight": (cfg.get("model") or cfg).get("pos_weight"),
+                       "wall_seconds": round(log["wall_seconds"], 1)})
+        history += [{"stage": i + 1, "step": offset + h["step"], "val": h["val"]} for h in log["val_history"]]
+        offset += steps
+        wall += log["wall_seconds"]
+    return stages, history, wall
+
+
 def _fmt(v: float) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.1f}"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--run", type=Path, required=True)
+    ap.add_argument("--run", type=Path, action="append", required=True,
+                    help="a gbev train run dir; repeat for the stages of a staged run, in order")
     ap.add_argument("--train-data", type=Path, required=True)
     ap.add_argument("--val-data", type=Path, required=True)
     ap.add_argument("--command", default="bash scripts/build_default_model.sh")
@@ -75,7 +104,7 @@ def main() -> None:
 
     tmp = Path(tempfile.mkdtemp(prefix="gbev-ship-"))
     ckpt = tmp / "model.pt"
-    info = slim_checkpoint(args.run, ckpt)
+    info = slim_checkpoint(args.run[-1], ckpt)
     report = export_checkpoint(ckpt, out_dir=tmp / "export")
     model_dir = report.out_dir
 
@@ -93,7 +122,7 @@ def main() -> None:
                     for v in (0, 2) for c in results["torch_vis0"]["iou"]
                     if not math.isnan(results[f"torch_vis{v}"]["iou"][c]))
 
-    log = _run_log(args.run)
+    stages, history, wall = _stages(args.run)
     tm, vm = _meta(args.train_data), _meta(args.val_data)
     opts = info["train_options"]
     card = {
@@ -101,11 +130,13 @@ def main() -> None:
         "data": {"generator": tm.get("generator"), "generator_version": tm.get("version"),
                  "train": {"seed": tm.get("seed"), "frames": tm.get("frames")},
                  "val": {"seed": vm.get("seed"), "frames": vm.get("frames")}},
-        "training": {"steps": info["step"], "batch_size": opts.get("batch_size"), "lr": opts.get("lr"),
-                     "threads": opts.get("threads"), "seed": opts.get("seed"),
+        "training": {"steps": sum(st["steps"] for st in stages), "batch_size": opts.get("batch_size"),
+                     "lr": opts.get("lr"), "threads": opts.get("threads"), "seed": opts.get("seed"),
                      "precision": opts.get("precision", "fp32"),
                      "pos_weight": json.loads((model_dir / "manifest.json").read_text())["config"].get("pos_weight"),
-                     "wall_seconds": round(log["wall_seconds"], 1), "machine": "2-core CPU, no GPU"},
+                     "wall_seconds": round(wall, 1), "machine": "2-core CPU, no GPU",
+                     "stages": stages, "val_history": history},
+        "targets": TARGETS,
         "iou": results,
         "torch_runtime_max_abs_iou_diff": agreement,
         "weights": "float16-rounded in model.pt; ONNX exported from those weights",
@@ -122,12 +153,18 @@ def main() -> None:
     manifest.model_card = card
     write_manifest(DEST, manifest)
     read_manifest(DEST)  # verifies the hashes of what was copied
-    CARD.write_text(render_card(card, log))
+    CARD.write_text(render_card(card))
     shutil.rmtree(tmp, ignore_errors=True)
     print(json.dumps(card, indent=2))
 
 
-def render_card(card: dict, log: dict) -> str:
+def _stage_line(i: int, st: dict) -> str:
+    start = "from scratch" if not st.get("init") else f"`--init` from stage {i - 1}'s last.pt"
+    return (f"  - stage {i}: {st['steps']} steps {start}, AdamW one-cycle peak lr {st['lr']}, BCE positive "
+            f"weights {st.get('pos_weight') or 2.13}, {st['wall_seconds'] / 60:.0f} min")
+
+
+def render_card(card: dict) -> str:
     classes = list(card["iou"]["torch_vis0"]["iou"])
     rows = []
     for key, title in (("torch_vis0", "torch, all objects"), ("runtime_vis0", "runtime, all objects"),
@@ -136,8 +173,18 @@ def render_card(card: dict, log: dict) -> str:
         rows.append(f"| {title} (`{r['via']}`) | " + " | ".join(_fmt(r["iou"][c]) for c in classes) + " |")
     t = card["training"]
     d = card["data"]
-    hist = "\n".join(f"| {h['step']} | " + " | ".join(_fmt(h["val"].get(c)) for c in classes) + " |"
-                     for h in log["val_history"])
+    staged = len(t["stages"]) > 1
+
+    def hist_row(h: dict) -> str:
+        stage = f" {h['stage']} |" if staged else ""
+        return f"| {h['step']} |{stage} " + " | ".join(_fmt(h["val"].get(c)) for c in classes) + " |"
+
+    hist = "\n".join(hist_row(h) for h in t["val_history"])
+    reached = card["iou"]["torch_vis0"]["iou"]
+    targets = card["targets"]
+    met = {c: reached[c] >= targets[c] for c in classes if c in targets}
+    stage_lines = ("\n" + "\n".join(_stage_line(i + 1, st) for i, st in enumerate(t["stages"]))) if staged else ""
+    lr = "per stage below" if staged else t["lr"]
     return f"""# Model card: the shipped default model
 
 `runtime/default_model/` (the default `--model` of `gbev infer`, `gbev eval`, `gbev bench`,
@@ -148,10 +195,10 @@ reproduces the ONNX files from it). The same card is stored in `manifest.json` u
 - Data: the synthetic world ({d['generator']} version {d['generator_version']}), training split seed
   {d['train']['seed']} ({d['train']['frames']} frames), validation split seed {d['val']['seed']}
   ({d['val']['frames']} frames, a seed training never saw).
-- Training: {t['steps']} steps, batch {t['batch_size']}, AdamW one-cycle peak lr {t['lr']}, seed
+- Training: {t['steps']} steps, batch {t['batch_size']}, AdamW one-cycle peak lr {lr}, seed
   {t['seed']}, {t['threads']} torch threads, precision {t.get('precision', 'fp32')} (`gbev train --precision`),
-  BCE positive weights {t.get('pos_weight') or 2.13} (vehicle, pedestrian, drivable area, lane boundary),
-  {t['wall_seconds'] / 60:.0f} min wall time on this {t['machine']} (shared with other jobs while it ran).
+  BCE positive weights {t.get('pos_weight') or 2.13}{' (last stage)' if staged else ''} (vehicle, pedestrian, drivable area, lane boundary),
+  {t['wall_seconds'] / 60:.0f} min wall time on this {t['machine']} (shared with other jobs while it ran).{stage_lines}
 - Reproduce from scratch: `{card['reproduce']}`.
 
 ## IoU on the validation split (threshold 0.5, intersection / union over the split)
@@ -162,10 +209,18 @@ reproduces the ONNX files from it). The same card is stored in `manifest.json` u
 
 Torch and runtime agree to {card['torch_runtime_max_abs_iou_diff']:.3f} IoU points at most.
 
+## Against the targets (issue 15: all objects, threshold 0.5)
+
+| | {' | '.join(classes)} |
+|---|{'---|' * len(classes)}
+| target | {' | '.join(_fmt(targets.get(c)) for c in classes)} |
+| reached (torch) | {' | '.join(_fmt(reached[c]) for c in classes)} |
+| met | {' | '.join(('yes' if met[c] else 'no') if c in met else '-' for c in classes)} |
+
 ## Validation during training (torch, all objects)
 
-| step | {' | '.join(classes)} |
-|---|{'---|' * len(classes)}
+| step |{' stage |' if staged else ''} {' | '.join(classes)} |
+|---|{'---|' if staged else ''}{'---|' * len(classes)}
 {hist}
 """
 
