@@ -1,17 +1,25 @@
 #!/usr/bin/env bash
-# Regenerate the synthetic data, retrain the tiny preset from scratch and ship it as the default
-# model (runtime/default_model/ + docs/model-card.md). About 70 minutes on a 2-core CPU (bfloat16
-# autocast on a CPU with AVX-512-BF16 / AMX; elsewhere pass PRECISION=fp32, ~1.35x slower).
-# Then rebuild its INT8 twin: bash scripts/build_default_model_int8.sh
+# Regenerate the synthetic data, train the tiny preset from scratch in two stages and ship it as the
+# default model (runtime/default_model/ + docs/model-card.md):
+#   stage 1: 4000 steps from scratch, one-cycle peak lr 1e-3, pedestrian BCE weight 10 (the preset's);
+#   stage 2: 6000 steps fine-tuning from stage 1's last.pt (weights and learned loss weights), peak lr
+#            5e-4, pedestrian weight 30 (docs/training.md, "Pedestrians").
+# About 150 minutes on a 2-core CPU with bfloat16 autocast (AVX-512-BF16 / AMX) and the [fast] extra's
+# compiled compositing; elsewhere pass PRECISION=fp32 (~1.35x slower). STEPS1 / STEPS2 shorten a trial.
+# Then rebuild its INT8 twin (and the card's INT8 section): bash scripts/build_default_model_int8.sh
 # Needs the training extras: pip install torch==2.13.0 && pip install -e ".[train,fast]"
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK="${WORK:-build/default_model}"
 PRECISION="${PRECISION:-bf16}"
+STEPS1="${STEPS1:-4000}"
+STEPS2="${STEPS2:-6000}"
 mkdir -p "$WORK"
 gbev synth --out "$WORK/train" --frames 800 --seed 1 --workers 2 --overwrite
 gbev synth --out "$WORK/val" --frames 60 --seed 1000 --workers 2 --overwrite
-gbev train --data "$WORK/train" --val-data "$WORK/val" --preset tiny --out "$WORK/run" --overwrite \
-  --steps 4000 --batch-size 2 --lr 1e-3 --threads 2 --workers 1 --seed 0 --val-every 500 --log-every 20 \
-  --precision "$PRECISION"
-python scripts/ship_default_model.py --run "$WORK/run" --train-data "$WORK/train" --val-data "$WORK/val"
+COMMON=(--data "$WORK/train" --val-data "$WORK/val" --preset tiny --overwrite --batch-size 2 --threads 2
+  --workers 1 --seed 0 --val-every 500 --log-every 20 --precision "$PRECISION")
+gbev train "${COMMON[@]}" --out "$WORK/run" --steps "$STEPS1" --lr 1e-3
+gbev train "${COMMON[@]}" --out "$WORK/run2" --steps "$STEPS2" --lr 5e-4 --init "$WORK/run/last.pt" \
+  --pos-weight 2.13,30,2.13,2.13
+python scripts/ship_default_model.py --run "$WORK/run" --run "$WORK/run2" --train-data "$WORK/train" --val-data "$WORK/val"

@@ -21,7 +21,7 @@ from gaussianbev.data import Augmentation, SceneDataset, collate
 from gaussianbev.runtime.bev_grid import CLASSES
 from gaussianbev.runtime.metrics import IoUAccumulator
 
-THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.5)
+THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
 
 
 def probe(ckpt: str, data: str, cls: int, frames: int, bands: list[tuple[float, float]], batch: int = 2) -> list[dict]:
