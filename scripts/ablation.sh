@@ -6,8 +6,10 @@
 # Rows: gaussian (the model as shipped), projection (Simple-BEV-style lift), no_early (no early
 # supervision), no_depth (no depth loss), no_offset (no 3D offset), no_rotation (identity rotation).
 # TRAIN / VAL point at existing splits instead (e.g. build/default_model/{train,val}, made by
-# scripts/build_default_model.sh with the same seeds and sizes). A finished run (its metrics.jsonl has the final line) is kept, so an interrupted sweep resumes by
-# running the same command again. Each 4000-step row is ~60 min on 2 CPU cores (bf16).
+# scripts/build_default_model.sh with the same seeds and sizes). A finished run (its metrics.jsonl
+# has the final line) is kept and a part-way one resumes from its last.pt (checkpointed every 500
+# steps), so an interrupted sweep goes on by running the same command again. Each 4000-step gaussian
+# row is ~50 min on 2 CPU cores (bf16, compiled compositing), each projection row ~110 min.
 # Needs the training extras: pip install torch==2.13.0 && pip install -e ".[train,fast]"
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -37,8 +39,10 @@ for seed in $SEEDS; do
   for row in $ROWS; do
     out="$WORK/runs/$row-seed$seed"
     if [ -f "$out/metrics.jsonl" ] && grep -q '"final"' "$out/metrics.jsonl"; then continue; fi
+    # a row stopped part-way (a session ended) continues from its last checkpoint, bit for bit
+    if [ -f "$out/last.pt" ]; then start=--resume; else start=--overwrite; fi
     # shellcheck disable=SC2046
-    gbev train --data "$TRAIN" --val-data "$VAL" --preset tiny --out "$out" --overwrite \
+    gbev train --data "$TRAIN" --val-data "$VAL" --preset tiny --out "$out" "$start" \
       --steps "$STEPS" --batch-size 2 --lr 1e-3 --threads "$THREADS" --workers 1 --seed "$seed" \
       --val-every 500 --log-every 20 --precision "$PRECISION" --no-progress $(flags "$row")
   done
