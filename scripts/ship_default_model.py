@@ -64,11 +64,11 @@ def _run_log(run: Path) -> dict:
 
 def _stages(runs: list[Path]) -> tuple[list[dict], list[dict], float]:
     """Each stage's options and steps, the validation history on one step axis, the summed wall time."""
-    import torch
+    from gaussianbev.checkpoint import load_checkpoint
 
     stages, history, offset, wall = [], [], 0, 0.0
     for i, run in enumerate(runs):
-        rest = torch.load(run / "last.pt", map_location="cpu", weights_only=True)
+        _, _, rest = load_checkpoint(run / "last.pt")
         opts, steps = rest.get("train_options", {}), int(rest["step"])
         cfg = json.loads((run / "config.json").read_text())
         log = _run_log(run)
