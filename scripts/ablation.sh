@@ -10,6 +10,8 @@
 # has the final line) is kept and a part-way one resumes from its last.pt (checkpointed every 500
 # steps), so an interrupted sweep goes on by running the same command again. Each 4000-step gaussian
 # row is ~50 min on 2 CPU cores (bf16, compiled compositing), each projection row ~110 min.
+# PRECISION=auto (the default) is bf16 where it is native, else fp32 (emulated bf16 is ~8x slower on an
+# AVX2-only CPU); the rows of docs/ablation.md ran in bf16 on an AMX Xeon, PRECISION=bf16 forces it.
 # Needs the training extras: pip install torch==2.13.0 && pip install -e ".[train,fast]"
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -18,7 +20,7 @@ STEPS="${STEPS:-4000}"
 SEEDS="${SEEDS:-0 1}"
 ROWS="${ROWS:-gaussian projection no_early no_depth no_offset no_rotation}"
 THREADS="${THREADS:-2}"
-PRECISION="${PRECISION:-bf16}"
+PRECISION="${PRECISION:-auto}"
 TABLE="${TABLE:-1}"  # TABLE=0 skips the closing table, e.g. for two sweeps side by side at THREADS=1
 TRAIN="${TRAIN:-$WORK/train}"
 VAL="${VAL:-$WORK/val}"

@@ -5,13 +5,15 @@
 #   stage 2: 6000 steps fine-tuning from stage 1's last.pt (weights and learned loss weights), peak lr
 #            5e-4, pedestrian weight 30 (docs/training.md, "Pedestrians").
 # About 150 minutes on a 2-core CPU with bfloat16 autocast (AVX-512-BF16 / AMX) and the [fast] extra's
-# compiled compositing; elsewhere pass PRECISION=fp32 (~1.35x slower). STEPS1 / STEPS2 shorten a trial.
+# compiled compositing. PRECISION=auto (the default) takes bf16 only where it is native and fp32
+# elsewhere: on an AVX2-only CPU emulated bf16 is ~8x slower than fp32 (docs/training.md). The shipped
+# model was trained in bf16; PRECISION=bf16 forces it. STEPS1 / STEPS2 shorten a trial.
 # Then rebuild its INT8 twin (and the card's INT8 section): bash scripts/build_default_model_int8.sh
 # Needs the training extras: pip install torch==2.13.0 && pip install -e ".[train,fast]"
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK="${WORK:-build/default_model}"
-PRECISION="${PRECISION:-bf16}"
+PRECISION="${PRECISION:-auto}"
 STEPS1="${STEPS1:-4000}"
 STEPS2="${STEPS2:-6000}"
 mkdir -p "$WORK"
