@@ -47,6 +47,10 @@ def quantize(
                                               "and exit.")] = False,
     compact: Annotated[bool, typer.Option("--compact", help="Smaller files: drop the exporter's per-node debug "
                                           "metadata and shorten internal tensor names (same numbers).")] = False,
+    reduce_range: Annotated[bool, typer.Option("--reduce-range/--full-range", help="7-bit weights: exact INT8 "
+                                               "arithmetic on CPUs without VNNI (AVX2) as well, where 8-bit weights "
+                                               "saturate (docs/performance.md); --full-range for 8-bit weights, exact "
+                                               "on VNNI / AMX-INT8 CPUs only.")] = True,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing --out.")] = False,
 ) -> None:
     """INT8 static quantization (ONNX Runtime QDQ, per-channel weights) calibrated on real frames."""
@@ -84,7 +88,7 @@ def quantize(
                                 keep_float=keep, op_types=None if op_types is None else
                                 (() if op_types.strip().lower() == "all" else qz.parse_list(op_types)), val_data=val_data,
                                 val_frames=val_frames, threads=threads, splat=splat, force=force, compact=compact,
-                                log=lambda s: status.update(s))
+                                reduce_range=reduce_range, log=lambda s: status.update(s))
     for line in qz.describe(rep):
         console.print(line, highlight=False)
 

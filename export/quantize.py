@@ -331,7 +331,12 @@ def _calib_method(method: str):
 CALIB_OPTIONS = {"percentile": {"num_bins": 2048, "percentile": 99.999},
                  "entropy": {"num_bins": 2048, "num_quantized_bins": 128},
                  "minmax": {}}
-ACTIVATION_TYPE, WEIGHT_TYPE = "QUInt8", "QInt8"  # u8s8: VNNI / AMX-INT8 kernels of MLAS (no saturation here)
+ACTIVATION_TYPE, WEIGHT_TYPE = "QUInt8", "QInt8"  # u8s8: MLAS's VNNI / AMX-INT8 kernels, exact there
+# 7-bit weights (ONNX Runtime's reduce_range): without VNNI, MLAS's AVX2 u8s8 kernels saturate int16
+# pair sums of full-range weights (runtime/cpu_features.py). Measured on the shipped model, 60 validation
+# frames, on an AVX2-only CPU: largest IoU drop 1.0 point with 8-bit weights, 0.2 with 7-bit; 7-bit
+# weights compute exactly on both kinds of CPU, so their drop is the same on a VNNI one (docs/performance.md).
+DEFAULT_REDUCE_RANGE = True
 
 
 class _NarrowRangeHistograms:
@@ -416,10 +421,22 @@ def _quiet_tooling():
         root.setLevel(level)
 
 
+@contextlib.contextmanager
+def _quiet_logger(name: str):
+    logger = logging.getLogger(name)
+    disabled = logger.disabled
+    logger.disabled = True
+    try:
+        yield
+    finally:
+        logger.disabled = disabled
+
+
 def quantize_graph(src: str | os.PathLike, dst: str | os.PathLike, graph: str, feeds: list[dict[str, np.ndarray]],
                    method: str = DEFAULT_METHOD, keep_float: Sequence[str] = (),
-                   op_types: Sequence[str] | None = None) -> GraphQuantization:
-    """QDQ-quantize one ONNX graph (per-channel INT8 weights, UINT8 activations) calibrated on `feeds`."""
+                   op_types: Sequence[str] | None = None, reduce_range: bool = DEFAULT_REDUCE_RANGE) -> GraphQuantization:
+    """QDQ-quantize one ONNX graph (per-channel INT8 weights, 7-bit with `reduce_range`, UINT8 activations)
+    calibrated on `feeds`."""
     import onnx
     from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
 
@@ -438,7 +455,7 @@ def quantize_graph(src: str | os.PathLike, dst: str | os.PathLike, graph: str, f
         quantize_static(
             str(src), str(dst), _Reader(feeds), quant_format=QuantFormat.QDQ, per_channel=True,
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, calibrate_method=_calib_method(method),
-            nodes_to_exclude=exclude, **kwargs,
+            nodes_to_exclude=exclude, reduce_range=reduce_range, **kwargs,
         )
     q = onnx.load(str(dst), load_external_data=False)
     consumers: dict[str, list[str]] = {}
@@ -530,7 +547,7 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
                    method: str = DEFAULT_METHOD, keep_float: Sequence[str] | None = None,
                    op_types: Sequence[str] | None = None, val_data: str | os.PathLike | None = None,
                    val_frames: int | None = None, threads: int | None = None, splat: str = "auto",
-                   force: bool = False, compact: bool = False,
+                   force: bool = False, compact: bool = False, reduce_range: bool = DEFAULT_REDUCE_RANGE,
                    log: Callable[[str], None] = lambda s: None) -> QuantizeReport:
     """Quantize the float graphs of a model dir into a new model dir `out` (see the module docstring).
 
@@ -538,6 +555,7 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
     quantize, `Conv` or `head.Conv` (None = DEFAULT_OP_TYPES; () = all ONNX Runtime quantizes). With `val_data` (scene dirs with ground truth) the
     float and the quantized model are both evaluated there and the IoUs go into the manifest.
     `compact` rewrites the quantized graphs with `compact_graph` (smaller files, same numbers).
+    `reduce_range` quantizes weights to 7 bits (exact on CPUs without VNNI too; DEFAULT_REDUCE_RANGE).
     """
     require_quantize_tools()
     import onnx
@@ -584,7 +602,7 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
             if g in graphs:
                 log(f"quantizing {file} ({method}, {len(calib.frame_names)} frames)")
                 feeds = per_camera(calib.generator_feeds) if g == "generator" else [{"bev": b} for b in calib.bev]
-                reports[g] = quantize_graph(src / file, tmp / file, g, feeds, method, keep, op_types)
+                reports[g] = quantize_graph(src / file, tmp / file, g, feeds, method, keep, op_types, reduce_range)
                 if compact:
                     compact_graph(tmp / file)
             else:
@@ -596,8 +614,8 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
         m.versions = {**m.versions, "quantization": {"onnxruntime": ort.__version__, "onnx": onnx.__version__}}
         m.quantization = {
             "format": QUANTIZE_FORMAT, "tool": "onnxruntime.quantization.quantize_static", "quant_format": "QDQ",
-            "per_channel": True, "activation_type": ACTIVATION_TYPE, "weight_type": WEIGHT_TYPE, "method": method,
-            "keep_float": list(keep), "op_types": list(op_types),
+            "per_channel": True, "activation_type": ACTIVATION_TYPE, "weight_type": WEIGHT_TYPE,
+            "reduce_range": bool(reduce_range), "method": method, "keep_float": list(keep), "op_types": list(op_types),
             "calibrator_options": CALIB_OPTIONS[method],
             "source_model": {"dir": str(src), "files": dict(manifest.files)},
             "graphs": {g: r.record() for g, r in reports.items()},
@@ -605,7 +623,10 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
             "calibration": calib.record(),
         }
         write_manifest(tmp, m)
-        quant = Pipeline(tmp, threads=threads, splat=splat)  # verified and shape-checked like any model dir
+        # verified and shape-checked like any model dir; its 8-bit-weights warning would name the temporary
+        # dir, so describe() says it instead, of the dir written
+        with _quiet_logger("gaussianbev.runtime.pipeline"):
+            quant = Pipeline(tmp, threads=threads, splat=splat)
         if val_data is not None:
             log(f"validating float and quantized models on {val_data}")
             m.quantization["validation"] = validate(pipe, quant, val_data, val_frames)
@@ -622,6 +643,8 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
 
 def validate(float_pipe, quant_pipe, val_data: str | os.PathLike, frames: int | None = None) -> dict:
     """IoU (threshold 0.5, all objects) of the float and the quantized model on the same frames, and the drop."""
+    from gaussianbev.runtime.bench import cpu_model
+    from gaussianbev.runtime.cpu_features import exact_int8_dot
     from gaussianbev.runtime.evaluation import Evaluator, frames_with_gt
 
     source = frames_with_gt(val_data)
@@ -644,6 +667,7 @@ def validate(float_pipe, quant_pipe, val_data: str | os.PathLike, frames: int | 
             **({"scene_meta": scene_meta} if scene_meta else {}),
             "threshold": float(quant_pipe.threshold), "min_visibility": 0, "iou_float": res["float"],
             "iou_quantized": res["quantized"], "iou_drop": drop, "compute_ms_p50": ms,
+            "cpu": {"model": cpu_model(), "exact_int8_dot": exact_int8_dot()},  # the kernels the IoUs ran on
             "note": "compute = end to end minus decode, median over the frames, measured while validating"}
 
 
@@ -654,11 +678,18 @@ def describe(rep: QuantizeReport) -> list[str]:
     lines = [f"wrote {rep.out_dir} in {rep.seconds:.0f} s: "
              + ", ".join(f"{g} {p}" for g, p in rep.precision.items()),
              f"calibration: {c['frames']} frames of {c['data']} (frame list sha256 {c['frame_list_sha256'][:12]}), "
-             f"method {q['method']}, QDQ per-channel {q['weight_type']} weights / {q['activation_type']} activations"]
+             f"method {q['method']}, QDQ per-channel {q['weight_type']} weights"
+             f"{' (7-bit range)' if q.get('reduce_range') else ''} / {q['activation_type']} activations"]
     for g, r in q["graphs"].items():
         kept = ", ".join(r["keep_float"]) or "nothing"
         lines.append(f"{g}: {sum(r['quantized_ops'].values())} ops on INT8 inputs "
                      f"({', '.join(f'{k} {v}' for k, v in r['quantized_ops'].items())}); kept float: {kept}")
+    if not q.get("reduce_range"):
+        from gaussianbev.runtime.cpu_features import exact_int8_dot
+
+        if not exact_int8_dot():
+            lines.append("note: 8-bit weights on a CPU without VNNI, where ONNX Runtime's INT8 kernels saturate "
+                         "(any validation below ran so); the default --reduce-range is exact here")
     v = q.get("validation")
     if v:
         def fmt(d):

@@ -18,11 +18,11 @@ import contextlib
 
 import torch
 
+from .runtime import cpu_features
 from .runtime.errors import UserError
 
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 _DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
-_CPU_BF16_FLAGS = ("avx512_bf16", "amx_bf16")  # /proc/cpuinfo flags of native bfloat16 arithmetic
 
 
 def native_bf16(device: str) -> bool:
@@ -30,12 +30,7 @@ def native_bf16(device: str) -> bool:
     AMX (elsewhere oneDNN emulates it, slower than float32)."""
     if device.startswith("cuda"):
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = next((line for line in f if line.startswith("flags")), "").split()
-    except OSError:
-        return False
-    return any(flag in flags for flag in _CPU_BF16_FLAGS)
+    return cpu_features.native_bf16()
 
 
 def check_precision(precision: str, device: str) -> str:

@@ -12,12 +12,14 @@ shape of ultralytics' `BasePredictor.stream_inference`: every `gbev` verb that r
 from __future__ import annotations
 
 import itertools
+import logging
 import os
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
 
+from . import cpu_features
 from .errors import ParameterError, UserError
 from .frames import FrameSource, open_source, select_frames
 from .manifest import (
@@ -25,6 +27,8 @@ from .manifest import (
     GENERATOR_OUTPUTS,
     HEAD_FILE,
     HEAD_OUTPUTS,
+    MANIFEST_NAME,
+    PRECISION_INT8,
     Manifest,
     check_graphs,
     read_manifest,
@@ -38,6 +42,25 @@ from .scene_format import Calib, SceneDir
 from .splat import SplatStats, get_splatter, resolve_splat
 
 __all__ = ["STAGES", "BevResult", "FrameResult", "Pipeline", "Timings"]
+
+log = logging.getLogger(__name__)
+_warned: set[str] = set()
+
+
+def warn_int8_saturation(model_dir: Path, manifest: Manifest, providers: Sequence[str]) -> bool:
+    """Once per model dir and process: an INT8 model with 8-bit weights on ONNX Runtime's CPU provider,
+    on a CPU without VNNI, whose AVX2 kernels saturate (runtime/cpu_features.py). Returns whether it warned."""
+    int8 = any(p == PRECISION_INT8 for p in manifest.precisions.values())
+    on_cpu = bool(providers) and providers[0] == "CPUExecutionProvider"
+    if not int8 or not on_cpu or manifest.quantization.get("reduce_range") or cpu_features.exact_int8_dot():
+        return False
+    key = str(model_dir.resolve())
+    if key not in _warned:
+        _warned.add(key)
+        log.warning("%s: INT8 graphs with 8-bit weights on a CPU without VNNI, where ONNX Runtime's INT8 kernels "
+                    "saturate (measured up to 1 IoU point lower; docs/performance.md); re-quantize with "
+                    "`gbev quantize` (7-bit weights, its default) for exact INT8 here", model_dir / MANIFEST_NAME)
+    return True
 
 
 def tensorrt_cache_dir(manifest: Manifest) -> Path:
@@ -111,6 +134,8 @@ class Pipeline:
             self.head = create_session(self.model_dir / HEAD_FILE, cfg, self.manifest.files[HEAD_FILE])
         check_graphs(self.model_dir, self.manifest, self.generator, self.head)  # sizes the sha256s do not cover
         self.providers = self.generator.get_providers()
+        if engine == "onnxruntime":
+            warn_int8_saturation(self.model_dir, self.manifest, self.providers)
         self.splatter = get_splatter(splat)
         self.splat_backend = resolve_splat(splat)
         self._rig: tuple[Calib, RigInput] | None = None

@@ -55,11 +55,14 @@ def render(int8_dir: Path, float_dir: Path) -> str:
     kept = ", ".join(f"`{k}`" for k in q["keep_float"])
     meta = cal["scene_meta"]
     only = [o.split(".", 1) for o in q.get("op_types") or []]
+    rr = " in a 7-bit range (exact on CPUs with or without VNNI)" if q.get("reduce_range") else ""
+    cpu = val.get("cpu")
+    where = (f" on {cpu['model']}, {'with' if cpu['exact_int8_dot'] else 'without'} VNNI") if cpu else ""
     ops = "".join(f"; in the {g} only {op} is quantized" for g, op in only)
     return f"""{HEADING} (`runtime/default_model_int8/`)
 
 The float model above quantized by `gbev quantize` (ONNX Runtime static INT8, {q['quant_format']}, per-channel
-{'INT8' if q['weight_type'] == 'QInt8' else q['weight_type']} weights, {q['activation_type'].removeprefix('Q').upper()} activations; `bash scripts/build_default_model_int8.sh`
+{'INT8' if q['weight_type'] == 'QInt8' else q['weight_type']} weights{rr}, {q['activation_type'].removeprefix('Q').upper()} activations; `bash scripts/build_default_model_int8.sh`
 rebuilds it, torch-free, and writes this section from its manifest). Its `manifest.json` records all of
 this under `precision` and `quantization`, including the frame-list sha256s of both splits. `gbev demo`
 runs it by default (`--precision float32` for the float model); `gbev infer/eval/bench --model
@@ -77,7 +80,7 @@ runtime/default_model_int8` take it like any model dir.
 {table}
 
 Largest drop {worst:.2f} IoU points ({'within' if worst <= 1.0 else 'outside'} the 1.0-point bar). Compute per frame
-in that validation (same process, 2 threads; {val.get('note', '')}): {ms['quantized']:.1f} ms INT8
+in that validation (same process, 2 threads{where}; {val.get('note', '')}): {ms['quantized']:.1f} ms INT8
 vs {ms['float']:.1f} ms float32 ({ms['float'] / ms['quantized']:.2f}x). Files: {int8_total:.1f} MB ({graphs}); with the
 float model dir {both:.1f} MB, {'under' if both < LIMIT_MB else 'over'} the package's {LIMIT_MB:.0f} MB.
 """

@@ -73,6 +73,7 @@ def test_quantized_dir_verifies_records_and_runs(quantized, exported, frames):
     q = m.quantization
     assert q["method"] == qz.DEFAULT_METHOD and q["quant_format"] == "QDQ" and q["per_channel"] is True
     assert q["weight_type"] == "QInt8" and q["activation_type"] == "QUInt8"
+    assert q["reduce_range"] is True and 60 <= int8_weight_peak(quantized.out_dir / "head.onnx") <= 64  # 7 bits
     cal = q["calibration"]
     # 3 frames spread over the 4: indices 0, 2 (rounded 1.5), 3 of the sorted frame ids
     names = [f"{(frames / 'calib').name}/{i:06d}" for i in (0, 2, 3)]
@@ -102,6 +103,45 @@ def test_quantized_dir_verifies_records_and_runs(quantized, exported, frames):
         assert d.max() <= MAX_PROB_DIFF and d.mean() <= MEAN_PROB_DIFF, (fid, d.max(), d.mean())
     # the float model's manifest (no precision recorded) still reads as float32
     assert read_manifest(exported.model_dir).precisions == {"generator": PRECISION_FLOAT, "head": PRECISION_FLOAT}
+
+
+def int8_weight_peak(path) -> int:
+    """The largest |value| among a graph's INT8 initializers (the quantized weights and their zero points)."""
+    import onnx
+    from onnx import numpy_helper
+
+    vals = [numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer
+            if t.data_type == onnx.TensorProto.INT8]
+    return max(int(np.abs(v.astype(np.int32)).max()) for v in vals)
+
+
+def test_full_range_weights_warn_on_a_cpu_without_vnni(exported, frames, tmp_path, caplog, monkeypatch):
+    import logging
+
+    from gaussianbev.runtime import cpu_features, pipeline
+
+    full = qz.quantize_model(exported.model_dir, frames / "calib", tmp_path / "full", frames=2, graphs=["head"],
+                             reduce_range=False, threads=1, splat="numpy")
+    assert full.quantization["reduce_range"] is False and int8_weight_peak(full.out_dir / "head.onnx") == 127
+    assert "7-bit" not in " ".join(qz.describe(full))
+    assert ("note: 8-bit weights on a CPU without VNNI" in " ".join(qz.describe(full))) == (
+        not cpu_features.exact_int8_dot())
+    seven = qz.quantize_model(exported.model_dir, frames / "calib", tmp_path / "seven", frames=2, graphs=["head"],
+                              threads=1, splat="numpy")
+    assert "(7-bit range)" in qz.describe(seven)[1]
+    pipeline._warned.clear()
+    monkeypatch.setattr(cpu_features, "exact_int8_dot", lambda: False)  # an AVX2-only CPU
+    with caplog.at_level(logging.WARNING, logger="gaussianbev"):
+        for d in (full.out_dir, full.out_dir, seven.out_dir, exported.model_dir):
+            Pipeline.open(d, threads=1, splat="numpy")
+    msgs = [r.getMessage() for r in caplog.records if r.name.startswith("gaussianbev")]
+    assert len(msgs) == 1 and msgs[0].startswith(f"{full.out_dir / 'manifest.json'}: INT8 graphs with 8-bit weights")
+    assert "gbev quantize" in msgs[0]
+    pipeline._warned.clear()
+    monkeypatch.setattr(cpu_features, "exact_int8_dot", lambda: True)  # VNNI / AMX-INT8: exact either way
+    assert not pipeline.warn_int8_saturation(full.out_dir, read_manifest(full.out_dir), ["CPUExecutionProvider"])
+    monkeypatch.setattr(cpu_features, "exact_int8_dot", lambda: False)
+    assert not pipeline.warn_int8_saturation(full.out_dir, read_manifest(full.out_dir), ["CUDAExecutionProvider"])
 
 
 def test_other_verbs_take_the_quantized_dir(quantized, frames, tmp_path, run_cli):
@@ -259,3 +299,4 @@ def test_shipped_int8_default_model_fits_and_records_its_validation():
     assert m.quantization["calibration"]["scene_meta"]["seed"] not in (1, 1000)  # never a train / val seed
     for cls in ("vehicle", "drivable_area", "lane_boundary"):
         assert v["iou_drop"][cls] <= 1.0, v
+    assert m.quantization["reduce_range"] is True  # exact INT8 on CPUs without VNNI too
