@@ -94,8 +94,10 @@ def bench(
                                               "(default: the pipeline's default).")] = None,
     compare_torch: Annotated[bool, typer.Option("--compare-torch", help="Also time torch eager on the same weights "
                                                 "and inputs, in float32 and under bfloat16 autocast.")] = False,
-    torch_bf16: Annotated[bool, typer.Option("--torch-bf16/--no-torch-bf16", help="With --compare-torch, also "
-                                             "time torch under bfloat16 autocast (default: on).")] = True,
+    torch_bf16: Annotated[bool | None, typer.Option("--torch-bf16/--no-torch-bf16", help="With --compare-torch, "
+                                                    "also time torch under bfloat16 autocast (default: where "
+                                                    "bfloat16 is native, AVX-512-BF16 / AMX; elsewhere it is "
+                                                    "emulated and no baseline anyone would ship).")] = None,
     splat_only: Annotated[bool, typer.Option("--splat-only", help="Time the splatter alone on the canonical "
                                              "workload.")] = False,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the --splat-only workload.")] = 0,
@@ -124,6 +126,14 @@ def bench(
         print_splat(console, rep)
         console.print(splat_line(rep), highlight=False)
     else:
+        if compare_torch and torch_bf16 is None:
+            from gaussianbev.runtime import cpu_features
+
+            torch_bf16 = cpu_features.native_bf16()
+            if not torch_bf16:
+                console.print("torch bf16 autocast not timed: bfloat16 is not native on this CPU (emulated, it ran "
+                              "8x slower than float32 in training here); --torch-bf16 times it anyway",
+                              highlight=False)
         rep = _bench_pipeline(console, rb, command, model, preset, ckpt, scene_dir, loop, threads, splat, provider,
                               spin, compare_torch, torch_bf16, engine)
         print_pipeline(console, rep)

@@ -194,7 +194,7 @@ def test_bench_runs_without_torch(scene, tmp_path, exported, run_blocked):
 def test_compare_torch_times_bf16_autocast_too(scene, tmp_path, exported, run_cli):
     out = tmp_path / "bf16.json"
     code, text, err = run_cli(["bench", "--model", exported.model_dir, "--scene-dir", scene, "--iters", 3, "--warmup", 1,
-                               "--splat", "numpy", "--compare-torch", "--json", out])
+                               "--splat", "numpy", "--compare-torch", "--torch-bf16", "--json", out])
     assert code == 0, err
     rep = json.loads(out.read_text())
     t, b = rep["torch"], rep["torch_bf16"]
@@ -214,6 +214,21 @@ def test_compare_torch_times_bf16_autocast_too(scene, tmp_path, exported, run_cl
     assert code == 0, err
     rep = json.loads(out.read_text())
     assert "torch" in rep and "torch_bf16" not in rep and "bf16_speedup_p50" not in rep["torch"]
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_torch_bf16_is_timed_by_default_only_where_bfloat16_is_native(scene, tmp_path, exported, run_cli,
+                                                                      monkeypatch, native):
+    from gaussianbev.runtime import cpu_features
+
+    monkeypatch.setattr(cpu_features, "native_bf16", lambda: native)
+    out = tmp_path / "auto.json"
+    code, text, err = run_cli(["bench", "--model", exported.model_dir, "--scene-dir", scene, "--iters", 1,
+                               "--warmup", 0, "--splat", "numpy", "--compare-torch", "--json", out])
+    assert code == 0, err
+    rep = json.loads(out.read_text())
+    assert "torch" in rep and ("torch_bf16" in rep) == native
+    assert ("torch bf16 autocast not timed: bfloat16 is not native on this CPU" in text) == (not native)
 
 
 def test_bench_prints_the_precision_of_each_graph(scene, tmp_path, exported, run_cli):
