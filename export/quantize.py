@@ -44,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gaussianbev.runtime import cpu_features
 from gaussianbev.runtime.errors import ParameterError, UserError, install_hint
 from gaussianbev.runtime.fileio import dir_mode
 from gaussianbev.runtime.manifest import (
@@ -643,8 +644,6 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
 
 def validate(float_pipe, quant_pipe, val_data: str | os.PathLike, frames: int | None = None) -> dict:
     """IoU (threshold 0.5, all objects) of the float and the quantized model on the same frames, and the drop."""
-    from gaussianbev.runtime.bench import cpu_model
-    from gaussianbev.runtime.cpu_features import exact_int8_dot
     from gaussianbev.runtime.evaluation import Evaluator, frames_with_gt
 
     source = frames_with_gt(val_data)
@@ -667,7 +666,7 @@ def validate(float_pipe, quant_pipe, val_data: str | os.PathLike, frames: int | 
             **({"scene_meta": scene_meta} if scene_meta else {}),
             "threshold": float(quant_pipe.threshold), "min_visibility": 0, "iou_float": res["float"],
             "iou_quantized": res["quantized"], "iou_drop": drop, "compute_ms_p50": ms,
-            "cpu": {"model": cpu_model(), "exact_int8_dot": exact_int8_dot()},  # the kernels the IoUs ran on
+            "cpu": {"model": cpu_features.cpu_model(), "exact_int8_dot": cpu_features.exact_int8_dot()},  # the kernels the IoUs ran on
             "note": "compute = end to end minus decode, median over the frames, measured while validating"}
 
 
@@ -684,12 +683,9 @@ def describe(rep: QuantizeReport) -> list[str]:
         kept = ", ".join(r["keep_float"]) or "nothing"
         lines.append(f"{g}: {sum(r['quantized_ops'].values())} ops on INT8 inputs "
                      f"({', '.join(f'{k} {v}' for k, v in r['quantized_ops'].items())}); kept float: {kept}")
-    if not q.get("reduce_range"):
-        from gaussianbev.runtime.cpu_features import exact_int8_dot
-
-        if not exact_int8_dot():
-            lines.append("note: 8-bit weights on a CPU without VNNI, where ONNX Runtime's INT8 kernels saturate "
-                         "(any validation below ran so); the default --reduce-range is exact here")
+    if cpu_features.int8_saturates(bool(q.get("reduce_range"))):
+        lines.append("note: 8-bit weights on a CPU without VNNI, where ONNX Runtime's INT8 kernels saturate "
+                     "(any validation below ran so); the default --reduce-range is exact here")
     v = q.get("validation")
     if v:
         def fmt(d):

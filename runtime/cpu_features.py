@@ -10,9 +10,22 @@ exact (255 * 64 * 2 < 32767). Off Linux no flags are known and both read as abse
 from __future__ import annotations
 
 import functools
+import platform
 
 BF16_FLAGS = ("avx512_bf16", "amx_bf16")
 INT8_DOT_FLAGS = ("avx512_vnni", "avx_vnni", "amx_int8")
+
+
+def cpu_model() -> str:
+    """The processor's model name (what a timing or an INT8 validation ran on)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 @functools.lru_cache(maxsize=1)
@@ -34,3 +47,8 @@ def native_bf16() -> bool:
 def exact_int8_dot() -> bool:
     """8-bit dot products without int16 saturation (VNNI / AMX-INT8), whatever the weights' range."""
     return any(f in cpu_flags() for f in INT8_DOT_FLAGS)
+
+
+def int8_saturates(reduce_range: bool) -> bool:
+    """Whether ONNX Runtime's CPU INT8 kernels clip here: 8-bit weights on a CPU without VNNI / AMX-INT8."""
+    return not reduce_range and not exact_int8_dot()

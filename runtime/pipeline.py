@@ -52,7 +52,7 @@ def warn_int8_saturation(model_dir: Path, manifest: Manifest, providers: Sequenc
     on a CPU without VNNI, whose AVX2 kernels saturate (runtime/cpu_features.py). Returns whether it warned."""
     int8 = any(p == PRECISION_INT8 for p in manifest.precisions.values())
     on_cpu = bool(providers) and providers[0] == "CPUExecutionProvider"
-    if not int8 or not on_cpu or manifest.quantization.get("reduce_range") or cpu_features.exact_int8_dot():
+    if not int8 or not on_cpu or not cpu_features.int8_saturates(bool(manifest.quantization.get("reduce_range"))):
         return False
     key = str(model_dir.resolve())
     if key not in _warned:
