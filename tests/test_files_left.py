@@ -72,6 +72,8 @@ def test_staging_dir_and_its_files_get_umask_modes(tmp_path, mask):
 
 
 def test_exported_model_dir_has_umask_modes(tmp_path, tiny_config, random_model):
+    for mod in ("torch", "onnx", "onnxscript"):
+        pytest.importorskip(mod, reason="exporting needs the train extra (torch, onnx, onnxscript)")
     from gaussianbev.export.onnx_export import export_model
 
     cfg = tiny_config()
