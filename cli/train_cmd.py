@@ -24,15 +24,16 @@ def _input_size(value: str | None) -> tuple[int, int] | None:
     return h, w
 
 
-def _pos_weight(value: str, n_classes: int) -> list[float]:
+def _class_weights(value: str, n_classes: int, flag: str = "--pos-weight", allow_zero: bool = False) -> list[float]:
     try:
         weights = [float(v) for v in value.split(",")]
     except ValueError:
-        raise UserError(f"--pos-weight must be numbers separated by commas, got {value!r}") from None
+        raise UserError(f"{flag} must be numbers separated by commas, got {value!r}") from None
     if len(weights) == 1:
         weights *= n_classes
-    if len(weights) != n_classes or min(weights) <= 0:
-        raise UserError(f"--pos-weight {value}: give one positive weight or {n_classes} (one per class)")
+    kind = "non-negative" if allow_zero else "positive"
+    if len(weights) != n_classes or min(weights) < 0 or (min(weights) == 0 and not allow_zero):
+        raise UserError(f"{flag} {value}: give one {kind} weight or {n_classes} (one per class)")
     return weights
 
 
@@ -73,6 +74,9 @@ def train(
         help="Checkpoint whose model weights (and learned loss weights) start this run (fine-tuning; same architecture).")] = None,
     pos_weight: Annotated[str | None, typer.Option("--pos-weight",
         help="BCE positive weight: one number, or one per class (vehicle,pedestrian,drivable,lane); "
+             "default: the preset's.")] = None,
+    dice_weight: Annotated[str | None, typer.Option("--dice-weight",
+        help="Soft-Dice loss weight added per class, e.g. 0,1,0,0 for pedestrians only (0 = off, the paper's loss); "
              "default: the preset's.")] = None,
     threads: Annotated[int | None, typer.Option("--threads", help="torch CPU threads per process.")] = None,
     device: Annotated[str | None, typer.Option("--device",
@@ -143,7 +147,9 @@ def train(
         if value is not None:
             over[key] = value
     if pos_weight is not None:
-        over["pos_weight"] = _pos_weight(pos_weight, len(base.classes))
+        over["pos_weight"] = _class_weights(pos_weight, len(base.classes))
+    if dice_weight is not None:
+        over["dice_weight"] = _class_weights(dice_weight, len(base.classes), "--dice-weight", allow_zero=True)
     if init is not None and not init.is_file():
         raise UserError(f"{init}: checkpoint not found")
     if backbone_weights is not None and not backbone_weights.is_file():

@@ -34,6 +34,9 @@ class ModelConfig:
     # BCE positive weight per class (CLASSES order). Simple-BEV's 2.13 for every class left the
     # pedestrians (0.03 % of cells) at probability ~0.003 on their own cells: docs/training.md.
     pos_weight: tuple[float, ...] = (2.13, 2.13, 2.13, 2.13)
+    # Soft-Dice weight per class (CLASSES order), added to eq. 7 for the main and early heads; 0 = off (the
+    # paper's loss). A 1-2 cell target under BCE alone ends as a 20-cell blob: docs/training.md, "Pedestrians".
+    dice_weight: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
     classes: tuple[str, ...] = CLASSES
     scale_init: float = 0.5  # metres; bias of the scale head so initial gaussians cover a few cells
     # View transform: "gaussian" (GaussianBeV) or "projection" (Simple-BEV's bilinear projection lift,
@@ -58,6 +61,7 @@ class ModelConfig:
         d["bev"] = self.bev.to_dict()
         d["classes"] = list(self.classes)
         d["pos_weight"] = list(self.pos_weight)
+        d["dice_weight"] = list(self.dice_weight)
         return d
 
     @classmethod
@@ -69,7 +73,7 @@ class ModelConfig:
         d = dict(d)
         if "bev" in d:
             d["bev"] = BevGrid.from_dict(d["bev"])
-        for key in ("classes", "pos_weight"):
+        for key in ("classes", "pos_weight", "dice_weight"):
             if key in d:
                 d[key] = tuple(d[key])
         return cls(**d)

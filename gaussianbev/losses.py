@@ -7,6 +7,9 @@ uncertainty weights (Kendall et al.) as in Simple-BEV:
   10 e^-w_seg L_bce + 0.5 w_seg + 0.5 e^-w_ctr L_ctr + 0.5 w_ctr + 0.5 e^-w_off L_off + 0.5 w_off.
 The weights are parameters of this module: they go to the optimizer and into the checkpoint.
 L_depth (eq. 8) = |log z - log z*| over feature pixels with known ground-truth depth.
+Optionally (`ModelConfig.dice_weight`, not in the paper) a soft-Dice term per class: BCE scores each
+cell alone, so under placement uncertainty a weighted 1-2 cell class is painted as a wide blob; Dice
+scores the overlap of the whole mask, as IoU does.
 """
 
 from __future__ import annotations
@@ -50,6 +53,15 @@ def offset_loss(pred: torch.Tensor, target: torch.Tensor, object_mask: torch.Ten
     return masked_mean((pred - target).abs().sum(dim=1, keepdim=True), object_mask)
 
 
+def soft_dice_loss(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, eps: float = 1.0) -> torch.Tensor:
+    """Per class: 1 - (2 sum p g + eps) / (sum p + sum g + eps) over the batch's valid cells (B, K, H, W) -> (K,).
+    Pooled over the batch so that frames without the class count as negatives, not as 0/0; eps = 1 cell."""
+    p = torch.sigmoid(logits.float()) * valid
+    g = target.float() * valid
+    inter = (p * g).sum(dim=(0, 2, 3))
+    return 1.0 - (2.0 * inter + eps) / (p.sum(dim=(0, 2, 3)) + g.sum(dim=(0, 2, 3)) + eps)
+
+
 def depth_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Eq. 8: |log z - log z*| averaged over pixels whose ground-truth depth is known (> 0)."""
     known = target > 0
@@ -77,9 +89,11 @@ class GaussianBeVLoss(nn.Module):
     """The training objective for a model output dict and a batch from `gaussianbev.data.collate`."""
 
     def __init__(self, early_supervision: bool = True, depth_supervision: bool = True, lambda_depth: float = 1.0,
-                 object_channels: tuple[int, ...] = (0, 1), pos_weight: float | tuple[float, ...] = POS_WEIGHT) -> None:
+                 object_channels: tuple[int, ...] = (0, 1), pos_weight: float | tuple[float, ...] = POS_WEIGHT,
+                 dice_weight: tuple[float, ...] | None = None) -> None:
         super().__init__()
         self.pos_weight = tuple(pos_weight) if isinstance(pos_weight, (tuple, list)) else float(pos_weight)
+        self.dice_weight = tuple(float(w) for w in dice_weight) if dice_weight and any(dice_weight) else None
         self.main = UncertaintyWeights()
         self.early = UncertaintyWeights() if early_supervision else None
         self.depth_supervision = depth_supervision
@@ -91,7 +105,8 @@ class GaussianBeVLoss(nn.Module):
         """The loss of `cfg`. A projection lift (Simple-BEV baseline) has no depth head, so its depth term is off
         whatever `cfg.depth_supervision` says: `gbev train --lift projection` works with the presets as they are."""
         depth = cfg.depth_supervision and cfg.lift != "projection"
-        return cls(cfg.early_supervision, depth, cfg.lambda_depth, pos_weight=tuple(cfg.pos_weight))
+        return cls(cfg.early_supervision, depth, cfg.lambda_depth, pos_weight=tuple(cfg.pos_weight),
+                   dice_weight=tuple(cfg.dice_weight))
 
     def semantic(self, seg, center, offset, batch, weights: UncertaintyWeights) -> tuple[torch.Tensor, dict]:
         """Eq. 7 for one set of heads; components returned detached for logging."""
@@ -104,7 +119,15 @@ class GaussianBeVLoss(nn.Module):
         l_ctr = balanced_mse_loss(torch.sigmoid(center), batch["center"], valid_all * inst)
         l_off = offset_loss(offset, batch["offset"], objects * inst)
         total = weights(l_bce, l_ctr, l_off)
-        return total, {"bce": l_bce.detach(), "center": l_ctr.detach(), "offset": l_off.detach()}
+        parts = {"bce": l_bce.detach(), "center": l_ctr.detach(), "offset": l_off.detach()}
+        if self.dice_weight is not None:
+            if len(self.dice_weight) != seg.shape[1]:
+                raise ValueError(f"dice_weight has {len(self.dice_weight)} entries for {seg.shape[1]} classes")
+            w = torch.tensor(self.dice_weight, device=seg.device)
+            l_dice = (w * soft_dice_loss(seg, masks, valid)).sum()
+            total = total + l_dice
+            parts["dice"] = l_dice.detach()
+        return total, parts
 
     def forward(self, out: dict, batch: dict) -> tuple[torch.Tensor, dict[str, float]]:
         """(total loss, {component: float}) for logging."""

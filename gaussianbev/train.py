@@ -92,8 +92,9 @@ def model_config(opts: TrainOptions) -> ModelConfig:
     over = dict(opts.config_overrides)
     if "bev" in over and isinstance(over["bev"], dict):
         over["bev"] = BevGrid.from_dict(over["bev"])
-    if "pos_weight" in over:
-        over["pos_weight"] = tuple(over["pos_weight"])
+    for key in ("pos_weight", "dice_weight"):
+        if key in over:
+            over[key] = tuple(over[key])
     try:
         return cfg.with_(**over)
     except TypeError as e:

@@ -14,6 +14,7 @@ from gaussianbev.losses import (
     bce_loss,
     depth_loss,
     offset_loss,
+    soft_dice_loss,
 )
 
 
@@ -96,3 +97,53 @@ def test_ablations_and_missing_instance_targets():
     assert logs["sem_center"] == 0.0 and logs["sem_offset"] == 0.0
     with pytest.raises(ValueError, match="early_seg"):
         GaussianBeVLoss(early_supervision=True)(out, batch)
+
+
+def test_soft_dice_by_hand_ignored_cells_and_empty_classes():
+    target = torch.zeros(2, 2, 3, 3)
+    target[0, 0, 1, 1] = 1.0  # class 0: one cell in the first frame; class 1: empty everywhere
+    valid = torch.ones_like(target)
+    logits = torch.full_like(target, -4.0)
+    logits[0, 0, 1, 1] = 2.0
+    p = torch.sigmoid(logits)
+    inter = p[:, 0][target[:, 0] > 0].sum()
+    want0 = 1 - (2 * inter + 1) / (p[:, 0].sum() + 1 + 1)
+    want1 = 1 - 1 / (p[:, 1].sum() + 1)  # empty class: pooled over the batch, not 0/0
+    got = soft_dice_loss(logits, target, valid)
+    assert got.shape == (2,)
+    assert got[0].item() == pytest.approx(want0.item(), rel=1e-6)
+    assert got[1].item() == pytest.approx(want1.item(), rel=1e-6)
+    # exact masks cost ~0; ignored cells change nothing
+    sharp = torch.where(target > 0, 20.0, -20.0)
+    assert soft_dice_loss(sharp, target, valid).max().item() < 1e-6
+    valid2 = valid.clone(); valid2[1, 0, 0, 0] = 0.0
+    wild = logits.clone(); wild[1, 0, 0, 0] = 30.0
+    assert torch.allclose(soft_dice_loss(wild, target, valid2), soft_dice_loss(logits, target, valid2))
+
+
+def test_dice_weight_adds_a_term_only_for_weighted_classes():
+    from gaussianbev.config import get_preset
+
+    torch.manual_seed(0)
+    b, h, w = 2, 8, 8
+    masks = (torch.rand(b, 4, h, w) > 0.9).float()
+    batch = {"masks": masks, "valid": torch.ones_like(masks), "has_instance": torch.ones(b, dtype=torch.bool),
+             "center": torch.rand(b, 1, h, w), "offset": torch.randn(b, 2, h, w), "depth": torch.rand(b, 1, 2, 2) + 1}
+    seg = torch.randn(b, 4, h, w, requires_grad=True)
+    out = {"seg": seg, "center": torch.randn(b, 1, h, w), "offset": torch.randn(b, 2, h, w),
+           "depth": torch.rand(b, 1, 2, 2) + 1}
+    cfg = get_preset("tiny").with_(early_supervision=False)
+    plain, logs = GaussianBeVLoss.from_config(cfg)(out, batch)
+    assert "sem_dice" not in logs
+    dice_cfg = cfg.with_(dice_weight=(0.0, 2.0, 0.0, 0.0))
+    weighted, logs = GaussianBeVLoss.from_config(dice_cfg)(out, batch)
+    want = 2.0 * soft_dice_loss(seg, masks, batch["valid"])[1]
+    assert logs["sem_dice"] == pytest.approx(want.item(), rel=1e-5)
+    assert (weighted - plain).item() == pytest.approx(want.item(), rel=1e-5)
+    g_plain, = torch.autograd.grad(plain, seg)
+    g_dice, = torch.autograd.grad(weighted, seg)
+    changed = (g_dice - g_plain).abs().amax(dim=(0, 2, 3))
+    assert changed[1] > 0 and changed[[0, 2, 3]].max() == 0  # only the pedestrian channel's gradient moves
+    assert get_preset("paper").dice_weight == (0.0,) * 4  # the paper's loss stays the default
+    with pytest.raises(ValueError, match="dice_weight has 3 entries for 4 classes"):
+        GaussianBeVLoss(False, False, dice_weight=(1.0, 0.0, 0.0))(out, batch)

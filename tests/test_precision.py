@@ -158,6 +158,9 @@ def test_init_keeps_the_learned_loss_weights_when_the_terms_match(toy, tmp_path)
     (["--precision", "half"], "--precision must be one of auto, fp32, bf16, fp16"),
     (["--pos-weight", "2,x"], "--pos-weight must be numbers"),
     (["--pos-weight", "1,2"], "give one positive weight or 4"),
+    (["--pos-weight", "0"], "give one positive weight or 4"),
+    (["--dice-weight", "1,y"], "--dice-weight must be numbers"),
+    (["--dice-weight", "0,-1,0,0"], "give one non-negative weight or 4"),
     (["--init", "nope.pt"], "nope.pt: checkpoint not found"),
 ])
 def test_bad_training_flags_are_one_line_errors(toy, tmp_path, run_cli, args, message):
