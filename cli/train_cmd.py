@@ -78,6 +78,9 @@ def train(
     dice_weight: Annotated[str | None, typer.Option("--dice-weight",
         help="Soft-Dice loss weight added per class, e.g. 0,1,0,0 for pedestrians only (0 = off, the paper's loss); "
              "default: the preset's.")] = None,
+    depth_object_weight: Annotated[str | None, typer.Option("--depth-object-weight",
+        help="Depth-loss (eq. 8) weight on pixels whose depth lands on a vehicle,pedestrian box (1 = the paper's "
+             "plain mean); default: the preset's.")] = None,
     threads: Annotated[int | None, typer.Option("--threads", help="torch CPU threads per process.")] = None,
     device: Annotated[str | None, typer.Option("--device",
         help="cpu or cuda (default: cuda when available).")] = None,
@@ -150,6 +153,8 @@ def train(
         over["pos_weight"] = _class_weights(pos_weight, len(base.classes))
     if dice_weight is not None:
         over["dice_weight"] = _class_weights(dice_weight, len(base.classes), "--dice-weight", allow_zero=True)
+    if depth_object_weight is not None:
+        over["depth_object_weight"] = _class_weights(depth_object_weight, 2, "--depth-object-weight")
     if init is not None and not init.is_file():
         raise UserError(f"{init}: checkpoint not found")
     if backbone_weights is not None and not backbone_weights.is_file():

@@ -37,6 +37,9 @@ class ModelConfig:
     # Soft-Dice weight per class (CLASSES order), added to eq. 7 for the main and early heads; 0 = off (the
     # paper's loss). A 1-2 cell target under BCE alone ends as a 20-cell blob: docs/training.md, "Pedestrians".
     dice_weight: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
+    # Eq. 8's weight on feature pixels whose ground-truth depth lands on a (vehicle, pedestrian) box; 1 = the
+    # paper's plain mean. Pedestrians are 0.8 % of the known pixels: docs/training.md, "Pedestrians".
+    depth_object_weight: tuple[float, ...] = (1.0, 1.0)
     classes: tuple[str, ...] = CLASSES
     scale_init: float = 0.5  # metres; bias of the scale head so initial gaussians cover a few cells
     # View transform: "gaussian" (GaussianBeV) or "projection" (Simple-BEV's bilinear projection lift,
@@ -62,6 +65,7 @@ class ModelConfig:
         d["classes"] = list(self.classes)
         d["pos_weight"] = list(self.pos_weight)
         d["dice_weight"] = list(self.dice_weight)
+        d["depth_object_weight"] = list(self.depth_object_weight)
         return d
 
     @classmethod
@@ -73,7 +77,7 @@ class ModelConfig:
         d = dict(d)
         if "bev" in d:
             d["bev"] = BevGrid.from_dict(d["bev"])
-        for key in ("classes", "pos_weight", "dice_weight"):
+        for key in ("classes", "pos_weight", "dice_weight", "depth_object_weight"):
             if key in d:
                 d[key] = tuple(d[key])
         return cls(**d)

@@ -95,6 +95,41 @@ def flip_image_k(image: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return np.ascontiguousarray(image[:, ::-1]), k
 
 
+def feature_rays(plan: ResizeCrop, flip: bool, feature_hw: tuple[int, int], stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """Source-image coordinates (u (W_F,), v (H_F,)) of the ray each feature pixel sees: the input pixel
+    centre (stride c + stride/2, stride r + stride/2) mapped back through the flip and the resize/crop."""
+    hf, wf = feature_hw
+    u_in = stride * np.arange(wf) + stride / 2.0
+    v_in = stride * np.arange(hf) + stride / 2.0
+    if flip:
+        u_in = plan.out_w - u_in
+    return (u_in + plan.crop_left) / plan.scale_x, (v_in + plan.crop_top) / plan.scale_y
+
+
+def depth_objects(depth: np.ndarray, u_src: np.ndarray, v_src: np.ndarray, K: np.ndarray, cam2ego: np.ndarray,
+                  boxes: np.ndarray, classes: np.ndarray, margin: float = 0.15) -> np.ndarray:
+    """Object class (0 vehicle, 1 pedestrian; -1 none or unknown depth) of the surface each feature pixel's
+    ground-truth depth lands on: the back-projected point z K^-1 (u, v, 1), in the ego frame, inside a
+    ground-truth box grown by `margin` metres (the point lies on the box's surface). Lets the depth loss
+    weigh the few pixels that place the small objects' gaussians (`ModelConfig.depth_object_weight`)."""
+    out = np.full(depth.shape, -1, dtype=np.int8)
+    known = depth > 0
+    if not known.any() or len(boxes) == 0:
+        return out
+    r, c = np.nonzero(known)
+    z = depth[r, c].astype(np.float64)
+    rays = np.linalg.solve(K, np.stack([u_src[c], v_src[r], np.ones_like(z)]))
+    pts = cam2ego[:3, :3] @ (rays * z) + cam2ego[:3, 3:4]
+    for box, cls in zip(np.asarray(boxes, np.float64), classes):
+        x, y, z0, length, width, height, yaw = box
+        dx, dy = pts[0] - x, pts[1] - y
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        inside = ((np.abs(cy * dx + sy * dy) <= length / 2 + margin) & (np.abs(-sy * dx + cy * dy) <= width / 2 + margin)
+                  & (pts[2] >= z0 - margin) & (pts[2] <= z0 + height + margin))
+        out[r[inside], c[inside]] = int(cls)
+    return out
+
+
 def sample_depth(depth: np.ndarray, plan: ResizeCrop, flip: bool, feature_hw: tuple[int, int],
                  stride: int) -> np.ndarray:
     """Ground-truth depth (H_F, W_F) at each feature pixel, 0 where unknown.
@@ -108,12 +143,7 @@ def sample_depth(depth: np.ndarray, plan: ResizeCrop, flip: bool, feature_hw: tu
     hf, wf = feature_hw
     dh, dw = depth.shape
     sx, sy = dw / plan.src_w, dh / plan.src_h  # depth-map pixels per source-image pixel
-    u_in = stride * np.arange(wf) + stride / 2.0
-    v_in = stride * np.arange(hf) + stride / 2.0
-    if flip:
-        u_in = plan.out_w - u_in
-    u_src = (u_in + plan.crop_left) / plan.scale_x
-    v_src = (v_in + plan.crop_top) / plan.scale_y
+    u_src, v_src = feature_rays(plan, flip, feature_hw, stride)
     cols, rows = np.floor(u_src * sx).astype(np.int64), np.floor(v_src * sy).astype(np.int64)
     ok_c, ok_r = (cols >= 0) & (cols < dw), (rows >= 0) & (rows < dh)
     out = depth[np.clip(rows, 0, dh - 1)][:, np.clip(cols, 0, dw - 1)].astype(np.float32)
@@ -159,7 +189,8 @@ class SceneDataset:
     masks and valid (4,Hb,Wb) float32 (valid = 0 where a pixel is ignored: outside the ground truth,
     or a low-visibility object under `min_visibility`); center (1,Hb,Wb); offset (2,Hb,Wb);
     has_instance (scalar: centre / offset targets exist); depth (N,H_F,W_F) metres, 0 = unknown;
-    index (the frame's position in the dataset).
+    depth_object (N,H_F,W_F) int8, the class of the box that depth lands on (0 vehicle, 1 pedestrian,
+    -1 none); index (the frame's position in the dataset).
     """
 
     def __init__(self, path: str | os.PathLike, input_hw: tuple[int, int], grid: BevGrid,
@@ -216,11 +247,17 @@ class SceneDataset:
         cam2ego = aug.cam2ego(calib.cam2ego())
 
         depth = np.zeros((len(cams),) + self.feature_hw, dtype=np.float32)
+        depth_obj = np.full(depth.shape, -1, dtype=np.int8)
         if "depth" in gt:
             if gt["depth"].ndim != 3 or gt["depth"].shape[0] != len(cams):
                 raise UserError(f"{gt_file}: depth has shape {gt['depth'].shape}, expected ({len(cams)}, h, w)")
+            boxes = gt.get("obj_box", np.zeros((0, 7)))
+            classes = gt.get("obj_class", np.zeros(0, np.int8))
             for n, plan in enumerate(aug.plans):
                 depth[n] = sample_depth(gt["depth"][n], plan, aug.flip, self.feature_hw, self.stride)
+                u_src, v_src = feature_rays(plan, aug.flip, self.feature_hw, self.stride)
+                # source geometry (calibration K and cam2ego): the boxes are in the un-augmented ego frame
+                depth_obj[n] = depth_objects(depth[n], u_src, v_src, cams[n].K, cams[n].cam2ego, boxes, classes)
 
         bev = warp_gt(gt, self.grid, aug.motion, where=gt_file)
         hb, wb = self.grid.shape
@@ -236,6 +273,7 @@ class SceneDataset:
             "offset": (bev["offset"] if has_instance else np.zeros((2, hb, wb))).astype(np.float32),
             "has_instance": np.float32(has_instance),
             "depth": depth,
+            "depth_object": depth_obj,
             "index": np.int64(index),
         }
 

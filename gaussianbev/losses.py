@@ -9,7 +9,9 @@ The weights are parameters of this module: they go to the optimizer and into the
 L_depth (eq. 8) = |log z - log z*| over feature pixels with known ground-truth depth.
 Optionally (`ModelConfig.dice_weight`, not in the paper) a soft-Dice term per class: BCE scores each
 cell alone, so under placement uncertainty a weighted 1-2 cell class is painted as a wide blob; Dice
-scores the overlap of the whole mask, as IoU does.
+scores the overlap of the whole mask, as IoU does. And optionally (`ModelConfig.depth_object_weight`)
+a weight on eq. 8's pixels whose depth lands on a vehicle or a pedestrian: they are 13 % and 0.8 % of
+the known pixels, and the plain mean let the depth head put a pedestrian's gaussians ~3.5 m behind it.
 """
 
 from __future__ import annotations
@@ -62,11 +64,22 @@ def soft_dice_loss(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tens
     return 1.0 - (2.0 * inter + eps) / (p.sum(dim=(0, 2, 3)) + g.sum(dim=(0, 2, 3)) + eps)
 
 
-def depth_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Eq. 8: |log z - log z*| averaged over pixels whose ground-truth depth is known (> 0)."""
+def depth_loss(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq. 8: |log z - log z*| averaged over pixels whose ground-truth depth is known (> 0). `weight`
+    (same shape, optional) scales each pixel's term; the mean stays over the known pixels, so a weight
+    above 1 on a few pixels adds to their pull without taking from the others'."""
     known = target > 0
     diff = (torch.log(pred.clamp_min(MIN_DEPTH)) - torch.log(target.clamp_min(MIN_DEPTH))).abs()
+    if weight is not None:
+        diff = diff * weight.to(diff.dtype)
     return masked_mean(diff, known)
+
+
+def depth_object_weights(depth_object: torch.Tensor, object_weight: tuple[float, ...]) -> torch.Tensor:
+    """Per-pixel depth-loss weight: `object_weight[k]` where the ground-truth depth lands on a box of class k
+    (`SceneDataset`'s depth_object), 1 elsewhere."""
+    lut = torch.tensor((1.0, *object_weight), device=depth_object.device)  # index 0 = no object (-1)
+    return lut[(depth_object.long() + 1).clamp(0, len(object_weight))]
 
 
 class UncertaintyWeights(nn.Module):
@@ -90,10 +103,13 @@ class GaussianBeVLoss(nn.Module):
 
     def __init__(self, early_supervision: bool = True, depth_supervision: bool = True, lambda_depth: float = 1.0,
                  object_channels: tuple[int, ...] = (0, 1), pos_weight: float | tuple[float, ...] = POS_WEIGHT,
-                 dice_weight: tuple[float, ...] | None = None) -> None:
+                 dice_weight: tuple[float, ...] | None = None,
+                 depth_object_weight: tuple[float, ...] | None = None) -> None:
         super().__init__()
         self.pos_weight = tuple(pos_weight) if isinstance(pos_weight, (tuple, list)) else float(pos_weight)
         self.dice_weight = tuple(float(w) for w in dice_weight) if dice_weight and any(dice_weight) else None
+        ow = tuple(float(w) for w in depth_object_weight) if depth_object_weight else ()
+        self.depth_object_weight = ow if any(w != 1.0 for w in ow) else None
         self.main = UncertaintyWeights()
         self.early = UncertaintyWeights() if early_supervision else None
         self.depth_supervision = depth_supervision
@@ -106,7 +122,7 @@ class GaussianBeVLoss(nn.Module):
         whatever `cfg.depth_supervision` says: `gbev train --lift projection` works with the presets as they are."""
         depth = cfg.depth_supervision and cfg.lift != "projection"
         return cls(cfg.early_supervision, depth, cfg.lambda_depth, pos_weight=tuple(cfg.pos_weight),
-                   dice_weight=tuple(cfg.dice_weight))
+                   dice_weight=tuple(cfg.dice_weight), depth_object_weight=tuple(cfg.depth_object_weight))
 
     def semantic(self, seg, center, offset, batch, weights: UncertaintyWeights) -> tuple[torch.Tensor, dict]:
         """Eq. 7 for one set of heads; components returned detached for logging."""
@@ -142,7 +158,12 @@ class GaussianBeVLoss(nn.Module):
             logs.update({f"early_{k}": v for k, v in parts.items()})
             logs["early"] = early.detach()
         if self.depth_supervision:
-            l_depth = depth_loss(out["depth"], batch["depth"].to(out["depth"].dtype))
+            weight = None
+            if self.depth_object_weight is not None:
+                if "depth_object" not in batch:
+                    raise ValueError("depth_object_weight is set but the batch has no depth_object map")
+                weight = depth_object_weights(batch["depth_object"], self.depth_object_weight)
+            l_depth = depth_loss(out["depth"], batch["depth"].to(out["depth"].dtype), weight)
             total = total + self.lambda_depth * l_depth  # eq. 9
             logs["depth"] = l_depth.detach()
         logs["total"] = total.detach()

@@ -92,7 +92,7 @@ def model_config(opts: TrainOptions) -> ModelConfig:
     over = dict(opts.config_overrides)
     if "bev" in over and isinstance(over["bev"], dict):
         over["bev"] = BevGrid.from_dict(over["bev"])
-    for key in ("pos_weight", "dice_weight"):
+    for key in ("pos_weight", "dice_weight", "depth_object_weight"):
         if key in over:
             over[key] = tuple(over[key])
     try:

@@ -7,12 +7,17 @@ docs/training.md ("Pedestrians") quotes it.
 
 With --bands, the same figures per ring of distance from the ego (metres, cell centres): whether a
 class is missed everywhere or only where the cameras give it too few pixels.
+
+With --errors, where the IoU at one threshold is lost instead: predicted and true cells, precision and
+recall, the true objects (8-connected components) hit / one cell off / missed, and the size of the
+predicted blobs. A small class painted as wide blobs has high recall and low precision.
 """
 
 from __future__ import annotations
 
 import argparse
 
+import cv2
 import numpy as np
 import torch
 
@@ -54,6 +59,46 @@ def probe(ckpt: str, data: str, cls: int, frames: int, bands: list[tuple[float, 
             for k, band in enumerate(bands)]
 
 
+def _components(mask: np.ndarray) -> list[np.ndarray]:
+    n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    return [labels == c for c in range(1, n)]
+
+
+def _grow(mask: np.ndarray, cells: int) -> np.ndarray:
+    k = 2 * cells + 1
+    return cv2.dilate(mask.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+
+
+def errors(ckpt: str, data: str, cls: int, frames: int, threshold: float, batch: int = 2) -> dict:
+    """Where the IoU at `threshold` goes: cell counts, object hits and the size of the predicted blobs."""
+    model, cfg, _ = load_model(ckpt)
+    model.eval()
+    ds = SceneDataset(data, (cfg.input_h, cfg.input_w), cfg.bev, Augmentation.none(), 0)
+    n = min(frames, len(ds))
+    r = {"frames": n, "tp": 0, "fp": 0, "fn": 0, "objects": 0, "hit": 0, "one_off": 0, "blobs": 0, "blob_cells": 0}
+    with torch.no_grad():
+        for i in range(0, n, batch):
+            b = collate([ds[j] for j in range(i, min(i + batch, n))])
+            p = torch.sigmoid(model(b["images"], b["intrinsics"], b["cam2ego"])["seg"][:, cls].float()).numpy()
+            valid = b["valid"][:, cls].numpy() > 0.5
+            gt = (b["masks"][:, cls].numpy() > 0.5) & valid
+            for k in range(p.shape[0]):
+                pred = (p[k] > threshold) & valid[k]
+                r["tp"] += int((pred & gt[k]).sum())
+                r["fp"] += int((pred & ~gt[k]).sum())
+                r["fn"] += int((~pred & gt[k]).sum())
+                for obj in _components(gt[k]):
+                    r["objects"] += 1
+                    if (pred & obj).any():
+                        r["hit"] += 1
+                    elif (pred & _grow(obj, 1)).any():
+                        r["one_off"] += 1
+                blobs = _components(pred)
+                r["blobs"] += len(blobs)
+                r["blob_cells"] += sum(int(m.sum()) for m in blobs)
+    return r
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("ckpts", nargs="+")
@@ -62,8 +107,22 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=30)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--bands", default=None, help="ring edges in metres, e.g. 0,10,20,40")
+    ap.add_argument("--errors", type=float, default=None, metavar="THRESHOLD",
+                    help="instead: where the IoU at this threshold is lost (cells, objects, blob sizes)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.errors is not None:
+        print(f"| checkpoint | IoU @ {args.errors:g} | predicted / true cells | precision | recall | "
+              "true objects: hit / one cell off / missed | predicted blobs | mean blob (cells) |")
+        print("|---|---|---|---|---|---|---|---|")
+        for ckpt in args.ckpts:
+            r = errors(ckpt, args.data, CLASSES.index(args.cls), args.frames, args.errors)
+            tp, fp, fn = r["tp"], r["fp"], r["fn"]
+            missed = r["objects"] - r["hit"] - r["one_off"]
+            print(f"| {ckpt} | {100 * tp / max(tp + fp + fn, 1):.1f} | {tp + fp} / {tp + fn} | {tp / max(tp + fp, 1):.2f} | "
+                  f"{tp / max(tp + fn, 1):.2f} | {r['hit']} / {r['one_off']} / {missed} | {r['blobs']} | "
+                  f"{r['blob_cells'] / max(r['blobs'], 1):.1f} |", flush=True)
+        return
     edges = [float(e) for e in args.bands.split(",")] if args.bands else [0.0, float("inf")]
     bands = list(zip(edges[:-1], edges[1:]))
     print(f"| checkpoint | metres | {args.cls} cells | mean p on {args.cls} cells | mean p elsewhere | "

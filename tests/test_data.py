@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gaussianbev.data import Augmentation, SceneDataset, draw_augment, sample_depth
+from gaussianbev.data import Augmentation, SceneDataset, depth_objects, draw_augment, sample_depth
 from gaussianbev.runtime.bev_grid import CLASSES, BevGrid
 from gaussianbev.runtime.errors import UserError
 from gaussianbev.runtime.geometry import camera_rotation, invert_pose, matrix_to_quat, project_points
@@ -295,3 +295,36 @@ def test_frames_of_scene_dirs_are_a_frame_source_with_gt_only(tmp_path):
     (tmp_path / "one" / "scene_c" / "gt" / "0000.npz").unlink()
     with pytest.raises(UserError, match=r"no frames with ground truth"):
         SceneDataset(tmp_path / "one", (48, 96), MODEL_GRID)
+
+
+def test_depth_objects_finds_the_box_a_pixels_depth_lands_on():
+    """A point placed in a box through the camera model (project_points) is labelled with the box's class;
+    the same pixels at other depths, or unknown, are not; the yaw of the box counts."""
+    cam = toy_rig()[0]
+    c2e = cam.cam2ego
+    ped = np.array([10.0, 0.0, 0.0, 0.6, 0.6, 1.8, 0.0])
+    car = np.array([10.0, 3.5, 0.0, 4.0, 1.8, 1.5, np.pi / 2])  # length along ego y
+    inside = {"ped": np.array([[10.0, 0.0, 0.9]]), "car": np.array([[10.0, 5.0, 0.8]])}  # 1.5 m along the car
+    for yaw, car_class in ((np.pi / 2, 0), (0.0, -1)):  # yawed 0, the car point is 1.5 m off its side
+        boxes = np.stack([ped, car.copy()])
+        boxes[1, 6] = yaw
+        for name, want in (("ped", 1), ("car", car_class)):
+            (u, v), = project_points(cam.K, invert_pose(c2e), inside[name])[0]
+            z = float(project_points(cam.K, invert_pose(c2e), inside[name])[1][0])
+            us, vs = np.array([u - 30.0, u, u + 30.0]), np.array([v - 20.0, v, v + 20.0])
+            depth = np.full((3, 3), z, np.float32)
+            depth[0, 0] = 0.0  # unknown
+            depth[2, 2] = 2.0 * z  # the same ray, twice as far
+            got = depth_objects(depth, us, vs, cam.K, c2e, boxes, np.array([1, 0], np.int8))
+            expect = np.full((3, 3), -1)
+            expect[1, 1] = want
+            assert (got == expect).all(), (name, yaw, got)
+    assert (depth_objects(depth, us, vs, cam.K, c2e, np.zeros((0, 7)), np.zeros(0, np.int8)) == -1).all()
+
+
+def test_samples_label_depth_pixels_on_the_toy_worlds_objects(toy_scene):
+    ds = SceneDataset(toy_scene, (48, 96), MODEL_GRID, Augmentation(flip_prob=0.5), seed=1)
+    s = ds[0]
+    obj = s["depth_object"]
+    assert obj.shape == s["depth"].shape and obj.dtype == np.int8
+    assert ((obj >= 0) <= (s["depth"] > 0)).all()  # only known depth is labelled

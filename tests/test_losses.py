@@ -13,6 +13,7 @@ from gaussianbev.losses import (
     balanced_mse_loss,
     bce_loss,
     depth_loss,
+    depth_object_weights,
     offset_loss,
     soft_dice_loss,
 )
@@ -147,3 +148,29 @@ def test_dice_weight_adds_a_term_only_for_weighted_classes():
     assert get_preset("paper").dice_weight == (0.0,) * 4  # the paper's loss stays the default
     with pytest.raises(ValueError, match="dice_weight has 3 entries for 4 classes"):
         GaussianBeVLoss(False, False, dice_weight=(1.0, 0.0, 0.0))(out, batch)
+
+
+def test_object_weighted_depth_loss():
+    pred = torch.tensor([[[[2.0, 4.0, 8.0, 5.0]]]])
+    target = torch.tensor([[[[1.0, 4.0, 4.0, 0.0]]]])  # the last pixel is unknown
+    obj = torch.tensor([[[[-1, 0, 1, 1]]]], dtype=torch.int8)
+    w = depth_object_weights(obj, (3.0, 20.0))
+    assert w.tolist() == [[[[1.0, 3.0, 20.0, 20.0]]]]
+    ln2 = math.log(2.0)
+    assert depth_loss(pred, target).item() == pytest.approx(2 * ln2 / 3, rel=1e-6)  # eq. 8: known pixels only
+    assert depth_loss(pred, target, w).item() == pytest.approx((ln2 + 20 * ln2) / 3, rel=1e-6)
+    # weights of 1 are the paper's loss: the module leaves the batch's labels unused
+    from gaussianbev.config import get_preset
+
+    cfg = get_preset("tiny").with_(early_supervision=False)
+    assert GaussianBeVLoss.from_config(cfg).depth_object_weight is None
+    weighted = GaussianBeVLoss.from_config(cfg.with_(depth_object_weight=(3.0, 20.0)))
+    b, h, wd = 1, 4, 4
+    batch = {"masks": torch.zeros(b, 4, h, wd), "valid": torch.ones(b, 4, h, wd), "has_instance": torch.ones(b),
+             "center": torch.zeros(b, 1, h, wd), "offset": torch.zeros(b, 2, h, wd), "depth": target}
+    out = {"seg": torch.zeros(b, 4, h, wd), "center": torch.zeros(b, 1, h, wd), "offset": torch.zeros(b, 2, h, wd),
+           "depth": pred}
+    with pytest.raises(ValueError, match="no depth_object map"):
+        weighted(out, batch)
+    _, logs = weighted(out, dict(batch, depth_object=obj))
+    assert logs["depth"] == pytest.approx(21 * ln2 / 3, rel=1e-5)
