@@ -11,6 +11,10 @@ class is missed everywhere or only where the cameras give it too few pixels.
 With --errors, where the IoU at one threshold is lost instead: predicted and true cells, precision and
 recall, the true objects (8-connected components) hit / one cell off / missed, and the size of the
 predicted blobs. A small class painted as wide blobs has high recall and low precision.
+
+With --depth, the depth head's error on the feature pixels whose ground-truth depth lands on a vehicle,
+on a pedestrian, or on neither (`SceneDataset`'s depth_object): where each class's gaussians are placed
+along their rays.
 """
 
 from __future__ import annotations
@@ -99,6 +103,25 @@ def errors(ckpt: str, data: str, cls: int, frames: int, threshold: float, batch:
     return r
 
 
+def depth_errors(ckpt: str, data: str, frames: int, batch: int = 2) -> dict[str, np.ndarray]:
+    """Signed depth error (predicted - true, metres) and true depth of every known feature pixel, by the
+    class of the surface it lands on."""
+    model, cfg, _ = load_model(ckpt)
+    model.eval()
+    ds = SceneDataset(data, (cfg.input_h, cfg.input_w), cfg.bev, Augmentation.none(), 0)
+    n = min(frames, len(ds))
+    err, true, obj = [], [], []
+    with torch.no_grad():
+        for i in range(0, n, batch):
+            b = collate([ds[j] for j in range(i, min(i + batch, n))])
+            z = model(b["images"], b["intrinsics"], b["cam2ego"])["depth"].float().numpy()
+            zt, o = b["depth"].numpy(), b["depth_object"].numpy()
+            known = zt > 0
+            err.append(z[known] - zt[known]), true.append(zt[known]), obj.append(o[known])
+    err, true, obj = map(np.concatenate, (err, true, obj))
+    return {name: (err[obj == k], true[obj == k]) for name, k in (("none", -1), ("vehicle", 0), ("pedestrian", 1))}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("ckpts", nargs="+")
@@ -109,8 +132,20 @@ def main() -> None:
     ap.add_argument("--bands", default=None, help="ring edges in metres, e.g. 0,10,20,40")
     ap.add_argument("--errors", type=float, default=None, metavar="THRESHOLD",
                     help="instead: where the IoU at this threshold is lost (cells, objects, blob sizes)")
+    ap.add_argument("--depth", action="store_true",
+                    help="instead: the depth head's error on vehicle, pedestrian and other pixels")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.depth:
+        print("| checkpoint | surface | pixels | median true depth (m) | median abs error (m) | median relative error "
+              "| mean signed error (m) |")
+        print("|---|---|---|---|---|---|---|")
+        for ckpt in args.ckpts:
+            for name, (e, t) in depth_errors(ckpt, args.data, args.frames).items():
+                if len(e):
+                    print(f"| {ckpt} | {name} | {len(e)} | {np.median(t):.1f} | {np.median(np.abs(e)):.2f} | "
+                          f"{np.median(np.abs(e) / t):.3f} | {e.mean():+.2f} |", flush=True)
+        return
     if args.errors is not None:
         print(f"| checkpoint | IoU @ {args.errors:g} | predicted / true cells | precision | recall | "
               "true objects: hit / one cell off / missed | predicted blobs | mean blob (cells) |")
