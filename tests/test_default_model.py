@@ -54,4 +54,9 @@ def test_checkpoint_reexports(tmp_path):
     res = runner.invoke(app, ["export", "--ckpt", str(ckpt), "--out", str(tmp_path / "re")])
     assert res.exit_code == 0, res.output
     again = read_manifest(tmp_path / "re")
-    assert again.config == read_manifest(MODEL).config
+    from gaussianbev.config import ModelConfig
+
+    # the same model: config keys added since the model shipped (loss-only options such as dice_weight)
+    # are absent from its manifest and take their defaults, which a re-export writes out
+    assert ModelConfig.from_dict(again.config) == ModelConfig.from_dict(read_manifest(MODEL).config)
+    assert set(read_manifest(MODEL).config) <= set(again.config)
