@@ -27,36 +27,48 @@ import torch
 
 from gaussianbev.checkpoint import load_model
 from gaussianbev.data import Augmentation, SceneDataset, collate
-from gaussianbev.runtime.bev_grid import CLASSES
+from gaussianbev.runtime.bev_grid import CLASSES, OBJECT_CLASSES
 from gaussianbev.runtime.metrics import IoUAccumulator
 
 THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
 
 
-def probe(ckpt: str, data: str, cls: int, frames: int, bands: list[tuple[float, float]], batch: int = 2) -> list[dict]:
-    """One pass of the model over the split; the figures of each distance band."""
+def _load(ckpt: str):
     model, cfg, _ = load_model(ckpt)
-    model.eval()
+    return model.eval(), cfg
+
+
+def _batches(model, cfg, data: str, frames: int, batch: int = 2):
+    """The model's outputs on the split's first `frames` frames, un-augmented: (batch, outputs) pairs."""
     ds = SceneDataset(data, (cfg.input_h, cfg.input_w), cfg.bev, Augmentation.none(), 0)
     n = min(frames, len(ds))
+    with torch.no_grad():
+        for i in range(0, n, batch):
+            b = collate([ds[j] for j in range(i, min(i + batch, n))])
+            yield b, model(b["images"], b["intrinsics"], b["cam2ego"])
+
+
+def probe(ckpt: str, data: str, cls: int, frames: int, bands: list[tuple[float, float]]) -> list[dict]:
+    """One pass of the model over the split; the figures of each distance band."""
+    model, cfg = _load(ckpt)
+    n = 0
     xs, ys = cfg.bev.cell_centers()
     dist = np.hypot(xs[:, None], ys[None, :])
     rings = [torch.from_numpy((dist >= lo) & (dist < hi)) for lo, hi in bands]
     accs = [[IoUAccumulator(classes=(CLASSES[cls],), threshold=t) for t in THRESHOLDS] for _ in bands]
     on, off, cells = [[] for _ in bands], [[] for _ in bands], [0] * len(bands)
-    with torch.no_grad():
-        for i in range(0, n, batch):
-            b = collate([ds[j] for j in range(i, min(i + batch, n))])
-            p = torch.sigmoid(model(b["images"], b["intrinsics"], b["cam2ego"])["seg"][:, cls].float())
-            for k, ring in enumerate(rings):
-                valid = (b["valid"][:, cls] > 0.5) & ring
-                gt = (b["masks"][:, cls] > 0.5) & valid
-                cells[k] += int(gt.sum())
-                if gt.any():
-                    on[k].append(p[gt].mean().item())
-                off[k].append(p[valid & ~gt].mean().item())
-                for acc in accs[k]:
-                    acc.update(p[:, None].numpy(), gt[:, None].numpy(), ~valid[:, None].numpy())
+    for b, out in _batches(model, cfg, data, frames):
+        n += len(b["images"])
+        p = torch.sigmoid(out["seg"][:, cls].float())
+        for k, ring in enumerate(rings):
+            valid = (b["valid"][:, cls] > 0.5) & ring
+            gt = (b["masks"][:, cls] > 0.5) & valid
+            cells[k] += int(gt.sum())
+            if gt.any():
+                on[k].append(p[gt].mean().item())
+            off[k].append(p[valid & ~gt].mean().item())
+            for acc in accs[k]:
+                acc.update(p[:, None].numpy(), gt[:, None].numpy(), ~valid[:, None].numpy())
     return [{"band": band, "frames": n, "cells": cells[k], "p_on_class": float(np.mean(on[k])) if on[k] else float("nan"),
              "p_elsewhere": float(np.mean(off[k])),
              "iou": {t: acc.result()["iou"][CLASSES[cls]] for t, acc in zip(THRESHOLDS, accs[k])}}
@@ -73,53 +85,44 @@ def _grow(mask: np.ndarray, cells: int) -> np.ndarray:
     return cv2.dilate(mask.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
 
 
-def errors(ckpt: str, data: str, cls: int, frames: int, threshold: float, batch: int = 2) -> dict:
+def errors(ckpt: str, data: str, cls: int, frames: int, threshold: float) -> dict:
     """Where the IoU at `threshold` goes: cell counts, object hits and the size of the predicted blobs."""
-    model, cfg, _ = load_model(ckpt)
-    model.eval()
-    ds = SceneDataset(data, (cfg.input_h, cfg.input_w), cfg.bev, Augmentation.none(), 0)
-    n = min(frames, len(ds))
-    r = {"frames": n, "tp": 0, "fp": 0, "fn": 0, "objects": 0, "hit": 0, "one_off": 0, "blobs": 0, "blob_cells": 0}
-    with torch.no_grad():
-        for i in range(0, n, batch):
-            b = collate([ds[j] for j in range(i, min(i + batch, n))])
-            p = torch.sigmoid(model(b["images"], b["intrinsics"], b["cam2ego"])["seg"][:, cls].float()).numpy()
-            valid = b["valid"][:, cls].numpy() > 0.5
-            gt = (b["masks"][:, cls].numpy() > 0.5) & valid
-            for k in range(p.shape[0]):
-                pred = (p[k] > threshold) & valid[k]
-                r["tp"] += int((pred & gt[k]).sum())
-                r["fp"] += int((pred & ~gt[k]).sum())
-                r["fn"] += int((~pred & gt[k]).sum())
-                for obj in _components(gt[k]):
-                    r["objects"] += 1
-                    if (pred & obj).any():
-                        r["hit"] += 1
-                    elif (pred & _grow(obj, 1)).any():
-                        r["one_off"] += 1
-                blobs = _components(pred)
-                r["blobs"] += len(blobs)
-                r["blob_cells"] += sum(int(m.sum()) for m in blobs)
+    model, cfg = _load(ckpt)
+    r = {"frames": 0, "tp": 0, "fp": 0, "fn": 0, "objects": 0, "hit": 0, "one_off": 0, "blobs": 0, "blob_cells": 0}
+    for b, out in _batches(model, cfg, data, frames):
+        p = torch.sigmoid(out["seg"][:, cls].float()).numpy()
+        valid = b["valid"][:, cls].numpy() > 0.5
+        gt = (b["masks"][:, cls].numpy() > 0.5) & valid
+        r["frames"] += p.shape[0]
+        for k in range(p.shape[0]):
+            pred = (p[k] > threshold) & valid[k]
+            r["tp"] += int((pred & gt[k]).sum())
+            r["fp"] += int((pred & ~gt[k]).sum())
+            r["fn"] += int((~pred & gt[k]).sum())
+            for obj in _components(gt[k]):
+                r["objects"] += 1
+                if (pred & obj).any():
+                    r["hit"] += 1
+                elif (pred & _grow(obj, 1)).any():
+                    r["one_off"] += 1
+            blobs = _components(pred)
+            r["blobs"] += len(blobs)
+            r["blob_cells"] += sum(int(m.sum()) for m in blobs)
     return r
 
 
-def depth_errors(ckpt: str, data: str, frames: int, batch: int = 2) -> dict[str, np.ndarray]:
+def depth_errors(ckpt: str, data: str, frames: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Signed depth error (predicted - true, metres) and true depth of every known feature pixel, by the
-    class of the surface it lands on."""
-    model, cfg, _ = load_model(ckpt)
-    model.eval()
-    ds = SceneDataset(data, (cfg.input_h, cfg.input_w), cfg.bev, Augmentation.none(), 0)
-    n = min(frames, len(ds))
+    class of the surface it lands on (depth_object: an index into OBJECT_CLASSES, -1 none)."""
+    model, cfg = _load(ckpt)
     err, true, obj = [], [], []
-    with torch.no_grad():
-        for i in range(0, n, batch):
-            b = collate([ds[j] for j in range(i, min(i + batch, n))])
-            z = model(b["images"], b["intrinsics"], b["cam2ego"])["depth"].float().numpy()
-            zt, o = b["depth"].numpy(), b["depth_object"].numpy()
-            known = zt > 0
-            err.append(z[known] - zt[known]), true.append(zt[known]), obj.append(o[known])
+    for b, out in _batches(model, cfg, data, frames):
+        z, zt, o = out["depth"].float().numpy(), b["depth"].numpy(), b["depth_object"].numpy()
+        known = zt > 0
+        err.append(z[known] - zt[known]), true.append(zt[known]), obj.append(o[known])
     err, true, obj = map(np.concatenate, (err, true, obj))
-    return {name: (err[obj == k], true[obj == k]) for name, k in (("none", -1), ("vehicle", 0), ("pedestrian", 1))}
+    surfaces = {"none": -1, **{name: k for k, name in enumerate(OBJECT_CLASSES)}}
+    return {name: (err[obj == k], true[obj == k]) for name, k in surfaces.items()}
 
 
 def main() -> None:

@@ -9,6 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from gaussianbev.cli.main import app
+from gaussianbev.config import ModelConfig
 from gaussianbev.runtime.manifest import read_manifest
 from gaussianbev.runtime.options import default_model_dir
 
@@ -53,10 +54,8 @@ def test_checkpoint_reexports(tmp_path):
     ckpt = MODEL / "model.pt"
     res = runner.invoke(app, ["export", "--ckpt", str(ckpt), "--out", str(tmp_path / "re")])
     assert res.exit_code == 0, res.output
-    again = read_manifest(tmp_path / "re")
-    from gaussianbev.config import ModelConfig
-
+    again, shipped = read_manifest(tmp_path / "re").config, read_manifest(MODEL).config
     # the same model: config keys added since the model shipped (loss-only options such as dice_weight)
     # are absent from its manifest and take their defaults, which a re-export writes out
-    assert ModelConfig.from_dict(again.config) == ModelConfig.from_dict(read_manifest(MODEL).config)
-    assert set(read_manifest(MODEL).config) <= set(again.config)
+    assert ModelConfig.from_dict(again) == ModelConfig.from_dict(shipped)
+    assert set(shipped) <= set(again)
