@@ -71,7 +71,7 @@ def train(
     backbone_weights: Annotated[Path | None, typer.Option("--backbone-weights",
         help="torchvision state dict (.pth) to initialise the image backbone.")] = None,
     init: Annotated[Path | None, typer.Option("--init",
-        help="Checkpoint whose model weights (and learned loss weights) start this run (fine-tuning; same architecture).")] = None,
+        help="Checkpoint whose model weights (and learned loss weights) start this run (fine-tuning; same architecture, --bev-fine-skip may be added).")] = None,
     pos_weight: Annotated[str | None, typer.Option("--pos-weight",
         help="BCE positive weight: one number, or one per class (vehicle,pedestrian,drivable,lane); "
              "default: the preset's.")] = None,
@@ -94,6 +94,9 @@ def train(
         help="Half-size of the square BeV grid in metres (default: the preset's).")] = None,
     bev_backbone: Annotated[bool | None, typer.Option("--bev-backbone/--no-bev-backbone", metavar="",
         help="Ablation: LSS BeV backbone before the heads.")] = None,
+    bev_fine_skip: Annotated[bool | None, typer.Option("--bev-fine-skip/--no-bev-fine-skip", metavar="",
+        help="A full-resolution branch from the rasterized map into the BeV backbone's output (not in the "
+             "paper; starts at zero, so it can be added when fine-tuning with --init).")] = None,
     rotation_head: Annotated[bool | None, typer.Option("--rotation-head/--no-rotation-head", metavar="",
         help="Ablation: predicted gaussian rotations.")] = None,
     offset_head: Annotated[bool | None, typer.Option("--offset-head/--no-offset-head", metavar="",
@@ -144,7 +147,7 @@ def train(
             over["bev"] = BevGrid(-bev_range, bev_range, -bev_range, bev_range, res).to_dict()
         except ValueError as e:
             raise UserError(f"--bev-range {bev_range}: {e}") from None
-    for key, value in (("bev_backbone", bev_backbone), ("rotation_head", rotation_head),
+    for key, value in (("bev_backbone", bev_backbone), ("bev_fine_skip", bev_fine_skip), ("rotation_head", rotation_head),
                        ("offset_head", offset_head), ("depth_supervision", depth_supervision),
                        ("early_supervision", early_supervision), ("lambda_depth", lambda_depth), ("lift", lift)):
         if value is not None:

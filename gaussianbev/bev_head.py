@@ -20,9 +20,12 @@ def _conv_bn_relu(cin: int, cout: int) -> list[nn.Module]:
 
 class BevEncode(nn.Module):
     """LSS BevEncode with width w (LSS: w = 64): 7x7/2 stem, ResNet-18 layer1-3 (w, 2w, 4w), up x4 +
-    concat layer1 -> 2 x conv3x3-BN-ReLU (4w), up x2 -> conv3x3-BN-ReLU (2w). Output: 2w channels."""
+    concat layer1 -> 2 x conv3x3-BN-ReLU (4w), up x2 -> conv3x3-BN-ReLU (2w). Output: 2w channels.
 
-    def __init__(self, cin: int, w: int = 64) -> None:
+    `fine_skip` adds conv3x3-BN-ReLU-conv1x1 of the input itself (full resolution) to the output; the 1x1
+    starts at zero so the encoder starts as LSS's (ModelConfig.bev_fine_skip)."""
+
+    def __init__(self, cin: int, w: int = 64, fine_skip: bool = False) -> None:
         super().__init__()
         self.conv1 = nn.Conv2d(cin, w, 7, 2, 3, bias=False)
         self.bn1 = nn.BatchNorm2d(w)
@@ -33,15 +36,22 @@ class BevEncode(nn.Module):
         self.up1 = nn.Sequential(*_conv_bn_relu(4 * w + w, 4 * w), *_conv_bn_relu(4 * w, 4 * w))
         self.up2 = nn.Sequential(*_conv_bn_relu(4 * w, 2 * w))
         self.out_channels = 2 * w
+        self.fine = None
+        if fine_skip:
+            self.fine = nn.Sequential(*_conv_bn_relu(cin, 2 * w), nn.Conv2d(2 * w, 2 * w, 1))
+            nn.init.zeros_(self.fine[-1].weight)
+            nn.init.zeros_(self.fine[-1].bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         size = x.shape[-2:]
+        fine = self.fine(x) if self.fine is not None else None
         x1 = self.layer1(self.relu(self.bn1(self.conv1(x))))
         x = self.layer3(self.layer2(x1))
         x = F.interpolate(x, size=x1.shape[-2:], mode="bilinear", align_corners=True)  # LSS: x4
         x = self.up1(torch.cat([x1, x], dim=1))
         x = F.interpolate(x, size=size, mode="bilinear", align_corners=True)  # LSS: x2
-        return self.up2(x)
+        x = self.up2(x)
+        return x if fine is None else x + fine
 
 
 def _simple_bev_head(cin: int, cout: int) -> nn.Sequential:
@@ -71,7 +81,7 @@ class BevHead(nn.Module):
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
-        self.encoder = BevEncode(cfg.embed_dim, cfg.bev_width) if cfg.bev_backbone else None
+        self.encoder = BevEncode(cfg.embed_dim, cfg.bev_width, cfg.bev_fine_skip) if cfg.bev_backbone else None
         cin = self.encoder.out_channels if self.encoder is not None else cfg.embed_dim
         self.heads = SimpleBevHeads(cin, len(cfg.classes))
 

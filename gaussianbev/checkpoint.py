@@ -67,8 +67,14 @@ class LoadedModel(NamedTuple):
     extra: dict  # the payload beyond config and weights: step, optimizer, train_options, ...
 
 
-def load_weights(model, state: dict, path: str | os.PathLike) -> None:
-    """Load `state` strictly, so every caller reports a checkpoint that does not fit in one line."""
+def load_weights(model, state: dict, path: str | os.PathLike, new_modules: tuple[str, ...] = ()) -> None:
+    """Load `state` strictly, so every caller reports a checkpoint that does not fit in one line.
+
+    `new_modules`: parameter-name prefixes that `state` may lack (a fine-tune adding a module that starts
+    as an identity, e.g. the BeV fine skip); every other key must match."""
+    if new_modules:
+        own = model.state_dict()
+        state = {**{k: v for k, v in own.items() if k.startswith(new_modules) and k not in state}, **state}
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as e:

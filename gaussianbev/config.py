@@ -26,6 +26,11 @@ class ModelConfig:
     bev: BevGrid = field(default_factory=BevGrid)
     bev_backbone: bool = True  # Table 4 ablation: False = heads straight on the rasterized map
     bev_width: int = 64  # LSS BevEncode stem width (layers w, 2w, 4w; up-stages 4w, 2w); LSS: 64
+    # Not in LSS or the paper: a branch from the rasterized map at the grid's own resolution, added to
+    # BevEncode's output (whose finest skip is at half resolution, 1 m cells at 0.5 m). Pedestrians cover
+    # 1-2 cells: docs/training.md, "Pedestrians". Its last conv starts at zero, so it fine-tunes from a
+    # checkpoint without it.
+    bev_fine_skip: bool = False
     rotation_head: bool = True  # False = identity allocentric rotation
     offset_head: bool = True  # False = zero 3D offset
     depth_supervision: bool = True

@@ -272,7 +272,8 @@ def _train(opts: TrainOptions, out: Path, info: DistInfo) -> dict:
     init_loss = None
     if opts.init and resume_payload is None:
         _, init_state, init_rest = load_checkpoint(opts.init)
-        load_weights(model, init_state, opts.init)
+        # a fine skip added in the fine-tune starts at zero (bev_head.py), the rest must match
+        load_weights(model, init_state, opts.init, ("bev_head.encoder.fine.",) if cfg.bev_fine_skip else ())
         init_loss = init_rest.get("loss")
     # NHWC: oneDNN's convolutions and their backward run faster in it here, in float32 and more so in
     # bfloat16 (scripts/train_step_bench.py: 1.08 vs 1.30 s/step fp32, 0.80 vs 1.04 bf16, tiny preset)

@@ -8,7 +8,7 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 from gaussianbev.bev_head import BevEncode, BevHead
-from gaussianbev.checkpoint import load_checkpoint, save_checkpoint
+from gaussianbev.checkpoint import CheckpointError, load_checkpoint, load_weights, save_checkpoint
 from gaussianbev.config import get_preset
 from gaussianbev.model import GaussianBeV, build_model
 from gaussianbev.rasterizer import rasterize_bev
@@ -153,11 +153,35 @@ def test_checkpoint_round_trip_and_backbone_weights(tmp_path):
         build_model(cfg, backbone_weights=tmp_path / "nope.pth")
 
 
-def test_bev_head_exports_to_onnx_with_runtime_parity(tmp_path):
+def test_fine_skip_fine_tunes_from_a_checkpoint_without_it():
+    torch.manual_seed(0)
+    plain = build_model(small_cfg()).eval()
+    cfg = small_cfg(bev_fine_skip=True)
+    model = build_model(cfg)
+    load_weights(model, plain.state_dict(), "plain.pt", ("bev_head.encoder.fine.",))
+    model.eval()
+    k, t = rig(1, 2)
+    x = torch.randn(1, 2, 3, H, W)
+    with torch.no_grad():  # the zero-initialised 1x1 makes it LSS's encoder until it trains
+        torch.testing.assert_close(model(x, k, t)["seg"], plain(x, k, t)["seg"])
+    model.train()
+    model(x, k, t)["seg"].square().mean().backward()
+    assert model.bev_head.encoder.fine[-1].weight.grad.abs().sum() > 0
+    partial = {k: v for k, v in plain.state_dict().items() if not k.startswith("bev_head.encoder.layer1.")}
+    with pytest.raises(CheckpointError, match="plain.pt: weights do not fit"):
+        load_weights(model, partial, "plain.pt", ("bev_head.encoder.fine.",))
+    with pytest.raises(CheckpointError, match="plain.pt: weights do not fit"):
+        load_weights(model, plain.state_dict(), "plain.pt")  # only when the caller says the module is new
+
+
+@pytest.mark.parametrize("fine_skip", [False, True])
+def test_bev_head_exports_to_onnx_with_runtime_parity(tmp_path, fine_skip):
     ort = pytest.importorskip("onnxruntime")
     torch.manual_seed(0)
-    cfg = small_cfg()
+    cfg = small_cfg(bev_fine_skip=fine_skip)
     head = BevHead(cfg).eval()
+    if fine_skip:  # trained-looking, not the zero start
+        torch.nn.init.normal_(head.encoder.fine[-1].weight, std=0.1)
     x = torch.randn(1, cfg.embed_dim, *GRID.shape)
     path = tmp_path / "head.onnx"
     torch.onnx.export(head, (x,), str(path), dynamo=True, verbose=False)

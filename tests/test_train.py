@@ -16,6 +16,7 @@ import pytest
 torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 from typer.testing import CliRunner
 
+from gaussianbev.checkpoint import CheckpointError
 from gaussianbev.cli.main import app
 from gaussianbev.runtime.errors import UserError
 from gaussianbev.train import TrainOptions, train
@@ -64,6 +65,21 @@ def test_short_run_lowers_loss_and_writes_weights_only_checkpoints(toy, tmp_path
     assert set(payload) >= {"model", "optimizer", "scheduler", "loss", "rng", "train_options"}
     with pytest.raises(UserError, match="already holds a checkpoint"):
         train(_opts(toy, run, steps=20))
+
+
+def test_fine_tune_adds_the_bev_fine_skip_to_a_checkpoint_without_it(toy, tmp_path):
+    train(_opts(toy, tmp_path / "plain", steps=2, val_data=None))
+    init = tmp_path / "plain" / "last.pt"
+    run = tmp_path / "fine"
+    train(_opts(toy, run, steps=3, val_data=None, init=str(init), config_overrides={**SMALL, "bev_fine_skip": True}))
+    payload = torch.load(run / "last.pt", weights_only=True)
+    assert payload["config"]["bev_fine_skip"] is True
+    assert payload["model"]["bev_head.encoder.fine.3.weight"].abs().sum() > 0  # left zero, it learned
+    plain = torch.load(init, weights_only=True)["model"]
+    assert not torch.equal(plain["bev_head.encoder.layer1.0.conv1.weight"],
+                           payload["model"]["bev_head.encoder.layer1.0.conv1.weight"])
+    with pytest.raises(CheckpointError, match="weights do not fit"):  # the other way round is not a fine-tune
+        train(_opts(toy, tmp_path / "back", steps=1, val_data=None, init=str(run / "last.pt")))
 
 
 def test_resume_continues_exactly_like_an_uninterrupted_run(toy, tmp_path):
