@@ -15,6 +15,10 @@ predicted blobs. A small class painted as wide blobs has high recall and low pre
 With --depth, the depth head's error on the feature pixels whose ground-truth depth lands on a vehicle,
 on a pedestrian, or on neither (`SceneDataset`'s depth_object): where each class's gaussians are placed
 along their rays.
+
+With --oracle-depth T, every class's IoU at threshold T twice: as the model is, and with the disparity
+head's output replaced by the ground-truth depth (eq. 1 inverted) wherever that depth is known, the
+rest of the model untouched. What perfect depth would buy a model trained on its own.
 """
 
 from __future__ import annotations
@@ -38,14 +42,41 @@ def _load(ckpt: str):
     return model.eval(), cfg
 
 
-def _batches(model, cfg, data: str, frames: int, batch: int = 2):
+class _OracleDisparity(torch.nn.Module):
+    """Stands in for the disparity head: the logit of d = 1 / (1 + z ref_focal / f_n) (eq. 1 solved for d)
+    at the true depth z where it is known (> 0), the head's own logit elsewhere."""
+
+    def __init__(self, head: torch.nn.Module, ref_focal: float) -> None:
+        super().__init__()
+        self.head, self.ref_focal = head, ref_focal
+        self.depth = self.k = None  # (B*N, H_F, W_F) and (B*N, 3, 3), set per batch
+
+    def forward(self, feats: torch.Tensor) -> torch.Tensor:
+        own = self.head(feats)
+        f_n = 0.5 * (self.k[:, 0, 0] + self.k[:, 1, 1])[:, None, None]
+        z = self.depth.clamp(min=1e-3)
+        oracle = torch.log(f_n / (self.ref_focal * z))[:, None]  # logit(d) = log(d / (1 - d))
+        return torch.where(self.depth[:, None] > 0, oracle.to(own.dtype), own)
+
+
+def _batches(model, cfg, data: str, frames: int, batch: int = 2, oracle_depth: bool = False):
     """The model's outputs on the split's first `frames` frames, un-augmented: (batch, outputs) pairs."""
     ds = SceneDataset(data, (cfg.input_h, cfg.input_w), cfg.bev, Augmentation.none(), 0)
     n = min(frames, len(ds))
-    with torch.no_grad():
-        for i in range(0, n, batch):
-            b = collate([ds[j] for j in range(i, min(i + batch, n))])
-            yield b, model(b["images"], b["intrinsics"], b["cam2ego"])
+    gen = model.generator
+    own_head = gen.disparity_head
+    if oracle_depth:
+        gen.disparity_head = _OracleDisparity(own_head, gen.ref_focal)
+    try:
+        with torch.no_grad():
+            for i in range(0, n, batch):
+                b = collate([ds[j] for j in range(i, min(i + batch, n))])
+                if oracle_depth:
+                    gen.disparity_head.depth = b["depth"].flatten(0, 1)
+                    gen.disparity_head.k = b["intrinsics"].flatten(0, 1)
+                yield b, model(b["images"], b["intrinsics"], b["cam2ego"])
+    finally:
+        gen.disparity_head = own_head
 
 
 def probe(ckpt: str, data: str, cls: int, frames: int, bands: list[tuple[float, float]]) -> list[dict]:
@@ -125,6 +156,18 @@ def depth_errors(ckpt: str, data: str, frames: int) -> dict[str, tuple[np.ndarra
     return {name: (err[obj == k], true[obj == k]) for name, k in surfaces.items()}
 
 
+def oracle_iou(ckpt: str, data: str, frames: int, threshold: float) -> dict[str, dict[str, float]]:
+    """Per-class IoU at `threshold` with the model's own depth and with the true depth."""
+    model, cfg = _load(ckpt)
+    out = {}
+    for name, oracle in (("own depth", False), ("true depth", True)):
+        acc = IoUAccumulator(classes=cfg.classes, threshold=threshold)
+        for b, o in _batches(model, cfg, data, frames, oracle_depth=oracle):
+            acc.update(o["seg"].float().numpy(), b["masks"].numpy(), b["valid"].numpy() < 0.5, logits=True)
+        out[name] = acc.iou()
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("ckpts", nargs="+")
@@ -137,8 +180,17 @@ def main() -> None:
                     help="instead: where the IoU at this threshold is lost (cells, objects, blob sizes)")
     ap.add_argument("--depth", action="store_true",
                     help="instead: the depth head's error on vehicle, pedestrian and other pixels")
+    ap.add_argument("--oracle-depth", type=float, default=None, metavar="THRESHOLD",
+                    help="instead: every class's IoU at this threshold with the model's depth and with the true depth")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.oracle_depth is not None:
+        print("| checkpoint | depth | " + " | ".join(CLASSES) + " |")
+        print("|---|---|" + "---|" * len(CLASSES))
+        for ckpt in args.ckpts:
+            for name, iou in oracle_iou(ckpt, args.data, args.frames, args.oracle_depth).items():
+                print(f"| {ckpt} | {name} | " + " | ".join(f"{iou[c]:.1f}" for c in CLASSES) + " |", flush=True)
+        return
     if args.depth:
         print("| checkpoint | surface | pixels | median true depth (m) | median abs error (m) | median relative error "
               "| mean signed error (m) |")
