@@ -147,9 +147,10 @@ def train(
             over["bev"] = BevGrid(-bev_range, bev_range, -bev_range, bev_range, res).to_dict()
         except ValueError as e:
             raise UserError(f"--bev-range {bev_range}: {e}") from None
-    for key, value in (("bev_backbone", bev_backbone), ("bev_fine_skip", bev_fine_skip), ("rotation_head", rotation_head),
-                       ("offset_head", offset_head), ("depth_supervision", depth_supervision),
-                       ("early_supervision", early_supervision), ("lambda_depth", lambda_depth), ("lift", lift)):
+    for key, value in (("bev_backbone", bev_backbone), ("bev_fine_skip", bev_fine_skip),
+                       ("rotation_head", rotation_head), ("offset_head", offset_head),
+                       ("depth_supervision", depth_supervision), ("early_supervision", early_supervision),
+                       ("lambda_depth", lambda_depth), ("lift", lift)):
         if value is not None:
             over[key] = value
     if pos_weight is not None:

@@ -54,6 +54,13 @@ class BevEncode(nn.Module):
         return x if fine is None else x + fine
 
 
+def zero_started(model: nn.Module) -> tuple[str, ...]:
+    """State-dict prefixes of the branches that start at zero (BevEncode's fine skip): a fine-tune may add
+    them to a checkpoint that lacks them (`checkpoint.load_weights`'s new_modules)."""
+    return tuple(f"{name}.fine." for name, m in model.named_modules()
+                 if isinstance(m, BevEncode) and m.fine is not None)
+
+
 def _simple_bev_head(cin: int, cout: int) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(cin, cin, 3, padding=1, bias=False),

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from .bev_head import zero_started
 from .checkpoint import CheckpointError, load_checkpoint, load_weights, save_checkpoint
 from .config import ModelConfig, get_preset
 from .data import Augmentation, SceneDataset, collate
@@ -272,8 +273,7 @@ def _train(opts: TrainOptions, out: Path, info: DistInfo) -> dict:
     init_loss = None
     if opts.init and resume_payload is None:
         _, init_state, init_rest = load_checkpoint(opts.init)
-        # a fine skip added in the fine-tune starts at zero (bev_head.py), the rest must match
-        load_weights(model, init_state, opts.init, ("bev_head.encoder.fine.",) if cfg.bev_fine_skip else ())
+        load_weights(model, init_state, opts.init, zero_started(model))
         init_loss = init_rest.get("loss")
     # NHWC: oneDNN's convolutions and their backward run faster in it here, in float32 and more so in
     # bfloat16 (scripts/train_step_bench.py: 1.08 vs 1.30 s/step fp32, 0.80 vs 1.04 bf16, tiny preset)

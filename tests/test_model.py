@@ -7,7 +7,7 @@ import math
 import pytest
 
 torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
-from gaussianbev.bev_head import BevEncode, BevHead
+from gaussianbev.bev_head import BevEncode, BevHead, zero_started
 from gaussianbev.checkpoint import CheckpointError, load_checkpoint, load_weights, save_checkpoint
 from gaussianbev.config import get_preset
 from gaussianbev.model import GaussianBeV, build_model
@@ -158,7 +158,8 @@ def test_fine_skip_fine_tunes_from_a_checkpoint_without_it():
     plain = build_model(small_cfg()).eval()
     cfg = small_cfg(bev_fine_skip=True)
     model = build_model(cfg)
-    load_weights(model, plain.state_dict(), "plain.pt", ("bev_head.encoder.fine.",))
+    assert zero_started(model) == ("bev_head.encoder.fine.",) and zero_started(plain) == ()
+    load_weights(model, plain.state_dict(), "plain.pt", zero_started(model))
     model.eval()
     k, t = rig(1, 2)
     x = torch.randn(1, 2, 3, H, W)
@@ -169,7 +170,7 @@ def test_fine_skip_fine_tunes_from_a_checkpoint_without_it():
     assert model.bev_head.encoder.fine[-1].weight.grad.abs().sum() > 0
     partial = {k: v for k, v in plain.state_dict().items() if not k.startswith("bev_head.encoder.layer1.")}
     with pytest.raises(CheckpointError, match="plain.pt: weights do not fit"):
-        load_weights(model, partial, "plain.pt", ("bev_head.encoder.fine.",))
+        load_weights(model, partial, "plain.pt", zero_started(model))
     with pytest.raises(CheckpointError, match="plain.pt: weights do not fit"):
         load_weights(model, plain.state_dict(), "plain.pt")  # only when the caller says the module is new
 
