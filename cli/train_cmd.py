@@ -105,6 +105,14 @@ def train(
         metavar="", help="Ablation: the depth loss.")] = None,
     early_supervision: Annotated[bool | None, typer.Option("--early-supervision/--no-early-supervision",
         metavar="", help="Ablation: early BeV heads and their loss.")] = None,
+    depth_init: Annotated[str | None, typer.Option("--depth-init",
+        help="Gaussian lift: constant (the paper's, d = 0.5 everywhere at the start) or ground (the disparity "
+             "head corrects the depth where each ray meets the ground plane, from the calibration).")] = None,
+    scale_mode: Annotated[str | None, typer.Option("--scale-mode",
+        help="Gaussian lift: free (|head| in metres, the paper's) or pixel (a bounded multiple of the pixel's "
+             "footprint at its depth).")] = None,
+    head_hidden: Annotated[int | None, typer.Option("--head-hidden", min=1,
+        help="Width of the gaussian heads (default: the preset's).")] = None,
     lambda_depth: Annotated[float | None, typer.Option("--lambda-depth",
         help="Weight of the depth loss.")] = None,
     lift: Annotated[str | None, typer.Option("--lift",
@@ -126,7 +134,7 @@ def train(
         import torch  # noqa: F401
     except ImportError:
         raise UserError(TORCH_MISSING) from None
-    from gaussianbev.config import LIFTS, get_preset
+    from gaussianbev.config import DEPTH_INITS, LIFTS, SCALE_MODES, get_preset
     from gaussianbev.runtime.bev_grid import BevGrid
     from gaussianbev.train import TrainOptions
     from gaussianbev.train import train as run_training
@@ -137,6 +145,9 @@ def train(
         raise UserError(str(e)) from None
     if lift is not None and lift not in LIFTS:
         raise UserError(f"--lift must be one of {', '.join(LIFTS)}, got {lift!r}")
+    for flag, value, choices in (("--depth-init", depth_init, DEPTH_INITS), ("--scale-mode", scale_mode, SCALE_MODES)):
+        if value is not None and value not in choices:
+            raise UserError(f"{flag} must be one of {', '.join(choices)}, got {value!r}")
     over: dict = {}
     hw = _input_size(input_size)
     if hw is not None:
@@ -150,7 +161,8 @@ def train(
     for key, value in (("bev_backbone", bev_backbone), ("bev_fine_skip", bev_fine_skip),
                        ("rotation_head", rotation_head), ("offset_head", offset_head),
                        ("depth_supervision", depth_supervision), ("early_supervision", early_supervision),
-                       ("lambda_depth", lambda_depth), ("lift", lift)):
+                       ("lambda_depth", lambda_depth), ("lift", lift), ("depth_init", depth_init),
+                       ("scale_mode", scale_mode), ("head_hidden", head_hidden)):
         if value is not None:
             over[key] = value
     if pos_weight is not None:

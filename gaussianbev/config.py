@@ -7,6 +7,8 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from .runtime.bev_grid import CLASSES, BevGrid
 
 LIFTS = ("gaussian", "projection")  # ModelConfig.lift
+DEPTH_INITS = ("constant", "ground")  # ModelConfig.depth_init
+SCALE_MODES = ("free", "pixel")  # ModelConfig.scale_mode
 
 
 @dataclass(frozen=True)
@@ -47,6 +49,15 @@ class ModelConfig:
     depth_object_weight: tuple[float, ...] = (1.0, 1.0)
     classes: tuple[str, ...] = CLASSES
     scale_init: float = 0.5  # metres; bias of the scale head so initial gaussians cover a few cells
+    # Levers on the gaussian lift (docs/ablation.md, "Levers"); the defaults are the paper's model.
+    # depth_init "constant": eq. 1's disparity is the head's sigmoid alone (d = 0.5 at the start, ~10 m everywhere).
+    # "ground": the head's output is added to the logit of the disparity at the depth where the pixel's ray meets
+    # the ground plane z = 0 of the ego frame (known from K and cam2ego, an input), so the start is the flat world.
+    depth_init: str = "constant"
+    # scale_mode "free": |head| in metres (the paper's). "pixel": per axis a sigmoid-bounded multiple, within
+    # scale_pixel_range, of the feature pixel's footprint at its depth, z * stride / f_n (pixelSplat's scales).
+    scale_mode: str = "free"
+    scale_pixel_range: tuple[float, ...] = (0.25, 4.0)
     # View transform: "gaussian" (GaussianBeV) or "projection" (Simple-BEV's bilinear projection lift,
     # projection_lift.py: a baseline for training and torch evaluation; no depth head, no export).
     lift: str = "gaussian"
@@ -59,6 +70,12 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.lift not in LIFTS:
             raise ValueError(f"unknown lift '{self.lift}' (choose from {', '.join(LIFTS)})")
+        if self.depth_init not in DEPTH_INITS:
+            raise ValueError(f"unknown depth_init '{self.depth_init}' (choose from {', '.join(DEPTH_INITS)})")
+        if self.scale_mode not in SCALE_MODES:
+            raise ValueError(f"unknown scale_mode '{self.scale_mode}' (choose from {', '.join(SCALE_MODES)})")
+        if len(self.scale_pixel_range) != 2 or not 0 < self.scale_pixel_range[0] < self.scale_pixel_range[1]:
+            raise ValueError(f"scale_pixel_range must be (low, high) with 0 < low < high, got {self.scale_pixel_range}")
 
     @property
     def feature_hw(self) -> tuple[int, int]:
@@ -71,6 +88,7 @@ class ModelConfig:
         d["pos_weight"] = list(self.pos_weight)
         d["dice_weight"] = list(self.dice_weight)
         d["depth_object_weight"] = list(self.depth_object_weight)
+        d["scale_pixel_range"] = list(self.scale_pixel_range)
         return d
 
     @classmethod
@@ -82,7 +100,7 @@ class ModelConfig:
         d = dict(d)
         if "bev" in d:
             d["bev"] = BevGrid.from_dict(d["bev"])
-        for key in ("classes", "pos_weight", "dice_weight", "depth_object_weight"):
+        for key in ("classes", "pos_weight", "dice_weight", "depth_object_weight", "scale_pixel_range"):
             if key in d:
                 d[key] = tuple(d[key])
         return cls(**d)

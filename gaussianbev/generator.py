@@ -12,6 +12,7 @@ focal f_n in eq. 1 is the mean of fx and fy. Quaternions are (w, x, y, z).
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -65,6 +66,27 @@ def pixel_rays(k: torch.Tensor, h_f: int, w_f: int, stride: int = FEATURE_STRIDE
     return torch.einsum("nij,hwj->nhwi", k_inv, uv1)
 
 
+def ground_depth(k: torch.Tensor, cam2ego: torch.Tensor, h_f: int, w_f: int, z_max: float,
+                 z_min: float = 0.5) -> torch.Tensor:
+    """Camera depth (N, H_F, W_F) at which each feature pixel's ray meets the ego frame's ground plane z = 0.
+
+    The flat-world prior of `ModelConfig.depth_init = "ground"`: free from the calibration, which is an input.
+    Rays that point at or above the horizon, or meet the ground beyond z_max, take z_max.
+    """
+    rays = pixel_rays(k, h_f, w_f)  # camera frame, z component 1, so the ray parameter is the depth
+    down = torch.einsum("nj,nhwj->nhw", cam2ego[:, 2, :3], rays)  # ego-frame z rate along the ray
+    height = cam2ego[:, 2, 3][:, None, None]  # camera height above the ground
+    steep = -1e-6
+    hit = -height / torch.minimum(down, torch.full_like(down, steep))  # height + z * down = 0
+    return torch.where(down < steep, hit, torch.full_like(hit, z_max)).clamp(z_min, z_max)
+
+
+def disparity_logit(z: torch.Tensor, k: torch.Tensor, ref_focal: float) -> torch.Tensor:
+    """The logit of eq. 1's disparity d at depth z: z = (f_n / f)(1/d - 1) gives logit(d) = log(f_n / (f z))."""
+    f_n = 0.5 * (k[:, 0, 0] + k[:, 1, 1])
+    return torch.log(f_n[:, None, None] / (ref_focal * z))
+
+
 def decode_gaussians(
     disparity: torch.Tensor,
     offset: torch.Tensor | None,
@@ -76,16 +98,20 @@ def decode_gaussians(
     cam2ego: torch.Tensor,
     ref_focal: float,
     disparity_eps: float,
+    pixel_scale: bool = False,
 ) -> tuple[Gaussians, torch.Tensor]:
     """Activated head outputs (N, *, H_F, W_F) + calibration -> (ego-frame Gaussians, depth (N, H_F, W_F)).
 
     disparity in (0, 1) (post-sigmoid), offset metres in the camera frame (None = zero), allocentric
-    rotation (N, 4, ...) unit quaternions (None = identity), scale > 0, opacity in (0, 1).
+    rotation (N, 4, ...) unit quaternions (None = identity), scale > 0, opacity in (0, 1). With
+    pixel_scale, scale is in units of the feature pixel's footprint at the decoded depth, z * stride / f_n.
     """
     n, _, h_f, w_f = disparity.shape
     d = disparity[:, 0].clamp(disparity_eps, 1.0 - disparity_eps)
     f_n = 0.5 * (k[:, 0, 0] + k[:, 1, 1])  # (N,)
     z = (f_n[:, None, None] / ref_focal) * (1.0 / d - 1.0)  # eq. 1
+    if pixel_scale:
+        scale = scale * (z * FEATURE_STRIDE / f_n[:, None, None])[:, None]
 
     rays = pixel_rays(k, h_f, w_f)  # (N, H_F, W_F, 3)
     p_cam = z[..., None] * rays  # eq. 2: K^-1 [z u, z v, z]
@@ -136,18 +162,31 @@ class GaussianGenerator(nn.Module):
         super().__init__()
         self.ref_focal = float(cfg.ref_focal)
         self.disparity_eps = float(cfg.disparity_eps)
+        self.depth_init, self.scale_mode = cfg.depth_init, cfg.scale_mode
+        self.scale_range = tuple(float(s) for s in cfg.scale_pixel_range)
+        # the flat-world prior's far clamp: the BeV grid's farthest corner from the ego origin
+        g = cfg.bev
+        self.ground_depth_max = math.hypot(max(abs(g.x_min), abs(g.x_max)), max(abs(g.y_min), abs(g.y_max)))
         self.backbone = build_backbone(cfg.backbone)
         self.neck = SimpleBevNeck(self.backbone.channels_s8, self.backbone.channels_s16, cfg.neck_hidden,
                                   cfg.neck_channels)
         c_f, hid = cfg.neck_channels, cfg.head_hidden
         # Initial state: d = 0.5 (z = f_n / f, ~10 m for the presets' ref_focal), opacity 0.5,
         # scales ~ scale_init, identity allocentric rotation, ~zero offset (small output weights).
-        self.disparity_head = GaussianHead(c_f, hid, 1, bias=(0.0,))
+        # depth_init "ground": small output weights, so the start is the flat-world depth itself
+        self.disparity_head = GaussianHead(c_f, hid, 1, bias=(0.0,),
+                                           weight_gain=0.1 if cfg.depth_init == "ground" else 1.0)
         self.offset_head = GaussianHead(c_f, hid, 3, bias=(0.0,) * 3, weight_gain=0.1) if cfg.offset_head else None
         self.rotation_head = (
             GaussianHead(c_f, hid, 4, bias=(1.0, 0.0, 0.0, 0.0), weight_gain=0.1) if cfg.rotation_head else None
         )
-        self.scale_head = GaussianHead(c_f, hid, 3, bias=(cfg.scale_init,) * 3, weight_gain=0.1)
+        if cfg.scale_mode == "pixel":  # start at one pixel footprint: lo + (hi - lo) sigmoid(b) = 1
+            lo, hi = self.scale_range
+            p = min(max((1.0 - lo) / (hi - lo), 1e-3), 1 - 1e-3)
+            scale_bias = math.log(p / (1 - p))
+        else:
+            scale_bias = cfg.scale_init
+        self.scale_head = GaussianHead(c_f, hid, 3, bias=(scale_bias,) * 3, weight_gain=0.1)
         self.opacity_head = GaussianHead(c_f, hid, 1, bias=(0.0,))
         self.embedding_head = GaussianHead(c_f, hid, cfg.embed_dim)
 
@@ -163,17 +202,26 @@ class GaussianGenerator(nn.Module):
         # The decoding (eqs. 1-6) stays float32 under mixed-precision training (see precision.py).
         ctx, (disp, offset, rot, scale, opac, emb, k, cam2ego) = float32_region(*heads)
         with ctx:
+            if self.depth_init == "ground":  # the head corrects the flat-world depth (ModelConfig.depth_init)
+                z0 = ground_depth(k, cam2ego, disp.shape[-2], disp.shape[-1], self.ground_depth_max)
+                disp = disp + disparity_logit(z0, k, self.ref_focal)[:, None]
+            if self.scale_mode == "pixel":
+                lo, hi = self.scale_range
+                scale = lo + (hi - lo) * torch.sigmoid(scale)
+            else:
+                scale = scale.abs()
             return decode_gaussians(
                 disparity=torch.sigmoid(disp),
                 offset=offset,
                 allo_rotation=F.normalize(rot, dim=1) if rot is not None else None,
-                scale=scale.abs(),
+                scale=scale,
                 opacity=torch.sigmoid(opac),
                 embedding=emb,
                 k=k,
                 cam2ego=cam2ego,
                 ref_focal=self.ref_focal,
                 disparity_eps=self.disparity_eps,
+                pixel_scale=self.scale_mode == "pixel",
             )
 
 

@@ -13,6 +13,7 @@ from gaussianbev.generator import (
     GaussianGenerator,
     GeneratorExport,
     decode_gaussians,
+    ground_depth,
     inverse_3x3,
     pixel_rays,
 )
@@ -273,10 +274,11 @@ def test_gradients_reach_every_head_and_the_backbone():
         assert sum(gr.abs().sum().item() for gr in grads) > 0, name
 
 
-def test_generator_exports_to_onnx_with_runtime_parity(tmp_path):
+@pytest.mark.parametrize("levers", [{}, {"depth_init": "ground", "scale_mode": "pixel"}])
+def test_generator_exports_to_onnx_with_runtime_parity(tmp_path, levers):
     ort = pytest.importorskip("onnxruntime")
     torch.manual_seed(0)
-    gen = GaussianGenerator(get_preset("tiny")).eval()
+    gen = GaussianGenerator(get_preset("tiny").with_(**levers)).eval()
     wrapper = GeneratorExport(gen).eval()
     k, t = small_rig(2, 32, 48)
     x = torch.randn(2, 3, 32, 48)
@@ -296,3 +298,83 @@ def test_generator_exports_to_onnx_with_runtime_parity(tmp_path):
     assert len(outs) == 5
     for o, r in zip(outs, ref):
         np.testing.assert_allclose(o, r.numpy(), atol=2e-4, rtol=1e-4)
+
+
+# ---------------------------------------------------------------- the lift's levers (ModelConfig.depth_init, scale_mode)
+
+def _zero_output(head) -> None:
+    """The head's last conv outputs exactly 0: the prior alone decides."""
+    with torch.no_grad():
+        head[-1].weight.zero_()
+        head[-1].bias.zero_()
+
+
+def test_ground_depth_puts_each_ray_on_the_ground_plane():
+    k, t = small_rig(3, 32, 48)
+    k, t = k.double(), t.double()
+    z0 = ground_depth(k, t, 4, 6, z_max=30.0)
+    rays = pixel_rays(k, 4, 6)
+    p_ego = torch.einsum("nij,nhwj->nhwi", t[:, :3, :3], z0[..., None] * rays) + t[:, None, None, :3, 3]
+    # pitch-0 cameras at 1.5 m: rows below the principal point (v > 16) look down and meet z = 0
+    below = rays[..., 1] > 0
+    assert below.any() and (~below).any()
+    hit = below & (z0 < 30.0)
+    torch.testing.assert_close(p_ego[..., 2][hit], torch.zeros_like(p_ego[..., 2][hit]), atol=1e-9, rtol=0)
+    # hand-computed: row 3 (v = 28) is 12 px below the centre with f = 36, so the ray drops 1/3 per metre
+    torch.testing.assert_close(z0[:, 3], torch.full_like(z0[:, 3], 1.5 * 36.0 / 12.0))
+    # at or above the horizon: the far clamp
+    torch.testing.assert_close(z0[~below], torch.full_like(z0[~below], 30.0))
+
+
+@pytest.mark.parametrize("mode", ["constant", "ground"])
+def test_depth_init_starts_where_the_config_says(mode):
+    torch.manual_seed(0)
+    cfg = get_preset("tiny").with_(depth_init=mode)
+    gen = GaussianGenerator(cfg).eval()
+    _zero_output(gen.disparity_head)
+    k, t = small_rig(2, 32, 48)
+    with torch.no_grad():
+        _, z = gen(torch.randn(2, 3, 32, 48), k, t)
+    if mode == "ground":  # grid +-25 m: the far clamp is its corner, 25 * sqrt(2) m
+        expect = ground_depth(k, t, 4, 6, z_max=25.0 * math.sqrt(2))
+    else:  # eq. 1 at d = 0.5
+        expect = torch.full_like(z, k[0, 0, 0].item() / cfg.ref_focal)
+    torch.testing.assert_close(z, expect, rtol=1e-5, atol=1e-5)
+
+
+def test_pixel_scales_are_a_bounded_multiple_of_the_pixel_footprint():
+    torch.manual_seed(0)
+    cfg = get_preset("tiny").with_(depth_init="ground", scale_mode="pixel", scale_pixel_range=(0.5, 3.0))
+    gen = GaussianGenerator(cfg).eval()
+    k, t = small_rig(2, 32, 48)
+    x = torch.randn(2, 3, 32, 48)
+    footprint = lambda z: (z * 8 / k[0, 0, 0]).reshape(-1, 1)  # noqa: E731
+    _zero_output(gen.scale_head)
+    with torch.no_grad():
+        gen.scale_head[-1].bias.fill_(math.log(0.2 / 0.8))  # sigmoid 0.2 -> 0.5 + 2.5 * 0.2 = 1 footprint
+        g, z = gen(x, k, t)
+    torch.testing.assert_close(g.scales, footprint(z).expand(-1, 3), rtol=1e-5, atol=1e-6)
+    with torch.no_grad():  # any head output stays within the range
+        gen.scale_head[-1].bias.copy_(torch.tensor([-50.0, 0.0, 50.0]))
+        g, z = gen(x, k, t)
+    ratio = g.scales / footprint(z)
+    torch.testing.assert_close(ratio[:, 0], torch.full_like(ratio[:, 0], 0.5))
+    torch.testing.assert_close(ratio[:, 1], torch.full_like(ratio[:, 1], 1.75))
+    torch.testing.assert_close(ratio[:, 2], torch.full_like(ratio[:, 2], 3.0))
+    # the fresh head starts at one footprint
+    fresh = GaussianGenerator(cfg).eval()
+    with torch.no_grad():
+        g, z = fresh(x, k, t)
+    assert 0.8 < (g.scales / footprint(z)).median().item() < 1.25
+
+
+def test_lever_settings_round_trip_and_bad_values_are_refused():
+    from gaussianbev.config import ModelConfig
+    cfg = get_preset("tiny").with_(depth_init="ground", scale_mode="pixel", scale_pixel_range=(0.5, 2.0))
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+    old = {k: v for k, v in cfg.to_dict().items() if k not in ("depth_init", "scale_mode", "scale_pixel_range")}
+    assert ModelConfig.from_dict(old).depth_init == "constant"  # a checkpoint from before: the paper's model
+    for bad, match in (({"depth_init": "lidar"}, "unknown depth_init"), ({"scale_mode": "big"}, "unknown scale_mode"),
+                       ({"scale_pixel_range": (2.0, 1.0)}, "scale_pixel_range")):
+        with pytest.raises(ValueError, match=match):
+            cfg.with_(**bad)
