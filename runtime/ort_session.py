@@ -10,10 +10,11 @@ Why each option:
   with splatting, and spinning workers would steal it (turn it on for back-to-back ORT work).
 - The optimized graph (ORT_ENABLE_ALL: fusions, NCHWc layout, which depends on the CPU's ISA) is saved
   once and reloaded with optimizations off, which skips ~0.15 s of graph rewriting per process for
-  the paper preset. It goes next to the ONNX file (`generator.ort-opt.onnx` + a `.json` key) when that
-  dir is writable and holds no copy for another machine, else under the user cache dir; the key
-  (source sha256, onnxruntime version, CPU flags) decides whether a saved copy is meant for this
-  process, and the sha256 of the saved bytes (also in the key file) whether it is still what ORT
+  the paper preset. It goes under the user cache dir only (`$XDG_CACHE_HOME/gaussianbev/ort-optimized/
+  <key>/generator.ort-opt.onnx` + a `.json` key file, `~/.cache` without XDG_CACHE_HOME), never into
+  the model dir or the installed package (which may be read-only, shared, or packaged into a wheel);
+  the key (source sha256, onnxruntime version, CPU flags) decides whether a saved copy is meant for
+  this process, and the sha256 of the saved bytes (also in the key file) whether it is still what ORT
   wrote: a copy that fails it is rewritten (or, where it cannot be, the source graph runs), with one
   warning per file per process. The verified bytes are what ORT loads (no re-read after the check).
 - TensorRT engines are cached under `SessionConfig.cache_dir/<key>/`, the key covering the source
@@ -345,35 +346,20 @@ def _read_saved(opt: Path, key: str) -> tuple[str, bytes | None]:
 
 
 def _optimized_paths(path: Path, key: str) -> tuple[bytes | None, Path | None]:
-    """(a verified saved optimized graph's bytes, or None; where to save one, or None when nowhere is writable)."""
-    beside = path.with_name(path.stem + OPTIMIZED_SUFFIX)
-    cached = optimized_user_cache(key) / beside.name
-    damaged = "saved optimized graph does not match the sha256 in its key file (modified or corrupt)"
-    beside_state, data = _read_saved(beside, key)
+    """(a verified saved optimized graph's bytes, or None; where to save one, or None when the user cache
+    dir is not writable). Only the user cache dir is used: nothing is written beside the model."""
+    cached = optimized_user_cache(key) / (path.stem + OPTIMIZED_SUFFIX)
+    state, data = _read_saved(cached, key)
     if data is not None:
         return data, None
-    writable = os.access(path.parent, os.W_OK)
-    if beside_state == "damaged" and writable:
-        _warn_once(beside, damaged, "rewriting it")  # our key: ours to replace
-        return None, beside
-    cached_state, data = _read_saved(cached, key)
-    if data is not None:
-        if beside_state == "damaged":
-            _warn_once(beside, damaged, f"using {cached} instead")
-        return data, None
-    if beside_state == "absent" and writable:
-        target = beside  # never overwrite another machine's copy beside a shared model
-    else:
-        try:
-            cached.parent.mkdir(parents=True, exist_ok=True)
-            target = cached if os.access(cached.parent, os.W_OK) else None
-        except OSError:
-            target = None
-    for opt, state in ((beside, beside_state), (cached, cached_state)):
-        if state == "damaged":
-            action = ("rewriting it" if target == opt else f"writing a fresh copy to {target}" if target is not None
-                      else f"running {path.name} (nowhere writable to regenerate it)")
-            _warn_once(opt, damaged, action)
+    try:
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        target = cached if os.access(cached.parent, os.W_OK) else None
+    except OSError:
+        target = None
+    if state == "damaged":
+        _warn_once(cached, "saved optimized graph does not match the sha256 in its key file (modified or corrupt)",
+                   "rewriting it" if target is not None else f"running {path.name} (nowhere writable to regenerate it)")
     return None, target
 
 

@@ -144,28 +144,28 @@ def test_optimized_graphs_saved_and_reused(tmp_path, monkeypatch, exported, rig)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     model = tmp_path / "model"
     shutil.copytree(exported.model_dir, model, ignore=shutil.ignore_patterns("*.ort-opt.*"))
+    before = sorted(p.name for p in model.iterdir())
     rng = np.random.default_rng(0)
     x = rng.standard_normal((2, 3, 32, 64)).astype(np.float32)
     cams = rig(64, 32, n=2)
     k = np.stack([c.K for c in cams]).astype(np.float32)
     c2e = np.stack([c.cam2ego for c in cams]).astype(np.float32)
     ref = Pipeline(model, save_optimized=False).run_arrays(x, k, c2e).probs
-    assert not (model / "generator.ort-opt.onnx").exists()
-    Pipeline(model).run_arrays(x, k, c2e)  # first load writes them beside the ONNX files
+    cache = tmp_path / "cache" / "gaussianbev" / "ort-optimized"
+    assert not cache.exists()
+    Pipeline(model).run_arrays(x, k, c2e)  # first load writes them to the user cache dir
+    saved = {}
     for name in ("generator", "head"):
-        meta = json.loads((model / f"{name}.ort-opt.json").read_text())
-        assert meta["size"] == (model / f"{name}.ort-opt.onnx").stat().st_size
-    stamp = (model / "generator.ort-opt.onnx").stat().st_mtime_ns
+        (opt,) = cache.glob(f"*/{name}.ort-opt.onnx")
+        meta = json.loads(opt.with_suffix(".json").read_text())
+        assert meta["size"] == opt.stat().st_size
+        saved[name] = opt
+    stamp = saved["generator"].stat().st_mtime_ns
     np.testing.assert_array_equal(Pipeline(model).run_arrays(x, k, c2e).probs, ref)  # reused, same numbers
-    assert (model / "generator.ort-opt.onnx").stat().st_mtime_ns == stamp
-    # a copy made on another machine (other key) is left alone: this one's goes to the user cache
-    meta = json.loads((model / "head.ort-opt.json").read_text())
-    (model / "head.ort-opt.json").write_text(json.dumps({**meta, "key": "0" * 64}))
-    np.testing.assert_array_equal(Pipeline(model).run_arrays(x, k, c2e).probs, ref)
-    assert json.loads((model / "head.ort-opt.json").read_text())["key"] == "0" * 64
-    assert len(list((tmp_path / "cache" / "gaussianbev" / "ort-optimized").glob("*/head.ort-opt.onnx"))) == 1
+    assert saved["generator"].stat().st_mtime_ns == stamp
+    assert sorted(p.name for p in model.iterdir()) == before  # nothing ever written beside the model
     # a damaged saved graph is ignored
-    gen = model / "generator.ort-opt.onnx"
+    gen = saved["generator"]
     gen.write_bytes(b"\0" * gen.stat().st_size)
     np.testing.assert_array_equal(Pipeline(model).run_arrays(x, k, c2e).probs, ref)
 

@@ -1,6 +1,6 @@
 """Every artefact the runtime loads is verified before it is trusted (issue 12, "silent wrong output").
 
-- A saved optimized graph (`*.ort-opt.onnx`, beside the model or in the user cache) whose bytes no
+- A saved optimized graph (`*.ort-opt.onnx`, in the user cache dir: never beside the model) whose bytes no
   longer match the sha256 in its key file is regenerated (or, when it cannot be rewritten, the source
   graph is run), with one warning per file per process.
 - TensorRT engine caches are keyed by model, onnxruntime / TensorRT version and provider options, and
@@ -83,48 +83,36 @@ def trust_warnings(caplog) -> list[str]:
     return [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING and r.name.startswith(LOGGER)]
 
 
-def test_flipped_optimized_graph_beside_the_model_is_regenerated(model, arrays, caplog):
-    ref = Pipeline(model, save_optimized=False, splat="numpy").run_arrays(*arrays)
-    Pipeline(model, splat="numpy")  # writes generator/head.ort-opt.onnx beside the ONNX files
-    gen = model / "generator.ort-opt.onnx"
-    meta = json.loads(gen.with_suffix(".json").read_text())
-    assert meta["sha256"] == hashlib.sha256(gen.read_bytes()).hexdigest()
-    flip_weights(gen)
-    assert_tampering_shows(gen, model / "generator.onnx", arrays)
-    with caplog.at_level(logging.WARNING, logger=LOGGER):
-        got = Pipeline(model, splat="numpy").run_arrays(*arrays)
-        np.testing.assert_array_equal(got.probs, ref.probs)
-        np.testing.assert_array_equal(got.masks, ref.masks)
-        assert hashlib.sha256(gen.read_bytes()).hexdigest() == json.loads(gen.with_suffix(".json").read_text())["sha256"]
-        np.testing.assert_array_equal(Pipeline(model, splat="numpy").run_arrays(*arrays).probs, ref.probs)
-    msgs = trust_warnings(caplog)
-    assert len(msgs) == 1 and msgs[0].startswith(f"{gen}: ") and "rewriting it" in msgs[0], msgs
-    assert "\n" not in msgs[0]
+def saved_graph(tmp_path, name: str = "generator") -> Path:
+    (opt,) = (tmp_path / "cache" / "gaussianbev" / "ort-optimized").glob(f"*/{name}.ort-opt.onnx")
+    return opt
 
 
 def test_flipped_optimized_graph_in_the_user_cache_is_regenerated(model, arrays, tmp_path, caplog):
     ref = Pipeline(model, save_optimized=False, splat="numpy").run_arrays(*arrays)
-    Pipeline(model, splat="numpy")
-    key_file = model / "generator.ort-opt.json"  # another machine's copy beside: ours goes to the user cache
-    key_file.write_text(json.dumps({**json.loads(key_file.read_text()), "key": "0" * 64}))
-    Pipeline(model, splat="numpy")
-    (cached,) = (tmp_path / "cache" / "gaussianbev" / "ort-optimized").glob("*/generator.ort-opt.onnx")
+    Pipeline(model, splat="numpy")  # writes generator/head.ort-opt.onnx to the user cache dir
+    assert not list(model.glob("*.ort-opt.*"))
+    cached = saved_graph(tmp_path)
+    meta = json.loads(cached.with_suffix(".json").read_text())
+    assert meta["sha256"] == hashlib.sha256(cached.read_bytes()).hexdigest()
     flip_weights(cached)
     assert_tampering_shows(cached, model / "generator.onnx", arrays)
     with caplog.at_level(logging.WARNING, logger=LOGGER):
-        np.testing.assert_array_equal(Pipeline(model, splat="numpy").run_arrays(*arrays).probs, ref.probs)
+        got = Pipeline(model, splat="numpy").run_arrays(*arrays)
+        np.testing.assert_array_equal(got.probs, ref.probs)
+        np.testing.assert_array_equal(got.masks, ref.masks)
         np.testing.assert_array_equal(Pipeline(model, splat="numpy").run_arrays(*arrays).probs, ref.probs)
     msgs = trust_warnings(caplog)
     assert len(msgs) == 1 and msgs[0].startswith(f"{cached}: ") and "rewriting it" in msgs[0], msgs
+    assert "\n" not in msgs[0]
     assert json.loads(cached.with_suffix(".json").read_text())["sha256"] == hashlib.sha256(cached.read_bytes()).hexdigest()
-    assert json.loads(key_file.read_text())["key"] == "0" * 64  # the foreign copy is still left alone
 
 
 def test_flipped_optimized_graph_that_cannot_be_rewritten_runs_the_source_graph_and_warns_once(
-        model, arrays, monkeypatch, caplog):
+        model, arrays, tmp_path, monkeypatch, caplog):
     ref = Pipeline(model, save_optimized=False, splat="numpy").run_arrays(*arrays)
     Pipeline(model, splat="numpy")
-    gen = model / "generator.ort-opt.onnx"
+    gen = saved_graph(tmp_path)
     flip_weights(gen)
     tampered = gen.read_bytes()
     monkeypatch.setattr(ort_session.os, "access", lambda *a, **k: False)  # nowhere writable (root ignores chmod)

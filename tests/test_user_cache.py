@@ -1,0 +1,72 @@
+"""Caches live in the user cache dir, never in the installed package or a model dir (issue 27, item 1).
+
+ONNX Runtime's optimized graphs (`*.ort-opt.onnx` / `.json`) once landed beside the ONNX files, i.e.
+in `site-packages/gaussianbev/runtime/default_model*/`: a wheel built from a used checkout carried
+them, `pip install -e` over a used install left the folder behind as a namespace package, and a
+read-only install could not cache at all.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import stat
+from fnmatch import fnmatch
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _tree(d: Path) -> dict[str, tuple[int, int]]:
+    return {str(p.relative_to(d)): (p.stat().st_size, p.stat().st_mtime_ns) for p in sorted(d.rglob("*"))}
+
+
+def _chmod_tree(d: Path, writable: bool) -> None:
+    for p in [d, *d.rglob("*")]:
+        mode = p.stat().st_mode
+        mode = mode | stat.S_IWUSR if writable else mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH)
+        os.chmod(p, mode)
+
+
+def test_read_only_model_dir_runs_twice_reusing_the_user_cache(tmp_path, monkeypatch, exported, write_scene,
+                                                                run_cli):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    pkg = tmp_path / "site-packages" / "gaussianbev" / "runtime" / "default_model"
+    shutil.copytree(exported.model_dir, pkg, ignore=shutil.ignore_patterns("*.ort-opt.*"))
+    scene = tmp_path / "scene"
+    write_scene(scene, 2)
+    _chmod_tree(pkg.parent.parent, writable=False)
+    try:
+        before = _tree(pkg.parent.parent)
+        code, out, err = run_cli(["infer", "--scene-dir", scene, "--out", tmp_path / "o1", "--model", pkg,
+                                  "--splat", "numpy"])
+        assert code == 0, err
+        cache = tmp_path / "cache" / "gaussianbev" / "ort-optimized"
+        saved = {p: p.stat().st_mtime_ns for p in cache.rglob("*.ort-opt.*")}
+        assert {p.name for p in saved} == {"generator.ort-opt.onnx", "generator.ort-opt.json",
+                                          "head.ort-opt.onnx", "head.ort-opt.json"}
+        code, out, err = run_cli(["infer", "--scene-dir", scene, "--out", tmp_path / "o2", "--model", pkg,
+                                  "--splat", "numpy"])
+        assert code == 0, err
+        assert {p: p.stat().st_mtime_ns for p in cache.rglob("*.ort-opt.*")} == saved  # reused, not rewritten
+        assert _tree(pkg.parent.parent) == before  # nothing new under the "package"
+    finally:
+        _chmod_tree(pkg.parent.parent, writable=True)
+
+
+def test_package_data_names_the_model_files_and_no_cache():
+    """The wheel's package data lists the shipped model files by name: no glob picks up a stray cache."""
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+    conf = tomllib.loads((REPO / "pyproject.toml").read_text())
+    patterns = conf["tool"]["setuptools"]["package-data"]["gaussianbev.runtime"]
+    for d in ("default_model", "default_model_int8"):
+        shipped = sorted(p.name for p in (REPO / "runtime" / d).iterdir()
+                         if p.is_file() and "ort-opt" not in p.name and not p.name.startswith("."))
+        if not shipped:
+            pytest.skip(f"runtime/{d} is not in this checkout")
+        for name in shipped:
+            assert any(fnmatch(f"{d}/{name}", pat) for pat in patterns), f"{d}/{name} would not be packaged"
+        for stray in ("generator.ort-opt.onnx", "head.ort-opt.json", "notes.txt"):
+            assert not any(fnmatch(f"{d}/{stray}", pat) for pat in patterns), f"{d}/{stray} would be packaged"
