@@ -135,9 +135,9 @@ def train(
     except ImportError:
         raise UserError(TORCH_MISSING) from None
     from gaussianbev.config import DEPTH_INITS, LIFTS, SCALE_MODES, get_preset
+    from gaussianbev.engine import ProgressBar
     from gaussianbev.runtime.bev_grid import BevGrid
-    from gaussianbev.train import TrainOptions
-    from gaussianbev.train import train as run_training
+    from gaussianbev.train import TrainOptions, open_run
 
     try:
         base = get_preset(preset)
@@ -187,7 +187,11 @@ def train(
     for name, value in (("--batch-size", batch_size), ("--val-every", val_every), ("--log-every", log_every)):
         if value < 1:
             raise UserError(f"{name} must be at least 1, got {value}")
-    summary = run_training(opts)
+    with open_run(opts) as run:  # drain the engine: one record per step (gaussianbev/train.py)
+        with ProgressBar(opts.progress and run.info.is_main, run.total, run.step) as bar:
+            for record in run.steps():
+                bar.update(record)
+        summary = run.finish()
     if summary.get("is_main", True):
         val = summary.get("val")
         shown = ", ".join(f"{k} {v:.1f}" for k, v in val.items()) if val else "no validation data"

@@ -25,7 +25,7 @@ from .rasterizer import rasterize_bev
 
 
 class GaussianBeV(nn.Module):
-    def __init__(self, cfg: ModelConfig) -> None:
+    def __init__(self, cfg: ModelConfig, rasterizer_backend: str = "auto") -> None:
         super().__init__()
         self.cfg = cfg
         self.grid = cfg.bev
@@ -34,7 +34,7 @@ class GaussianBeV(nn.Module):
         # Early supervision (Sec. 3.4): the same Simple-BEV heads straight on the rasterizer output.
         self.early_heads = SimpleBevHeads(cfg.embed_dim, len(cfg.classes)) if cfg.early_supervision else None
         # How to composite, not what: "auto" (numba on CPU when installed), "torch" or "numba"; same maps.
-        self.rasterizer_backend = "auto"
+        self.rasterizer_backend = rasterizer_backend
 
     def forward(self, images: torch.Tensor, k: torch.Tensor, cam2ego: torch.Tensor) -> dict[str, torch.Tensor]:
         """images (B, N, 3, H, W) normalised, K (B, N, 3, 3) in input pixels, cam2ego (B, N, 4, 4)."""
@@ -90,10 +90,12 @@ class ProjectionBeV(nn.Module):
         return out
 
 
-def build_model(cfg: ModelConfig, backbone_weights: str | os.PathLike | None = None) -> GaussianBeV | ProjectionBeV:
+def build_model(cfg: ModelConfig, backbone_weights: str | os.PathLike | None = None,
+                rasterizer_backend: str = "auto") -> GaussianBeV | ProjectionBeV:
     """The model for `cfg` (GaussianBeV, or ProjectionBeV for `cfg.lift == "projection"`); optionally with
-    the image backbone initialised from torchvision weights."""
-    model = ProjectionBeV(cfg) if cfg.lift == "projection" else GaussianBeV(cfg)
+    the image backbone initialised from torchvision weights. `rasterizer_backend` (auto, torch, numba)
+    is how GaussianBeV composites (the projection lift has no rasterizer)."""
+    model = ProjectionBeV(cfg) if cfg.lift == "projection" else GaussianBeV(cfg, rasterizer_backend)
     if backbone_weights is not None:
         backbone = model.backbone if isinstance(model, ProjectionBeV) else model.generator.backbone
         load_backbone_weights(backbone, backbone_weights)

@@ -1,5 +1,11 @@
-"""The training loop: AdamW + one-cycle linear schedule (paper sec. 4, after PointBeV), periodic
-validation IoU, resumable checkpoints, deterministic data order, and DDP under torchrun.
+"""The training recipe: data, model, optimiser, schedule, loop. AdamW + one-cycle linear schedule
+(paper sec. 4, after PointBeV), periodic validation IoU, resumable checkpoints, deterministic data
+order, and DDP under torchrun (gloo on CPU, NCCL on CUDA).
+
+`open_run(opts)` gives a `Run` (started `fresh` or `resume`d from OUT/last.pt); `Run.steps()` yields
+one `engine.StepRecord` per optimizer step (losses, lr, timings, validation when due) and writes
+metrics.jsonl and the checkpoints as it goes; `Run.finish()` writes the final summary. `train(opts)`
+drains it; so do `gbev train`, `scripts/train_step_bench.py` and the tests.
 
 Determinism: weights come from torch.manual_seed(seed); the data order of epoch e is a permutation
 drawn from (seed, e); each sample's augmentation from (seed, e, index). A resumed run therefore
@@ -9,12 +15,13 @@ scheduler and the torch RNG, so it continues with the same next step.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
 import os
-import sys
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
@@ -26,7 +33,20 @@ from .bev_head import zero_started
 from .checkpoint import CheckpointError, load_checkpoint, load_weights, save_checkpoint
 from .config import ModelConfig, get_preset
 from .data import Augmentation, SceneDataset, collate
-from .distributed import DistInfo, all_reduce_sum, barrier, init_distributed, replica_max_abs_diff, shutdown
+from .distributed import DistInfo, barrier, init_distributed, replica_max_abs_diff, shutdown
+from .engine import (
+    MetricsWindow,
+    ProgressBar,
+    StepRecord,
+    Stopwatch,
+    append_jsonl,
+    check_finite,
+    check_out_dir,
+    optimizer_step,
+    scaler_for,
+    to_device,
+    torchrun_restarted,
+)
 from .evaluate import evaluate_model
 from .losses import GaussianBeVLoss
 from .precision import autocast, check_precision, grad_scaler
@@ -37,10 +57,13 @@ from .runtime.fileio import atomic_write_bytes
 DEFAULT_EPOCHS = 20
 ONE_CYCLE_PCT_START = 0.05  # warm-up fraction of PointBeV's / Simple-BEV's one-cycle schedule
 GRAD_CLIP = 5.0  # Simple-BEV clips the gradient norm at 5
+ADAMW_IMPLS = ("loop", "foreach", "fused")  # torch's three AdamW implementations (same update, rounding aside)
 
 # Options that define the optimisation trajectory: a resumed run takes them from its checkpoint.
 _TRAJECTORY = ("preset", "config_overrides", "steps", "epochs", "batch_size", "lr", "weight_decay", "seed", "init",
-               "augment", "min_visibility", "grad_clip", "precision")
+               "augment", "min_visibility", "grad_clip", "precision", "adamw")
+# ... and what a checkpoint from before an option existed trained with
+_TRAJECTORY_BEFORE = {"precision": "fp32", "adamw": "loop"}
 
 
 @dataclass
@@ -74,6 +97,11 @@ class TrainOptions:
     nuscenes_version: str = "v1.0-trainval"  # only for --data nuscenes:/root
     split: str | None = "train"  # nuScenes split of --data ...
     val_split: str | None = "val"  # ... and of --val-data
+    # How, not what (same maps / same update to rounding): the rasterizer's compositing backend
+    # (auto, torch, numba), channels-last (NHWC) memory, and the AdamW implementation.
+    rasterizer: str = "auto"
+    channels_last: bool = True
+    adamw: str = "loop"
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -142,74 +170,33 @@ class EpochBatches:
         return len(self.batches)
 
 
-def _to(batch: dict, device: str) -> dict:
-    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+# ---- the recipe: data, model, optimiser, schedule ----------------------------------------------------
+
+@dataclass
+class TrainData:
+    train: SceneDataset
+    val: SceneDataset | None
+    steps_per_epoch: int
+    total: int  # optimizer steps of the whole run
 
 
-class _Progress:
-    """A rich progress bar with loss and steps/s (rank 0 only; a no-op elsewhere)."""
-
-    def __init__(self, enabled: bool, total: int, start: int):
-        self.enabled = enabled
-        if not enabled:
-            return
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-        self.bar = Progress(
-            TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
-            TextColumn("loss {task.fields[loss]}"), TextColumn("{task.fields[rate]} step/s"),
-            TextColumn("{task.fields[val]}"), TimeRemainingColumn(),
-        )
-        self.task = self.bar.add_task("train", total=total, completed=start, loss="-", rate="-", val="")
-
-    def __enter__(self):
-        if self.enabled:
-            self.bar.__enter__()
-        return self
-
-    def __exit__(self, *exc):
-        if self.enabled:
-            self.bar.__exit__(*exc)
-
-    def update(self, **kw):
-        if self.enabled:
-            self.bar.update(self.task, **kw)
-
-
-def _log(path: Path, record: dict) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
-
-
-def _check_out_dir(opts: TrainOptions) -> Path:
-    out = Path(opts.out)
-    last = out / "last.pt"
-    if out.exists() and not out.is_dir():
-        raise UserError(f"{out}: output path exists and is not a directory")
-    if opts.resume:
-        if not last.is_file():
-            raise UserError(f"{last}: no checkpoint to resume from")
-    elif last.exists() and not opts.overwrite:
-        raise UserError(f"{out}: already holds a checkpoint (last.pt); pass --resume to continue or --overwrite")
-    return out
-
-
-def _after_torchrun_restart(opts: TrainOptions) -> TrainOptions:
-    """`torchrun --max-restarts N` restarts the workers with the same command line: a restarted worker
-    resumes from the last.pt its run wrote (the one before it with --overwrite is removed at start)."""
-    restarts = int(os.environ.get("TORCHELASTIC_RESTART_COUNT") or 0)
-    if restarts > 0 and not opts.resume and (Path(opts.out) / "last.pt").is_file():
-        print(f"torchrun restart {restarts}: resuming from {Path(opts.out) / 'last.pt'}", file=sys.stderr, flush=True)
-        return replace(opts, resume=True)
-    return opts
-
-
-def _resumed_options(opts: TrainOptions, saved: dict) -> TrainOptions:
-    d = opts.to_dict()
-    d.update({k: saved[k] for k in _TRAJECTORY if k in saved})
-    if "precision" not in saved:
-        d["precision"] = "fp32"  # checkpoints from before --precision trained in float32
-    return TrainOptions.from_dict(d)
+def build_data(opts: TrainOptions, cfg: ModelConfig, info: DistInfo) -> TrainData:
+    """The training split (augmented, seeded) and the optional validation split, on the model grid."""
+    augment = Augmentation() if opts.augment else Augmentation.none()
+    train_set = SceneDataset(opts.data, (cfg.input_h, cfg.input_w), cfg.bev, augment, opts.min_visibility, opts.seed,
+                             nuscenes_version=opts.nuscenes_version, nuscenes_split=opts.split)
+    train_set.check_grid()
+    val_set = None
+    if opts.val_data:
+        val_set = SceneDataset(opts.val_data, (cfg.input_h, cfg.input_w), cfg.bev, Augmentation.none(),
+                               opts.min_visibility, nuscenes_version=opts.nuscenes_version,
+                               nuscenes_split=opts.val_split)
+        val_set.check_grid()
+    steps_per_epoch = len(train_set) // (opts.batch_size * info.world_size)
+    if steps_per_epoch < 1:
+        raise UserError(f"{opts.data}: {len(train_set)} frames cannot fill one step of {opts.batch_size} x "
+                        f"{info.world_size} process(es); lower --batch-size")
+    return TrainData(train_set, val_set, steps_per_epoch, _total_steps(opts, steps_per_epoch))
 
 
 def _total_steps(opts: TrainOptions, steps_per_epoch: int) -> int:
@@ -223,195 +210,257 @@ def _total_steps(opts: TrainOptions, steps_per_epoch: int) -> int:
     return int(epochs) * steps_per_epoch
 
 
-def train(opts: TrainOptions) -> dict:
-    """Run (or resume) a training; returns a summary dict. Works alone and under torchrun."""
-    opts = _after_torchrun_restart(opts)
-    out = _check_out_dir(opts)
-    if opts.threads:
-        torch.set_num_threads(int(opts.threads))
-    info = init_distributed(opts.device)
-    try:
-        return _train(opts, out, info)
-    finally:
-        shutdown(info)
+def epoch_loader(data: TrainData, opts: TrainOptions, info: DistInfo, epoch: int, offset: int):
+    """This process's batches of `epoch` from step `offset` on."""
+    data.train.set_epoch(epoch)
+    batches = EpochBatches(len(data.train), opts.batch_size, opts.seed, epoch, info.rank, info.world_size, offset)
+    # own generator: creating a loader must not draw from the global RNG (dropout / stochastic
+    # depth use it), or a resumed run, which creates one mid-epoch, would drift from the original
+    return torch.utils.data.DataLoader(data.train, batch_sampler=batches, num_workers=opts.workers, collate_fn=collate,
+                                       pin_memory=info.device.startswith("cuda"),
+                                       generator=torch.Generator().manual_seed(opts.seed * 100003 + epoch))
 
 
-def _train(opts: TrainOptions, out: Path, info: DistInfo) -> dict:
-    resume_payload = None
-    if opts.resume:
-        cfg, state, rest = load_checkpoint(out / "last.pt")
-        if not isinstance(rest.get("train_options"), dict):
-            raise CheckpointError(f"{out / 'last.pt'}: checkpoint has no training state to resume")
-        opts = _resumed_options(opts, rest["train_options"])
-        resume_payload = (state, rest)
-    else:
-        cfg = model_config(opts)
-
-    opts.precision = check_precision(opts.precision, info.device)  # "auto" resolved, recorded as run
-    torch.manual_seed(opts.seed)
-    torch.use_deterministic_algorithms(True, warn_only=True)
-    augment = Augmentation() if opts.augment else Augmentation.none()
-    train_set = SceneDataset(opts.data, (cfg.input_h, cfg.input_w), cfg.bev, augment, opts.min_visibility, opts.seed,
-                             nuscenes_version=opts.nuscenes_version, nuscenes_split=opts.split)
-    train_set.check_grid()
-    val_set = None
-    if opts.val_data:
-        val_set = SceneDataset(opts.val_data, (cfg.input_h, cfg.input_w), cfg.bev, Augmentation.none(),
-                               opts.min_visibility, nuscenes_version=opts.nuscenes_version,
-                               nuscenes_split=opts.val_split)
-        val_set.check_grid()
-    per_step = opts.batch_size * info.world_size
-    steps_per_epoch = len(train_set) // per_step
-    if steps_per_epoch < 1:
-        raise UserError(f"{opts.data}: {len(train_set)} frames cannot fill one step of {opts.batch_size} x "
-                        f"{info.world_size} process(es); lower --batch-size")
-    total = _total_steps(opts, steps_per_epoch)
-
+def build_module(opts: TrainOptions, cfg: ModelConfig, device: str, fresh: bool) -> TrainStep:
+    """Model + loss on `device`: a fresh run starts from the seed (or --backbone-weights / --init)."""
     from .model import build_model
 
-    model = build_model(cfg, None if resume_payload else opts.backbone_weights)
-    init_loss = None
-    if opts.init and resume_payload is None:
-        _, init_state, init_rest = load_checkpoint(opts.init)
-        load_weights(model, init_state, opts.init, zero_started(model))
-        init_loss = init_rest.get("loss")
-    # NHWC: oneDNN's convolutions and their backward run faster in it here, in float32 and more so in
-    # bfloat16 (scripts/train_step_bench.py: 1.08 vs 1.30 s/step fp32, 0.80 vs 1.04 bf16, tiny preset)
-    model = model.to(memory_format=torch.channels_last)
+    model = build_model(cfg, opts.backbone_weights if fresh else None, rasterizer_backend=opts.rasterizer)
     criterion = GaussianBeVLoss.from_config(cfg)
+    if fresh and opts.init:
+        _init_from(model, criterion, opts.init)
+    if opts.channels_last:
+        # NHWC: oneDNN's convolutions and their backward run faster in it here, in float32 and more so in
+        # bfloat16 (scripts/train_step_bench.py: 1.08 vs 1.30 s/step fp32, 0.80 vs 1.04 bf16, tiny preset)
+        model = model.to(memory_format=torch.channels_last)
+    return TrainStep(model, criterion, opts.precision).to(device)
+
+
+def _init_from(model: nn.Module, criterion: GaussianBeVLoss, ckpt: str) -> None:
+    """--init: a checkpoint's model weights (zero-started branches may be missing) and its loss weights."""
+    _, state, rest = load_checkpoint(ckpt)
+    load_weights(model, state, ckpt, zero_started(model))
+    init_loss = rest.get("loss")
     if init_loss is not None and set(init_loss) == set(criterion.state_dict()):
         # A fine-tune keeps the learned uncertainty weights (eq. 7's lambdas): reset to 0 they take
         # thousands of steps to come back (the default model's centre term sits at -2.2) and
         # meanwhile re-balance the tasks. A weights-only checkpoint (a shipped model.pt) starts them at 0.
         criterion.load_state_dict(init_loss)
-    step_module = TrainStep(model, criterion, opts.precision).to(info.device)
-    scaler = grad_scaler(opts.precision, info.device)
-    optimizer = torch.optim.AdamW(step_module.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
+
+
+def build_optimizer(opts: TrainOptions, module: nn.Module) -> torch.optim.Optimizer:
+    """AdamW; `opts.adamw` picks torch's per-parameter loop, its foreach (multi-tensor) or fused kernel."""
+    if opts.adamw not in ADAMW_IMPLS:
+        raise UserError(f"--adamw must be one of {', '.join(ADAMW_IMPLS)}, got {opts.adamw!r}")
+    impl = {"loop": {"foreach": False}, "foreach": {"foreach": True}, "fused": {"fused": True}}[opts.adamw]
+    return torch.optim.AdamW(module.parameters(), lr=opts.lr, weight_decay=opts.weight_decay, **impl)
+
+
+def build_schedule(opts: TrainOptions, optimizer: torch.optim.Optimizer, total: int):
+    """One-cycle, linear warm-up and anneal (PointBeV / Simple-BEV)."""
     sched_steps = max(total, 4)  # OneCycleLR needs >= 2 steps in each phase
-    scheduler = torch.optim.lr_scheduler.OneCycleLR(
+    return torch.optim.lr_scheduler.OneCycleLR(
         optimizer, max_lr=opts.lr, total_steps=sched_steps, pct_start=max(ONE_CYCLE_PCT_START, 2.0 / sched_steps),
         anneal_strategy="linear", cycle_momentum=False,
     )
-    step, best = 0, -math.inf
-    if resume_payload is not None:
-        state, rest = resume_payload
-        load_weights(model, state, out / "last.pt")
-        criterion.load_state_dict(rest["loss"])
-        optimizer.load_state_dict(rest["optimizer"])
-        scheduler.load_state_dict(rest["scheduler"])
+
+
+def _resumed_options(opts: TrainOptions, saved: dict) -> TrainOptions:
+    d = opts.to_dict()
+    d.update(_TRAJECTORY_BEFORE)  # checkpoints from before an option existed trained without it
+    d.update({k: saved[k] for k in _TRAJECTORY if k in saved})
+    return TrainOptions.from_dict(d)
+
+
+# ---- the run: state, fresh / resume / save, the loop -------------------------------------------------
+
+class Run:
+    """One training run's state: options, data, model + loss, optimizer, schedule, step and best score.
+
+    `Run.fresh` starts one, `Run.resume` continues OUT/last.pt, `save` writes a checkpoint, `steps()`
+    trains (yielding a `StepRecord` per step) and `finish()` writes the final summary.
+    """
+
+    def __init__(self, opts: TrainOptions, cfg: ModelConfig, info: DistInfo, fresh: bool) -> None:
+        opts = replace(opts, precision=check_precision(opts.precision, info.device))  # "auto" resolved, recorded
+        if info.device.startswith("cuda"):
+            os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # deterministic cuBLAS
+        torch.manual_seed(opts.seed)
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        self.opts, self.cfg, self.info, self.out = opts, cfg, info, Path(opts.out)
+        self.data = build_data(opts, cfg, info)
+        self.module = build_module(opts, cfg, info.device, fresh)
+        self.scaler = scaler_for(grad_scaler(opts.precision, info.device), info.device)
+        self.optimizer = build_optimizer(opts, self.module)
+        self.scheduler = build_schedule(opts, self.optimizer, self.data.total)
+        self.step, self.best, self.last_val, self.rate = 0, -math.inf, None, float("nan")
+        self.metrics_path = self.out / "metrics.jsonl"
+
+    @property
+    def total(self) -> int:
+        return self.data.total
+
+    @property
+    def end(self) -> int:
+        """The step this session stops at: the end of the run, or --stop-after."""
+        return self.total if self.opts.stop_after is None else min(self.total, int(self.opts.stop_after))
+
+    @classmethod
+    def fresh(cls, opts: TrainOptions, info: DistInfo) -> Run:
+        run = cls(opts, model_config(opts), info, fresh=True)
+        run._start_dir()
+        return run
+
+    @classmethod
+    def resume(cls, opts: TrainOptions, info: DistInfo) -> Run:
+        last = Path(opts.out) / "last.pt"
+        cfg, state, rest = load_checkpoint(last)
+        if not isinstance(rest.get("train_options"), dict):
+            raise CheckpointError(f"{last}: checkpoint has no training state to resume")
+        run = cls(_resumed_options(opts, rest["train_options"]), cfg, info, fresh=False)
+        load_weights(run.module.model, state, last)
+        run.module.criterion.load_state_dict(rest["loss"])
+        run.optimizer.load_state_dict(rest["optimizer"])
+        run.scheduler.load_state_dict(rest["scheduler"])
         torch.set_rng_state(rest["rng"])
-        step, best = int(rest["step"]), float(rest.get("best", -math.inf))
-        if scaler is not None and "scaler" in rest:
-            scaler.load_state_dict(rest["scaler"])
-    runner: nn.Module = step_module
-    if info.enabled:
-        runner = nn.parallel.DistributedDataParallel(
-            step_module, device_ids=[info.local_rank] if info.device.startswith("cuda") else None)
+        if "cuda_rng" in rest and info.device.startswith("cuda"):
+            torch.cuda.set_rng_state(rest["cuda_rng"], info.device)
+        run.step, run.best = int(rest["step"]), float(rest.get("best", -math.inf))
+        if run.scaler.is_enabled() and "scaler" in rest:
+            run.scaler.load_state_dict(rest["scaler"])
+        run._start_dir()
+        return run
 
-    metrics_path = out / "metrics.jsonl"
-    if info.is_main:
-        out.mkdir(parents=True, exist_ok=True)
-        if not opts.resume:  # --overwrite: a fresh log, and no earlier run's checkpoint for a restart to resume
-            for old in (metrics_path, out / "last.pt", out / "best.pt"):
-                old.unlink(missing_ok=True)
-        atomic_write_bytes(out / "config.json", (json.dumps(
-            {"model": cfg.to_dict(), "train": opts.to_dict(), "world_size": info.world_size}, indent=2) + "\n").encode())
-    barrier(info)
+    def _start_dir(self) -> None:
+        if self.info.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            if not self.opts.resume:  # --overwrite: a fresh log, and no earlier run's checkpoint for a restart
+                for old in (self.metrics_path, self.out / "last.pt", self.out / "best.pt"):
+                    old.unlink(missing_ok=True)
+            atomic_write_bytes(self.out / "config.json", (json.dumps(
+                {"model": self.cfg.to_dict(), "train": self.opts.to_dict(), "world_size": self.info.world_size},
+                indent=2) + "\n").encode())
+        barrier(self.info)
+        self.runner: nn.Module = self.module
+        if self.info.enabled:
+            cuda = self.info.device.startswith("cuda")
+            self.runner = nn.parallel.DistributedDataParallel(
+                self.module, device_ids=[self.info.local_rank] if cuda else None)
 
-    def checkpoint(path: Path) -> None:
+    def save(self, path: Path) -> None:
+        """A checkpoint that `resume` continues bit for bit (and `--init` / `gbev eval` read)."""
+        extra = {"scaler": self.scaler.state_dict()} if self.scaler.is_enabled() else {}
+        if self.info.device.startswith("cuda"):
+            extra["cuda_rng"] = torch.cuda.get_rng_state(self.info.device)
         save_checkpoint(
-            path, model.state_dict(), cfg, step=step, best=best, optimizer=optimizer.state_dict(),
-            scheduler=scheduler.state_dict(), loss=criterion.state_dict(), rng=torch.get_rng_state(),
-            train_options=opts.to_dict(), **({"scaler": scaler.state_dict()} if scaler is not None else {}),
+            path, self.module.model.state_dict(), self.cfg, step=self.step, best=self.best,
+            optimizer=self.optimizer.state_dict(), scheduler=self.scheduler.state_dict(),
+            loss=self.module.criterion.state_dict(), rng=torch.get_rng_state(), train_options=self.opts.to_dict(),
+            **extra,
         )
 
-    def validate() -> dict | None:
-        nonlocal best
-        if val_set is None:
+    def validate(self) -> dict | None:
+        """Validation IoU (counts summed over processes); best.pt when the mean IoU improved."""
+        if self.data.val is None:
             return None
-        res = evaluate_model(model, val_set, opts.batch_size, device=info.device, dist=info).result()
+        res = evaluate_model(self.module.model, self.data.val, self.opts.batch_size, device=self.info.device,
+                             dist=self.info).result()
         score = res["mean_iou"] if not math.isnan(res["mean_iou"]) else -math.inf
-        improved = score > best
-        best = max(best, score)
-        if info.is_main:
-            _log(metrics_path, {"step": step, "val": res["iou"], "val_mean_iou": res["mean_iou"]})
+        improved = score > self.best
+        self.best = max(self.best, score)
+        if self.info.is_main:
+            append_jsonl(self.metrics_path, {"step": self.step, "val": res["iou"], "val_mean_iou": res["mean_iou"]})
             if improved:
-                checkpoint(out / "best.pt")
+                self.save(self.out / "best.pt")
         return res
 
-    end = total if opts.stop_after is None else min(total, int(opts.stop_after))
-    last_val: dict | None = None
-    t_start, steps_done = time.perf_counter(), 0
-    t_last = t_start
-    window: list[dict] = []
-    rate = float("nan")
-    step_module.train()
-    with _Progress(opts.progress and info.is_main, total, step) as bar:
-        while step < end:
-            epoch, offset = divmod(step, steps_per_epoch)
-            train_set.set_epoch(epoch)
-            batches = EpochBatches(len(train_set), opts.batch_size, opts.seed, epoch, info.rank, info.world_size, offset)
-            # own generator: creating a loader must not draw from the global RNG (dropout / stochastic
-            # depth use it), or a resumed run, which creates one mid-epoch, would drift from the original
-            loader = torch.utils.data.DataLoader(train_set, batch_sampler=batches, num_workers=opts.workers,
-                                                 collate_fn=collate,
-                                                 generator=torch.Generator().manual_seed(opts.seed * 100003 + epoch))
-            for batch in loader:
-                loss, logs = runner(_to(batch, info.device))
-                optimizer.zero_grad(set_to_none=True)
-                lr = optimizer.param_groups[0]["lr"]
-                if scaler is None:
-                    loss.backward()
-                    if opts.grad_clip:
-                        torch.nn.utils.clip_grad_norm_(step_module.parameters(), opts.grad_clip)
-                    optimizer.step()
-                else:  # fp16: scaled backward, unscale before clipping, skip steps with inf gradients
-                    scaler.scale(loss).backward()
-                    scaler.unscale_(optimizer)
-                    if opts.grad_clip:
-                        torch.nn.utils.clip_grad_norm_(step_module.parameters(), opts.grad_clip)
-                    scaler.step(optimizer)
-                    scaler.update()
-                if scheduler.last_epoch < sched_steps - 1:  # stepping past the end extrapolates the line
-                    scheduler.step()
-                step += 1
-                steps_done += 1
-                if not math.isfinite(logs["total"]):
-                    raise RuntimeError(f"loss became {logs['total']} at step {step}")
-                window.append(logs)
-                now = time.perf_counter()
-                rate = steps_done / (now - t_start)
-                bar.update(completed=step, loss=f"{logs['total']:.3f}", rate=f"{rate:.2f}")
-                if step % opts.log_every == 0 or step == end:
-                    keys = sorted(window[0])
-                    vec = torch.tensor([[w[k] for k in keys] for w in window], dtype=torch.float64).mean(0)
-                    vec = all_reduce_sum(info, vec.to(info.device)).cpu() / info.world_size
-                    if info.is_main:
-                        _log(metrics_path, {"step": step, "epoch": epoch, "lr": lr,
-                                            "steps_per_s": rate, "sec_per_step": (now - t_last) / len(window),
-                                            **{k: float(v) for k, v in zip(keys, vec)}})
-                    window, t_last = [], now
-                if step % opts.val_every == 0 or step == end:
-                    if step == total or step % opts.val_every == 0:
-                        last_val = validate()
-                        if last_val is not None:
-                            bar.update(val=f"val mIoU {last_val['mean_iou']:.1f}")
-                    if info.is_main:
-                        checkpoint(out / "last.pt")
-                    barrier(info)
-                if step >= end:
+    def steps(self) -> Iterator[StepRecord]:
+        """Train to `end`, one record per optimizer step; logs, validates and checkpoints when due."""
+        window = MetricsWindow(self.metrics_path, self.info)
+        t_start, done = time.perf_counter(), 0
+        self.module.train()
+        while self.step < self.end:
+            epoch, offset = divmod(self.step, self.data.steps_per_epoch)
+            batches = iter(epoch_loader(self.data, self.opts, self.info, epoch, offset))
+            while self.step < self.end:
+                watch = Stopwatch(self.info.device)
+                batch = next(batches, None)
+                if batch is None:
                     break
+                record = self._train_step(to_device(batch, self.info.device), epoch, watch)
+                done += 1
+                record.steps_per_s = self.rate = done / (time.perf_counter() - t_start)
+                self._bookkeeping(record, window)
+                yield record
 
-    diff = replica_max_abs_diff(info, step_module)
-    digest = hashlib.sha256()
-    for p in step_module.parameters():
-        digest.update(p.detach().cpu().contiguous().numpy().tobytes())
-    summary = {"step": step, "total_steps": total, "steps_per_s": rate, "world_size": info.world_size, "is_main": info.is_main,
-               "replica_max_abs_diff": diff, "params_sha256": digest.hexdigest(), "val": last_val["iou"] if last_val else None,
-               "best_mean_iou": best if math.isfinite(best) else None}
-    if info.is_main:
-        if val_set is None:
-            checkpoint(out / "best.pt")  # nothing to select on: the last weights
-        _log(metrics_path, {"final": summary})
-    barrier(info)
-    return summary
+    def _train_step(self, batch: dict, epoch: int, watch: Stopwatch) -> StepRecord:
+        watch.lap("data")
+        lr = self.optimizer.param_groups[0]["lr"]
+        logs = optimizer_step(self.runner, batch, self.optimizer, self.scaler, list(self.module.parameters()),
+                              self.opts.grad_clip, watch)
+        if self.scheduler.last_epoch < self.scheduler.total_steps - 1:  # past the end it extrapolates the line
+            self.scheduler.step()
+        watch.lap("optimizer")
+        self.step += 1
+        check_finite(logs, self.step)
+        timings = dict(watch.laps, step=sum(watch.laps.values()))
+        return StepRecord(step=self.step, epoch=epoch, lr=lr, losses=logs, timings=timings, steps_per_s=math.nan)
+
+    def _bookkeeping(self, record: StepRecord, window: MetricsWindow) -> None:
+        """metrics.jsonl every --log-every steps; validation every --val-every (and at the run's end);
+        last.pt with each validation and where this session stops."""
+        window.add(record.losses)
+        step = self.step
+        if step % self.opts.log_every == 0 or step == self.end:
+            window.flush(step, record.epoch, record.lr, record.steps_per_s)
+            record.logged = True
+        if step % self.opts.val_every == 0 or step == self.end:
+            if step == self.total or step % self.opts.val_every == 0:
+                record.val = self.last_val = self.validate()
+            if self.info.is_main:
+                self.save(self.out / "last.pt")
+            barrier(self.info)
+            record.checkpointed = True
+
+    def finish(self) -> dict:
+        """The final summary (metrics.jsonl's "final" line; best.pt is the last weights without validation)."""
+        diff = replica_max_abs_diff(self.info, self.module)
+        digest = hashlib.sha256()
+        for p in self.module.parameters():
+            digest.update(p.detach().cpu().contiguous().numpy().tobytes())
+        best = self.best if math.isfinite(self.best) else None
+        summary = {"step": self.step, "total_steps": self.total, "steps_per_s": self.rate,
+                   "world_size": self.info.world_size, "is_main": self.info.is_main, "replica_max_abs_diff": diff,
+                   "params_sha256": digest.hexdigest(), "val": self.last_val["iou"] if self.last_val else None,
+                   "best_mean_iou": best}
+        if self.info.is_main:
+            if self.data.val is None:
+                self.save(self.out / "best.pt")  # nothing to select on: the last weights
+            append_jsonl(self.metrics_path, {"final": summary})
+        barrier(self.info)
+        return summary
+
+
+@contextlib.contextmanager
+def open_run(opts: TrainOptions) -> Iterator[Run]:
+    """The run of `opts` (resumed with --resume, or after a torchrun restart), inside its process group."""
+    out = Path(opts.out)
+    if torchrun_restarted(out, opts.resume):
+        opts = replace(opts, resume=True)
+    check_out_dir(out, opts.resume, opts.overwrite)
+    if opts.threads:
+        torch.set_num_threads(int(opts.threads))
+    info = init_distributed(opts.device)
+    try:
+        yield Run.resume(opts, info) if opts.resume else Run.fresh(opts, info)
+    finally:
+        shutdown(info)
+
+
+def train(opts: TrainOptions) -> dict:
+    """Run (or resume) a training; returns the summary dict. Works alone and under torchrun."""
+    with open_run(opts) as run:
+        with ProgressBar(opts.progress and run.info.is_main, run.total, run.step) as bar:
+            for record in run.steps():
+                bar.update(record)
+        return run.finish()

@@ -1,11 +1,16 @@
-"""Seconds per training step in float32 vs bfloat16 autocast (and NHWC vs NCHW), interleaved in one
-process (the machine is shared: only same-run ratios mean anything). Needs the training extras.
+"""Seconds per training step of set-ups interleaved step by step in one process (the machine is shared:
+only same-run ratios mean anything). Each set-up is a `gbev train` run (`gaussianbev.train.Run`)
+whose `steps()` this script drains, so data loading, the step and the optimizer are timed exactly as
+training runs them. Needs the training extras.
 
-    python scripts/train_step_bench.py --data DIR [--rounds 8] [--threads 2] [--runs fp32:nchw,fp32,bf16:nchw,bf16]
+    python scripts/train_step_bench.py --data DIR [--rounds 8] [--threads 2] [--runs fp32,fp32:fused:cache]
     python scripts/train_step_bench.py --data DIR --runs bf16:nhwc:torch,bf16:nhwc:numba
 
-A run is PRECISION[:LAYOUT[:SPLAT]]: fp32 or bf16; nhwc (channels-last, what `gbev train` uses) or
-nchw; the rasterizer's compositing backend, auto (the default: numba when installed), torch or numba.
+A run is colon-separated tokens, each from one group (unset = `gbev train`'s default):
+precision fp32 | bf16 | fp16 (CUDA); layout nhwc (channels-last, the default) | nchw; compositing
+auto | torch | numba; AdamW loop (the default) | foreach | fused; `cache` (decoded frames from a
+memory-mapped uint8 cache, `--frame-cache`). Prints medians of the whole step (data included) and of
+its compute (forward + backward + optimizer), and the ratios to the first run.
 """
 
 from __future__ import annotations
@@ -13,14 +18,31 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import time
+import tempfile
+from pathlib import Path
 
 import torch
 
-from gaussianbev.data import Augmentation, SceneDataset, collate
-from gaussianbev.losses import GaussianBeVLoss
-from gaussianbev.model import build_model
-from gaussianbev.train import TrainOptions, TrainStep, model_config
+from gaussianbev.distributed import DistInfo
+from gaussianbev.train import ADAMW_IMPLS, Run, TrainOptions
+
+GROUPS = {"precision": ("fp32", "bf16", "fp16"), "channels_last": ("nhwc", "nchw"),
+          "rasterizer": ("auto", "torch", "numba"), "adamw": ADAMW_IMPLS, "cache": ("cache",)}
+
+
+def run_options(spec: str, base: dict, tmp: Path) -> TrainOptions:
+    kw = dict(base, out=str(tmp / spec.replace(":", "_")))
+    for token in spec.split(":"):
+        group = next((g for g, vocab in GROUPS.items() if token in vocab), None)
+        if group is None:
+            raise SystemExit(f"unknown run token {token!r} in {spec!r}")
+        if group == "channels_last":
+            kw[group] = token == "nhwc"
+        elif group == "cache":
+            kw["frame_cache"] = str(tmp / "frame_cache")  # shared by the runs that use it: filled once
+        else:
+            kw[group] = token
+    return TrainOptions(**kw)
 
 
 def main() -> None:
@@ -29,44 +51,37 @@ def main() -> None:
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--batch-size", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=8)
+    ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--runs", default="fp32:nchw,fp32,bf16:nchw,bf16")
+    ap.add_argument("--workers", type=int, default=0)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--runs", default="fp32,fp32:foreach,fp32:fused")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    cfg = model_config(TrainOptions(data=args.data, out="", preset=args.preset))
-    ds = SceneDataset(args.data, (cfg.input_h, cfg.input_w), cfg.bev, Augmentation(), 0, 0)
-    bs = args.batch_size
-    batches = [collate([ds[(i * bs + j) % len(ds)] for j in range(bs)]) for i in range(args.rounds + 2)]
-    runs = {}
-    for run in args.runs.split(","):
-        prec, layout, splat = (run.split(":") + ["", ""])[:3]
-        torch.manual_seed(0)
-        model = build_model(cfg)
-        model.rasterizer_backend = splat or "auto"
-        if (layout or "nhwc") == "nhwc":
-            model = model.to(memory_format=torch.channels_last)
-        step = TrainStep(model, GaussianBeVLoss.from_config(cfg), prec)
-        runs[f"{prec}:{layout or 'nhwc'}:{splat or 'auto'}"] = (step, torch.optim.AdamW(step.parameters(), 1e-3), [])
-
-    def one(prec: str, batch: dict) -> float:
-        step, opt, _ = runs[prec]
-        t = time.perf_counter()
-        loss, _ = step(batch)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        return time.perf_counter() - t
-
-    for i, batch in enumerate(batches):
-        for prec, (_, _, times) in runs.items():  # interleaved: both see the same load
-            dt = one(prec, batch)
-            if i >= 2:  # two warm-up steps
-                times.append(dt)
-    med = {p: statistics.median(t) for p, (_, _, t) in runs.items()}
-    base_name = next(iter(med))
-    print(json.dumps({"threads": args.threads, "batch_size": bs, "rounds": args.rounds,
-                      "sec_per_step": {p: round(v, 3) for p, v in med.items()},
-                      f"speedup_vs_{base_name}": {p: round(med[base_name] / v, 2) for p, v in med.items()}}))
+    steps = args.rounds + args.warmup
+    base = dict(data=args.data, preset=args.preset, batch_size=args.batch_size, steps=steps + 1, workers=args.workers,
+                log_every=10**9, val_every=10**9, progress=False, device=args.device)
+    info = DistInfo(device=args.device)
+    with tempfile.TemporaryDirectory() as tmp:
+        runs = {spec: Run.fresh(run_options(spec, base, Path(tmp)), info) for spec in args.runs.split(",")}
+        gens = {spec: run.steps() for spec, run in runs.items()}
+        times: dict[str, list[dict]] = {spec: [] for spec in runs}
+        for i in range(steps):
+            for spec, gen in gens.items():  # interleaved: every set-up sees the same load
+                record = next(gen)
+                if i >= args.warmup:
+                    times[spec].append(record.timings)
+    med = {spec: {part: statistics.median(t[part] for t in ts) for part in ts[0]} for spec, ts in times.items()}
+    for m in med.values():
+        m["compute"] = m["forward"] + m["backward"] + m["optimizer"]
+    first = next(iter(med))
+    print(json.dumps({
+        "threads": args.threads, "batch_size": args.batch_size, "rounds": args.rounds, "device": args.device,
+        "sec_per_step": {s: round(m["step"], 3) for s, m in med.items()},
+        "sec_compute": {s: round(m["compute"], 3) for s, m in med.items()},
+        "sec_parts": {s: {k: round(v, 4) for k, v in m.items()} for s, m in med.items()},
+        f"speedup_vs_{first}": {s: round(med[first]["step"] / m["step"], 2) for s, m in med.items()},
+    }))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,175 @@
+"""The training loop's moving parts, independent of what is trained: the run directory, the one
+optimizer step (every precision), per-step timings and records, and the metrics log.
+
+`gaussianbev/train.py` composes them into the recipe (data, model, optimiser, schedule, loop) and
+its `Run` yields one `StepRecord` per step; `gbev train`, `scripts/train_step_bench.py` and the tests
+drain that generator. The shape follows the runtime's `Pipeline.open` / `Pipeline.stream`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from .distributed import DistInfo, all_reduce_sum
+from .runtime.errors import UserError
+
+
+@dataclass
+class StepRecord:
+    """What one optimizer step did. `timings` are seconds: data (waiting for the batch and moving it
+    to the device), forward (model + loss), backward, optimizer (unscale, clip, step, schedule) and
+    step (all of them); on CUDA each part ends with a device synchronisation, so they add up."""
+
+    step: int
+    epoch: int
+    lr: float
+    losses: dict[str, float]
+    timings: dict[str, float]
+    steps_per_s: float  # steps of this process so far / wall time since the loop started
+    logged: bool = False  # a metrics.jsonl line was written at this step
+    val: dict | None = None  # IoU result (`IoUAccumulator.result()`) when a validation ran here
+    checkpointed: bool = False  # last.pt written at this step
+
+
+class Stopwatch:
+    """Laps of one step; `lap(name)` ends the named part (synchronising CUDA first)."""
+
+    def __init__(self, device: str) -> None:
+        self.cuda = device.startswith("cuda")
+        self.t = time.perf_counter()
+        self.laps: dict[str, float] = {}
+
+    def lap(self, name: str) -> None:
+        if self.cuda:
+            torch.cuda.synchronize()
+        now = time.perf_counter()
+        self.laps[name] = self.laps.get(name, 0.0) + now - self.t
+        self.t = now
+
+
+class ProgressBar:
+    """A rich progress bar with loss, steps/s and the last validation (rank 0 only; a no-op elsewhere)."""
+
+    def __init__(self, enabled: bool, total: int, start: int):
+        self.enabled = enabled
+        if not enabled:
+            return
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        self.bar = Progress(
+            TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
+            TextColumn("loss {task.fields[loss]}"), TextColumn("{task.fields[rate]} step/s"),
+            TextColumn("{task.fields[val]}"), TimeRemainingColumn(),
+        )
+        self.task = self.bar.add_task("train", total=total, completed=start, loss="-", rate="-", val="")
+
+    def __enter__(self):
+        if self.enabled:
+            self.bar.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        if self.enabled:
+            self.bar.__exit__(*exc)
+
+    def update(self, record: StepRecord) -> None:
+        if not self.enabled:
+            return
+        val = {"val": f"val mIoU {record.val['mean_iou']:.1f}"} if record.val is not None else {}
+        self.bar.update(self.task, completed=record.step, loss=f"{record.losses['total']:.3f}",
+                        rate=f"{record.steps_per_s:.2f}", **val)
+
+
+def scaler_for(scaler: torch.amp.GradScaler | None, device: str) -> torch.amp.GradScaler:
+    """The gradient scaler of a run: fp16's, or a disabled one (its scale / unscale_ / step / update
+    are the plain backward and optimizer.step()), so one step function serves every precision."""
+    return scaler if scaler is not None else torch.amp.GradScaler(torch.device(device).type, enabled=False)
+
+
+def optimizer_step(runner: torch.nn.Module, batch: dict, optimizer: torch.optim.Optimizer,
+                   scaler: torch.amp.GradScaler, params: list[torch.nn.Parameter], grad_clip: float,
+                   watch: Stopwatch) -> dict[str, float]:
+    """Forward, (scaled) backward, unscale, clip and step; the loss components for logging.
+    With fp16 the scaler skips a step whose gradients are not finite; otherwise it is a no-op."""
+    loss, logs = runner(batch)
+    watch.lap("forward")
+    optimizer.zero_grad(set_to_none=True)
+    scaler.scale(loss).backward()
+    watch.lap("backward")
+    scaler.unscale_(optimizer)
+    if grad_clip:
+        torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    scaler.step(optimizer)
+    scaler.update()
+    return logs
+
+
+def to_device(batch: dict, device: str) -> dict:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def append_jsonl(path: Path, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+@dataclass
+class MetricsWindow:
+    """Loss components of the steps since the last metrics.jsonl line, averaged over processes."""
+
+    path: Path
+    info: DistInfo
+    t_last: float = field(default_factory=time.perf_counter)
+    rows: list[dict] = field(default_factory=list)
+
+    def add(self, logs: dict[str, float]) -> None:
+        self.rows.append(logs)
+
+    def flush(self, step: int, epoch: int, lr: float, rate: float) -> None:
+        """One line {step, epoch, lr, steps_per_s, sec_per_step, <component>: mean, ...} (rank 0 writes;
+        every rank must call it, for the all-reduce)."""
+        now = time.perf_counter()
+        keys = sorted(self.rows[0])
+        vec = torch.tensor([[w[k] for k in keys] for w in self.rows], dtype=torch.float64).mean(0)
+        vec = all_reduce_sum(self.info, vec.to(self.info.device)).cpu() / self.info.world_size
+        if self.info.is_main:
+            append_jsonl(self.path, {"step": step, "epoch": epoch, "lr": lr, "steps_per_s": rate,
+                                     "sec_per_step": (now - self.t_last) / len(self.rows),
+                                     **{k: float(v) for k, v in zip(keys, vec)}})
+        self.rows, self.t_last = [], now
+
+
+def check_finite(logs: dict[str, float], step: int) -> None:
+    if not math.isfinite(logs["total"]):
+        raise RuntimeError(f"loss became {logs['total']} at step {step}")
+
+
+def check_out_dir(out: Path, resume: bool, overwrite: bool) -> None:
+    """Refuse an output path a run cannot use: not a directory, nothing to resume, or a finished
+    run's checkpoint that neither --resume nor --overwrite allows to touch."""
+    last = out / "last.pt"
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: output path exists and is not a directory")
+    if resume:
+        if not last.is_file():
+            raise UserError(f"{last}: no checkpoint to resume from")
+    elif last.exists() and not overwrite:
+        raise UserError(f"{out}: already holds a checkpoint (last.pt); pass --resume to continue or --overwrite")
+
+
+def torchrun_restarted(out: Path, resume: bool) -> bool:
+    """`torchrun --max-restarts N` restarts the workers with the same command line: a restarted worker
+    resumes from the last.pt its run wrote (the one before it with --overwrite is removed at start)."""
+    restarts = int(os.environ.get("TORCHELASTIC_RESTART_COUNT") or 0)
+    if restarts > 0 and not resume and (out / "last.pt").is_file():
+        print(f"torchrun restart {restarts}: resuming from {out / 'last.pt'}", file=sys.stderr, flush=True)
+        return True
+    return False
