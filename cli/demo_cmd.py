@@ -52,6 +52,7 @@ def demo(
     from gaussianbev.runtime.evaluation import Evaluator, frames_with_gt
     from gaussianbev.runtime.options import check_choice, default_model_dir, resolve_model_dir
     from gaussianbev.runtime.pipeline import Pipeline
+    from gaussianbev.runtime.staging import preflight
     from gaussianbev.synth import SynthParams, generate_scene_dir
 
     console = Console()
@@ -59,8 +60,11 @@ def demo(
         precision = DEMO_PRECISION if model is None and default_model_dir(DEMO_PRECISION) is not None else "float32"
     check_choice("precision", precision)
     check_choice("engine", engine)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: exists and is not a directory (give a folder for the demo)")
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise UserError(f"{out}: exists and is not empty (pass --overwrite to replace the demo there)")
+    preflight(out / "scene", frames * (3 << 20), "the demo")  # a read-only or full disk before any work
     pipe = Pipeline.open(resolve_model_dir(model, precision), threads=threads, splat=splat, engine=engine)
     scene_dir = out / "scene"
     with console.status(f"generating {frames} synthetic frames (seed {seed})"):

@@ -54,14 +54,10 @@ def infer(
                                                            "reserves and ONNX Runtime threads it runs (default 1).")] = None,
 ) -> None:
     """Predict BeV vehicle / pedestrian / drivable-area / lane-boundary maps for a scene dir or a root of many."""
-    from rich.console import Console
-    from rich.markup import escape
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
     from gaussianbev.runtime.errors import UserError
     from gaussianbev.runtime.frames import open_scene_or_root
     from gaussianbev.runtime.options import check_choice, resolve_model_dir
-    from gaussianbev.runtime.outputs import OutputPlan, RunSummary, plan_frames, planned_record, write_results
+    from gaussianbev.runtime.outputs import OutputPlan, planned_record
 
     if not ray:
         given = [f for f, v in (("--ray-address", ray_address), ("--workers", workers),
@@ -89,11 +85,25 @@ def infer(
 
         pipe = Pipeline.open(model, provider=provider, threads=threads, splat=splat, threshold=threshold)
         record = run_record(pipe, mosaic)
-    todo_pos, skipped = plan_frames(plan, ids, record, overwrite)
+    with plan.lock():  # a second run into the same output is refused until this one ends
+        _run(src, selected, ids, plan, record, pipe, overwrite, ray, model, provider, splat, threshold, mosaic,
+             save_npz, decode_workers, ray_address, workers, threads_per_worker)
+
+
+def _run(src, selected, ids, plan, record, pipe, overwrite, ray, model, provider, splat, threshold, mosaic, save_npz,
+         decode_workers, ray_address, workers, threads_per_worker) -> None:
+    from rich.console import Console
+    from rich.markup import escape
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from gaussianbev.runtime.frames import input_of
+    from gaussianbev.runtime.outputs import RunSummary, plan_frames, write_results
+
+    todo_pos, skipped = plan_frames(plan, ids, record, overwrite, inputs=lambda k: input_of(src, selected[k]))
     todo = [selected[i] for i in todo_pos]
     if todo:
         plan.preflight(len(todo))
-    summary = RunSummary(skipped=skipped)
+    summary = RunSummary(skipped=skipped, bad_sources=[str(p) for p, _ in getattr(src, "bad", [])])
     err = Console(stderr=True)
     stop_ray = None
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
@@ -102,6 +112,8 @@ def infer(
         if ray and not todo:  # nothing to compute: no Ray to start
             results = iter(())
         elif ray:
+            from gaussianbev.runtime import ray_infer
+
             results, stop_ray = ray_infer.results(src, todo, model, plan, record, provider, splat, threshold,
                                                   mosaic, save_npz, decode_workers, ray_address, workers,
                                                   threads_per_worker or 1)
@@ -122,7 +134,7 @@ def infer(
         position = {src.frame_ids[i]: k for k, i in enumerate(todo)}
         summary.failed.sort(key=lambda f: position.get(f, len(position)))
     typer.echo(summary.line(redo="--overwrite to redo"))
-    if summary.failed:
+    if summary.failed or summary.bad_sources:
         raise typer.Exit(1)
 
 

@@ -10,7 +10,7 @@ import typer
 from typer.core import TyperCommand, TyperGroup
 
 from gaussianbev import __version__
-from gaussianbev.runtime.errors import GbevWarning, ParameterError, UserError
+from gaussianbev.runtime.errors import GbevWarning, ParameterError, UserError, WriteError
 
 from . import (
     bench_cmd,
@@ -118,3 +118,23 @@ def main() -> None:
     except KeyboardInterrupt:
         typer.secho("interrupted", err=True)
         sys.exit(130)
+    except SystemExit as e:
+        if e.code == 130 and _caused_by_interrupt(e):  # typer turns Ctrl-C into a silent exit 130
+            typer.secho("interrupted", err=True)
+        raise
+    except OSError as e:  # a write that no check foresaw: no room, a read-only or vanished filesystem
+        if e.errno not in WriteError.STOP_ERRNOS:
+            raise
+        where = f"{e.filename}: " if e.filename else ""
+        typer.secho(f"error: {where}cannot write ({e.strerror or e})", fg=typer.colors.RED, err=True)
+        sys.exit(2)
+
+
+def _caused_by_interrupt(e: BaseException) -> bool:
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False

@@ -50,7 +50,7 @@ from gaussianbev.runtime.manifest import (
     read_manifest,
     write_manifest,
 )
-from gaussianbev.runtime.staging import staging_dir
+from gaussianbev.runtime.staging import preflight, staging_dir
 
 DEFAULT_OPSET = 18
 MIN_OPSET = 18  # the torch.export-based exporter emits opset >= 18 only
@@ -186,6 +186,7 @@ def export_model(model, cfg: ModelConfig, out_dir: str | os.PathLike, opset: int
     if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / MANIFEST_NAME).is_file():
         # --force replaces model directories only, never an arbitrary folder given by mistake
         raise ExportError(f"{out_dir}: not a model directory (no {MANIFEST_NAME}); refusing to replace it")
+    preflight(out_dir, _export_bytes(model), "the model dir")  # a read-only or full disk before the export
     # umask modes (a deployable model others can read); removed on error or SIGTERM / SIGINT; an old
     # model dir (--force) is moved aside only when the new one is verified and renamed in
     with staging_dir(out_dir) as tmp:
@@ -260,6 +261,11 @@ def export_model(model, cfg: ModelConfig, out_dir: str | os.PathLike, opset: int
     return ExportReport(out_dir, parity, time.perf_counter() - t_start, manifest, sizes)
 
 
+def _export_bytes(model) -> int:
+    """A generous bound of what the model dir takes: both graphs hold every weight as float32."""
+    return 2 * sum(p.numel() for p in model.state_dict().values()) * 4 + (8 << 20)
+
+
 def export_checkpoint(ckpt: str | os.PathLike, out_dir: str | os.PathLike | None = None, opset: int = DEFAULT_OPSET,
                       force: bool = False, log=lambda msg: None) -> ExportReport:
     """Load a checkpoint (CheckpointError for unusable files or weights that do not fit) and export it."""
@@ -271,6 +277,7 @@ def export_checkpoint(ckpt: str | os.PathLike, out_dir: str | os.PathLike | None
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(ckpt)
     if out_dir.exists() and not force:  # refuse before spending time on the export
         raise ExportError(f"{out_dir}: already exists (use --force to replace it)")
+    preflight(out_dir, 0, "the model dir")  # the room is checked once the model's size is known
     source = {"checkpoint": ckpt.name}
     if "step" in rest and isinstance(rest["step"], int):
         source["step"] = rest["step"]

@@ -36,7 +36,6 @@ import logging
 import os
 import re
 import shutil
-import tempfile
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -46,7 +45,6 @@ import numpy as np
 
 from gaussianbev.runtime import cpu_features
 from gaussianbev.runtime.errors import ParameterError, UserError, install_hint
-from gaussianbev.runtime.fileio import dir_mode
 from gaussianbev.runtime.manifest import (
     GENERATOR_FILE,
     HEAD_FILE,
@@ -58,6 +56,7 @@ from gaussianbev.runtime.manifest import (
     read_manifest,
     write_manifest,
 )
+from gaussianbev.runtime.staging import MARKER, preflight, staging_dir
 
 GRAPHS = {"generator": GENERATOR_FILE, "head": HEAD_FILE}
 METHODS = ("minmax", "entropy", "percentile")
@@ -314,6 +313,19 @@ def check_op_types(op_types: Sequence[str] | None) -> None:
         if (g and g not in GRAPHS) or not re.fullmatch(r"[A-Z][A-Za-z0-9]*", op):
             raise ParameterError("op_types", f"{{name}} {t!r}: an ONNX op type (Conv), or <graph>.<op type> "
                                              f"for one graph ({', '.join(GRAPHS)})")
+
+
+def check_op_types_present(op_types: Sequence[str], present: dict[str, set[str]], graphs: Sequence[str]) -> None:
+    """ParameterError for an op type no quantized graph it applies to has a node of (`head.Bogus`
+    would otherwise quantize nothing and report "0 ops"); `present`: {graph: its op types}."""
+    for t in op_types:
+        g, _, op = t.rpartition(".")
+        where = [g] if g else list(graphs)
+        if not any(op in present.get(w, set()) for w in where):
+            files = " or ".join(GRAPHS[w] for w in where if w in GRAPHS) or "no quantized graph"
+            have = sorted(set().union(*(present.get(w, set()) for w in where)))
+            raise ParameterError("op_types", f"{{name}} {t!r}: {files} has no {op} node (its op types: "
+                                             f"{', '.join(have) or 'none'})")
 
 
 def _calib_method(method: str):
@@ -578,6 +590,9 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
         raise UserError(f"{out}: exists (pass --force to replace it)")
     if out.resolve() == src.resolve():
         raise UserError(f"{out}: is the source model dir; write the quantized model elsewhere")
+    if out.is_dir() and any(out.iterdir()) and not (out / MANIFEST_NAME).is_file():
+        # --force replaces model directories only, never an arbitrary folder given by mistake
+        raise UserError(f"{out}: not a model directory (no {MANIFEST_NAME}); refusing to replace it")
     if val_data is not None and not Path(val_data).exists():
         raise UserError(f"{val_data}: validation data not found")
     manifest = read_manifest(src)  # one-line ModelDirError for a dir without its graphs, or a modified one
@@ -587,17 +602,21 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
                                 "quantize the float model dir")
     if frames is not None and frames < 1:
         raise ParameterError("frames", f"{{name}} must be >= 1, got {frames}")
-    known = {g: all_groups(onnx.load(str(src / GRAPHS[g]), load_external_data=False), g) for g in GRAPHS}
+    loaded = {g: onnx.load(str(src / GRAPHS[g]), load_external_data=False) for g in GRAPHS}
+    known = {g: all_groups(loaded[g], g) for g in GRAPHS}
     check_selectors(keep, known)
+    check_op_types_present(op_types, {g: {n.op_type for n in m.graph.node} for g, m in loaded.items()}, graphs)
+    del loaded
+    # a read-only or full disk before the calibration; the QDQ graphs are no larger than the float ones
+    preflight(out, sum((src / f).stat().st_size for f in GRAPHS.values()) + (8 << 20), "the quantized model dir")
     source = calibration_source(calib_data)  # before the sessions open: a bad path fails at once
     pipe = Pipeline.open(src, threads=threads, splat=splat)
     log(f"calibrating on {calib_data}")
     calib = collect_calibration(pipe, source, frames, need_bev="head" in graphs, log=log)
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    os.chmod(tmp, dir_mode())  # mkdtemp's 0700 would make the renamed model dir private
-    try:
+    # the shared staging dir (runtime/staging.py): umask modes, removed on error or SIGTERM / SIGINT, a killed
+    # run's dir removed by the next run into `out`; an existing `out` (--force) replaced only at the end
+    with staging_dir(out) as tmp:
         reports = {}
         for g, file in GRAPHS.items():
             if g in graphs:
@@ -624,21 +643,19 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
             "calibration": calib.record(),
         }
         write_manifest(tmp, m)
-        # verified and shape-checked like any model dir; its 8-bit-weights warning would name the temporary
-        # dir, so describe() says it instead, of the dir written
+        # verified and shape-checked like any model dir (no optimized-graph cache saved: this machine's
+        # caches must not ship in the dir); its 8-bit-weights warning would name the temporary dir, so
+        # describe() says it instead, of the dir written
         with _quiet_logger("gaussianbev.runtime.pipeline"):
-            quant = Pipeline(tmp, threads=threads, splat=splat)
+            quant = Pipeline(tmp, threads=threads, splat=splat, save_optimized=False)
         if val_data is not None:
             log(f"validating float and quantized models on {val_data}")
             m.quantization["validation"] = validate(pipe, quant, val_data, val_frames)
             write_manifest(tmp, m)
         del quant
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        for extra in sorted(set(os.listdir(tmp)) - set(m.files) - {MANIFEST_NAME, MARKER}):
+            p = tmp / extra  # anything else a tool left (ONNX Runtime caches, calibration scratch)
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
     return QuantizeReport(out, precision, m.quantization, time.perf_counter() - t0)
 
 

@@ -45,8 +45,7 @@ def load_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> tuple
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # noqa: BLE001 - torch raises many types for corrupt or foreign files
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise CheckpointError(f"{path}: not a readable checkpoint ({first[:200]})") from None
+        raise CheckpointError(f"{path}: not a readable checkpoint ({_one_line(e)})") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         got = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise CheckpointError(f"{path}: not a gaussianbev checkpoint (format {got!r}, expected {CHECKPOINT_FORMAT!r})")
@@ -83,12 +82,34 @@ def load_weights(model, state: dict, path: str | os.PathLike, new_modules: tuple
         raise CheckpointError(f"{Path(path)}: weights do not fit the model its config describes ({first})") from None
 
 
+def _one_line(e: BaseException) -> str:
+    """torch's whole message on one line (its refusals end in the caveat that matters: do it only if you
+    trust the file), without terminal colour codes."""
+    import re
+
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(e)).strip()
+    return " ".join(text.split()) if text else type(e).__name__
+
+
+def check_finite(state: dict, path: str | os.PathLike) -> None:
+    """CheckpointError naming the first tensor holding NaN or Inf (a diverged run's weights)."""
+    import torch
+
+    for name, t in state.items():
+        if isinstance(t, torch.Tensor) and t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            bad = int((~torch.isfinite(t)).sum())
+            raise CheckpointError(f"{Path(path)}: weight '{name}' holds {bad} NaN/Inf value(s) of {t.numel()} "
+                                  "(the training run diverged); use an earlier checkpoint")
+
+
 def load_model(path: str | os.PathLike, map_location: str = "cpu") -> LoadedModel:
-    """The model a checkpoint's config describes, with its weights: what export, bench and eval share."""
+    """The model a checkpoint's config describes, with its weights: what export, bench and eval share.
+    Weights holding NaN or Inf are refused (CheckpointError naming the tensor)."""
     from .model import build_model
 
     path = Path(path)
     cfg, state, rest = load_checkpoint(path, map_location)
+    check_finite(state, path)
     model = build_model(cfg)
     load_weights(model, state, path)
     return LoadedModel(model, cfg, rest)

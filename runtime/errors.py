@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import errno
+
 
 class UserError(Exception):
     """Bad input a user can fix (a path, a file, an option); the message names it."""
@@ -22,6 +24,26 @@ class ParameterError(UserError, ValueError):
 
     def message_for(self, name: str) -> str:
         return self.template.replace("{name}", name)
+
+
+class WriteError(UserError):
+    """A file that could not be written (`errno` says why); `stops` when no later write there can succeed
+    either (no space, quota, a read-only filesystem): a batch ends at the first such failure."""
+
+    STOP_ERRNOS = frozenset(getattr(errno, n) for n in ("ENOSPC", "EDQUOT", "EROFS", "EFBIG") if hasattr(errno, n))
+
+    def __init__(self, message: str, errno_: int | None = None):
+        super().__init__(message)
+        self.errno = errno_
+
+    @property
+    def stops(self) -> bool:
+        return self.errno in self.STOP_ERRNOS
+
+    @classmethod
+    def of(cls, path, e: OSError, what: str = "cannot write") -> WriteError:
+        """`PATH: cannot write (No space left on device)` for an OSError `e` met writing `path`."""
+        return cls(f"{path}: {what} ({e.strerror or e})", e.errno)
 
 
 class GbevWarning(UserWarning):

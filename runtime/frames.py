@@ -63,6 +63,18 @@ class FrameRef:
         return self.frame_id if rel == "." else f"{rel}/{self.frame_id}"
 
 
+def frame_input(scene: SceneDir, frame_id: str) -> dict:
+    """{"scene": absolute scene dir path, "frame": frame id, "digest": `SceneDir.input_digest`}: what an
+    output of the frame records it was made from, and what a rerun compares before skipping it."""
+    return {"scene": str(scene.root.resolve()), "frame": frame_id, "digest": scene.input_digest(frame_id)}
+
+
+def input_of(source, i: int) -> dict | None:
+    """`source.input_of(i)` for a frame source that knows its files (scene dirs), else None."""
+    fn = getattr(source, "input_of", None)
+    return fn(i) if callable(fn) else None
+
+
 def find_scene_dirs_recursive(path: str | os.PathLike) -> list[Path]:
     """Every scene dir (a folder holding calib.json) at or below `path`, in sorted relative-path order;
     [] when there is none.
@@ -96,38 +108,57 @@ def find_scene_dirs_recursive(path: str | os.PathLike) -> list[Path]:
 
 
 class SceneFrames:
-    """The frames of one scene dir or of a folder of scene dirs, scene by scene, frame ids sorted.
+    """The frames of one scene dir or of a root of scene dirs, scene by scene, frame ids sorted.
 
-    `require_gt` keeps only frames with `gt/<frame>.npz` (training, evaluation); `strict=False`
-    lists frames that miss a camera image too (they fail one by one when loaded, as `gbev infer`
-    reports them). `frame_ids` are the bare frame ids for a single scene dir and
-    `<scene>/<frame id>` for a folder of them, unless `qualified` says otherwise.
+    The scene dirs are found at any depth below `path` (`find_scene_dirs_recursive`: the one discovery
+    of `Pipeline.stream`, `gbev infer`, training and evaluation). `require_gt` keeps only frames with
+    `gt/<frame>.npz` (training, evaluation); `strict=False` lists frames that miss a camera image too
+    (they fail one by one when loaded, as `gbev infer` reports them). `frame_ids` are the bare frame
+    ids for a single scene dir and qualified ones for a root, unless `qualified` says otherwise:
+    `<scene dir name>/<frame id>` (`FrameRef.name`) for a scene dir directly below the root,
+    `<scene path relative to the root>/<frame id>` for deeper ones; with `rel_names` always the
+    latter (`FrameRef.rel_name`: the bare frame id when the root is the scene dir itself).
 
-    `recursive=True` finds the scene dirs at any depth below `path` (`find_scene_dirs_recursive`),
-    and qualified frame ids are `<scene path relative to path>/<frame id>` (`FrameRef.rel_name`).
+    `skip_bad=True`: a scene dir whose calib.json (or camera folders) cannot be used is left out and
+    named in `bad` ((path, reason) pairs) and in one warning line naming every one; the others run.
+    Without it (or when no scene dir is usable) the first bad one raises its one-line error.
     """
 
     def __init__(self, path: str | os.PathLike, require_gt: bool = False, strict: bool = True,
-                 qualified: bool | None = None, recursive: bool = False):
+                 qualified: bool | None = None, rel_names: bool = False, skip_bad: bool = False):
         self.root = Path(path)
-        if recursive:
-            dirs = find_scene_dirs_recursive(self.root) if not (self.root / "calib.json").is_file() else [self.root]
-            if not dirs:
-                dirs = find_scene_dirs(self.root)  # raises the usual one-line error
-        else:
-            dirs = find_scene_dirs(self.root)
-        self.scenes = [SceneDir(p, strict=strict) for p in dirs]
+        dirs = [self.root] if (self.root / "calib.json").is_file() else find_scene_dirs_recursive(self.root)
+        if not dirs:
+            dirs = find_scene_dirs(self.root)  # raises the usual one-line error
+        self.scenes: list[SceneDir] = []
+        self.bad: list[tuple[Path, str]] = []
+        for p in dirs:
+            try:
+                self.scenes.append(SceneDir(p, strict=strict))
+            except UserError as e:
+                if not skip_bad:
+                    raise
+                self.bad.append((p, str(e)))
+        if self.bad:
+            more = f" (and {len(self.bad) - 1} more unusable scene dir(s))" if len(self.bad) > 1 else ""
+            if not self.scenes:
+                raise UserError(f"{self.bad[0][1]}{more}")
+            warn(f"{len(self.bad)} of {len(dirs)} scene dirs under {self.root} skipped: "
+                 + "; ".join(why for _, why in self.bad))
         self.refs = [FrameRef(s, s.root.relative_to(self.root), f) for s in self.scenes for f in s.frame_ids
                      if not require_gt or s.has_gt(f)]
-        qualified = len(self.scenes) > 1 or dirs[0] != self.root if qualified is None else qualified
-        name = (lambda r: r.rel_name) if recursive else (lambda r: r.name)
+        qualified = len(dirs) > 1 or dirs[0] != self.root if qualified is None else qualified
+
+        def name(r: FrameRef) -> str:
+            return r.rel_name if rel_names or len(r.scene_rel.parts) > 1 else r.name
+
         self.frame_ids = [name(r) if qualified else r.frame_id for r in self.refs]
 
     @classmethod
     def of_scene(cls, scene: SceneDir, require_gt: bool = False) -> SceneFrames:
         """The frames of an already opened scene dir (bare frame ids), without listing it again."""
         src = cls.__new__(cls)
-        src.root, src.scenes = scene.root, [scene]
+        src.root, src.scenes, src.bad = scene.root, [scene], []
         src.refs = [FrameRef(scene, Path("."), f) for f in scene.frame_ids if not require_gt or scene.has_gt(f)]
         src.frame_ids = [r.frame_id for r in src.refs]
         return src
@@ -154,6 +185,11 @@ class SceneFrames:
         r = self.refs[i]
         return str(r.scene.gt_path(r.frame_id))
 
+    def input_of(self, i: int) -> dict:
+        """What frame i is made from, as outputs record it (`frame_input`)."""
+        r = self.refs[i]
+        return frame_input(r.scene, r.frame_id)
+
     def calib_groups(self) -> list[int]:
         """The first frame index of each scene dir that has frames (calibration is per scene dir)."""
         first: dict[int, int] = {}
@@ -168,7 +204,7 @@ def open_source(source: str | os.PathLike | SceneDir | FrameSource, require_gt: 
     if isinstance(source, SceneDir):
         return SceneFrames.of_scene(source, require_gt)
     if isinstance(source, (str, os.PathLike)):
-        return SceneFrames(source, require_gt=require_gt, strict=strict)
+        return SceneFrames(source, require_gt=require_gt, strict=strict, skip_bad=True)
     if isinstance(source, FrameSource):
         return source
     raise ParameterError("source", f"{{name}} must be a scene dir path, a SceneDir or a FrameSource, got {type(source).__name__}")
@@ -223,7 +259,7 @@ def open_scene_or_root(scene_dir: str | os.PathLike, frames: str | None = None) 
             raise ParameterError("frames", f"{{name}} {frames}: selects no frame of the {len(scene.frame_ids)} "
                                            f"in {scene_dir}")
         return open_source(scene), selected
-    src = SceneFrames(scene_dir, strict=False, qualified=True, recursive=True)
+    src = SceneFrames(scene_dir, strict=False, qualified=True, rel_names=True, skip_bad=True)
     empty = [s.root for s in src.scenes if not s.frame_ids]
     if empty:
         more = f" (and {len(empty) - 1} more)" if len(empty) > 1 else ""

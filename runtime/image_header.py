@@ -39,3 +39,22 @@ def image_size(data: bytes) -> tuple[int, int] | None:
             return (width, height) if width and height else None
         pos += 2 + length
     return None
+
+
+# what other formats OpenCV decodes start with: named in the refusal of one under a .jpg / .png name
+_MAGIC = ((b"II*\x00", "TIFF"), (b"MM\x00*", "TIFF"), (b"BM", "BMP"), (b"RIFF", "WebP"), (b"GIF8", "GIF"),
+          (b"\x00\x00\x00\x0cjP  ", "JPEG 2000"), (b"\xff\x4f\xff\x51", "JPEG 2000"), (b"#?RADIANCE", "HDR"),
+          (b"P1", "PNM"), (b"P2", "PNM"), (b"P3", "PNM"), (b"P4", "PNM"), (b"P5", "PNM"), (b"P6", "PNM"),
+          (b"\x76\x2f\x31\x01", "OpenEXR"))
+
+
+def image_kind(data: bytes) -> str | None:
+    """"PNG" / "JPEG" from the signature, another format's name where it is one OpenCV reads, or None."""
+    if data.startswith(PNG_SIGNATURE):
+        return "PNG"
+    if data.startswith(b"\xff\xd8"):
+        return "JPEG"
+    for magic, name in _MAGIC:
+        if data.startswith(magic):
+            return name
+    return None

@@ -240,6 +240,15 @@ class Manifest:
             if graph not in ("generator", "head") or prec not in PRECISIONS:
                 raise ModelDirError(f"{path}: precision {graph!r}: {prec!r} is not one of {list(PRECISIONS)} "
                                     "for graph generator or head")
+        if "bev" in m.config:  # the grid the model was trained on; bev_grid is what the runtime splats into
+            try:
+                trained = BevGrid.from_dict(m.config["bev"])
+            except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as e:
+                raise ModelDirError(f"{path}: config.bev is not a BeV grid ({type(e).__name__}: {e})") from None
+            if trained.as_array().tolist() != m.bev_grid.as_array().tolist():
+                raise ModelDirError(f"{path}: bev_grid {m.bev_grid.to_dict()} disagrees with config.bev "
+                                    f"{trained.to_dict()}, the grid the model was trained on (restore it, or "
+                                    "re-export the checkpoint)")
         why = m.input.runtime_mismatch()
         if why:
             raise ModelDirError(f"{path}: unsupported {why}")
@@ -262,11 +271,25 @@ class Manifest:
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    return scan_file(path, chunk)[0]
+
+
+# An ONNX NodeProto's op_type is field 4 (tag 0x22), length-prefixed: these bytes are a QDQ node's op type
+_QDQ_OPS = (b"\x22\x0eQuantizeLinear", b"\x22\x10DequantizeLinear")
+
+
+def scan_file(path: str | os.PathLike, chunk: int = 1 << 20) -> tuple[str, bool]:
+    """(sha256, whether the bytes hold a QuantizeLinear / DequantizeLinear node) in one read of the file."""
     h = hashlib.sha256()
+    qdq, tail = False, b""
     with open(path, "rb") as f:
         while block := f.read(chunk):
             h.update(block)
-    return h.hexdigest()
+            if not qdq:
+                window = tail + block
+                qdq = any(op in window for op in _QDQ_OPS)
+                tail = window[-32:]
+    return h.hexdigest(), qdq
 
 
 def write_manifest(model_dir: str | os.PathLike, manifest: Manifest) -> Path:
@@ -289,12 +312,20 @@ def read_manifest(model_dir: str | os.PathLike, verify: bool = True) -> Manifest
     d = read_json(path, ModelDirError)
     m = Manifest.from_dict(d, path)
     if verify:
+        quantized = {}
         for name, digest in sorted(m.files.items()):
             f = model_dir / name
             if not f.is_file():
                 raise ModelDirError(f"{f}: listed in {MANIFEST_NAME} but missing")
-            if sha256_file(f) != digest:
+            sha, quantized[name] = scan_file(f)
+            if sha != digest:
                 raise ModelDirError(f"{f}: sha256 does not match {MANIFEST_NAME} (file modified or corrupt)")
+        for graph, prec in m.precisions.items():  # the label every output records must be the graphs' own
+            file = m.graphs[graph]["file"]
+            if quantized.get(file) != (prec == PRECISION_INT8):
+                has = "has QuantizeLinear / DequantizeLinear nodes" if quantized.get(file) else "has no QDQ nodes"
+                raise ModelDirError(f"{path}: precision of {graph} says {prec} but {file} {has} (the label must "
+                                    "describe the graph: float32 as exported, int8 as `gbev quantize` writes it)")
     return m
 
 

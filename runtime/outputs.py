@@ -13,19 +13,29 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import socket
 import tempfile
 import time
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import ParameterError, UserError
+from .errors import ParameterError, UserError, WriteError
 from .provenance import RunRecord, existing_output, runtime_version
 from .result import FrameResult, Timings
 
+try:
+    import fcntl
+except ImportError:  # Windows: no flock, no output lock
+    fcntl = None
+
 PER_FRAME_BYTES = 2 << 20  # a generous bound of one frame's PNG + npz, for the free-space preflight
+LOCK_NAME = ".gbev-infer.lock"
+# names that say "a file", never a directory of PNGs (`--out x.jpg` would otherwise make a folder x.jpg/)
+FILE_SUFFIXES = (".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".gif", ".npz", ".npy", ".json", ".txt")
 
 
 class OutputPlan:
@@ -44,6 +54,9 @@ class OutputPlan:
                                 "or the directory without the .png name)")
             self._files = {frame_ids[0]: [self.out] + ([self.out.with_suffix(".npz")] if save_npz else [])}
         else:
+            if self.out.suffix.lower() in FILE_SUFFIXES and not self.out.is_dir():
+                raise UserError(f"{self.out}: gbev infer writes PNG files (and .npz beside them): give a .png "
+                                "path for one frame, or a directory")
             if self.out.exists() and not self.out.is_dir():
                 raise UserError(f"{self.out}: exists and is not a directory (give a directory, or a .png path for one frame)")
             self._files = {f: [self.out / f"{f}.png"] + ([self.out / f"{f}.npz"] if save_npz else []) for f in frame_ids}
@@ -74,6 +87,60 @@ class OutputPlan:
             if diff:
                 return "differs", f"{path}: made with {', '.join(diff)}"
         return "done", ""
+
+    @property
+    def lock_path(self) -> Path:
+        """The lock file of this output: `OUT/.gbev-infer.lock`, or `.NAME.gbev-infer.lock` beside a .png."""
+        if self.out.suffix.lower() == ".png":
+            return self.out.parent / f".{self.out.name}{LOCK_NAME}"
+        return self.out / LOCK_NAME
+
+    @contextmanager
+    def lock(self) -> Iterator[None]:
+        """Hold this output's lock (flock) for a run: a second run into the same output while one is
+        running is refused in one line instead of both writing and one run's files silently replaced.
+
+        Where no lock file can be made (a read-only dir: nobody writes there) or the filesystem has no
+        locks, the run goes on unlocked; the lock file is removed when the run ends."""
+        path = self.lock_path
+        fd = -1
+        if fcntl is not None:
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
+            except OSError:
+                fd = -1
+        held = False
+        try:
+            while fd >= 0:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    who = os.pread(fd, 200, 0).decode("utf-8", "replace").strip() or "another process"
+                    raise UserError(f"{self.out}: another gbev infer is writing there ({who}); wait for it to "
+                                    "end or give another --out") from None
+                except OSError:
+                    break  # a filesystem without locks
+                try:  # a run that just ended may have unlinked the file we locked: lock the one at the path
+                    same = os.stat(path).st_ino == os.fstat(fd).st_ino
+                except OSError:
+                    same = False
+                if same:
+                    held = True
+                    os.ftruncate(fd, 0)
+                    os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}".encode(), 0)
+                    break
+                os.close(fd)
+                fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
+            yield
+        finally:
+            if fd >= 0:
+                if held:
+                    try:
+                        os.unlink(path)
+                    except OSError:
+                        pass
+                os.close(fd)
 
     def preflight(self, n_frames: int) -> None:
         """UserError before any frame is computed when the outputs cannot be written: the directory cannot
@@ -118,11 +185,18 @@ def planned_record(model_dir, splat: str, threshold: float, mosaic: bool) -> Run
     return record_for(read_manifest(model_dir), threshold, resolve_splat(splat), mosaic)
 
 
-def plan_frames(plan: OutputPlan, frame_ids: list[str], record: RunRecord, overwrite: bool) -> tuple[list[int], int]:
+def plan_frames(plan: OutputPlan, frame_ids: list[str], record: RunRecord, overwrite: bool,
+                inputs: Callable[[int], dict | None] | None = None) -> tuple[list[int], int]:
     """(positions in frame_ids to compute, count skipped as done). Without `overwrite`, outputs made by
-    other settings are refused (a UserError naming the first and what differs) before anything runs."""
+    other settings, or from another input, are refused (a UserError naming the first and what differs)
+    before anything runs. `inputs(k)`: what frame_ids[k] is made from now (`frames.frame_input`; the
+    record of a done frame must name the same scene dir, frame and digest)."""
     if overwrite:
         return list(range(len(frame_ids))), 0
+
+    def state(k: int) -> tuple[str, str]:
+        return plan.state(frame_ids[k], record.for_input(inputs(k)) if inputs is not None else record)
+
     todo, skipped, differs = [], 0, []
     # decoding existing outputs (~15 ms per mosaic PNG) is most of a rerun's planning: threads (OpenCV and
     # zlib release the GIL) over a root of many scene dirs
@@ -130,7 +204,7 @@ def plan_frames(plan: OutputPlan, frame_ids: list[str], record: RunRecord, overw
     states: list[tuple[str, str]] = []
     with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="gbev-plan") as pool:
         for start in range(0, len(frame_ids), 4096):  # bounded: a fleet has millions of frames
-            states += pool.map(lambda fid: plan.state(fid, record), frame_ids[start:start + 4096])
+            states += pool.map(state, range(start, min(start + 4096, len(frame_ids))))
     for i, (state, why) in enumerate(states):
         if state == "done":
             skipped += 1
@@ -146,6 +220,7 @@ def plan_frames(plan: OutputPlan, frame_ids: list[str], record: RunRecord, overw
 
 def _write(plan: OutputPlan, fr: FrameResult, mosaic: bool, record: RunRecord | None) -> FrameResult:
     paths = plan.files(fr.frame_id)
+    record = record.for_input(fr.source) if record is not None else None  # what this frame was made from
     fr.result.save_png(paths[0], fr.images if mosaic else None, title=f"BeV {fr.frame_id}", record=record)
     if plan.save_npz:
         fr.result.save_npz(paths[1], record=record)
@@ -160,19 +235,35 @@ def _done(fr: FrameResult) -> Future:
 
 def write_results(results: Iterable[FrameResult], plan: OutputPlan, mosaic: bool = True,
                   ahead: int = 2, record: RunRecord | None = None) -> Iterator[FrameResult]:
-    """Write each good frame's outputs (with `record` inside) on a writer thread; yield every frame, in
-    order, once its files are written (a write that fails turns the frame into a failed one, with the reason)."""
+    """Write each good frame's outputs (with `record` inside, for the input each was made from) on a
+    writer thread; yield every frame, in order, once its files are written (a write that fails turns the
+    frame into a failed one, with the reason). A write that fails for lack of room or on a read-only
+    filesystem ends the run there (a WriteError naming the file): no later frame is computed in vain."""
+    written = 0
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="gbev-write") as writer:
         pending: deque[tuple[FrameResult, Future]] = deque()
 
         def finished(keep: int) -> Iterator[FrameResult]:
+            nonlocal written
             while len(pending) > keep:
                 fr, fut = pending.popleft()
                 try:
-                    yield fut.result()
+                    done = fut.result()
+                except WriteError as e:
+                    if e.stops:
+                        for _, f in pending:
+                            f.cancel()
+                        raise WriteError(f"{e}; stopped after {written} frame(s) written (the rest not computed; "
+                                         "a rerun skips the frames done)", e.errno) from None
+                    fr.error, fr.result = str(e), None
+                    yield fr
+                    continue
                 except UserError as e:
                     fr.error, fr.result = str(e), None
                     yield fr
+                    continue
+                written += done.ok
+                yield done
 
         for fr in results:
             pending.append((fr, writer.submit(_write, plan, fr, mosaic, record) if fr.ok else _done(fr)))
@@ -187,6 +278,7 @@ class RunSummary:
     skipped: int = 0
     done: int = 0
     failed: list[str] = field(default_factory=list)
+    bad_sources: list[str] = field(default_factory=list)  # scene dirs that could not be opened (skipped)
     totals: Timings = field(default_factory=Timings)
     started: float = field(default_factory=time.perf_counter)
 
@@ -213,4 +305,6 @@ class RunSummary:
             text += f"; {self.skipped} skipped (outputs exist; {redo})"
         if self.failed:
             text += f"; {len(self.failed)} failed: {', '.join(self.failed)}"
+        if self.bad_sources:
+            text += f"; {len(self.bad_sources)} scene dir(s) unusable: {', '.join(self.bad_sources)}"
         return text

@@ -21,7 +21,7 @@ import numpy as np
 
 from . import cpu_features
 from .errors import ParameterError, UserError
-from .frames import FrameSource, open_source, select_frames
+from .frames import FrameSource, input_of, open_source, select_frames
 from .manifest import (
     GENERATOR_FILE,
     GENERATOR_OUTPUTS,
@@ -240,11 +240,19 @@ class Pipeline:
         else:
             indices = iter(frames)
 
+        n = len(src)
+
         def load(i: int):
-            return src.load_images(i), (src.load_gt(i) if with_gt else None)
+            if not 0 <= i < n:
+                return None  # reported in order below
+            made_from = input_of(src, i)  # before the decode: see SceneDir.input_digest
+            return src.load_images(i), (src.load_gt(i) if with_gt else None), made_from
 
         for item in prefetch(load, indices, workers=workers, ahead=ahead):
             i = item.key
+            if not isinstance(i, (int, np.integer)) or not 0 <= i < n:
+                raise ParameterError("frames", f"{{name}}: frame index {i!r} is out of range for the {n} frames "
+                                               f"of {getattr(src, 'root', 'the source')}")
             t = Timings(decode=item.seconds)
             fid = src.frame_ids[i]
             if item.error is not None:
@@ -252,13 +260,13 @@ class Pipeline:
                     raise item.error
                 yield FrameResult(i, fid, error=_reason(item.error), timings=t)
                 continue
-            images, gt = item.value
+            images, gt, made_from = item.value
             try:
                 result = self.run(images, src.calib(i), t)
             except UserError as e:
                 yield FrameResult(i, fid, error=_reason(e), timings=t)
                 continue
-            yield FrameResult(i, fid, result, None, t, images if keep_images else None, gt)
+            yield FrameResult(i, fid, result, None, t, images if keep_images else None, gt, made_from)
 
 
 def cycle_frames(n: int) -> Iterator[int]:

@@ -1,9 +1,10 @@
 """What made an output file, recorded inside it, so a rerun skips only what the same settings made.
 
 Every `gbev infer` PNG carries a `tEXt` chunk and every npz a `run` entry holding the same small JSON
-record (model sha256s, threshold, splat backend, precision, runtime version, picture layout). A rerun
-treats a frame as done only when its files exist, decode, and carry the record of the current run;
-a record that differs is reported field by field.
+record (model sha256s, threshold, splat backend, precision, runtime version, picture layout, and the
+input: the scene dir, the frame id and a digest of the frame's calib.json and image files). A rerun
+treats a frame as done only when its files exist, decode, and carry the record of the current run
+for that same input; a record that differs is reported field by field.
 """
 
 from __future__ import annotations
@@ -11,12 +12,12 @@ from __future__ import annotations
 import json
 import struct
 import zlib
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-RECORD_FORMAT = "gaussianbev-output/1"
+RECORD_FORMAT = "gaussianbev-output/2"  # /2: the input is recorded
 PNG_KEY = b"gaussianbev-run"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -30,7 +31,8 @@ def runtime_version() -> str:
         return "unknown"
 
 
-FIELDS = ("model", "threshold", "splat", "precision", "picture", "runtime", "format")  # in message order
+FIELDS = ("input", "model", "threshold", "splat", "precision", "picture", "runtime", "format")  # in message order
+OPTIONAL = ("input",)  # may be absent in a record (a frame source that does not know its files)
 
 
 @dataclass(frozen=True)
@@ -44,6 +46,13 @@ class RunRecord:
     picture: str  # what the PNG shows: "bev" or "bev+cameras"
     runtime: str = ""
     format: str = RECORD_FORMAT
+    # what the output was made from: {"scene": absolute scene dir, "frame": id, "digest": calib.json sha256 +
+    # image names, sizes, mtimes (`SceneDir.input_digest`)}; None for a run-level record or an unknown source
+    input: dict | None = None
+
+    def for_input(self, source: dict | None) -> RunRecord:
+        """This run's record for one frame made from `source` (`frames.frame_input`)."""
+        return replace(self, input=dict(source) if source is not None else None)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True, separators=(",", ":"))
@@ -52,7 +61,7 @@ class RunRecord:
     def from_json(cls, text: str) -> RunRecord | None:
         try:
             d = json.loads(text)
-            return cls(**{k: d[k] for k in cls.__dataclass_fields__})
+            return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k not in OPTIONAL or k in d})
         except (ValueError, KeyError, TypeError):
             return None
 
@@ -62,7 +71,19 @@ class RunRecord:
 
     def differences(self, other: RunRecord) -> list[str]:
         """`field old (now new)` for every field where `other` (what made a file) differs from this run."""
-        return ["a different model" if k == "model" else f"{k} {a} (now {b})" for k, a, b in self.differing(other)]
+        return [_input_difference(a, b) if k == "input" else "a different model" if k == "model" else f"{k} {a} (now {b})"
+                for k, a, b in self.differing(other)]
+
+
+def _input_difference(old: dict | None, new: dict | None) -> str:
+    old, new = old or {}, new or {}
+    if not old:
+        return "no record of its input"
+    if old.get("scene") != new.get("scene"):
+        return f"scene dir {old.get('scene')} (now {new.get('scene')})"
+    if old.get("frame") != new.get("frame"):
+        return f"frame {old.get('frame')} (now {new.get('frame')})"
+    return f"other contents of frame {old.get('frame')}'s images or calib.json (changed since)"
 
 
 def _chunk(kind: bytes, data: bytes) -> bytes:

@@ -31,7 +31,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import ParameterError, UserError, install_hint
+from .errors import ParameterError, UserError, WriteError, install_hint
 from .manifest import MANIFEST_NAME, read_manifest
 from .provenance import RunRecord
 from .result import FrameResult, Timings
@@ -89,6 +89,8 @@ def connect(address: str | None) -> tuple[object, bool]:
         return ray, False
     kwargs = dict(include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
     address = address or os.environ.get("RAY_ADDRESS") or None
+    if address:
+        check_reachable(address)  # Ray itself retries a dead address for minutes
     try:
         if address:
             ray.init(address=address, **kwargs)
@@ -99,6 +101,26 @@ def connect(address: str | None) -> tuple[object, bool]:
         text = str(e).strip().splitlines()
         raise UserError(f"{where}: cannot start or join it ({text[0] if text else type(e).__name__})") from None
     return ray, not address
+
+
+PROBE_SECONDS = 5.0
+
+
+def check_reachable(address: str, timeout: float = PROBE_SECONDS) -> None:
+    """A one-line UserError, within `timeout` seconds, when nothing accepts a TCP connection at a
+    `HOST:PORT` or `ray://HOST:PORT` address (`auto` / `local` and other forms are left to Ray)."""
+    text = address.strip()
+    bare = text.split("://", 1)[1] if "://" in text else text
+    host, sep, port = bare.rstrip("/").rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        return
+    host = host.strip("[]")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as e:
+        why = f"no answer within {timeout:.0f} s" if isinstance(e, TimeoutError) else (e.strerror or str(e))
+        raise UserError(f"Ray at {address}: cannot connect ({why}); is a Ray head running there "
+                        "(`ray start --head`)?") from None
 
 
 def model_bytes(model_dir: str | os.PathLike) -> dict[str, bytes]:
@@ -139,6 +161,12 @@ class _BatchFrames:
     def gt_where(self, i: int) -> str:
         scene, frame, _ = self.tasks[i]
         return str(self._scenes(scene).gt_path(frame))
+
+    def input_of(self, i: int) -> dict:
+        from .frames import frame_input
+
+        scene, frame, _ = self.tasks[i]
+        return frame_input(self._scenes(scene), frame)
 
 
 class InferWorker:
@@ -219,8 +247,13 @@ class InferWorker:
                 ok[name], reason[name], timings[name] = False, err, {}
         else:
             stream = self.pipe.stream(src, workers=o.decode_workers, keep_images=o.mosaic)
-            for fr in write_results(stream, plan, mosaic=o.mosaic, record=self.record):
-                ok[fr.frame_id], reason[fr.frame_id], timings[fr.frame_id] = fr.ok, fr.error or "", dict(fr.timings)
+            try:
+                for fr in write_results(stream, plan, mosaic=o.mosaic, record=self.record):
+                    ok[fr.frame_id], reason[fr.frame_id], timings[fr.frame_id] = fr.ok, fr.error or "", dict(fr.timings)
+            except WriteError as e:  # no room or a read-only output: the batch's other frames are not computed
+                for name in names:
+                    if name not in ok:
+                        ok[name], reason[name], timings[name] = False, str(e), {}
         return {"name": names, "order": orders, "ok": [ok[n] for n in names], "reason": [reason[n] for n in names],
                 "fatal": [False] * len(names), "timings": [json.dumps(timings[n]) for n in names],
                 "worker": [worker] * len(names)}

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .bev_grid import CLASSES, BevGrid
-from .errors import UserError
+from .errors import WriteError
 from .fileio import atomic_write_bytes, encode_image, npz_bytes
 from .provenance import RunRecord, png_with_record, record_array
 
@@ -53,7 +53,7 @@ def _write(path: str | os.PathLike, blob: bytes) -> Path:
     try:
         atomic_write_bytes(path, blob)
     except OSError as e:
-        raise UserError(f"{path}: cannot write ({e.strerror or e})") from None
+        raise WriteError.of(path, e) from None
     return path
 
 
@@ -116,6 +116,7 @@ class FrameResult:
     timings: Timings = field(default_factory=Timings)
     images: list[np.ndarray] | None = None  # the decoded images (to render the cameras), when kept
     gt: dict | None = None  # raw ground truth of the frame, when the stream was asked for it
+    source: dict | None = None  # what it was made from (`frames.frame_input`), when the frame source knows
 
     @property
     def ok(self) -> bool:

@@ -6,6 +6,7 @@ SceneFormatError whose message names the offending file, so the CLI can print on
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -20,7 +21,7 @@ from .bev_grid import BevGrid
 from .errors import UserError, warn
 from .fileio import atomic_write_bytes, read_json, write_image, write_npz
 from .geometry import pose_matrix, quat_to_matrix
-from .image_header import image_size
+from .image_header import image_kind, image_size
 
 FORMAT_TAG = "gaussianbev-scene/1"
 EGO_FRAME = "x forward, y left, z up; origin on the ground plane under the rear axle"
@@ -282,6 +283,10 @@ class SceneDir:
         self.root = Path(root)
         if not self.root.is_dir():
             raise SceneFormatError(f"{self.root}: scene dir not found")
+        try:  # hashed before it is parsed: a file edited in between gives a digest that no longer matches
+            self.calib_sha256 = hashlib.sha256((self.root / "calib.json").read_bytes()).hexdigest()
+        except OSError:
+            self.calib_sha256 = ""  # read_calib names the problem
         self.calib = read_calib(self.root / "calib.json")
         self._files: dict[str, dict[str, Path]] = {}
         for cam in self.calib.cameras:
@@ -331,6 +336,10 @@ class SceneDir:
             raw = path.read_bytes()
         except OSError as e:
             raise SceneFormatError(f"{path}: cannot read image ({e.strerror})") from None
+        kind = image_kind(raw)
+        if kind not in (None, "PNG", "JPEG"):  # only PNG and JPEG headers are read: refuse the others undecoded
+            raise SceneFormatError(f"{path}: is {kind} data, not JPEG or PNG (scene images must be one of them; "
+                                   "their size is checked from the header before decoding)")
         size = image_size(raw)
         if size is not None and size != (camera.width, camera.height):  # refused before a possibly huge decode
             raise SceneFormatError(
@@ -342,6 +351,22 @@ class SceneDir:
                 f"{path}: image is {img.shape[1]}x{img.shape[0]} but calib.json says {camera.width}x{camera.height}"
             )
         return img
+
+    def input_digest(self, frame_id: str) -> str:
+        """A cheap digest of what frame `frame_id` is made from: calib.json's sha256 (as this SceneDir read
+        it) and each camera image's name, size and mtime (stat only, no read), in camera order.
+
+        Taken before the images are decoded, so an image replaced in between makes the digest stale
+        (a rerun then refuses) rather than vouch for bytes it did not see."""
+        parts = [self.calib_sha256]
+        for cam in self.calib.names:
+            path = self._files.get(frame_id, {}).get(cam)
+            try:
+                st = os.stat(path) if path is not None else None
+            except OSError:
+                st = None
+            parts.append(f"{cam}:{path.name if path else '-'}:{st.st_size if st else -1}:{st.st_mtime_ns if st else -1}")
+        return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:32]
 
     def load_images(self, frame_id: str) -> list[np.ndarray]:
         """BGR uint8 images of one frame, in calib.json camera order."""

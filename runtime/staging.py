@@ -28,6 +28,7 @@ be decided.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import secrets
@@ -40,6 +41,8 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+from .errors import WriteError
 
 try:
     import fcntl
@@ -294,20 +297,85 @@ def _swap_in(new: Path, target: Path) -> None:
         aside.close()
 
 
+def preflight(target: str | os.PathLike, need_bytes: int = 0, what: str = "the output") -> None:
+    """Before any work: a one-line WriteError when the directory `target` cannot be written beside its
+    parent (a file in the way, a read-only or full filesystem), or the parent's filesystem holds less
+    than `need_bytes` (a generous estimate of what the writer will write)."""
+    target = Path(target)
+    if os.path.lexists(target) and not target.is_dir():
+        raise WriteError(f"{target}: exists and is not a directory (give a directory path for {what})")
+    parent = target.parent
+    above = parent
+    while not os.path.lexists(above) and above != above.parent:
+        above = above.parent
+    if not above.is_dir():
+        raise WriteError(f"{above}: is a file, not a directory (cannot hold {what} {target})", errno.ENOTDIR)
+    made = [parent, *parent.parents][:len(parent.parts) - len(above.parts)]  # the folders mkdir creates
+    try:
+        _preflight_write(target, parent, need_bytes, what)
+    except BaseException:
+        for d in made:  # a refused run leaves no empty folders behind
+            try:
+                os.rmdir(d)
+            except OSError:
+                break
+        raise
+
+
+def _preflight_write(target: Path, parent: Path, need_bytes: int, what: str) -> None:
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        probe = parent / f".{target.name}.probe-{secrets.token_hex(4)}.tmp"
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o600)
+        try:
+            os.write(fd, b"x")
+        finally:
+            os.close(fd)
+            os.unlink(probe)
+    except OSError as e:
+        raise WriteError(f"{parent}: cannot write {what} there ({e.strerror or e})", e.errno) from None
+    try:
+        free = shutil.disk_usage(parent).free
+    except OSError:
+        return
+    if free < need_bytes:
+        raise WriteError(f"{parent}: {free / 2**20:.0f} MiB free, but {what} needs up to "
+                         f"{need_bytes / 2**20:.0f} MiB", errno.ENOSPC)
+
+
+def _write_failure(e: BaseException, target: Path, owner: _Owner | None) -> WriteError | None:
+    """The one-line error of an OSError met writing the staging dir of `target` (no room, a read-only
+    filesystem, ...), or None for any other error (raised as it is)."""
+    if isinstance(e, WriteError) or not isinstance(e, OSError):
+        return None
+    inside = owner is not None and str(e.filename or "").startswith(str(owner.path))
+    if e.errno in WriteError.STOP_ERRNOS or (inside and e.errno in (errno.EACCES, errno.EPERM)):
+        return WriteError(f"{target}: cannot write it ({e.strerror or e}); nothing was left there", e.errno)
+    return None
+
+
 @contextmanager
 def staging_dir(target: str | os.PathLike) -> Iterator[Path]:
     """A fresh hidden dir beside `target`, renamed onto it when the block succeeds, removed otherwise.
 
-    Checking whether `target` may be replaced is the caller's: an existing one is replaced.
+    Checking whether `target` may be replaced is the caller's: an existing one is replaced. An OSError
+    for lack of room or a read-only filesystem (creating the dir, or inside the block) comes out as one
+    `WriteError` line naming `target`, after the staging dir is removed.
     """
     target = Path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise WriteError(f"{target.parent}: cannot write there ({e.strerror or e})", e.errno) from None
     remove_stale(target)
     with _Signals() as signals:
         owner = None
         try:
             with signals.hold():  # a signal here lands after `owner` is set, so the dir is removed
-                owner = _Owner.create(target.parent, target.name, "partial")
+                try:
+                    owner = _Owner.create(target.parent, target.name, "partial")
+                except OSError as e:
+                    raise WriteError(f"{target.parent}: cannot write there ({e.strerror or e})", e.errno) from None
             yield owner.path
             with signals.hold():
                 owner.unmark()
@@ -320,6 +388,9 @@ def staging_dir(target: str | os.PathLike) -> Iterator[Path]:
                 # code under the block caught our exception and raised another (torch.onnx.export wraps
                 # anything, even an import cut short, in TorchExportError): the signal is still the cause
                 raise signals.interrupt() from e
+            failure = _write_failure(e, target, owner)
+            if failure is not None:
+                raise failure from None
             raise
         finally:
             if owner is not None:

@@ -22,7 +22,7 @@ import numpy as np
 from gaussianbev.runtime.bev_grid import BevGrid
 from gaussianbev.runtime.errors import UserError
 from gaussianbev.runtime.scene_format import Calib, write_calib, write_frame
-from gaussianbev.runtime.staging import staging_dir
+from gaussianbev.runtime.staging import preflight, staging_dir
 
 from .ground_truth import bev_ground_truth
 from .renderer import Frame, Renderer
@@ -120,6 +120,7 @@ def generate_scene_dir(
     if workers < 1:
         raise UserError(f"--workers must be at least 1, got {workers}")
     _prepare_out(out, overwrite)
+    preflight(out, 0, "the scene dir")  # a read-only filesystem or a file in the way, before any frame
     t0 = time.perf_counter()
     with staging_dir(out) as tmp:  # umask modes; removed on error or SIGTERM / SIGINT, renamed onto `out` at the end
         write_calib(tmp / "calib.json", calib_for(params, seed, frames))
