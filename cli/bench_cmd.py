@@ -28,17 +28,37 @@ def _export_random(preset: str, root: Path, console) -> tuple[Path, Path]:
     return ckpt, model_dir
 
 
+def source_checkpoint(model_dir: Path, manifest) -> Path | None:
+    """The checkpoint a model dir was exported from, as its manifest names it (`versions.source.checkpoint`):
+    relative to the dir's parent (a `gbev export` beside its checkpoint, a `gbev quantize` output) or inside
+    the dir (the shipped default model keeps its model.pt there); None when neither is a file."""
+    name = (manifest.versions.get("source") or {}).get("checkpoint")
+    if not name:
+        return None
+    return next((p for p in (model_dir.parent / name, model_dir / name) if p.is_file()), None)
+
+
+def same_config(cfg, manifest_config: dict) -> bool:
+    """Whether a checkpoint's ModelConfig is the manifest's, compared as ModelConfigs: keys added to
+    ModelConfig after the export (bev_fine_skip, dice_weight, ...) take their defaults on both sides."""
+    from gaussianbev.config import ModelConfig  # torch-free
+
+    try:
+        return ModelConfig.from_dict(manifest_config) == cfg
+    except (ValueError, TypeError, KeyError):
+        return False
+
+
 def _torch_eager(pipe, ckpt: Path | None):
-    """The checkpoint the model dir was exported from (--ckpt, else the source name beside the dir), in torch."""
+    """The checkpoint the model dir was exported from (--ckpt, else the manifest's source checkpoint), in torch."""
     from gaussianbev.export.bench_torch import TorchEager
 
     if ckpt is None:
-        name = (pipe.manifest.versions.get("source") or {}).get("checkpoint")
-        ckpt = pipe.model_dir.parent / name if name else None
-        if ckpt is None or not ckpt.is_file():
+        ckpt = source_checkpoint(pipe.model_dir, pipe.manifest)
+        if ckpt is None:
             raise UserError(f"--compare-torch needs the checkpoint {pipe.model_dir} was exported from: pass --ckpt")
     fn = TorchEager(ckpt, pipe.threads)
-    if fn.cfg.to_dict() != pipe.manifest.config:
+    if not same_config(fn.cfg, pipe.manifest.config):
         raise UserError(f"{ckpt}: its model config differs from the one {pipe.model_dir} was exported from")
     return fn, {"threads": fn.threads, "checkpoint": str(ckpt),
                 "measures": "decode + preprocess + torch eager (generator, torch rasterizer, BeV head, "
@@ -75,7 +95,7 @@ def bench(
     preset: Annotated[str | None, typer.Option("--preset", help="paper or tiny: export a random-weight model of it "
                                                "first.")] = None,
     ckpt: Annotated[Path | None, typer.Option("--ckpt", help="Checkpoint of --model for --compare-torch "
-                                              "(default: the export's source checkpoint next to the model dir).")] = None,
+                                              "(default: the export's source checkpoint, beside or inside the model dir).")] = None,
     scene_dir: Annotated[Path | None, typer.Option("--scene-dir", help="Frames to run (default: one synthetic "
                                                    "frame).")] = None,
     warmup: Annotated[int, typer.Option("--warmup", help="Unmeasured iterations first.")] = 2,
