@@ -249,7 +249,7 @@ def pipeline_bench_report(pipe: Pipeline, scene: SceneDir, loop: Loop, command: 
     into the report's `torch` section (threads, checkpoint, what it measures), `torch_bf16_meta` into
     `torch_bf16` (the same under bfloat16 autocast).
     """
-    splat_threads = set_splat_threads(pipe.splat_backend, pipe.threads)
+    splat_threads = pipe.splat_threads  # the pipeline gave the compiled splatter its threads
     samples = pipeline_bench(pipe, scene, loop, torch_fn, torch_bf16_fn)
     res = samples.last
     cam = scene.calib.cameras[0]

@@ -14,6 +14,7 @@ from __future__ import annotations
 import itertools
 import logging
 import os
+import threading
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
@@ -39,7 +40,7 @@ from .prefetch import prefetch
 from .result import STAGES, BevResult, FrameResult, Timings
 from .rig import RigInput
 from .scene_format import Calib, SceneDir
-from .splat import SplatStats, get_splatter, resolve_splat
+from .splat import SplatStats, get_splatter, resolve_splat, set_splat_threads
 
 __all__ = ["STAGES", "BevResult", "FrameResult", "Pipeline", "Timings"]
 
@@ -90,8 +91,8 @@ class Pipeline:
              engine: str = DEFAULTS["engine"], **session) -> Pipeline:
         """Open a model dir (None = the model shipped with this install), verified against its manifest.
 
-        provider: cpu, cuda, tensorrt or auto; threads: ONNX Runtime (and numba) threads, None = the
-        physical cores; splat: numpy, numba or auto; threshold: probability at which a cell is the
+        provider: cpu, cuda, tensorrt or auto; threads: ONNX Runtime and numba splatter threads (set
+        once per thread that runs frames), None = the physical cores; splat: numpy, numba or auto; threshold: probability at which a cell is the
         class. `allow_spinning` / `save_optimized` tune the ONNX Runtime sessions (`ort_session`).
         engine: onnxruntime, or openvino (bfloat16 on AMX CPUs; `ov_session`, the openvino extra).
         """
@@ -139,6 +140,9 @@ class Pipeline:
         self.splatter = get_splatter(splat)
         self.splat_backend = resolve_splat(splat)
         self._rig: tuple[Calib, RigInput] | None = None
+        # numba's thread count is per calling thread: set once in each thread that splats (this one now)
+        self._splat_threads_set: set[int] = set()
+        self.splat_threads = self._apply_splat_threads()
 
     @property
     def threads(self) -> int:
@@ -162,7 +166,18 @@ class Pipeline:
         out = self.generator.run(list(GENERATOR_OUTPUTS), {"images": images, "K": k, "cam2ego": cam2ego})
         return dict(zip(GENERATOR_OUTPUTS, out))
 
+    def _apply_splat_threads(self) -> int | None:
+        """Give the compiled splatter `threads` threads in the calling thread (once per thread); its count."""
+        ident = threading.get_ident()
+        count = None
+        if ident not in self._splat_threads_set:
+            count = set_splat_threads(self.splat_backend, self.threads)
+            self._splat_threads_set.add(ident)
+        return count
+
     def splat(self, g: dict[str, np.ndarray]) -> tuple[np.ndarray, SplatStats]:
+        if self.splat_backend == "numba" and threading.get_ident() not in self._splat_threads_set:
+            self._apply_splat_threads()
         return self.splatter(g["positions"], g["scales"], g["rotations"], g["opacities"], g["features"], self.grid)
 
     def head_logits(self, bev: np.ndarray) -> dict[str, np.ndarray]:

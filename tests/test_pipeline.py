@@ -221,3 +221,29 @@ def test_manifest_roundtrip_reads_what_export_wrote(exported):
     m = read_manifest(exported.model_dir)
     assert m.feature_hw == (4, 8) and m.num_gaussians_per_camera == 32
     assert m.bev_grid.shape == (20, 20) and m.input.height == 32
+
+
+def test_threads_reach_the_compiled_splatter_in_every_thread_that_runs_frames(exported, rig):
+    """`threads` is numba's thread count too (issue 27, item 3): numba's count is per calling thread, so the
+    pipeline sets it in the thread that opens it and in any other thread that runs its frames."""
+    numba = pytest.importorskip("numba")
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("one numba thread at most here: nothing to tell apart")
+    pipe = Pipeline(exported.model_dir, threads=1, splat="numba")
+    assert pipe.splat_threads == 1 and numba.get_num_threads() == 1
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)  # as another user of numba in this thread might
+    cams = rig(64, 32, n=2)
+    x = np.zeros((2, 3, 32, 64), np.float32)
+    k = np.stack([c.K for c in cams]).astype(np.float32)
+    c2e = np.stack([c.cam2ego for c in cams]).astype(np.float32)
+    seen = {}
+
+    def worker():
+        seen["before"] = numba.get_num_threads()
+        pipe.run_arrays(x, k, c2e)
+        seen["after"] = numba.get_num_threads()
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join()
+    assert seen == {"before": numba.config.NUMBA_NUM_THREADS, "after": 1}
