@@ -212,7 +212,8 @@ def edit_manifest(d: Path, edit) -> None:
 
 
 @pytest.mark.parametrize("field,edit,expect", [
-    ("bev_grid", lambda m: m["bev_grid"].update(resolution=0.5),
+    # config.bev edited with it (the two must agree, tests/test_inputs_and_writers.py): the graphs still differ
+    ("bev_grid", lambda m: (m["bev_grid"].update(resolution=0.5), m["config"]["bev"].update(resolution=0.5)),
      "bev_grid gives a 40x40 BeV but head.onnx takes 20x20 (input 'bev')"),
     ("embed_dim", lambda m: m.update(embed_dim=16),
      "embed_dim gives 16 channels but generator.onnx outputs 8 (output 'features')"),

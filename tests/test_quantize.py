@@ -64,6 +64,8 @@ def quantized(tmp_path_factory, exported, frames):
     out = tmp_path_factory.mktemp("q") / "tiny_int8"
     rep = qz.quantize_model(exported.model_dir, frames / "calib", out, frames=3, val_data=frames / "val",
                             threads=2, splat="numpy")
+    # the dir as written holds the model only: no optimized-graph caches of this machine (issue 28)
+    assert sorted(p.name for p in out.iterdir()) == ["generator.onnx", "head.onnx", "manifest.json"]
     return rep
 
 
