@@ -16,7 +16,19 @@ from typing import Annotated
 import typer
 
 from gaussianbev.runtime.errors import UserError
-from gaussianbev.runtime.options import CHOICES, DEFAULTS
+
+from .options import (
+    ENGINE_DEFAULT,
+    PRECISION_DEFAULT,
+    PROVIDER_DEFAULT,
+    SPLAT_DEFAULT,
+    Engine,
+    Model,
+    Precision,
+    Provider,
+    Splat,
+    Threads,
+)
 
 
 def _export_random(preset: str, root: Path, console) -> tuple[Path, Path]:
@@ -90,8 +102,8 @@ def _write_json(path: Path, rep: dict) -> None:
 
 
 def bench(
-    model: Annotated[Path | None, typer.Option("--model", help="Model directory written by `gbev export` "
-                                               "(default: the shipped model).")] = None,
+    model: Model = None,
+    precision: Precision = PRECISION_DEFAULT,
     preset: Annotated[str | None, typer.Option("--preset", help="paper or tiny: export a random-weight model of it "
                                                "first.")] = None,
     ckpt: Annotated[Path | None, typer.Option("--ckpt", help="Checkpoint of --model for --compare-torch "
@@ -102,14 +114,10 @@ def bench(
     iters: Annotated[int | None, typer.Option("--iters", help="Measured iterations (default 10).")] = None,
     duration: Annotated[float | None, typer.Option("--duration", help="Measure for this many seconds instead of "
                                                    "--iters.")] = None,
-    threads: Annotated[int | None, typer.Option("--threads", min=1, help="Threads for ONNX Runtime, the splatter "
-                                                "and torch (default: the physical cores).")] = None,
-    splat: Annotated[str, typer.Option("--splat", help=f"BeV splatter: {', '.join(CHOICES['splat'])}.")] = DEFAULTS["splat"],
-    provider: Annotated[str, typer.Option("--provider", help="ONNX Runtime provider: "
-                                          f"{', '.join(CHOICES['provider'])}.")] = DEFAULTS["provider"],
-    engine: Annotated[str, typer.Option("--engine", help="What runs the graphs: "
-                                        f"{', '.join(CHOICES['engine'])} (openvino: bfloat16 on AMX CPUs, the "
-                                        "openvino extra).")] = DEFAULTS["engine"],
+    threads: Threads = None,
+    splat: Splat = SPLAT_DEFAULT,
+    provider: Provider = PROVIDER_DEFAULT,
+    engine: Engine = ENGINE_DEFAULT,
     spin: Annotated[bool | None, typer.Option("--spin/--no-spin", help="ONNX Runtime worker spinning "
                                               "(default: the pipeline's default).")] = None,
     compare_torch: Annotated[bool, typer.Option("--compare-torch", help="Also time torch eager on the same weights "
@@ -127,13 +135,14 @@ def bench(
     from rich.console import Console
 
     from gaussianbev.runtime import bench as rb
-    from gaussianbev.runtime.options import check_choice
+    from gaussianbev.runtime.options import check_choice, resolve_model_dir
 
     from .bench_print import pipeline_line, print_pipeline, print_splat, splat_line
 
     check_choice("splat", splat)
     check_choice("provider", provider)
     check_choice("engine", engine)
+    check_choice("precision", precision)
     loop = rb.Loop(warmup=warmup, iters=iters, duration=duration)
     console = Console()
     command = ["gbev", *sys.argv[1:]]
@@ -154,6 +163,8 @@ def bench(
                 console.print("torch bf16 autocast not timed: bfloat16 is not native on this CPU (emulated, it ran "
                               "8x slower than float32 in training here); --torch-bf16 times it anyway",
                               highlight=False)
+        if model is None and preset is None:
+            model = resolve_model_dir(None, precision)
         rep = _bench_pipeline(console, rb, command, model, preset, ckpt, scene_dir, loop, threads, splat, provider,
                               spin, compare_torch, torch_bf16, engine)
         print_pipeline(console, rep)

@@ -2,9 +2,10 @@
 
 Generates a few seeded synthetic frames, streams them through the shipped default model, writes per
 frame a PNG (predicted BeV | ground truth | cameras, `BevResult.render`) and prints per-class IoU
-and fps. `--precision int8` runs the shipped INT8 twin of the default model
-(runtime/default_model_int8/, `gbev quantize` of the float one; docs/model-card.md); the last lines
-say which model ran and the precision of each of its graphs.
+and fps. Like every verb that runs the default model, it runs the float32 one
+(runtime/default_model/) unless `--precision int8` picks its INT8 twin (runtime/default_model_int8/,
+`gbev quantize` of the float one; docs/model-card.md); the last lines say which model ran and the
+precision of each of its graphs.
 """
 
 from __future__ import annotations
@@ -15,12 +16,18 @@ from typing import Annotated
 
 import typer
 
-from gaussianbev.runtime.options import CHOICES, DEFAULTS
+from .options import (
+    ENGINE_DEFAULT,
+    PRECISION_DEFAULT,
+    SPLAT_DEFAULT,
+    Engine,
+    Model,
+    Precision,
+    Splat,
+    Threads,
+)
 
 DEMO_SEED = 424242  # never used for training data (docs/model-card.md lists the training seeds)
-# The shipped INT8 model when this install has it: measured faster than the float one (docs/performance.md)
-# and within 1.0 IoU point of it per class on the model card's validation split (docs/model-card.md).
-DEMO_PRECISION = "int8"
 
 
 def register(app: typer.Typer) -> None:
@@ -31,33 +38,28 @@ def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the scene dir and the PNGs.")] = Path("gbev_demo"),
     frames: Annotated[int, typer.Option("--frames", "-n", min=1, help="Synthetic frames to generate and segment.")] = 4,
     seed: Annotated[int, typer.Option("--seed", "-s", help="Seed of the synthetic frames.")] = DEMO_SEED,
-    model: Annotated[Path | None, typer.Option("--model", "-m", help="Model directory (default: the shipped "
-                                               "model of --precision).")] = None,
-    precision: Annotated[str | None, typer.Option("--precision", help="Which shipped model runs without --model: "
-                                                  f"{', '.join(CHOICES['precision'])} (default: {DEMO_PRECISION} where "
-                                                  "installed, else float32).")] = None,
-    splat: Annotated[str, typer.Option("--splat", help=f"Splatter backend: {', '.join(CHOICES['splat'])}.")] = DEFAULTS["splat"],
-    engine: Annotated[str, typer.Option("--engine", help=f"What runs the graphs: {', '.join(CHOICES['engine'])} "
-                                        "(openvino: bfloat16 on AMX CPUs, the openvino extra).")] = DEFAULTS["engine"],
-    threads: Annotated[int | None, typer.Option("--threads", help="ONNX Runtime threads (default: physical "
-                                                "cores).")] = None,
+    model: Model = None,
+    precision: Precision = PRECISION_DEFAULT,
+    splat: Splat = SPLAT_DEFAULT,
+    engine: Engine = ENGINE_DEFAULT,
+    threads: Threads = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an earlier demo in --out.")] = False,
 ) -> None:
     """Generate synthetic frames, segment them with the default model and show prediction vs truth."""
     from rich.console import Console
-    from rich.progress import Progress
     from rich.table import Table
 
     from gaussianbev.runtime.errors import UserError
     from gaussianbev.runtime.evaluation import Evaluator, frames_with_gt
-    from gaussianbev.runtime.options import check_choice, default_model_dir, resolve_model_dir
+    from gaussianbev.runtime.options import check_choice, resolve_model_dir
     from gaussianbev.runtime.pipeline import Pipeline
     from gaussianbev.runtime.staging import preflight
+    from gaussianbev.runtime.text import plural
     from gaussianbev.synth import SynthParams, generate_scene_dir
 
+    from .options import progress_bar
+
     console = Console()
-    if precision is None:
-        precision = DEMO_PRECISION if model is None and default_model_dir(DEMO_PRECISION) is not None else "float32"
     check_choice("precision", precision)
     check_choice("engine", engine)
     if out.exists() and not out.is_dir():
@@ -67,22 +69,22 @@ def demo(
     preflight(out / "scene", frames * (3 << 20), "the demo")  # a read-only or full disk before any work
     pipe = Pipeline.open(resolve_model_dir(model, precision), threads=threads, splat=splat, engine=engine)
     scene_dir = out / "scene"
-    with console.status(f"generating {frames} synthetic frames (seed {seed})"):
+    with console.status(f"generating {plural(frames, 'synthetic frame')} (seed {seed})"):
         # ground truth drawn directly on the model's grid: exact, no crop or resampling
         generate_scene_dir(scene_dir, frames=frames, seed=seed, params=SynthParams(grid=pipe.grid), overwrite=True)
     source = frames_with_gt(scene_dir)
     ev = Evaluator(source, pipe.grid, threshold=pipe.threshold)
     compute = 0.0
-    with Progress(console=console, transient=True) as progress:
+    with progress_bar(console=console) as progress:
         task = progress.add_task("segmenting", total=len(source))
         for fr in pipe.stream(source, with_gt=True, keep_images=True):
             gt = ev.add(fr)
             compute += fr.timings.compute
-            fr.result.save_png(out / f"{source.refs[fr.index].frame_id}.png", fr.images, gt, title=f"BeV {fr.frame_id}")
+            fr.result.save_png(out / f"{source.refs[fr.index].frame_id}.png", fr.images, gt, title=f"frame {fr.frame_id}")
             progress.advance(task)
 
     iou = ev.acc.iou()
-    table = Table(title=f"IoU over {len(source)} synthetic frames (threshold {pipe.threshold})")
+    table = Table(title=f"IoU over {plural(len(source), 'synthetic frame')} (threshold {pipe.threshold})")
     for name in iou:
         table.add_column(name, justify="right")
     table.add_row(*(f"{v:.1f}" if not math.isnan(v) else "-" for v in iou.values()))
@@ -95,4 +97,4 @@ def demo(
         f"({1000 * compute / len(source):.0f} ms per frame, decode excluded)",
         highlight=False,
     )
-    console.print(f"wrote {len(source)} PNGs to {out}/")
+    console.print(f"wrote {plural(len(source), 'PNG')} to {out}/")

@@ -15,6 +15,9 @@ from typing import Annotated
 import typer
 
 from gaussianbev.runtime.errors import UserError, install_hint
+from gaussianbev.runtime.text import plural
+
+from .options import PRECISION_DEFAULT, SPLAT_DEFAULT, Model, NuscenesVersion, Precision, Splat, Threads
 
 TORCH_MISSING = "gbev eval --ckpt needs torch: " + install_hint("train")
 
@@ -50,8 +53,8 @@ def eval_(
     *,
     ckpt: Annotated[Path | None, typer.Option("--ckpt",
         help="Training checkpoint (.pt) written by `gbev train` (torch path).")] = None,
-    model: Annotated[Path | None, typer.Option("--model", "-m",
-        help="Exported model directory (runtime path, no torch). Default: the shipped model.")] = None,
+    model: Model = None,
+    precision: Precision = PRECISION_DEFAULT,
     data: Annotated[Path, typer.Option("--data", help="Scene dir (or folder of scene dirs) with gt/.")],
     min_visibility: Annotated[int, typer.Option("--min-visibility", help="Ignore pixels of objects whose "
         "visibility token is below this (2 = 'visibility > 40 %').")] = 0,
@@ -61,14 +64,11 @@ def eval_(
     workers: Annotated[int, typer.Option("--workers", help="DataLoader worker processes.")] = 0,
     device: Annotated[str | None, typer.Option("--device",
         help="Torch path: cpu or cuda (default: cuda when available).")] = None,
-    splat: Annotated[str, typer.Option("--splat",
-        help="Runtime path: splatter backend numpy, numba or auto.")] = "auto",
-    threads: Annotated[int | None, typer.Option("--threads",
-        help="Runtime path: ONNX Runtime threads (default: physical cores).")] = None,
+    splat: Splat = SPLAT_DEFAULT,
+    threads: Threads = None,
     json_out: Annotated[Path | None, typer.Option("--json",
         help="Also write the result (IoU, counts, settings) to this JSON file.")] = None,
-    version: Annotated[str, typer.Option("--version",
-        help="nuScenes version, for --data nuscenes:/root (torch path).")] = "v1.0-trainval",
+    version: NuscenesVersion = "v1.0-trainval",
     split: Annotated[str, typer.Option("--split",
         help="nuScenes split, for --data nuscenes:/root (torch path).")] = "val",
 ) -> None:
@@ -79,7 +79,10 @@ def eval_(
         if str(data).startswith("nuscenes:"):
             raise UserError("the runtime path reads scene dirs: convert with `gbev nuscenes-to-scene-dir`, "
                             "or evaluate the checkpoint with --ckpt")
-        _eval_runtime(model, data, min_visibility, threshold, splat, threads, json_out)
+        from gaussianbev.runtime.options import check_choice, resolve_model_dir
+
+        check_choice("precision", precision)
+        _eval_runtime(resolve_model_dir(model, precision), data, min_visibility, threshold, splat, threads, json_out)
         return
     try:
         import torch  # noqa: F401
@@ -91,41 +94,41 @@ def eval_(
         raise UserError(f"--batch-size must be at least 1, got {batch_size}")
     from contextlib import contextmanager
 
-    from rich.progress import Progress
-
     from gaussianbev.evaluate import evaluate_checkpoint
     from gaussianbev.runtime.fileio import atomic_write_bytes
 
+    from .options import progress_bar
+
     @contextmanager
     def bar(total: int):
-        with Progress(transient=True) as p:
+        with progress_bar() as p:
             task = p.add_task("evaluating", total=total)
             yield lambda n: p.advance(task, n)
 
     res = evaluate_checkpoint(ckpt, data, min_visibility, threshold, batch_size, workers, device,
                               progress_factory=bar, nuscenes_version=version, split=split)
     vis = f", visibility >= {min_visibility}" if min_visibility > 1 else ""
-    print_iou_table(res, f"{ckpt.name} on {data} ({res['frames']} frames, threshold {threshold}{vis})")
+    print_iou_table(res, f"{ckpt.name} on {data} ({plural(res['frames'], 'frame')}, threshold {threshold}{vis})")
     if json_out is not None:
         atomic_write_bytes(json_out, (json.dumps(_json_safe(res), indent=2) + "\n").encode())
 
 
 def _eval_runtime(model: Path | None, data: Path, min_visibility: int, threshold: float, splat: str,
                   threads: int | None, json_out: Path | None) -> None:
-    from rich.progress import Progress
-
     from gaussianbev.runtime.evaluation import evaluate_pipeline, frames_with_gt
     from gaussianbev.runtime.fileio import atomic_write_bytes
     from gaussianbev.runtime.pipeline import Pipeline
 
+    from .options import progress_bar
+
     pipe = Pipeline.open(model, threads=threads, splat=splat, threshold=threshold)
     source = frames_with_gt(data)
-    with Progress(transient=True) as p:
+    with progress_bar() as p:
         task = p.add_task("evaluating", total=len(source))
         res = evaluate_pipeline(pipe, source, min_visibility, threshold, progress=lambda n: p.advance(task, n))
     res.update({"data": str(data), "model": str(pipe.model_dir), "preset": pipe.manifest.config.get("name")})
     vis = f", visibility >= {min_visibility}" if min_visibility > 1 else ""
-    print_iou_table(res, f"{pipe.model_dir} on {data} ({res['frames']} frames, threshold {threshold}{vis}, runtime)")
+    print_iou_table(res, f"{pipe.model_dir} on {data} ({plural(res['frames'], 'frame')}, threshold {threshold}{vis}, runtime)")
     if json_out is not None:
         atomic_write_bytes(json_out, (json.dumps(_json_safe(res), indent=2) + "\n").encode())
 

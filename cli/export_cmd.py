@@ -16,11 +16,11 @@ TORCH_MISSING = "gbev export needs torch: " + install_hint("train")
 # Boolean flags get metavar="": typer's rich help would otherwise give them a <bool> type column.
 def export(
     ckpt: Annotated[Path, typer.Option("--ckpt", help="Training checkpoint (.pt) written by `gbev train`.")],
-    out: Annotated[Path | None, typer.Option("--out",
+    out: Annotated[Path | None, typer.Option("--out", "-o",
         help="Model directory to write (default: <ckpt stem>_onnx/ next to the checkpoint).")] = None,
     opset: Annotated[int, typer.Option("--opset",
         help="ONNX opset of both graphs (18..23).")] = DEFAULT_OPSET,
-    force: Annotated[bool, typer.Option("--force", metavar="",
+    force: Annotated[bool, typer.Option("--overwrite", metavar="",
         help="Replace an existing model directory.")] = False,
 ) -> None:
     """Export generator.onnx + head.onnx + manifest.json, checked against torch with ONNX Runtime."""

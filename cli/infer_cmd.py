@@ -13,17 +13,29 @@ from typing import Annotated
 
 import typer
 
-from gaussianbev.runtime.options import CHOICES, DEFAULTS
+from gaussianbev.runtime.options import DEFAULTS
+
+from .options import (
+    PRECISION_DEFAULT,
+    PROVIDER_DEFAULT,
+    SPLAT_DEFAULT,
+    Model,
+    Precision,
+    Provider,
+    Splat,
+    Threads,
+)
 
 
 def infer(
     scene_dir: Annotated[Path, typer.Option("--scene-dir", help="Scene dir with calib.json and one folder per camera, "
                                             "or a root holding scene dirs at any depth (outputs go to "
                                             "OUT/<scene path below the root>/<frame>.png).")],
-    out: Annotated[Path, typer.Option("--out", help="Output .png (one frame) or directory (one PNG per frame).")],
-    model: Annotated[Path | None, typer.Option("--model", help="Model directory written by `gbev export` "
-                                               "(default: the shipped model).")] = None,
-    frames: Annotated[str | None, typer.Option("--frames", help="Frames A:B by index in sorted frame-id order; "
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output .png (one frame) or directory (one PNG per "
+                                      "frame).")],
+    model: Model = None,
+    precision: Precision = PRECISION_DEFAULT,
+    frames: Annotated[str | None, typer.Option("--frame-range", help="Frames A:B by index in sorted frame-id order; "
                                                "under a root of many scene dirs, within each scene dir "
                                                "(0:10 = the first 10 frames of every scene).")] = None,
     save_npz: Annotated[bool, typer.Option("--save-npz", metavar="", help="Also write probabilities and masks as .npz.")] = False,
@@ -31,12 +43,9 @@ def infer(
                                             "Without it, frames whose files exist, decode and were made by the same "
                                             "model and settings are skipped, and outputs made by other settings are "
                                             "refused (nothing is computed).")] = False,
-    provider: Annotated[str, typer.Option("--provider", help="ONNX Runtime execution provider: "
-                                          f"{', '.join(CHOICES['provider'])}.")] = DEFAULTS["provider"],
-    threads: Annotated[int | None, typer.Option("--threads", min=1, help="ONNX Runtime threads "
-                                                "(default: the physical cores; with --ray see --threads-per-worker).")] = None,
-    splat: Annotated[str, typer.Option("--splat", help=f"BeV splatter: {', '.join(CHOICES['splat'])} "
-                                       "(auto = numba when installed).")] = DEFAULTS["splat"],
+    provider: Provider = PROVIDER_DEFAULT,
+    threads: Threads = None,
+    splat: Splat = SPLAT_DEFAULT,
     mosaic: Annotated[bool, typer.Option("--mosaic/--no-mosaic", metavar="", help="Put the camera mosaic beside the BeV map.")] = True,
     threshold: Annotated[float, typer.Option("--threshold", help="Probability at which a cell counts as the "
                                              "class.")] = DEFAULTS["threshold"],
@@ -48,7 +57,7 @@ def infer(
     ray_address: Annotated[str | None, typer.Option("--ray-address", help="Ray cluster to join, e.g. HEAD:6379 "
                                                     "(default: $RAY_ADDRESS, as `ray job submit` sets it; else a "
                                                     "new local Ray instance with this machine's cores).")] = None,
-    workers: Annotated[int | None, typer.Option("--workers", min=1, help="Ray actors, each with its own model "
+    workers: Annotated[int | None, typer.Option("--ray-workers", min=1, help="Ray actors, each with its own model "
                                                 "(default: the cluster's CPUs / --threads-per-worker).")] = None,
     threads_per_worker: Annotated[int | None, typer.Option("--threads-per-worker", min=1, help="CPUs each Ray actor "
                                                            "reserves and ONNX Runtime threads it runs (default 1).")] = None,
@@ -60,7 +69,7 @@ def infer(
     from gaussianbev.runtime.outputs import OutputPlan, planned_record
 
     if not ray:
-        given = [f for f, v in (("--ray-address", ray_address), ("--workers", workers),
+        given = [f for f, v in (("--ray-address", ray_address), ("--ray-workers", workers),
                                 ("--threads-per-worker", threads_per_worker)) if v is not None]
         if given:
             raise UserError(f"{given[0]} needs --ray")
@@ -68,7 +77,8 @@ def infer(
         raise UserError("--threads sets the local run's threads; with --ray give --threads-per-worker")
     check_choice("provider", provider)
     check_choice("splat", splat)
-    model = resolve_model_dir(model)
+    check_choice("precision", precision)
+    model = resolve_model_dir(model, precision)
     if ray:
         from gaussianbev.runtime import ray_infer
 
@@ -94,10 +104,12 @@ def _run(src, selected, ids, plan, record, pipe, overwrite, ray, model, provider
          decode_workers, ray_address, workers, threads_per_worker) -> None:
     from rich.console import Console
     from rich.markup import escape
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
 
     from gaussianbev.runtime.frames import input_of
     from gaussianbev.runtime.outputs import RunSummary, plan_frames, write_results
+
+    from .options import progress_bar
 
     todo_pos, skipped = plan_frames(plan, ids, record, overwrite, inputs=lambda k: input_of(src, selected[k]))
     todo = [selected[i] for i in todo_pos]
@@ -106,8 +118,8 @@ def _run(src, selected, ids, plan, record, pipe, overwrite, ray, model, provider
     summary = RunSummary(skipped=skipped, bad_sources=[str(p) for p, _ in getattr(src, "bad", [])])
     err = Console(stderr=True)
     stop_ray = None
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                  console=err, transient=True, disable=len(todo) <= 1) as progress:
+    with progress_bar(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                      console=err, disable=len(todo) <= 1) as progress:
         task = progress.add_task("infer", total=len(todo))
         if ray and not todo:  # nothing to compute: no Ray to start
             results = iter(())

@@ -23,6 +23,7 @@ from . import (
     synth_cmd,
     train_cmd,
 )
+from .options import flag_for, rewrite_aliases
 
 
 class _PlainHelp:
@@ -37,7 +38,13 @@ class _PlainHelp:
 
 
 class _Command(_PlainHelp, TyperCommand):
-    pass
+    def parse_args(self, ctx, args):
+        """Deprecated spellings (cli/options.py ALIASES) become their new flags, with one note each."""
+        def note(old: str, new: str) -> None:
+            typer.secho(f"deprecated: {old} is now {new} (the old spelling goes in a later release)",
+                        fg=typer.colors.YELLOW, err=True)
+
+        return super().parse_args(ctx, rewrite_aliases(self.name or "", list(args), note))
 
 
 class _Group(_PlainHelp, TyperGroup):
@@ -75,9 +82,13 @@ for _info in app.registered_commands:
     _info.cls = _Command if _info.cls in (None, TyperCommand) else _info.cls
 
 
-def flag_of(param: str) -> str:
-    """The command-line flag of a runtime API parameter (`threads` -> `--threads`)."""
-    return "--" + param.replace("_", "-")
+def flag_of(param: str, verb: str | None = None) -> str:
+    """The command-line flag of a runtime API parameter (`threads` -> `--threads`; `force` -> `--overwrite`)."""
+    return flag_for(verb, param)
+
+
+def _verb(argv: list[str]) -> str | None:
+    return next((a for a in argv if not a.startswith("-")), None)
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
@@ -110,7 +121,7 @@ def main() -> None:
     try:
         app()
     except ParameterError as e:  # the runtime names its parameter (`threads`); a user typed the flag
-        typer.secho(f"error: {e.message_for(flag_of(e.param))}", fg=typer.colors.RED, err=True)
+        typer.secho(f"error: {e.message_for(flag_of(e.param, _verb(sys.argv[1:])))}", fg=typer.colors.RED, err=True)
         sys.exit(2)
     except UserError as e:
         typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)

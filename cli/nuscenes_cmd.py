@@ -14,7 +14,7 @@ def nuscenes_to_scene_dir(
         help="nuScenes data root (also accepted as nuscenes:/path).")],
     out: Annotated[Path, typer.Option("--out", "-o",
         help="Folder to receive one scene dir per nuScenes scene.")],
-    version: Annotated[str, typer.Option("--version",
+    version: Annotated[str, typer.Option("--nuscenes-version",
         help="Version folder: v1.0-trainval, v1.0-mini, ...")] = "v1.0-trainval",
     split: Annotated[str | None, typer.Option("--split", help="train, val (mini_train / mini_val on "
         "v1.0-mini), a name in <version>/splits.json, or all (default: all).")] = None,
@@ -37,12 +37,15 @@ def nuscenes_to_scene_dir(
         help="Replace scene dirs that already exist under OUT.")] = False,
 ) -> None:
     """Convert nuScenes keyframe samples into scene dirs, so `gbev infer`, `train` and `eval` can read them."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
 
     from gaussianbev.nuscenes.adapter import NuScenesFrames
     from gaussianbev.nuscenes.convert import convert_to_scene_dirs
     from gaussianbev.runtime.bev_grid import BevGrid
     from gaussianbev.runtime.errors import UserError
+    from gaussianbev.runtime.text import plural
+
+    from .options import progress_bar
 
     try:
         grid = BevGrid(-grid_extent, grid_extent, -grid_extent, grid_extent, grid_res)
@@ -52,10 +55,10 @@ def nuscenes_to_scene_dir(
     frames = NuScenesFrames(dataroot, version, split, names, grid, ref_channel=ref_channel,
                             map_layers=map_layers, road_edges=road_edges, depth=depth, image_scale=scale)
     columns = TextColumn("nuscenes"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn()
-    with Progress(*columns, transient=True) as bar:
+    with progress_bar(*columns) as bar:
         task = bar.add_task("samples", total=len(frames))
         stats = convert_to_scene_dirs(frames, out, overwrite=overwrite, on_frame=lambda _i: bar.advance(task))
-    typer.echo(f"wrote {stats['frames']} samples as {stats['scenes']} scene dirs under {out} "
+    typer.echo(f"wrote {plural(stats['frames'], 'sample')} as {plural(stats['scenes'], 'scene dir')} under {out} "
                f"in {stats['seconds']:.1f} s")
 
 

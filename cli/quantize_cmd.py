@@ -10,7 +10,7 @@ from typing import Annotated
 
 import typer
 
-from gaussianbev.runtime.options import CHOICES, DEFAULTS
+from .options import SPLAT_DEFAULT, Splat, Threads
 
 _DEFAULTS_NOTE = "(default: the configuration measured best on the shipped model, docs/performance.md)"
 
@@ -20,11 +20,13 @@ def quantize(
     *,
     model: Annotated[Path | None, typer.Option("--model", "-m", help="Float model directory (default: the shipped "
                                                "model).")] = None,
-    calib_data: Annotated[Path | None, typer.Option("--calib-data", help="Scene dir (or folder of scene dirs) to "
-                                             "calibrate on: frames like those the model will see.")] = None,
-    out: Annotated[Path | None, typer.Option("--out", "-o", help="The quantized model directory to write.")] = None,
-    frames: Annotated[int, typer.Option("--frames", "-n", help="Calibration frames, spread over --calib-data "
-                                        "(default 16).")] = 16,
+    calib_data: Annotated[Path | None, typer.Option("--calib-data", help="Required (except with --list-groups): "
+                                                    "scene dir (or folder of scene dirs) to calibrate on, frames "
+                                                    "like those the model will see.")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Required (except with --list-groups): the "
+                                             "quantized model directory to write.")] = None,
+    frames: Annotated[int, typer.Option("--frames", "-n", min=1, help="Calibration frames, spread over "
+                                        "--calib-data.")] = 16,
     graphs: Annotated[str, typer.Option("--graphs", help="Graphs to quantize: generator, head or "
                                         "generator,head.")] = "generator,head",
     method: Annotated[str, typer.Option("--method", help="Calibration: minmax, entropy or percentile "
@@ -40,9 +42,8 @@ def quantize(
                                                   "manifest.")] = None,
     val_frames: Annotated[int | None, typer.Option("--val-frames", help="Validate on this many frames of "
                                                    "--val-data (default: all).")] = None,
-    threads: Annotated[int | None, typer.Option("--threads", min=1, help="ONNX Runtime threads (default: physical "
-                                                "cores).")] = None,
-    splat: Annotated[str, typer.Option("--splat", help=f"Splatter backend: {', '.join(CHOICES['splat'])}.")] = DEFAULTS["splat"],
+    threads: Threads = None,
+    splat: Splat = SPLAT_DEFAULT,
     list_groups: Annotated[bool, typer.Option("--list-groups", help="Print the node groups of --model's graphs "
                                               "and exit.")] = False,
     compact: Annotated[bool, typer.Option("--compact", help="Smaller files: drop the exporter's per-node debug "
@@ -51,7 +52,7 @@ def quantize(
                                                "arithmetic on CPUs without VNNI (AVX2) as well, where 8-bit weights "
                                                "saturate (docs/performance.md); --full-range for 8-bit weights, exact "
                                                "on VNNI / AMX-INT8 CPUs only.")] = True,
-    force: Annotated[bool, typer.Option("--force", help="Replace an existing --out.")] = False,
+    force: Annotated[bool, typer.Option("--overwrite", help="Replace an existing --out.")] = False,
 ) -> None:
     """INT8 static quantization (ONNX Runtime QDQ, per-channel weights) calibrated on real frames."""
     from rich.console import Console

@@ -30,12 +30,15 @@ def synth(
         help="Replace an existing scene dir at OUT.")] = False,
 ) -> None:
     """Generate synthetic multi-camera driving frames with BeV ground truth."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
 
     from gaussianbev.runtime.bev_grid import BevGrid
     from gaussianbev.runtime.errors import UserError
+    from gaussianbev.runtime.text import plural
     from gaussianbev.synth import SynthParams, generate_scene_dir
     from gaussianbev.synth.preview import write_preview
+
+    from .options import progress_bar
 
     if width < 16 or height < 16:
         raise UserError(f"--width/--height must be at least 16, got {width}x{height}")
@@ -45,11 +48,11 @@ def synth(
         raise UserError(f"--grid-extent/--grid-res: {e}") from None
     params = SynthParams(width=width, height=height, grid=grid)
     columns = TextColumn("synth"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn()
-    with Progress(*columns, transient=True) as bar:
+    with progress_bar(*columns) as bar:
         task = bar.add_task("frames", total=frames)
         stats = generate_scene_dir(out, frames, seed, params, workers=workers, overwrite=overwrite,
                                    on_frame=lambda _i: bar.advance(task))
-    typer.echo(f"wrote {stats['frames']} frames to {out} in {stats['seconds']:.1f} s "
+    typer.echo(f"wrote {plural(stats['frames'], 'frame')} to {out} in {stats['seconds']:.1f} s "
                f"({stats['fps']:.2f} frames/s)")
     if preview:
         path = write_preview(out, Path(out) / "preview.png", boxes=boxes)

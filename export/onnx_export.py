@@ -35,7 +35,7 @@ from gaussianbev import __version__
 from gaussianbev.checkpoint import load_model
 from gaussianbev.config import ModelConfig
 from gaussianbev.generator import GeneratorExport
-from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.errors import ParameterError, UserError
 from gaussianbev.runtime.manifest import (
     GENERATOR_FILE,
     GENERATOR_INPUTS,
@@ -64,6 +64,10 @@ MAX_CAMERAS = 64
 
 class ExportError(UserError):
     """An export that cannot be written or fails its own checks."""
+
+
+class OutputExistsError(ExportError, ParameterError):
+    """The model dir to write exists and `force` was not given (the CLI names its flag, `--overwrite`)."""
 
 
 @dataclass
@@ -180,7 +184,7 @@ def export_model(model, cfg: ModelConfig, out_dir: str | os.PathLike, opset: int
     if not MIN_OPSET <= opset <= MAX_OPSET:
         raise ExportError(f"--opset {opset} is not supported (choose {MIN_OPSET}..{MAX_OPSET})")
     if out_dir.exists() and not force:
-        raise ExportError(f"{out_dir}: already exists (use --force to replace it)")
+        raise OutputExistsError("force", f"{out_dir}: already exists (pass {{name}} to replace it)", python="force=True")
     if out_dir.exists() and not out_dir.is_dir():
         raise ExportError(f"{out_dir}: exists and is not a directory")
     if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / MANIFEST_NAME).is_file():
@@ -276,7 +280,7 @@ def export_checkpoint(ckpt: str | os.PathLike, out_dir: str | os.PathLike | None
                           "gbev export needs a gaussian-lift model")
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(ckpt)
     if out_dir.exists() and not force:  # refuse before spending time on the export
-        raise ExportError(f"{out_dir}: already exists (use --force to replace it)")
+        raise OutputExistsError("force", f"{out_dir}: already exists (pass {{name}} to replace it)", python="force=True")
     preflight(out_dir, 0, "the model dir")  # the room is checked once the model's size is known
     source = {"checkpoint": ckpt.name}
     if "step" in rest and isinstance(rest["step"], int):

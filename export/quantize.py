@@ -587,7 +587,7 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
     src = resolve_model_dir(model)
     out = Path(out)
     if out.exists() and not force:
-        raise UserError(f"{out}: exists (pass --force to replace it)")
+        raise ParameterError("force", f"{out}: exists (pass {{name}} to replace it)", python="force=True")
     if out.resolve() == src.resolve():
         raise UserError(f"{out}: is the source model dir; write the quantized model elsewhere")
     if out.is_dir() and any(out.iterdir()) and not (out / MANIFEST_NAME).is_file():

@@ -15,12 +15,15 @@ class ParameterError(UserError, ValueError):
     `template` names the parameter as `{name}`: the library's message says `threads must be >= 1`,
     and a front end that calls the parameter something else (the CLI's `--threads`) renders it with
     its own name through `message_for`.
+
+    `python` is how the library's own message writes the parameter where its bare name would not read
+    as Python (`overwrite=True` for a flag that must be set); the CLI still renders its flag.
     """
 
-    def __init__(self, param: str, template: str):
+    def __init__(self, param: str, template: str, python: str | None = None):
         self.param = param
         self.template = template if "{name}" in template else "{name} " + template
-        super().__init__(self.message_for(param))
+        super().__init__(self.message_for(python or param))
 
     def message_for(self, name: str) -> str:
         return self.template.replace("{name}", name)

@@ -26,6 +26,7 @@ from pathlib import Path
 from .errors import ParameterError, UserError, WriteError
 from .provenance import RunRecord, existing_output, runtime_version
 from .result import FrameResult, Timings
+from .text import plural
 
 try:
     import fcntl
@@ -214,14 +215,15 @@ def plan_frames(plan: OutputPlan, frame_ids: list[str], record: RunRecord, overw
             differs.append(why)
     if differs:
         more = f" (and {len(differs) - 1} more frame(s))" if len(differs) > 1 else ""
-        raise ParameterError("overwrite", f"{differs[0]}{more}; pass {{name}} to recompute, or write elsewhere")
+        raise ParameterError("overwrite", f"{differs[0]}{more}; pass {{name}} to recompute, or write elsewhere",
+                             python="overwrite=True")
     return todo, skipped
 
 
 def _write(plan: OutputPlan, fr: FrameResult, mosaic: bool, record: RunRecord | None) -> FrameResult:
     paths = plan.files(fr.frame_id)
     record = record.for_input(fr.source) if record is not None else None  # what this frame was made from
-    fr.result.save_png(paths[0], fr.images if mosaic else None, title=f"BeV {fr.frame_id}", record=record)
+    fr.result.save_png(paths[0], fr.images if mosaic else None, title=f"frame {fr.frame_id}", record=record)
     if plan.save_npz:
         fr.result.save_npz(paths[1], record=record)
     return fr
@@ -297,7 +299,7 @@ class RunSummary:
     def line(self, redo: str = "overwrite=True redoes them") -> str:
         """`N frames in S s (F frames/s); compute ...; K skipped (outputs exist; <redo>); J failed: ids`."""
         elapsed = self.elapsed
-        text = f"{self.done} frames in {elapsed:.2f} s ({self.done / elapsed if elapsed > 0 else 0.0:.2f} frames/s)"
+        text = f"{plural(self.done, 'frame')} in {elapsed:.2f} s ({self.done / elapsed if elapsed > 0 else 0.0:.2f} frames/s)"
         if self.done:
             compute = self.totals.compute / self.done
             text += f"; compute {compute * 1e3:.0f} ms/frame ({1.0 / compute if compute > 0 else 0.0:.2f} frames/s)"

@@ -70,6 +70,14 @@ def tensorrt_cache_dir(manifest: Manifest) -> Path:
     return base / "gaussianbev" / "tensorrt" / manifest.files[GENERATOR_FILE][:16]
 
 
+def model_label(name: str, manifest: Manifest) -> str:
+    """`default_model_int8 (int8)`: a model's name and precision (per graph where the two graphs differ)."""
+    precisions = manifest.precisions
+    kinds = sorted(set(precisions.values()))
+    text = kinds[0] if len(kinds) == 1 else ", ".join(f"{g} {p}" for g, p in precisions.items())
+    return f"{name} ({text})"
+
+
 def _sigmoid(x: np.ndarray) -> np.ndarray:
     # exp of the negative magnitude only: no overflow warnings for large logits
     e = np.exp(-np.abs(x))
@@ -139,6 +147,7 @@ class Pipeline:
             warn_int8_saturation(self.model_dir, self.manifest, self.providers)
         self.splatter = get_splatter(splat)
         self.splat_backend = resolve_splat(splat)
+        self.model_label = model_label(self.model_dir.name, self.manifest)  # named in every rendered picture
         self._rig: tuple[Calib, RigInput] | None = None
         # numba's thread count is per calling thread: set once in each thread that splats (this one now)
         self._splat_threads_set: set[int] = set()
@@ -226,6 +235,7 @@ class Pipeline:
                 threshold=self.threshold,
                 timings=t,
                 cameras=tuple(cameras),
+                model=self.model_label,
             )
         return result
 

@@ -65,6 +65,7 @@ class WorkerOptions:
     splat: str
     threshold: float
     decode_workers: int
+    model_name: str = ""  # the model dir's name on the driver (the actor opens a temporary copy)
 
 
 def import_ray():
@@ -198,6 +199,10 @@ class InferWorker:
 
             self.pipe = Pipeline.open(tmp, provider=options.provider, threads=options.threads, splat=options.splat,
                                       threshold=options.threshold)
+            if options.model_name:
+                from .pipeline import model_label
+
+                self.pipe.model_label = model_label(options.model_name, self.pipe.manifest)
             self.record = run_record(self.pipe, options.mosaic)
             planned = RunRecord.from_json(options.record)
             diff = _record_mismatch(self.record, planned) if planned is not None else ["no record from the driver"]
@@ -331,5 +336,5 @@ def results(src, todo: list[int], model_dir, plan, record: RunRecord, provider: 
              for k, i in enumerate(todo)]
     options = WorkerOptions(out=str(plan.out.resolve()), save_npz=save_npz, mosaic=mosaic, record=record.to_json(),
                             provider=provider, threads=threads, splat=splat, threshold=threshold,
-                            decode_workers=decode_workers)
+                            decode_workers=decode_workers, model_name=Path(model_dir).name)
     return run_frames(ray, tasks, model_dir, options, workers, started), (ray.shutdown if started else None)

@@ -73,15 +73,18 @@ class BevResult:
     timings: Timings = field(default_factory=Timings)
     classes: tuple[str, ...] = CLASSES
     cameras: tuple[str, ...] = ()  # camera names of the rig, in image order (labels of the mosaic)
+    model: str = ""  # which model made it and at what precision (Pipeline.model_label), for the picture
 
     def render(self, images: list[np.ndarray] | None = None, gt: dict | np.ndarray | None = None,
-               title: str = "BeV") -> np.ndarray:
-        """BGR picture: the predicted BeV; + ground truth (a gt dict on this grid, or its (4, H, W) masks)
-        when given; + the camera mosaic when the frame's images are given."""
+               title: str = "") -> np.ndarray:
+        """BGR picture: the predicted BeV ("prediction"); + ground truth ("truth": a gt dict on this grid, or its
+        (4, H, W) masks) when given; + the camera mosaic when the frame's images are given; a caption with
+        `title` (e.g. the frame id) and the model and its precision."""
         from .visualize import render_frame
 
         gt_masks = gt.get("masks") if isinstance(gt, dict) else gt
-        return render_frame(self.probs, self.grid, self.threshold, images, list(self.cameras) or None, gt_masks, title)
+        return render_frame(self.probs, self.grid, self.threshold, images, list(self.cameras) or None, gt_masks, title,
+                            self.model)
 
     def npz_arrays(self, record: RunRecord | None = None) -> dict[str, np.ndarray]:
         arrays = {"probs": self.probs, "masks": self.masks.astype(np.uint8), "center": self.center,
@@ -90,11 +93,11 @@ class BevResult:
             arrays["run"] = record_array(record)
         return arrays
 
-    def png_bytes(self, images=None, gt=None, title: str = "BeV", record: RunRecord | None = None) -> bytes:
+    def png_bytes(self, images=None, gt=None, title: str = "", record: RunRecord | None = None) -> bytes:
         png = encode_image("frame.png", self.render(images, gt, title))
         return png if record is None else png_with_record(png, record)
 
-    def save_png(self, path: str | os.PathLike, images=None, gt=None, title: str = "BeV",
+    def save_png(self, path: str | os.PathLike, images=None, gt=None, title: str = "",
                  record: RunRecord | None = None) -> Path:
         """Write `render(...)` as a PNG atomically (never a half-written file); UserError naming the path.
         `record` (what made it, `provenance.RunRecord`) goes into a tEXt chunk."""

@@ -96,21 +96,44 @@ LABEL_MIN_PIXELS = 200  # smaller maps have no room for grid labels
 LABEL_COLOR = (200, 200, 200)
 
 
-def _grid_labels(img: np.ndarray, grid: BevGrid, scale: int, step: float) -> None:
-    """Metres at the grid lines: forward distance x at the right edge, lateral y (L / R) at the top."""
-    h, w = img.shape[:2]
+LABEL_SCALE = 0.4
+
+
+def grid_label_positions(grid: BevGrid, scale: int, step: float, shape: tuple[int, int]) -> list[tuple[str, tuple[int, int]]]:
+    """(text, bottom-left origin) of each metre label: forward distance x at the right edge, above its line;
+    lateral y (`L` / `R`) in the top row, centred on its line. A label is drawn when it fits inside the
+    map, so a grid symmetric about the ego car gets symmetric labels (`20 m L` ... `20 m R`)."""
+    h, w = shape
+    out = []
+    (_, top_h), _ = cv2.getTextSize("0", FONT, LABEL_SCALE, 1)
+    top_row = top_h + 4  # the lateral labels' band: the forward labels keep below it
     for x in np.arange(math.ceil(grid.x_min / step) * step, grid.x_max + 1e-9, step):
         r = int(round(grid.to_pixels((x, 0.0))[1] * scale))
         text = f"{x:+.0f} m" if round(x) else "0 m"
-        (tw, th), _ = cv2.getTextSize(text, FONT, 0.35, 1)
-        if th + 2 <= r - 2 and r < h - 2:
-            cv2.putText(img, text, (w - tw - 3, r - 3), FONT, 0.35, LABEL_COLOR, 1, cv2.LINE_AA)
+        (tw, th), _ = cv2.getTextSize(text, FONT, LABEL_SCALE, 1)
+        if r - 3 - th >= top_row + 2 and r < h - 2:
+            out.append((text, (w - tw - 4, r - 3)))
     for y in np.arange(math.ceil(grid.y_min / step) * step, grid.y_max + 1e-9, step):
         c = int(round(grid.to_pixels((0.0, y))[0] * scale))
         text = f"{abs(y):.0f} m {'L' if y > 0 else 'R'}" if round(y) else "0"
-        (tw, th), _ = cv2.getTextSize(text, FONT, 0.35, 1)
-        if 2 < c and c + tw + 3 < w - 40:  # keep clear of the x labels at the right edge
-            cv2.putText(img, text, (c + 3, th + 3), FONT, 0.35, LABEL_COLOR, 1, cv2.LINE_AA)
+        (tw, th), _ = cv2.getTextSize(text, FONT, LABEL_SCALE, 1)
+        x0 = c - tw // 2
+        if x0 >= 2 and x0 + tw <= w - 2:
+            out.append((text, (x0, top_h + 3)))
+    return out
+
+
+def outlined_text(img: np.ndarray, text: str, org: tuple[int, int], font_scale: float = LABEL_SCALE,
+                  color=LABEL_COLOR) -> None:
+    """Light text with a dark outline: legible over lane lines, roads and objects alike."""
+    cv2.putText(img, text, org, FONT, font_scale, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(img, text, org, FONT, font_scale, color, 1, cv2.LINE_AA)
+
+
+def _grid_labels(img: np.ndarray, grid: BevGrid, scale: int, step: float) -> None:
+    """Metres at the grid lines (grid_label_positions), outlined."""
+    for text, org in grid_label_positions(grid, scale, step, img.shape[:2]):
+        outlined_text(img, text, org)
 
 
 def _scale_bar(img: np.ndarray, step: float, resolution: float, scale: int) -> None:
@@ -254,13 +277,24 @@ def frame_iou_text(pred: np.ndarray, gt: np.ndarray, classes: tuple[str, ...] = 
     return " ".join(parts)
 
 
+def caption_strip(width: int, text: str, height: int = 22) -> np.ndarray:
+    """A dark strip with one line of text (what the picture shows: frame, model, precision)."""
+    strip = np.empty((height, width, 3), np.uint8)
+    strip[:] = (20, 20, 20)
+    cv2.putText(strip, text, (6, height - 7), FONT, 0.45, (235, 235, 235), 1, cv2.LINE_AA)
+    return strip
+
+
 def render_frame(probs: np.ndarray, grid: BevGrid, threshold: float = 0.5, images: list[np.ndarray] | None = None,
-                 names: list[str] | None = None, gt_masks: np.ndarray | None = None, title: str = "BeV") -> np.ndarray:
-    """The picture of one result (`gbev infer`, `gbev demo`, `BevResult.render`): the predicted BeV, then the
-    ground truth when given, then the camera mosaic when images are given, scaled to the BeV's height."""
+                 names: list[str] | None = None, gt_masks: np.ndarray | None = None, title: str = "",
+                 model: str = "") -> np.ndarray:
+    """The picture of one result (`gbev infer`, `gbev demo`, `BevResult.render`): the predicted BeV
+    ("prediction"), then the ground truth when given ("truth", with the frame's IoU), then the camera
+    mosaic when images are given, scaled to the BeV's height; underneath, a caption with `title` (the
+    frame) and `model` (which model and precision made the prediction)."""
     scale = bev_scale(grid)
     bev = colorize_bev(probs, grid, threshold=threshold, scale=scale)
-    panels, titles = [bev], [title]
+    panels, titles = [bev], ["prediction"]
     if gt_masks is not None:
         panels.append(colorize_bev(gt_masks, grid, scale=scale))
         titles.append(f"truth: IoU {frame_iou_text(probs >= threshold, gt_masks)}")
@@ -271,4 +305,8 @@ def render_frame(probs: np.ndarray, grid: BevGrid, threshold: float = 0.5, image
         names = list(names) if names is not None else [f"camera {i}" for i in range(len(images))]
         panels.append(camera_mosaic(images, names, (tile_w, tile_h)))
         titles.append("cameras")
-    return side_by_side(panels, titles)
+    picture = side_by_side(panels, titles)
+    caption = "   ".join(t for t in (title, f"model: {model}" if model else "") if t)
+    if caption:
+        picture = np.concatenate([picture, caption_strip(picture.shape[1], caption)], axis=0)
+    return picture

@@ -25,6 +25,8 @@ def test_api_examples_run_without_torch(tmp_path, run_blocked):
     body = "import os\nos.chdir(__import__('sys').argv[1])\n" + "\n".join(blocks[1:])
     proc = run_blocked(body, str(tmp_path))
     assert proc.returncode == 0, proc.stderr
+    again = run_blocked(body, str(tmp_path))  # safe to rerun where it ran before (issue 27, item 4)
+    assert again.returncode == 0, again.stderr
     out = proc.stdout
     assert re.search(r"BeV \(4, 100, 100\) on 0.5 m cells; \d+ drivable cells", out), out
     for fid in ("000000", "000001", "000002"):
@@ -34,3 +36,19 @@ def test_api_examples_run_without_torch(tmp_path, run_blocked):
     assert ious and float(ious.group(1)) > 40.0, out  # the default model sees the road
     with np.load(tmp_path / "first.npz") as z:
         assert z["probs"].shape == (4, 100, 100) and set(z.files) == {"probs", "masks", "center", "offset", "grid"}
+
+
+def test_library_errors_name_the_python_parameter(tmp_path, run_cli):
+    """A library user reads `overwrite=True`, the CLI user `--overwrite` (issue 27, item 4)."""
+    from gaussianbev.runtime.errors import ParameterError
+    from gaussianbev.synth import generate_scene_dir
+
+    (tmp_path / "frames").mkdir()
+    (tmp_path / "frames" / "x.txt").write_text("mine")
+    with pytest.raises(ParameterError) as e:
+        generate_scene_dir(tmp_path / "frames", frames=1)
+    assert "pass overwrite=True to replace it" in str(e.value) and "--" not in str(e.value)
+    with pytest.raises(ParameterError, match=r"^frames must be at least 1"):
+        generate_scene_dir(tmp_path / "other", frames=0)
+    code, _, err = run_cli(["synth", "--out", tmp_path / "frames", "--frames", "1"])
+    assert code == 2 and "pass --overwrite to replace it" in err and "overwrite=True" not in err

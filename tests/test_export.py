@@ -100,14 +100,14 @@ def test_export_cli_refuses_existing_dir_then_force_replaces(model_and_dir, run_
     _, _, ex = model_and_dir
     code, _, err = run_cli(["export", "--ckpt", ex.ckpt])
     assert code == 2
-    assert f"{ex.model_dir}: already exists (use --force to replace it)" in err
+    assert f"{ex.model_dir}: already exists (pass --overwrite to replace it)" in err
     out = tmp_path / "forced"
     out.mkdir()
     (out / "stale.txt").write_text("old")
-    code, _, err = run_cli(["export", "--ckpt", ex.ckpt, "--out", out, "--force"])
+    code, _, err = run_cli(["export", "--ckpt", ex.ckpt, "--out", out, "--overwrite"])
     assert code == 2 and f"{out}: not a model directory (no manifest.json); refusing to replace it" in err
     (out / "manifest.json").write_text("{}")  # an older export: replaced
-    code, stdout, err = run_cli(["export", "--ckpt", ex.ckpt, "--out", out, "--force", "--opset", "20"])
+    code, stdout, err = run_cli(["export", "--ckpt", ex.ckpt, "--out", out, "--overwrite", "--opset", "20"])
     assert code == 0, err
     assert "max abs diff" in stdout
     assert not (out / "stale.txt").exists()

@@ -29,10 +29,10 @@ def model_dir(exported):
 
 def test_single_frame_png_and_npz_match_the_pipeline(scene, model_dir, tmp_path, run_cli):
     out = tmp_path / "bev.png"
-    code, stdout, err = run_cli(["infer", "--scene-dir", scene, "--out", out, "--model", model_dir, "--frames", "1:2",
+    code, stdout, err = run_cli(["infer", "--scene-dir", scene, "--out", out, "--model", model_dir, "--frame-range", "1:2",
                                  "--save-npz", "--splat", "numpy"])
     assert code == 0, err
-    assert stdout.startswith("1 frames in ") and "frames/s" in stdout
+    assert stdout.startswith("1 frame in ") and "frames/s" in stdout
     img = cv2.imread(str(out))
     assert img is not None and img.shape[1] > img.shape[0] > 400  # BeV panel plus the camera mosaic
     with np.load(tmp_path / "bev.npz") as z:
@@ -51,7 +51,7 @@ def test_single_frame_png_and_npz_match_the_pipeline(scene, model_dir, tmp_path,
 
 def test_no_mosaic_is_the_bev_panel_alone(scene, model_dir, tmp_path, run_cli):
     out = tmp_path / "bev.png"
-    code, _, err = run_cli(["infer", "--scene-dir", scene, "--out", out, "--model", model_dir, "--frames", "0",
+    code, _, err = run_cli(["infer", "--scene-dir", scene, "--out", out, "--model", model_dir, "--frame-range", "0",
                             "--no-mosaic", "--splat", "numpy", "--threads", "1"])
     assert code == 0, err
     img = cv2.imread(str(out))
@@ -77,7 +77,7 @@ def test_batch_with_a_corrupt_image_reruns_and_overwrite(model_dir, tmp_path, ru
     assert os.stat(out / "000000.png").st_mtime_ns == stamp
 
     bad.unlink()  # fix the scene: a frame missing a camera image is reported, not fatal
-    code, stdout, err = run_cli(args + ["--overwrite", "--frames", "1:"])
+    code, stdout, err = run_cli(args + ["--overwrite", "--frame-range", "1:"])
     assert code == 1
     assert "frame 000002: " in err and "frame 000002 has no CAM_BACK image" in err
     assert stdout.startswith("2 frames in ")
@@ -97,11 +97,11 @@ def test_user_errors(case, scene, model_dir, tmp_path, run_cli, monkeypatch):
         args["--scene-dir"] = tmp_path / "empty"
         expect = f"{tmp_path / 'empty' / 'calib.json'}: calibration file not found"
     elif case == "frames_syntax":
-        args["--frames"] = "1-3"
-        expect = "--frames '1-3': expected A:B, A:, :B or A"
+        args["--frame-range"] = "1-3"
+        expect = "--frame-range '1-3': expected A:B, A:, :B or A"
     elif case == "frames_empty":
-        args["--frames"] = "10:20"
-        expect = "--frames 10:20: selects no frame of the 4 in"
+        args["--frame-range"] = "10:20"
+        expect = "--frame-range 10:20: selects no frame of the 4 in"
     elif case == "png_many":
         args["--out"] = tmp_path / "x.png"
         expect = f"{tmp_path / 'x.png'}: --out is a .png file but 4 frames are selected; give a directory"
@@ -178,12 +178,12 @@ def test_root_of_scene_dirs_writes_by_relative_path_and_reruns(scene_root, model
 def test_root_of_scene_dirs_frames_select_within_each_scene_and_bad_frames(scene_root, model_dir, tmp_path, run_cli,
                                                                             write_scene):
     out = tmp_path / "out"
-    code, stdout, err = run_cli(["infer", "--scene-dir", scene_root, "--out", out, "--model", model_dir, "--frames", "1:",
+    code, stdout, err = run_cli(["infer", "--scene-dir", scene_root, "--out", out, "--model", model_dir, "--frame-range", "1:",
                                  "--splat", "numpy", "--no-mosaic"])
     assert code == 0, err
     assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*.png")) == [
         "a/000001.png", "a/000002.png", "b/x/000001.png", "b/y/000001.png"]
-    code, _, err = run_cli(["infer", "--scene-dir", scene_root, "--out", out, "--model", model_dir, "--frames", "5:"])
+    code, _, err = run_cli(["infer", "--scene-dir", scene_root, "--out", out, "--model", model_dir, "--frame-range", "5:"])
     assert code == 2 and "--frames 5:: selects no frame in any of the 3 scene dirs under" in err
 
     root = tmp_path / "root"  # a bad image in one scene of a root: that frame fails, the others are written

@@ -62,7 +62,7 @@ def test_another_model_is_a_difference(scene, exported, tmp_path, run_cli):
     from gaussianbev.runtime.manifest import sha256_file
 
     out = tmp_path / "out"
-    assert run_cli(infer_args(scene, out, exported.model_dir, "--frames", "0"))[0] == 0
+    assert run_cli(infer_args(scene, out, exported.model_dir, "--frame-range", "0"))[0] == 0
     other = tmp_path / "other_model"
     shutil.copytree(exported.model_dir, other, ignore=shutil.ignore_patterns("*.ort-opt.*"))
     g = onnx.load(other / "head.onnx")
@@ -71,7 +71,7 @@ def test_another_model_is_a_difference(scene, exported, tmp_path, run_cli):
     m = json.loads((other / "manifest.json").read_text())
     m["files"]["head.onnx"] = sha256_file(other / "head.onnx")
     (other / "manifest.json").write_text(json.dumps(m))
-    code, _, err = run_cli(infer_args(scene, out, other, "--frames", "0"))
+    code, _, err = run_cli(infer_args(scene, out, other, "--frame-range", "0"))
     assert code == 2 and "000000.png: made with a different model; pass --overwrite" in err
 
 
@@ -93,14 +93,14 @@ def test_outputs_without_a_record_are_not_taken_as_done(scene, exported, tmp_pat
     out = tmp_path / "out"
     out.mkdir()
     cv2.imwrite(str(out / "000000.png"), np.zeros((8, 8, 3), np.uint8))  # someone else's picture
-    code, _, err = run_cli(infer_args(scene, out, exported.model_dir, "--frames", "0"))
+    code, _, err = run_cli(infer_args(scene, out, exported.model_dir, "--frame-range", "0"))
     assert code == 2 and "000000.png: has no run record" in err and "--overwrite" in err
 
 
 def test_out_png_that_is_a_directory(scene, exported, tmp_path, run_cli):
     out = tmp_path / "x.png"
     out.mkdir()
-    code, _, err = run_cli(infer_args(scene, out, exported.model_dir, "--frames", "0"))
+    code, _, err = run_cli(infer_args(scene, out, exported.model_dir, "--frame-range", "0"))
     assert code == 2 and f"{out}: is an existing directory" in err
     assert list(out.iterdir()) == []
 

@@ -328,10 +328,10 @@ def test_cli_converts_and_reports_errors(dataset, tmp_path):
 
     runner = CliRunner()
     out = tmp_path / "cli"
-    r = runner.invoke(app, ["nuscenes-to-scene-dir", "--dataroot", f"nuscenes:{dataset[0]}", "--version", VERSION,
+    r = runner.invoke(app, ["nuscenes-to-scene-dir", "--dataroot", f"nuscenes:{dataset[0]}", "--nuscenes-version", VERSION,
                             "--split", "val", "--out", str(out), "--no-depth"])
     assert r.exit_code == 0, r.output
-    assert "wrote 1 samples as 1 scene dirs" in r.output and len(SceneDir(out / "synth-0001")) == 1
+    assert "wrote 1 sample as 1 scene dir under" in r.output and len(SceneDir(out / "synth-0001")) == 1
     r = runner.invoke(app, ["nuscenes-to-scene-dir", "--dataroot", str(tmp_path / "missing"), "--out", str(out)])
     assert isinstance(r.exception, UserError) and "data root not found" in str(r.exception)
 

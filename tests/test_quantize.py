@@ -234,7 +234,7 @@ def test_bad_inputs_give_one_line_errors(exported, frames, tmp_path, run_cli, ri
     _one_line_error(run_cli, [*base, "--calib-data", calib, "--graphs", "neck"], "--graphs")
     _one_line_error(run_cli, [*base, "--calib-data", calib, "--keep-float", "generator.nope"], "--keep-float")
     (tmp_path / "exists").mkdir()
-    _one_line_error(run_cli, ["--model", model, "--out", tmp_path / "exists", "--calib-data", calib], "--force")
+    _one_line_error(run_cli, ["--model", model, "--out", tmp_path / "exists", "--calib-data", calib], "--overwrite")
     assert not (tmp_path / "q").exists()
 
 

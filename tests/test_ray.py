@@ -58,7 +58,7 @@ def test_ray_run_equals_the_local_run_byte_for_byte_and_reruns(ray_address, root
     base = ["infer", "--scene-dir", root, "--model", model_dir, "--save-npz", "--splat", "numpy"]
     code, local_out, local_err = run_cli(base + ["--out", tmp_path / "local"])
     assert code == 1, local_err
-    code, stdout, err = run_cli(base + ["--out", tmp_path / "ray", "--ray", "--workers", "2"])
+    code, stdout, err = run_cli(base + ["--out", tmp_path / "ray", "--ray", "--ray-workers", "2"])
     assert code == 1, err
     bad = f"frame a/000001: {root / 'a' / 'CAM_BACK' / '000001.jpg'}: not a decodable image (corrupt or unsupported)"
     assert bad in local_err and bad in err
@@ -71,7 +71,7 @@ def test_ray_run_equals_the_local_run_byte_for_byte_and_reruns(ray_address, root
         assert remote[name] == data, name
     assert not [p for p in (tmp_path / "ray").rglob(".*")]  # no temp files left
 
-    code, stdout, err = run_cli(base + ["--out", tmp_path / "ray", "--ray", "--workers", "2"])
+    code, stdout, err = run_cli(base + ["--out", tmp_path / "ray", "--ray", "--ray-workers", "2"])
     assert code == 1 and stdout.startswith("0 frames in ") and "7 skipped" in stdout and "1 failed: a/000001" in stdout
     assert bad in err
     code, stdout, err = run_cli(base + ["--out", tmp_path / "ray", "--ray", "--no-mosaic"])  # other settings: refused
@@ -84,7 +84,7 @@ def test_killed_ray_job_is_completed_by_a_rerun(ray_address, model_dir, tmp_path
         write_scene(root / rel, 8)
     out = tmp_path / "out"
     args = ["infer", "--scene-dir", root, "--model", model_dir, "--splat", "numpy", "--out", out, "--ray",
-            "--ray-address", ray_address, "--workers", "1"]
+            "--ray-address", ray_address, "--ray-workers", "1"]
     job = subprocess.Popen([sys.executable, "-c", "from gaussianbev.cli.main import main; main()", *map(str, args)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=dict(os.environ, OMP_NUM_THREADS="1"))
     try:
@@ -101,7 +101,7 @@ def test_killed_ray_job_is_completed_by_a_rerun(ray_address, model_dir, tmp_path
 
     code, stdout, err = run_cli(args)  # the rerun (in-process, same cluster) computes what is missing
     assert code == 0, err
-    done, skipped = int(stdout.split(" frames in ")[0]), int(stdout.split(" skipped")[0].rsplit("; ", 1)[1])
+    done, skipped = int(stdout.split(" frame")[0]), int(stdout.split(" skipped")[0].rsplit("; ", 1)[1])
     assert done + skipped == 24 and skipped >= written  # (an actor ending as the job died may have added one)
     code, _, err = run_cli(["infer", "--scene-dir", root, "--model", model_dir, "--splat", "numpy",
                             "--out", tmp_path / "local"])
@@ -116,7 +116,7 @@ def test_a_worker_that_cannot_open_the_model_fails_in_one_line(ray_address, root
     if "CUDAExecutionProvider" in ort.get_available_providers():
         pytest.skip("this onnxruntime ships CUDA")
     code, stdout, err = run_cli(["infer", "--scene-dir", root / "b", "--model", model_dir, "--out", tmp_path / "o",
-                                 "--ray", "--provider", "cuda", "--workers", "1"])
+                                 "--ray", "--provider", "cuda", "--ray-workers", "1"])
     # Ray's raylet may print its own note about the killed actor (ANSI-coloured, "(raylet) ..."): not ours
     ours = [ln for ln in stdout.splitlines() if "(raylet)" not in ln]
     assert code == 2 and ours == []

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
-from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.errors import ParameterError, UserError
 from gaussianbev.runtime.fileio import atomic_write_bytes
 from gaussianbev.runtime.scene_format import write_calib, write_frame, write_gt
 from gaussianbev.runtime.staging import staging_dir
@@ -28,7 +28,8 @@ def _target(out: Path, scene: str, overwrite: bool) -> Path:
     target = out / scene
     if target.exists():
         if not overwrite:
-            raise UserError(f"{target}: scene dir exists (pass --overwrite to replace it)")
+            raise ParameterError("overwrite", f"{target}: scene dir exists (pass {{name}} to replace it)",
+                                 python="overwrite=True")
         if not (target / "calib.json").is_file():
             raise UserError(f"{target}: not a scene dir (no calib.json); refusing to overwrite it")
     return target

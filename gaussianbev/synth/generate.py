@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from gaussianbev.runtime.bev_grid import BevGrid
-from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.errors import ParameterError, UserError
 from gaussianbev.runtime.scene_format import Calib, write_calib, write_frame
 from gaussianbev.runtime.staging import preflight, staging_dir
 
@@ -99,7 +99,8 @@ def _prepare_out(out: Path, overwrite: bool) -> None:
         raise UserError(f"{out}: exists and is not a directory")
     if out.is_dir() and any(out.iterdir()):
         if not overwrite:
-            raise UserError(f"{out}: directory exists and is not empty (pass --overwrite to replace it)")
+            raise ParameterError("overwrite", f"{out}: directory exists and is not empty (pass {{name}} to replace it)",
+                                 python="overwrite=True")
         if not (out / "calib.json").is_file():
             raise UserError(f"{out}: not a scene dir (no calib.json); refusing to overwrite it")
 
@@ -116,9 +117,9 @@ def generate_scene_dir(
     """Write a scene dir of `frames` synthetic frames; returns {frames, seconds, fps, out}."""
     out = Path(out)
     if frames < 1:
-        raise UserError(f"--frames must be at least 1, got {frames}")
+        raise ParameterError("frames", f"{{name}} must be at least 1, got {frames}")
     if workers < 1:
-        raise UserError(f"--workers must be at least 1, got {workers}")
+        raise ParameterError("workers", f"{{name}} must be at least 1, got {workers}")
     _prepare_out(out, overwrite)
     preflight(out, 0, "the scene dir")  # a read-only filesystem or a file in the way, before any frame
     t0 = time.perf_counter()

@@ -1,0 +1,103 @@
+"""The options several `gbev` verbs share, declared once: one flag per meaning, one help text, one bound.
+
+| flag | meaning | verbs |
+|---|---|---|
+| `--model`, `-m` | exported model directory (default: the shipped model of `--precision`) | infer, eval, bench, demo, quantize |
+| `--precision` | which shipped default model runs without `--model`: float32 or int8 | infer, eval, bench, demo |
+| `--out`, `-o` | what the verb writes | synth, train, export, infer, demo, quantize |
+| `--overwrite` | replace / recompute existing outputs (was `--force` in export and quantize) | all that write |
+| `--frames`, `-n` | a number of frames | synth, demo, quantize |
+| `--frame-range` | frames `A:B` by index (was `--frames` in infer) | infer |
+| `--threads` | ONNX Runtime and splatter threads (>= 1; default: the physical cores) | infer, eval, bench, demo, quantize |
+| `--splat` | BeV splatter backend | infer, eval, bench, demo, quantize |
+| `--provider` | ONNX Runtime execution provider | infer, bench |
+| `--workers` | worker processes (loading or generating data) | synth, train, eval |
+| `--ray-workers` | Ray actors (was `--workers` in infer) | infer |
+| `--nuscenes-version` | nuScenes version of `--data nuscenes:/root` (was `--version` in train / eval) | train, eval, nuscenes-to-scene-dir |
+
+`gbev --version` is the program's version. Old spellings stay for a release as hidden aliases
+(`ALIASES`): they work, and print one `deprecated:` line naming the new flag.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from gaussianbev.runtime.options import CHOICES, DEFAULTS
+
+# verb -> {old flag: new flag}; rewritten before parsing (main._Command), not shown in --help.
+ALIASES: dict[str, dict[str, str]] = {
+    "export": {"--force": "--overwrite"},
+    "quantize": {"--force": "--overwrite"},
+    "infer": {"--frames": "--frame-range", "--workers": "--ray-workers"},
+    "train": {"--version": "--nuscenes-version"},
+    "eval": {"--version": "--nuscenes-version"},
+    "nuscenes-to-scene-dir": {"--version": "--nuscenes-version"},
+}
+
+# Runtime / library parameter -> the flag a verb calls it by, where the two names differ
+# (a `ParameterError` names the parameter; the CLI prints the flag).
+PARAM_FLAGS: dict[str, dict[str, str]] = {
+    "export": {"force": "--overwrite"},
+    "quantize": {"force": "--overwrite"},
+    "infer": {"frames": "--frame-range", "workers": "--ray-workers"},
+}
+
+
+def flag_for(verb: str | None, param: str) -> str:
+    """The command-line flag of a runtime API parameter in `verb` (`threads` -> `--threads`)."""
+    return PARAM_FLAGS.get(verb or "", {}).get(param, "--" + param.replace("_", "-"))
+
+
+def rewrite_aliases(verb: str, args: list[str], note) -> list[str]:
+    """`args` with `verb`'s deprecated flags replaced by their new names; `note(old, new)` once per old flag."""
+    table = ALIASES.get(verb)
+    if not table:
+        return args
+    out, noted = [], set()
+    for i, a in enumerate(args):
+        if a == "--":
+            out.extend(args[i:])
+            break
+        name, eq, value = a.partition("=")
+        if name in table:
+            if name not in noted:
+                note(name, table[name])
+                noted.add(name)
+            a = table[name] + eq + value
+        out.append(a)
+    return out
+
+
+Model = Annotated[Path | None, typer.Option("--model", "-m", help="Exported model directory (`gbev export`, "
+                                            "`gbev quantize`); default: the shipped model of --precision.")]
+Precision = Annotated[str, typer.Option("--precision", help="Which shipped default model runs without --model: "
+                                        f"{', '.join(CHOICES['precision'])}.")]
+Threads = Annotated[int | None, typer.Option("--threads", min=1, help="Threads for ONNX Runtime and the compiled "
+                                             "splatter (default: the physical cores).")]
+Splat = Annotated[str, typer.Option("--splat", help=f"BeV splatter: {', '.join(CHOICES['splat'])} "
+                                    "(auto = numba when installed).")]
+Provider = Annotated[str, typer.Option("--provider", help="ONNX Runtime execution provider: "
+                                       f"{', '.join(CHOICES['provider'])}.")]
+Engine = Annotated[str, typer.Option("--engine", help=f"What runs the graphs: {', '.join(CHOICES['engine'])} "
+                                     "(openvino: bfloat16 on AMX CPUs, the openvino extra).")]
+NuscenesVersion = Annotated[str, typer.Option("--nuscenes-version", help="nuScenes version, for --data "
+                                              "nuscenes:/root (v1.0-trainval, v1.0-mini).")]
+
+SPLAT_DEFAULT = DEFAULTS["splat"]
+PROVIDER_DEFAULT = DEFAULTS["provider"]
+ENGINE_DEFAULT = DEFAULTS["engine"]
+PRECISION_DEFAULT = DEFAULTS["precision"]
+
+
+def progress_bar(*columns, console=None, disable: bool = False, **kwargs):
+    """A transient rich Progress that draws only on a terminal: piped or captured output gets no bar and
+    no blank line where the bar was (rich prints one when a transient bar stops off a terminal)."""
+    from rich.console import Console
+    from rich.progress import Progress
+
+    console = console or Console()
+    return Progress(*columns, console=console, transient=True, disable=disable or not console.is_terminal, **kwargs)

@@ -1,0 +1,99 @@
+"""One flag per meaning across the verbs, shared help texts, old spellings as hidden aliases (issue 27, item 5),
+the same --precision selection in every verb that runs the default model (item 7), no "1 frames" and no
+leading blank line (item 9)."""
+
+from __future__ import annotations
+
+import pytest
+import typer
+
+from gaussianbev.cli.main import app
+from gaussianbev.cli.options import ALIASES, rewrite_aliases
+
+SHARED = ("--threads", "--splat", "--provider", "--engine", "--precision", "--model")
+DEFAULT_MODEL_VERBS = ("infer", "eval", "bench", "demo")
+
+
+def _commands() -> dict:
+    group = typer.main.get_command(app)
+    return dict(group.commands)
+
+
+def _option(cmd, flag):
+    return next((p for p in cmd.params if flag in p.opts), None)
+
+
+def test_shared_options_have_one_help_and_one_bound():
+    cmds = _commands()
+    for flag in SHARED:
+        helps, bounds = {}, set()
+        for name, cmd in cmds.items():
+            p = _option(cmd, flag)
+            if p is None or name == "train" or name == "quantize" and flag == "--model":
+                continue  # train: torch's threads and training precision; quantize: the float model it starts from
+            helps.setdefault(p.help, []).append(name)
+            bounds.add(p.min)
+        assert len(helps) == 1, (flag, helps)
+        assert len(bounds) == 1, (flag, bounds)
+
+
+def test_one_name_per_meaning():
+    cmds = _commands()
+    for name, cmd in cmds.items():
+        frames = _option(cmd, "--frames")
+        if frames is not None:
+            assert frames.type_descriptor.annotation is int, f"{name} --frames is not a count"
+        assert _option(cmd, "--force") is None, name
+        assert _option(cmd, "--version") is None, f"{name} --version is not the program's version"
+        out = _option(cmd, "--out")
+        assert out is None or "-o" in out.opts, f"{name} --out has no -o"
+        model = _option(cmd, "--model")
+        assert model is None or "-m" in model.opts, f"{name} --model has no -m"
+    assert _option(cmds["infer"], "--workers") is None and _option(cmds["infer"], "--ray-workers") is not None
+    for verb in DEFAULT_MODEL_VERBS:
+        p = _option(cmds[verb], "--precision")
+        assert p is not None and p.default == "float32", verb
+
+
+def test_quantize_help_has_one_default_and_says_what_is_required(run_cli, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "200")
+    code, out, _ = run_cli(["quantize", "--help"])
+    assert code == 0
+    assert "(default 16)" not in out and "[default: 16]" in out
+    assert out.count("Required (except with --list-groups)") == 2
+
+
+def test_rewrite_aliases():
+    notes = []
+    args = rewrite_aliases("infer", ["--frames", "0:2", "--workers=2", "--frames", "1", "--", "--frames"],
+                           lambda old, new: notes.append((old, new)))
+    assert args == ["--frame-range", "0:2", "--ray-workers=2", "--frame-range", "1", "--", "--frames"]
+    assert notes == [("--frames", "--frame-range"), ("--workers", "--ray-workers")]
+    assert rewrite_aliases("synth", ["--frames", "3"], lambda *a: pytest.fail("synth --frames is current")) == \
+        ["--frames", "3"]
+    assert set(ALIASES) <= set(_commands())
+
+
+def test_old_spelling_still_works_with_one_deprecation_line(tmp_path, exported, write_scene, run_cli):
+    scene = tmp_path / "scene"
+    write_scene(scene, 2)
+    code, out, err = run_cli(["infer", "--scene-dir", scene, "--out", tmp_path / "o", "--model", exported.model_dir,
+                              "--splat", "numpy", "--frames", "0"])
+    assert code == 0, err
+    assert err.strip().splitlines() == ["deprecated: --frames is now --frame-range (the old spelling goes in a "
+                                        "later release)"]
+    assert out.startswith("1 frame in ") and (tmp_path / "o" / "000000.png").is_file()
+    assert not (tmp_path / "o" / "000001.png").exists()
+
+
+def test_synth_and_infer_output_starts_with_its_line(tmp_path, exported, run_cli):
+    """No blank line first (a transient progress bar off a terminal), and "1 frame", not "1 frames"."""
+    scene = tmp_path / "s"
+    code, out, err = run_cli(["synth", "--out", scene, "--frames", "1", "--width", "64", "--height", "36",
+                              "--grid-extent", "10"])
+    assert code == 0, err
+    assert out.startswith("wrote 1 frame to ") and not err.strip()
+    code, out, err = run_cli(["infer", "--scene-dir", scene, "--out", tmp_path / "o", "--model", exported.model_dir,
+                              "--splat", "numpy"])
+    assert code == 0, err
+    assert out.startswith("1 frame in ") and err == ""
