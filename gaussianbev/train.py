@@ -423,7 +423,7 @@ class Run:
             record.checkpointed = True
 
     def finish(self) -> dict:
-        """The final summary (metrics.jsonl's "final" line; best.pt is the last weights without validation)."""
+        """The final summary (metrics.jsonl's "final" line); best.pt is only written by validations."""
         diff = replica_max_abs_diff(self.info, self.module)
         digest = hashlib.sha256()
         for p in self.module.parameters():
@@ -433,9 +433,7 @@ class Run:
                    "world_size": self.info.world_size, "is_main": self.info.is_main, "replica_max_abs_diff": diff,
                    "params_sha256": digest.hexdigest(), "val": self.last_val["iou"] if self.last_val else None,
                    "best_mean_iou": best}
-        if self.info.is_main:
-            if self.data.val is None:
-                self.save(self.out / "best.pt")  # nothing to select on: the last weights
+        if self.info.is_main:  # without validation data there is no best.pt: last.pt is the model
             append_jsonl(self.metrics_path, {"final": summary})
         barrier(self.info)
         return summary

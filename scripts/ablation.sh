@@ -4,7 +4,12 @@
 # and is evaluated on the same validation split (60 frames, seed 1000, never trained on).
 #   STEPS=4000 SEEDS="0 1" ROWS="gaussian projection" bash scripts/ablation.sh
 # Rows: gaussian (the model as shipped), projection (Simple-BEV-style lift), no_early (no early
-# supervision), no_depth (no depth loss), no_offset (no 3D offset), no_rotation (identity rotation).
+# supervision), no_depth (no depth loss), no_offset (no 3D offset), no_rotation (identity rotation);
+# the gaussian lift's levers (docs/ablation.md, "Levers"): ground (--depth-init ground), pixel_scale
+# (--scale-mode pixel), ground_pixel (both), wide_heads (--head-hidden 64, the tiny preset's is 32).
+# STOP_AFTER=N stops every row at step N of its STEPS-step schedule (checkpointed); running again
+# without it (or with a larger one) resumes the rows to the end, so a probe of the first N steps is the
+# start of the full row. GBEV names the gbev command to run (default: gbev).
 # TRAIN / VAL point at existing splits instead (e.g. build/default_model/{train,val}, made by
 # scripts/build_default_model.sh with the same seeds and sizes). A finished run (its metrics.jsonl
 # has the final line) is kept and a part-way one resumes from its last.pt (checkpointed every 500
@@ -22,11 +27,13 @@ ROWS="${ROWS:-gaussian projection no_early no_depth no_offset no_rotation}"
 THREADS="${THREADS:-2}"
 PRECISION="${PRECISION:-auto}"
 TABLE="${TABLE:-1}"  # TABLE=0 skips the closing table, e.g. for two sweeps side by side at THREADS=1
+STOP_AFTER="${STOP_AFTER:-}"
+GBEV="${GBEV:-gbev}"
 TRAIN="${TRAIN:-$WORK/train}"
 VAL="${VAL:-$WORK/val}"
 mkdir -p "$WORK"
-[ -f "$TRAIN/calib.json" ] || gbev synth --out "$TRAIN" --frames 800 --seed 1 --workers 2 --overwrite
-[ -f "$VAL/calib.json" ] || gbev synth --out "$VAL" --frames 60 --seed 1000 --workers 2 --overwrite
+[ -f "$TRAIN/calib.json" ] || $GBEV synth --out "$TRAIN" --frames 800 --seed 1 --workers 2 --overwrite
+[ -f "$VAL/calib.json" ] || $GBEV synth --out "$VAL" --frames 60 --seed 1000 --workers 2 --overwrite
 flags() {
   case "$1" in
     gaussian) echo "" ;;
@@ -35,19 +42,31 @@ flags() {
     no_depth) echo "--no-depth-supervision" ;;
     no_offset) echo "--no-offset-head" ;;
     no_rotation) echo "--no-rotation-head" ;;
+    ground) echo "--depth-init ground" ;;
+    pixel_scale) echo "--scale-mode pixel" ;;
+    ground_pixel) echo "--depth-init ground --scale-mode pixel" ;;
+    wide_heads) echo "--head-hidden 64" ;;
     *) echo "unknown row '$1'" >&2; exit 2 ;;
   esac
+}
+finished() {  # metrics.jsonl ends with a "final" line at the schedule's last step (not a --stop-after stop)
+  [ -f "$1/metrics.jsonl" ] && python - "$1/metrics.jsonl" <<'PY'
+import json, sys
+finals = [json.loads(line)["final"] for line in open(sys.argv[1]) if '"final"' in line]
+sys.exit(0 if finals and finals[-1]["step"] >= finals[-1]["total_steps"] else 1)
+PY
 }
 for seed in $SEEDS; do
   for row in $ROWS; do
     out="$WORK/runs/$row-seed$seed"
-    if [ -f "$out/metrics.jsonl" ] && grep -q '"final"' "$out/metrics.jsonl"; then continue; fi
+    if finished "$out"; then continue; fi
     # a row stopped part-way (a session ended) continues from its last checkpoint, bit for bit
     if [ -f "$out/last.pt" ]; then start=--resume; else start=--overwrite; fi
+    stop=(); [ -n "$STOP_AFTER" ] && stop=(--stop-after "$STOP_AFTER")
     # shellcheck disable=SC2046
-    gbev train --data "$TRAIN" --val-data "$VAL" --preset tiny --out "$out" "$start" \
+    $GBEV train --data "$TRAIN" --val-data "$VAL" --preset tiny --out "$out" "$start" \
       --steps "$STEPS" --batch-size 2 --lr 1e-3 --threads "$THREADS" --workers 1 --seed "$seed" \
-      --val-every 500 --log-every 20 --precision "$PRECISION" --no-progress $(flags "$row")
+      --val-every 500 --log-every 20 --precision "$PRECISION" --no-progress "${stop[@]}" $(flags "$row")
   done
 done
 if [ "$TABLE" = 1 ]; then python scripts/ablation_table.py --runs "$WORK/runs" --val-data "$VAL"; fi
