@@ -42,7 +42,7 @@ def _class_weights(value: str, n_classes: int, flag: str = "--pos-weight", allow
 def train(
     data: Annotated[Path, typer.Option("--data",
         help="Training scene dir (or a folder of scene dirs) with gt/.")],
-    out: Annotated[Path, typer.Option("--out", "-o",
+    out: Annotated[Path, typer.Option("--out",
         help="Run directory: last.pt, best.pt, metrics.jsonl, config.json.")],
     preset: Annotated[str, typer.Option("--preset",
         help="Model preset: tiny (CPU-sized) or paper.")] = "tiny",
@@ -58,6 +58,9 @@ def train(
     weight_decay: Annotated[float, typer.Option("--weight-decay", help="AdamW weight decay.")] = 1e-7,
     workers: Annotated[int, typer.Option("--workers",
         help="DataLoader worker processes (0 = load in the main process).")] = 0,
+    frame_cache: Annotated[Path | None, typer.Option("--frame-cache",
+        help="Directory for the decoded camera images (a memory-mapped uint8 file per split, filled on first "
+             "read; the same samples as decoding each step). Delete it when the images change.")] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of weights, data order and augmentation.")] = 0,
     resume: Annotated[bool, typer.Option("--resume", metavar="",
         help="Continue from OUT/last.pt (schedule, data order, RNG restored).")] = False,
@@ -124,7 +127,7 @@ def train(
              "losses stay float32.")] = "auto",
     progress: Annotated[bool, typer.Option("--progress/--no-progress", metavar="",
         help="Show a progress bar.")] = True,
-    version: Annotated[str, typer.Option("--nuscenes-version",
+    version: Annotated[str, typer.Option("--version",
         help="nuScenes version, for --data nuscenes:/root (v1.0-trainval, v1.0-mini).")] = "v1.0-trainval",
     split: Annotated[str, typer.Option("--split",
         help="nuScenes split of --data (train, val, all, ...); --val-data uses 'val'.")] = "train",
@@ -180,7 +183,7 @@ def train(
         steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, weight_decay=weight_decay, workers=workers,
         seed=seed, resume=resume, overwrite=overwrite, val_every=val_every, log_every=log_every,
         backbone_weights=str(backbone_weights) if backbone_weights else None, init=str(init) if init else None,
-        threads=threads,
+        threads=threads, frame_cache=str(frame_cache) if frame_cache else None,
         augment=augment, min_visibility=min_visibility, device=device, stop_after=stop_after,
         progress=progress, precision=precision, config_overrides=over, nuscenes_version=version, split=split,
     )

@@ -195,7 +195,8 @@ class SceneDataset:
 
     def __init__(self, path: str | os.PathLike, input_hw: tuple[int, int], grid: BevGrid,
                  augment: Augmentation | None = None, min_visibility: int = 0, seed: int = 0, stride: int = 8,
-                 nuscenes_version: str = "v1.0-trainval", nuscenes_split: str | None = None):
+                 nuscenes_version: str = "v1.0-trainval", nuscenes_split: str | None = None,
+                 frame_cache: str | os.PathLike | None = None):
         self.input_hw = (int(input_hw[0]), int(input_hw[1]))
         self.grid = grid
         self.augment = augment or Augmentation.none()
@@ -209,6 +210,10 @@ class SceneDataset:
         self.source = open_frames(path, grid, nuscenes_version, nuscenes_split)
         if len(self.source) == 0:
             raise UserError(f"{path}: no frames with ground truth (gt/<frame>.npz)")
+        if frame_cache is not None:  # decoded images from a shared memmap after their first decode
+            from .frame_cache import CachedFrames
+
+            self.source = CachedFrames(self.source, frame_cache)
         # Every frame's calibration, deduplicated by identity: sources hand out one cached Calib per
         # scene (or per nuScenes sensor set), so this costs a lookup per frame, not a read.
         calibs = {id(c): c for c in map(self.source.calib, range(len(self.source)))}

@@ -49,7 +49,7 @@ from .engine import (
 )
 from .evaluate import evaluate_model
 from .losses import GaussianBeVLoss
-from .precision import autocast, check_precision, grad_scaler
+from .precision import autocast, check_precision, grad_scaler, native_bf16
 from .runtime.bev_grid import BevGrid
 from .runtime.errors import UserError
 from .runtime.fileio import atomic_write_bytes
@@ -58,12 +58,16 @@ DEFAULT_EPOCHS = 20
 ONE_CYCLE_PCT_START = 0.05  # warm-up fraction of PointBeV's / Simple-BEV's one-cycle schedule
 GRAD_CLIP = 5.0  # Simple-BEV clips the gradient norm at 5
 ADAMW_IMPLS = ("loop", "foreach", "fused")  # torch's three AdamW implementations (same update, rounding aside)
+# Memory layout of the weights (and so of the activations): channels-last (NHWC) everywhere, NCHW
+# everywhere, or mixed (the image encoder NHWC, the BeV side NCHW; see docs/training.md for where each wins).
+LAYOUTS = ("auto", "nhwc", "nchw", "mixed")  # auto: nhwc where bfloat16 is native (AMX Xeon, GPUs), else mixed
 
 # Options that define the optimisation trajectory: a resumed run takes them from its checkpoint.
 _TRAJECTORY = ("preset", "config_overrides", "steps", "epochs", "batch_size", "lr", "weight_decay", "seed", "init",
-               "augment", "min_visibility", "grad_clip", "precision", "adamw")
-# ... and what a checkpoint from before an option existed trained with
-_TRAJECTORY_BEFORE = {"precision": "fp32", "adamw": "loop"}
+               "augment", "min_visibility", "grad_clip", "precision", "adamw", "layout")
+# ... and what a checkpoint from before an option existed trained with (layout and AdamW change the
+# rounding, so a resumed run keeps its own to stay bit for bit)
+_TRAJECTORY_BEFORE = {"precision": "fp32", "adamw": "loop", "layout": "nhwc"}
 
 
 @dataclass
@@ -98,10 +102,11 @@ class TrainOptions:
     split: str | None = "train"  # nuScenes split of --data ...
     val_split: str | None = "val"  # ... and of --val-data
     # How, not what (same maps / same update to rounding): the rasterizer's compositing backend
-    # (auto, torch, numba), channels-last (NHWC) memory, and the AdamW implementation.
+    # (auto, torch, numba), the memory layout (LAYOUTS) and the AdamW implementation.
     rasterizer: str = "auto"
-    channels_last: bool = True
-    adamw: str = "loop"
+    layout: str = "auto"
+    adamw: str = "foreach"  # bit for bit the loop's update here, fewer kernel calls; fused rounds differently
+    frame_cache: str | None = None  # a directory for decoded frames (frame_cache.py); the same samples
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -183,14 +188,16 @@ class TrainData:
 def build_data(opts: TrainOptions, cfg: ModelConfig, info: DistInfo) -> TrainData:
     """The training split (augmented, seeded) and the optional validation split, on the model grid."""
     augment = Augmentation() if opts.augment else Augmentation.none()
+    cache = Path(opts.frame_cache) if opts.frame_cache else None
     train_set = SceneDataset(opts.data, (cfg.input_h, cfg.input_w), cfg.bev, augment, opts.min_visibility, opts.seed,
-                             nuscenes_version=opts.nuscenes_version, nuscenes_split=opts.split)
+                             nuscenes_version=opts.nuscenes_version, nuscenes_split=opts.split,
+                             frame_cache=cache / "train" if cache else None)
     train_set.check_grid()
     val_set = None
     if opts.val_data:
         val_set = SceneDataset(opts.val_data, (cfg.input_h, cfg.input_w), cfg.bev, Augmentation.none(),
                                opts.min_visibility, nuscenes_version=opts.nuscenes_version,
-                               nuscenes_split=opts.val_split)
+                               nuscenes_split=opts.val_split, frame_cache=cache / "val" if cache else None)
         val_set.check_grid()
     steps_per_epoch = len(train_set) // (opts.batch_size * info.world_size)
     if steps_per_epoch < 1:
@@ -229,11 +236,27 @@ def build_module(opts: TrainOptions, cfg: ModelConfig, device: str, fresh: bool)
     criterion = GaussianBeVLoss.from_config(cfg)
     if fresh and opts.init:
         _init_from(model, criterion, opts.init)
-    if opts.channels_last:
-        # NHWC: oneDNN's convolutions and their backward run faster in it here, in float32 and more so in
-        # bfloat16 (scripts/train_step_bench.py: 1.08 vs 1.30 s/step fp32, 0.80 vs 1.04 bf16, tiny preset)
-        model = model.to(memory_format=torch.channels_last)
-    return TrainStep(model, criterion, opts.precision).to(device)
+    return TrainStep(_with_layout(model, resolve_layout(opts.layout, device)), criterion, opts.precision).to(device)
+
+
+def resolve_layout(layout: str, device: str) -> str:
+    if layout not in LAYOUTS:
+        raise UserError(f"--layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+    if layout == "auto":
+        return "nhwc" if native_bf16(device) else "mixed"
+    return layout
+
+
+def _with_layout(model: nn.Module, layout: str) -> nn.Module:
+    """NHWC: oneDNN's convolutions and their backward ran faster in it on the AMX Xeon, in float32 and more
+    so in bfloat16 (1.08 vs 1.30 s/step fp32, 0.80 vs 1.04 bf16, tiny preset). On the AVX2 EPYC the BeV
+    backbone's full-resolution convs have a 1.5-2x slower NHWC backward: `mixed` keeps that side NCHW."""
+    if layout == "nhwc":
+        return model.to(memory_format=torch.channels_last)
+    if layout == "mixed":  # the image encoder: GaussianBeV's generator, the projection lift's backbone + neck
+        for part in [model.generator] if hasattr(model, "generator") else [model.backbone, model.neck]:
+            part.to(memory_format=torch.channels_last)
+    return model
 
 
 def _init_from(model: nn.Module, criterion: GaussianBeVLoss, ckpt: str) -> None:
@@ -282,7 +305,8 @@ class Run:
     """
 
     def __init__(self, opts: TrainOptions, cfg: ModelConfig, info: DistInfo, fresh: bool) -> None:
-        opts = replace(opts, precision=check_precision(opts.precision, info.device))  # "auto" resolved, recorded
+        precision = check_precision(opts.precision, info.device)  # "auto"s resolved, recorded as run
+        opts = replace(opts, precision=precision, layout=resolve_layout(opts.layout, info.device))
         if info.device.startswith("cuda"):
             os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # deterministic cuBLAS
         torch.manual_seed(opts.seed)

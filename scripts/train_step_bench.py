@@ -7,7 +7,8 @@ training runs them. Needs the training extras.
     python scripts/train_step_bench.py --data DIR --runs bf16:nhwc:torch,bf16:nhwc:numba
 
 A run is colon-separated tokens, each from one group (unset = `gbev train`'s default):
-precision fp32 | bf16 | fp16 (CUDA); layout nhwc (channels-last, the default) | nchw; compositing
+precision fp32 | bf16 | fp16 (CUDA); layout nhwc (channels-last, the default) | nchw | mixed (image
+encoder NHWC, BeV side NCHW); compositing
 auto | torch | numba; AdamW loop (the default) | foreach | fused; `cache` (decoded frames from a
 memory-mapped uint8 cache, `--frame-cache`). Prints medians of the whole step (data included) and of
 its compute (forward + backward + optimizer), and the ratios to the first run.
@@ -24,9 +25,9 @@ from pathlib import Path
 import torch
 
 from gaussianbev.distributed import DistInfo
-from gaussianbev.train import ADAMW_IMPLS, Run, TrainOptions
+from gaussianbev.train import ADAMW_IMPLS, LAYOUTS, Run, TrainOptions
 
-GROUPS = {"precision": ("fp32", "bf16", "fp16"), "channels_last": ("nhwc", "nchw"),
+GROUPS = {"precision": ("fp32", "bf16", "fp16"), "layout": LAYOUTS,
           "rasterizer": ("auto", "torch", "numba"), "adamw": ADAMW_IMPLS, "cache": ("cache",)}
 
 
@@ -36,9 +37,7 @@ def run_options(spec: str, base: dict, tmp: Path) -> TrainOptions:
         group = next((g for g, vocab in GROUPS.items() if token in vocab), None)
         if group is None:
             raise SystemExit(f"unknown run token {token!r} in {spec!r}")
-        if group == "channels_last":
-            kw[group] = token == "nhwc"
-        elif group == "cache":
+        if group == "cache":
             kw["frame_cache"] = str(tmp / "frame_cache")  # shared by the runs that use it: filled once
         else:
             kw[group] = token

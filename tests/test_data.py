@@ -328,3 +328,28 @@ def test_samples_label_depth_pixels_on_the_toy_worlds_objects(toy_scene):
     obj = s["depth_object"]
     assert obj.shape == s["depth"].shape and obj.dtype == np.int8
     assert ((obj >= 0) <= (s["depth"] > 0)).all()  # only known depth is labelled
+
+
+def test_frame_cache_gives_the_decode_paths_samples_and_decodes_once(toy_scene, tmp_path, monkeypatch):
+    """`--frame-cache`: samples (augmented, two epochs) equal the decode path's array for array, the cache
+    is filled on first read and then answers without the decoder, read-only, and survives reopening."""
+    from gaussianbev.frame_cache import CachedFrames
+
+    plain = SceneDataset(toy_scene, (48, 96), MODEL_GRID, Augmentation(), seed=5)
+    cached = SceneDataset(toy_scene, (48, 96), MODEL_GRID, Augmentation(), seed=5, frame_cache=tmp_path / "cache")
+    assert isinstance(cached.source, CachedFrames)
+    for epoch in (0, 1):
+        plain.set_epoch(epoch)
+        cached.set_epoch(epoch)
+        for i in range(len(plain)):
+            a, b = plain[i], cached[i]
+            for k in a:
+                np.testing.assert_array_equal(a[k], b[k], err_msg=f"epoch {epoch} frame {i} {k}")
+    reopened = SceneDataset(toy_scene, (48, 96), MODEL_GRID, Augmentation(), seed=5, frame_cache=tmp_path / "cache")
+    monkeypatch.setattr(reopened.source.source, "load_images", lambda i: pytest.fail("decoded a cached frame"))
+    images = reopened.source.load_images(2)
+    np.testing.assert_array_equal(images[1], plain.source.load_images(2)[1])
+    assert not images[0].flags.writeable
+    reopened.set_epoch(1)  # plain is at epoch 1
+    for k, v in plain[2].items():
+        np.testing.assert_array_equal(v, reopened[2][k])

@@ -200,3 +200,30 @@ def test_tiny_preset_learns_vehicles_on_synthetic_world(tmp_path):
     assert steps[-1]["sem_bce"] < 0.7 * steps[0]["sem_bce"]
     res = evaluate_checkpoint(run / "last.pt", tmp_path / "data")
     assert res["iou"]["vehicle"] > 20.0, res["iou"]
+
+
+def test_run_steps_yield_one_record_per_step_and_resume_keeps_the_how(toy, tmp_path):
+    """The engine's face: `open_run` + `Run.steps()` yields a StepRecord per step (losses, lr, timings,
+    validation and checkpoint when due) that a caller may stop draining; the layout and AdamW the run
+    resolved are recorded and a resume keeps them, whatever its command line says."""
+    from gaussianbev.train import open_run
+
+    run_dir = tmp_path / "run"
+    with open_run(_opts(toy, run_dir, steps=4, val_every=2, log_every=2, adamw="foreach", layout="auto",
+                        stop_after=3)) as run:
+        records = list(run.steps())
+        summary = run.finish()
+    assert [r.step for r in records] == [1, 2, 3]
+    assert [r.logged for r in records] == [False, True, True]  # every 2 steps, and where the session stops
+    assert records[1].val is not None and records[0].val is None and records[2].val is None
+    assert [r.checkpointed for r in records] == [False, True, True]
+    assert set(records[0].timings) == {"data", "forward", "backward", "optimizer", "step"}
+    assert records[0].timings["step"] == pytest.approx(sum(v for k, v in records[0].timings.items() if k != "step"))
+    assert records[0].lr < records[1].lr  # warm-up
+    assert records[0].losses["total"] > 0 and summary["step"] == 3
+    saved = torch.load(run_dir / "last.pt", weights_only=True)["train_options"]
+    assert saved["layout"] in ("nhwc", "mixed") and saved["adamw"] == "foreach"
+    with open_run(_opts(toy, run_dir, steps=4, resume=True, adamw="fused", layout="nchw")) as run:
+        assert run.opts.adamw == "foreach" and run.opts.layout == saved["layout"]
+        first = next(run.steps())  # a drain may stop early: nothing is written for the steps not taken
+        assert first.step == 4
