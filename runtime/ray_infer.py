@@ -25,7 +25,9 @@ import math
 import os
 import shutil
 import socket
+import sys
 import tempfile
+import threading
 import weakref
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -277,6 +279,69 @@ def _quiet_ray_data() -> None:
     ctx.enable_progress_bars = False
 
 
+# Lines Ray's C++ core worker logs at error level on a run that is fine. Ray Data passes its own actors' context
+# and map function by object reference and asks for actor restarts; Ray warns that a restart would fail should
+# those references be lost (ray-project/ray#53727), which only happens if the driver dies, ending the job anyway.
+NOT_ERRORS = ("has constructor arguments in the object store and max_restarts > 0",)
+
+
+class NativeStderrFilter:
+    """Drop NOT_ERRORS lines that native code (Ray's C++ core worker) writes to file descriptor 2.
+
+    fd 2 becomes a pipe read by a thread that passes every other line on to the real stderr; Python's own
+    `sys.stderr` is pointed at a copy of the real stderr meanwhile, so progress bars still see a terminal.
+    `stop()` restores both. Best effort: where fds cannot be juggled, nothing is filtered.
+    """
+
+    def __init__(self, patterns: tuple[str, ...] = NOT_ERRORS):
+        self.patterns = patterns
+        self._saved = self._thread = self._py = None
+        try:
+            sys.stderr.flush()
+            self._saved = os.dup(2)
+            r, w = os.pipe()
+            os.dup2(w, 2)
+            os.close(w)
+        except (OSError, ValueError, AttributeError):
+            self._saved = None
+            return
+        try:
+            python_on_fd2 = sys.stderr.fileno() == 2
+        except (OSError, ValueError, AttributeError):
+            python_on_fd2 = False  # captured (a test harness, a notebook): it does not write to fd 2
+        if python_on_fd2:
+            self._py = sys.stderr
+            sys.stderr = open(os.dup(self._saved), "w", buffering=1,
+                              encoding=getattr(self._py, "encoding", None) or "utf-8", errors="backslashreplace")
+        self._thread = threading.Thread(target=self._pump, args=(r,), name="gbev-stderr-filter", daemon=True)
+        self._thread.start()
+
+    def _pump(self, r: int) -> None:
+        with os.fdopen(r, "rb") as src:
+            for line in src:
+                if not any(p.encode() in line for p in self.patterns):
+                    try:
+                        os.write(self._saved, line)
+                    except OSError:
+                        pass
+
+    def stop(self) -> None:
+        if self._saved is None:
+            return
+        try:
+            sys.stderr.flush()
+            os.dup2(self._saved, 2)  # closes the pipe's write end: the pump reads to the end and stops
+        except OSError:
+            pass
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        if self._py is not None:
+            filtered, sys.stderr = sys.stderr, self._py
+            filtered.close()
+        os.close(self._saved)
+        self._saved = None
+
+
 def cluster_cpus(ray) -> float:
     return float(ray.cluster_resources().get("CPU", 0.0))
 
@@ -337,4 +402,11 @@ def results(src, todo: list[int], model_dir, plan, record: RunRecord, provider: 
     options = WorkerOptions(out=str(plan.out.resolve()), save_npz=save_npz, mosaic=mosaic, record=record.to_json(),
                             provider=provider, threads=threads, splat=splat, threshold=threshold,
                             decode_workers=decode_workers, model_name=Path(model_dir).name)
-    return run_frames(ray, tasks, model_dir, options, workers, started), (ray.shutdown if started else None)
+    quiet = NativeStderrFilter()
+
+    def stop() -> None:
+        if started:
+            ray.shutdown()
+        quiet.stop()
+
+    return run_frames(ray, tasks, model_dir, options, workers, started), stop

@@ -64,9 +64,9 @@ def render(int8_dir: Path, float_dir: Path) -> str:
 The float model above quantized by `gbev quantize` (ONNX Runtime static INT8, {q['quant_format']}, per-channel
 {'INT8' if q['weight_type'] == 'QInt8' else q['weight_type']} weights{rr}, {q['activation_type'].removeprefix('Q').upper()} activations; `bash scripts/build_default_model_int8.sh`
 rebuilds it, torch-free, and writes this section from its manifest). Its `manifest.json` records all of
-this under `precision` and `quantization`, including the frame-list sha256s of both splits. `gbev demo`
-runs it by default (`--precision float32` for the float model); `gbev infer/eval/bench --model
-runtime/default_model_int8` take it like any model dir.
+this under `precision` and `quantization`, including the frame-list sha256s of both splits. `gbev infer`,
+`eval`, `bench` and `demo` run it with `--precision int8` (the float model by default), or `--model
+runtime/default_model_int8` like any model dir.
 
 - Calibration: {cal['frames']} frames of `{cal['data']}` ({meta.get('generator')} version {meta.get('version')},
   seed {meta.get('seed')}, a seed no model trained or validated on); {q['method']} calibration

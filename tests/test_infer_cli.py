@@ -184,7 +184,7 @@ def test_root_of_scene_dirs_frames_select_within_each_scene_and_bad_frames(scene
     assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*.png")) == [
         "a/000001.png", "a/000002.png", "b/x/000001.png", "b/y/000001.png"]
     code, _, err = run_cli(["infer", "--scene-dir", scene_root, "--out", out, "--model", model_dir, "--frame-range", "5:"])
-    assert code == 2 and "--frames 5:: selects no frame in any of the 3 scene dirs under" in err
+    assert code == 2 and "--frame-range 5:: selects no frame in any of the 3 scene dirs under" in err
 
     root = tmp_path / "root"  # a bad image in one scene of a root: that frame fails, the others are written
     write_scene(root / "s1", 2, ext=".jpg")

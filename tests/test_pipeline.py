@@ -247,3 +247,11 @@ def test_threads_reach_the_compiled_splatter_in_every_thread_that_runs_frames(ex
     t.start()
     t.join()
     assert seen == {"before": numba.config.NUMBA_NUM_THREADS, "after": 1}
+
+
+def test_results_name_their_model_and_precision(exported, rig):
+    pipe = Pipeline(exported.model_dir, splat="numpy")
+    cams = rig(64, 32, n=2)
+    res = pipe.run_arrays(np.zeros((2, 3, 32, 64), np.float32), np.stack([c.K for c in cams]).astype(np.float32),
+                          np.stack([c.cam2ego for c in cams]).astype(np.float32))
+    assert res.model == pipe.model_label == f"{exported.model_dir.name} (float32)"

@@ -101,3 +101,49 @@ def test_side_by_side_pads_and_titles():
     assert np.array_equal(out[24:74, :30], a) and np.array_equal(out[24:44, 34:74], b)
     assert (out[:24, :30] > 200).any() and (out[:24, 34:] > 200).any()  # title text
     assert side_by_side([a, b]).shape == (50, 30 + 6 + 40, 3)  # no titles: no title bar
+
+
+# -- issue 27, item 6: titles, the model in the picture, symmetric legible metre labels ----------------
+SHIPPED = BevGrid(-25.0, 25.0, -25.0, 25.0, 0.5)  # the default model's grid
+
+
+def test_metre_labels_are_symmetric_and_outlined():
+    from gaussianbev.runtime.visualize import bev_scale, grid_label_positions
+
+    scale = bev_scale(SHIPPED)
+    h, w = SHIPPED.height * scale, SHIPPED.width * scale
+    texts = [t for t, _ in grid_label_positions(SHIPPED, scale, 10.0, (h, w))]
+    lateral = [t for t in texts if t.endswith((" L", " R")) or t == "0"]
+    assert lateral == ["20 m L", "10 m L", "0", "10 m R", "20 m R"]
+    forward = [t for t in texts if t.endswith(" m") and t[0] in "+-0"]
+    assert {"+10 m", "0 m", "-10 m", "-20 m"} <= set(forward)
+    # over a lane boundary everywhere, the labels still have dark pixels around the light text
+    lanes = np.zeros((4, *SHIPPED.shape), bool)
+    lanes[CLASSES.index("lane_boundary")] = True
+    img = colorize_bev(lanes, SHIPPED, scale=scale, legend=False, ego=False)
+    (text, (x, y)), = [(t, o) for t, o in grid_label_positions(SHIPPED, scale, 10.0, (h, w)) if t == "20 m R"]
+    box = img[y - 12:y + 3, x - 2:x + 45].reshape(-1, 3)
+    assert (box.max(axis=1) < 40).sum() > 20  # the outline
+    assert (box.min(axis=1) > 150).sum() > 10  # the light text itself
+
+
+def test_result_picture_titles_and_names_the_model(monkeypatch):
+    from gaussianbev.runtime import visualize
+
+    seen = {}
+    real = visualize.side_by_side
+
+    def spy(panels, titles=None, **kw):
+        seen["titles"] = titles
+        return real(panels, titles, **kw)
+
+    captions = []
+    real_caption = visualize.caption_strip
+    monkeypatch.setattr(visualize, "side_by_side", spy)
+    monkeypatch.setattr(visualize, "caption_strip", lambda w, text, **kw: captions.append(text) or real_caption(w, text))
+    probs = np.zeros((4, *GRID.shape), np.float32)
+    pic = visualize.render_frame(probs, GRID, 0.5, gt_masks=np.zeros((4, *GRID.shape), np.uint8),
+                                 title="frame scene/000000", model="default_model_int8 (int8)")
+    assert seen["titles"][0] == "prediction" and seen["titles"][1].startswith("truth")
+    assert captions == ["frame scene/000000   model: default_model_int8 (int8)"]
+    assert pic.shape[1] == real([colorize_bev(probs, GRID, scale=visualize.bev_scale(GRID))] * 2).shape[1]
