@@ -42,7 +42,7 @@ def _class_weights(value: str, n_classes: int, flag: str = "--pos-weight", allow
 def train(
     data: Annotated[Path, typer.Option("--data",
         help="Training scene dir (or a folder of scene dirs) with gt/.")],
-    out: Annotated[Path, typer.Option("--out",
+    out: Annotated[Path, typer.Option("--out", "-o",
         help="Run directory: last.pt, best.pt, metrics.jsonl, config.json.")],
     preset: Annotated[str, typer.Option("--preset",
         help="Model preset: tiny (CPU-sized) or paper.")] = "tiny",
@@ -127,7 +127,7 @@ def train(
              "losses stay float32.")] = "auto",
     progress: Annotated[bool, typer.Option("--progress/--no-progress", metavar="",
         help="Show a progress bar.")] = True,
-    version: Annotated[str, typer.Option("--version",
+    version: Annotated[str, typer.Option("--nuscenes-version",
         help="nuScenes version, for --data nuscenes:/root (v1.0-trainval, v1.0-mini).")] = "v1.0-trainval",
     split: Annotated[str, typer.Option("--split",
         help="nuScenes split of --data (train, val, all, ...); --val-data uses 'val'.")] = "train",

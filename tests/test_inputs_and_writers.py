@@ -120,10 +120,10 @@ def test_rerun_on_another_scene_or_frame_is_refused(scene, exported, tmp_path, r
                    "--overwrite")
 
     one = tmp_path / "one.png"
-    assert run_cli(infer_args(scene, one, exported.model_dir, "--frames", "0"))[0] == 0
-    code, _, err = run_cli(infer_args(scene, one, exported.model_dir, "--frames", "1"))
+    assert run_cli(infer_args(scene, one, exported.model_dir, "--frame-range", "0"))[0] == 0
+    code, _, err = run_cli(infer_args(scene, one, exported.model_dir, "--frame-range", "1"))
     one_line_error(code, err, "one.png: made with frame 000000 (now 000001)")
-    code, stdout, err = run_cli(infer_args(scene, one, exported.model_dir, "--frames", "1", "--overwrite"))
+    code, stdout, err = run_cli(infer_args(scene, one, exported.model_dir, "--frame-range", "1", "--overwrite"))
     assert code == 0 and png_record(one.read_bytes()).input["frame"] == "000001"
 
 
@@ -159,7 +159,7 @@ def test_a_second_run_into_a_running_ones_output_is_refused(scene, exported, tmp
     assert code == 0, err
     assert not (out / LOCK_NAME).exists()  # the lock goes with its run
     with OutputPlan(tmp_path / "x.png", ["000000"]).lock():  # a .png: its lock is beside it
-        code, _, err = run_cli(infer_args(scene, tmp_path / "x.png", exported.model_dir, "--frames", "0"))
+        code, _, err = run_cli(infer_args(scene, tmp_path / "x.png", exported.model_dir, "--frame-range", "0"))
         one_line_error(code, err, "another gbev infer is writing there")
 
 
@@ -445,7 +445,7 @@ def test_stream_with_an_index_out_of_range_is_a_parameter_error(scene, exported)
 
 
 def test_out_with_another_file_suffix_makes_no_directory(scene, exported, tmp_path, run_cli):
-    code, _, err = run_cli(infer_args(scene, tmp_path / "x.jpg", exported.model_dir, "--frames", "0"))
+    code, _, err = run_cli(infer_args(scene, tmp_path / "x.jpg", exported.model_dir, "--frame-range", "0"))
     one_line_error(code, err, "x.jpg: gbev infer writes PNG files")
     assert not (tmp_path / "x.jpg").exists()
 
