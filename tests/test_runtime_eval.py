@@ -91,3 +91,28 @@ def test_valid_mask_ignores_only_low_visibility_objects():
     assert v[2].all() and v[3].all()  # map classes untouched
     with pytest.raises(UserError, match="no 'visibility' map"):
         valid_mask({"inside": np.ones((2, 3), bool)}, 2, "f.npz")
+
+
+def test_a_model_with_the_lift_levers_runs_in_the_runtime_as_in_torch(scene, tmp_path, tiny_config, random_model):
+    """depth_init=ground and scale_mode=pixel live in the exported generator (calibration is an input): the
+    torch-free runtime gives torch's IoU counts and the manifest records the lift's settings."""
+    pytest.importorskip("onnx", reason="exporting needs the train extra")
+    from gaussianbev.checkpoint import save_checkpoint
+    from gaussianbev.evaluate import evaluate_checkpoint
+    from gaussianbev.export.onnx_export import export_checkpoint
+    from gaussianbev.runtime.evaluation import evaluate_pipeline
+    from gaussianbev.runtime.manifest import read_manifest
+    from gaussianbev.runtime.pipeline import Pipeline
+
+    cfg = tiny_config().with_(depth_init="ground", scale_mode="pixel")
+    ckpt = tmp_path / "levers.pt"
+    save_checkpoint(ckpt, random_model(cfg).state_dict(), cfg, step=3)
+    model_dir = export_checkpoint(ckpt).out_dir
+    config = read_manifest(model_dir).config
+    assert (config["depth_init"], config["scale_mode"]) == ("ground", "pixel")
+    torch_res = evaluate_checkpoint(ckpt, scene, device="cpu")
+    rt_res = evaluate_pipeline(Pipeline(model_dir, splat="numpy"), scene)
+    for name, c in torch_res["counts"].items():
+        r = rt_res["counts"][name]
+        assert r["gt_pixels"] == c["gt_pixels"], name
+        assert abs(r["pred_pixels"] - c["pred_pixels"]) <= 2 and abs(r["intersection"] - c["intersection"]) <= 2, name
