@@ -4,6 +4,11 @@ per row the mean and spread over seeds of each class IoU (last weights, i.e. equ
 
     python scripts/ablation_table.py --runs build/ablation/runs --val-data build/ablation/val [--json out.json]
     python scripts/ablation_table.py --runs build/ablation/runs --curves vehicle,lane_boundary --seed 0
+    python scripts/ablation_table.py --runs build/ablation/runs --val-data VAL --records docs/ablation.json
+
+`--records` merges one record per evaluated run into a JSON list (docs/ablation.json), keyed by run name and
+step: lift, the model-config fields that differ from the preset (the variant), seed, steps, IoU with all
+objects and with visibility > 40 %, sec/step and the machine (`--machine`, default this one's CPU).
 
 `--rows` keeps some rows only; `--curves` prints the validation curves from the training logs instead
 (every --val-every steps, all objects), which needs no evaluation and no torch.
@@ -104,6 +109,27 @@ def curves(runs: dict[str, Path], classes: list[str]) -> str:
     return "\n".join(out)
 
 
+def run_record(run: Path, summary: dict, machine: str) -> dict:
+    """The docs/ablation.json record of one evaluated run."""
+    from gaussianbev.config import ModelConfig, get_preset
+
+    cfg = json.loads((run / "config.json").read_text())["model"]
+    preset = get_preset(cfg.get("name", "tiny")).to_dict()
+    variant = {k: v for k, v in ModelConfig.from_dict(cfg).to_dict().items() if preset.get(k) != v}
+    m = re.fullmatch(r"(.+)-seed(\d+)", run.name)
+    return {"run": run.name, "row": m.group(1), "lift": summary["lift"], "variant": variant, "seed": int(m.group(2)),
+            "steps": summary["step"], "iou_all": summary["iou"][0], "iou_vis40": summary["iou"][2],
+            "sec_per_step": round(summary["sec_per_step"], 3), "machine": machine}
+
+
+def merge_records(path: Path, new: list[dict]) -> None:
+    """Upsert `new` into the JSON list at `path` by (run, steps, machine), keeping every other record."""
+    old = json.loads(path.read_text()) if path.is_file() else []
+    keys = {(r["run"], r["steps"], r["machine"]) for r in new}
+    kept = [r for r in old if (r.get("run"), r.get("steps"), r.get("machine")) not in keys]
+    path.write_text(json.dumps(kept + new, indent=1) + "\n")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=Path, required=True)
@@ -112,6 +138,8 @@ def main() -> None:
     ap.add_argument("--rows", help="comma-separated rows to keep (default: every finished row)")
     ap.add_argument("--curves", help="comma-separated classes: print their validation curves from the logs")
     ap.add_argument("--seed", type=int, help="with --curves, one seed's runs only")
+    ap.add_argument("--records", type=Path, help="merge one record per run into this JSON list (docs/ablation.json)")
+    ap.add_argument("--machine", help="the machine the runs trained on (default: this CPU's model)")
     args = ap.parse_args()
     if not args.runs.is_dir():
         raise SystemExit(f"{args.runs}: not a directory of runs")
@@ -132,9 +160,20 @@ def main() -> None:
     if args.val_data is None:
         raise SystemExit("--val-data is needed to evaluate the runs (or use --curves)")
     rows: dict[str, list[dict]] = {}
+    records = []
+    machine = args.machine
+    if args.records and machine is None:
+        from gaussianbev.runtime.cpu_features import cpu_flags, cpu_model, native_bf16
+
+        simd = "AVX-512" if "avx512f" in cpu_flags() else "AVX2"
+        machine = f"{cpu_model()} ({simd}, {'native' if native_bf16() else 'no native'} bf16)"
     for row, run in finished.values():
         rows.setdefault(row, []).append(run_summary(run, args.val_data))
+        if args.records:
+            records.append(run_record(run, rows[row][-1], machine))
     print(tables(rows))
+    if args.records:
+        merge_records(args.records, records)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2) + "\n")
 

@@ -73,3 +73,29 @@ def test_cached_evaluation_is_used_only_for_the_same_weights_and_split(tmp_path)
     assert mod.cached_summary(run, other_val) is None  # another validation split
     (run / "last.pt").write_bytes(b"other weights")  # a resumed run: the weights changed
     assert mod.cached_summary(run, val) is None
+
+
+def test_records_name_the_variant_and_merge_by_run_step_and_machine(tmp_path):
+    import pytest
+
+    pytest.importorskip("torch", reason="the variant is read through ModelConfig (the train extra)")
+    from gaussianbev.config import get_preset
+
+    mod = _script()
+    run = _run(tmp_path / "runs", "ground-seed1", [10.0])
+    cfg = get_preset("tiny").with_(depth_init="ground", head_hidden=64)
+    (run / "config.json").write_text(json.dumps({"model": cfg.to_dict()}))
+    summary = {"step": 500, "lift": "gaussian", "sec_per_step": 1.23456, "iou": {0: {"vehicle": 10.0},
+                                                                                2: {"vehicle": 11.0}}}
+    rec = mod.run_record(run, summary, "cpu A")
+    assert rec["variant"] == {"depth_init": "ground", "head_hidden": 64}  # only what differs from the preset
+    assert (rec["row"], rec["seed"], rec["steps"], rec["sec_per_step"]) == ("ground", 1, 500, 1.235)
+    out = tmp_path / "ablation.json"
+    out.write_text(json.dumps([{"run": "projection-seed0", "steps": 4000, "machine": "cpu B"}]))
+    mod.merge_records(out, [rec])
+    mod.merge_records(out, [{**rec, "iou_all": {"vehicle": 12.0}}])  # the same run, step and machine: replaced
+    mod.merge_records(out, [{**rec, "steps": 1000}])  # a later step: a record of its own
+    got = json.loads(out.read_text())
+    assert [(r["run"], r["steps"]) for r in got] == [("projection-seed0", 4000), ("ground-seed1", 500),
+                                                    ("ground-seed1", 1000)]
+    assert got[1]["iou_all"] == {"vehicle": 12.0}
