@@ -112,9 +112,10 @@ def test_metre_labels_are_symmetric_and_outlined():
 
     scale = bev_scale(SHIPPED)
     h, w = SHIPPED.height * scale, SHIPPED.width * scale
-    texts = [t for t, _ in grid_label_positions(SHIPPED, scale, 10.0, (h, w))]
-    lateral = [t for t in texts if t.endswith((" L", " R")) or t == "0"]
-    assert lateral == ["20 m L", "10 m L", "0", "10 m R", "20 m R"]
+    labels = grid_label_positions(SHIPPED, scale, 10.0, (h, w))
+    texts = [t for t, _ in labels]
+    lateral = [t for t, _ in sorted(labels, key=lambda lo: lo[1][0]) if t.endswith((" L", " R")) or t == "0"]
+    assert lateral == ["20 m L", "10 m L", "0", "10 m R", "20 m R"]  # left to right
     forward = [t for t in texts if t.endswith(" m") and t[0] in "+-0"]
     assert {"+10 m", "0 m", "-10 m", "-20 m"} <= set(forward)
     # over a lane boundary everywhere, the labels still have dark pixels around the light text
