@@ -249,6 +249,7 @@ def export_model(model, cfg: ModelConfig, out_dir: str | os.PathLike, opset: int
             bev_grid=cfg.bev,
             embed_dim=cfg.embed_dim,
             feature_hw=tuple(cfg.feature_hw),
+            gaussians_per_pixel=cfg.gaussians_per_pixel,
             rasterizer=rasterizer_constants(),
             opset=opset,
             versions=_versions(),

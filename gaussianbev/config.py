@@ -58,6 +58,11 @@ class ModelConfig:
     # scale_pixel_range, of the feature pixel's footprint at its depth, z * stride / f_n (pixelSplat's scales).
     scale_mode: str = "free"
     scale_pixel_range: tuple[float, ...] = (0.25, 4.0)
+    # K gaussians per feature pixel along its ray (pixelSplat lifts 3 per pixel), each with its own disparity,
+    # offset, rotation, scale and opacity, sharing the pixel's feature; they start spread along the ray by
+    # factors exp(depth_spread * (k - (K - 1) / 2)) of the single start depth. 1 = the paper's one per pixel.
+    gaussians_per_pixel: int = 1
+    depth_spread: float = 0.5
     # View transform: "gaussian" (GaussianBeV) or "projection" (Simple-BEV's bilinear projection lift,
     # projection_lift.py: a baseline for training and torch evaluation; no depth head, no export).
     lift: str = "gaussian"
@@ -74,6 +79,8 @@ class ModelConfig:
             raise ValueError(f"unknown depth_init '{self.depth_init}' (choose from {', '.join(DEPTH_INITS)})")
         if self.scale_mode not in SCALE_MODES:
             raise ValueError(f"unknown scale_mode '{self.scale_mode}' (choose from {', '.join(SCALE_MODES)})")
+        if self.gaussians_per_pixel < 1:
+            raise ValueError(f"gaussians_per_pixel must be at least 1, got {self.gaussians_per_pixel}")
         if len(self.scale_pixel_range) != 2 or not 0 < self.scale_pixel_range[0] < self.scale_pixel_range[1]:
             raise ValueError(f"scale_pixel_range must be (low, high) with 0 < low < high, got {self.scale_pixel_range}")
 

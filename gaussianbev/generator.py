@@ -29,7 +29,7 @@ FEATURE_STRIDE = 8  # input pixels per feature pixel (backbone stride-8 output, 
 
 
 class Gaussians(NamedTuple):
-    """M = N * H_F * W_F gaussians in (camera, row, column) order, ego frame."""
+    """M = N * K * H_F * W_F gaussians in (camera, k, row, column) order, ego frame (K gaussians per pixel)."""
 
     positions: torch.Tensor  # (M, 3) metres
     scales: torch.Tensor  # (M, 3) metres, along the gaussian's own axes
@@ -138,6 +138,19 @@ def decode_gaussians(
     return g, z
 
 
+def per_gaussian(t: torch.Tensor | None, kk: int) -> torch.Tensor | None:
+    """(N, K*c, H, W) head output -> (N*K, c, H, W): gaussian k of every pixel as a camera of its own."""
+    if t is None:
+        return None
+    n, kc, h, w = t.shape
+    return t.reshape(n * kk, kc // kk, h, w)
+
+
+def repeat_cameras(t: torch.Tensor, kk: int) -> torch.Tensor:
+    """(N, ...) -> (N*K, ...), each camera's row repeated K times in a row (export-friendly, no repeat_interleave)."""
+    return t.unsqueeze(1).expand(t.shape[0], kk, *t.shape[1:]).reshape(t.shape[0] * kk, *t.shape[1:])
+
+
 def _conv_bn_relu(cin: int, cout: int) -> list[nn.Module]:
     return [nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
 
@@ -171,14 +184,18 @@ class GaussianGenerator(nn.Module):
         self.neck = SimpleBevNeck(self.backbone.channels_s8, self.backbone.channels_s16, cfg.neck_hidden,
                                   cfg.neck_channels)
         c_f, hid = cfg.neck_channels, cfg.head_hidden
+        self.k_per_pixel = kk = int(cfg.gaussians_per_pixel)
+        # K > 1: the k-th gaussian of a pixel starts exp(depth_spread * (k - (K-1)/2)) times as deep (eq. 1's
+        # logit(d) = log(f_n / (f z)), so a shift of -s in the logit scales z by e^s)
+        spread = tuple(-cfg.depth_spread * (j - (kk - 1) / 2) for j in range(kk))
         # Initial state: d = 0.5 (z = f_n / f, ~10 m for the presets' ref_focal), opacity 0.5,
         # scales ~ scale_init, identity allocentric rotation, ~zero offset (small output weights).
         # depth_init "ground": small output weights, so the start is the flat-world depth itself
-        self.disparity_head = GaussianHead(c_f, hid, 1, bias=(0.0,),
+        self.disparity_head = GaussianHead(c_f, hid, kk, bias=spread,
                                            weight_gain=0.1 if cfg.depth_init == "ground" else 1.0)
-        self.offset_head = GaussianHead(c_f, hid, 3, bias=(0.0,) * 3, weight_gain=0.1) if cfg.offset_head else None
+        self.offset_head = GaussianHead(c_f, hid, 3 * kk, bias=(0.0,) * 3 * kk, weight_gain=0.1) if cfg.offset_head else None
         self.rotation_head = (
-            GaussianHead(c_f, hid, 4, bias=(1.0, 0.0, 0.0, 0.0), weight_gain=0.1) if cfg.rotation_head else None
+            GaussianHead(c_f, hid, 4 * kk, bias=(1.0, 0.0, 0.0, 0.0) * kk, weight_gain=0.1) if cfg.rotation_head else None
         )
         if cfg.scale_mode == "pixel":  # start at one pixel footprint: lo + (hi - lo) sigmoid(b) = 1
             lo, hi = self.scale_range
@@ -186,8 +203,8 @@ class GaussianGenerator(nn.Module):
             scale_bias = math.log(p / (1 - p))
         else:
             scale_bias = cfg.scale_init
-        self.scale_head = GaussianHead(c_f, hid, 3, bias=(scale_bias,) * 3, weight_gain=0.1)
-        self.opacity_head = GaussianHead(c_f, hid, 1, bias=(0.0,))
+        self.scale_head = GaussianHead(c_f, hid, 3 * kk, bias=(scale_bias,) * 3 * kk, weight_gain=0.1)
+        self.opacity_head = GaussianHead(c_f, hid, kk, bias=(0.0,) * kk)
         self.embedding_head = GaussianHead(c_f, hid, cfg.embed_dim)
 
     def image_features(self, images: torch.Tensor) -> torch.Tensor:
@@ -202,6 +219,10 @@ class GaussianGenerator(nn.Module):
         # The decoding (eqs. 1-6) stays float32 under mixed-precision training (see precision.py).
         ctx, (disp, offset, rot, scale, opac, emb, k, cam2ego) = float32_region(*heads)
         with ctx:
+            kk, n = self.k_per_pixel, disp.shape[0]
+            if kk > 1:  # K gaussians per pixel: decode them as K copies of each camera, (camera, k) order
+                disp, offset, rot, scale, opac = (per_gaussian(t, kk) for t in (disp, offset, rot, scale, opac))
+                emb, k, cam2ego = (repeat_cameras(t, kk) for t in (emb, k, cam2ego))
             if self.depth_init == "ground":  # the head corrects the flat-world depth (ModelConfig.depth_init)
                 z0 = ground_depth(k, cam2ego, disp.shape[-2], disp.shape[-1], self.ground_depth_max)
                 disp = disp + disparity_logit(z0, k, self.ref_focal)[:, None]
@@ -210,7 +231,7 @@ class GaussianGenerator(nn.Module):
                 scale = lo + (hi - lo) * torch.sigmoid(scale)
             else:
                 scale = scale.abs()
-            return decode_gaussians(
+            gaussians, z = decode_gaussians(
                 disparity=torch.sigmoid(disp),
                 offset=offset,
                 allo_rotation=F.normalize(rot, dim=1) if rot is not None else None,
@@ -223,6 +244,10 @@ class GaussianGenerator(nn.Module):
                 disparity_eps=self.disparity_eps,
                 pixel_scale=self.scale_mode == "pixel",
             )
+            if kk > 1:  # the pixel's depth (eq. 8's prediction): the opacity-weighted geometric mean of its K
+                w = gaussians.opacities.reshape(n, kk, *z.shape[-2:])
+                z = torch.exp((w * torch.log(z.reshape(w.shape))).sum(1) / w.sum(1))
+            return gaussians, z
 
 
 class GeneratorExport(nn.Module):

@@ -134,6 +134,7 @@ class Manifest:
     precision: dict = field(default_factory=dict)
     quantization: dict = field(default_factory=dict)  # method, calibration set, validation IoU (gbev quantize)
     format: str = MANIFEST_FORMAT
+    gaussians_per_pixel: int = 1  # K gaussians per feature pixel (ModelConfig.gaussians_per_pixel)
 
     def unusable(self) -> str | None:
         """Why parsed values cannot describe a model (NaN, non-positive sizes, wrong lengths), or None."""
@@ -144,7 +145,8 @@ class Manifest:
         if not all(math.isfinite(v) for v in values):
             return "input mean/std/crop and rasterizer constants must be finite numbers"
         sizes = {"input.height": inp.height, "input.width": inp.width, "embed_dim": self.embed_dim,
-                 "feature_hw[0]": self.feature_hw[0], "feature_hw[1]": self.feature_hw[1]}
+                 "feature_hw[0]": self.feature_hw[0], "feature_hw[1]": self.feature_hw[1],
+                 "gaussians_per_pixel": self.gaussians_per_pixel}
         for name, v in sizes.items():
             if v < 1:
                 return f"{name} must be a positive integer, got {v}"
@@ -161,7 +163,7 @@ class Manifest:
 
     @property
     def num_gaussians_per_camera(self) -> int:
-        return self.feature_hw[0] * self.feature_hw[1]
+        return self.feature_hw[0] * self.feature_hw[1] * self.gaussians_per_pixel
 
     def to_dict(self) -> dict:
         return {
@@ -172,6 +174,7 @@ class Manifest:
             "embed_dim": self.embed_dim,
             "feature_hw": list(self.feature_hw),
             "num_gaussians_per_camera": self.num_gaussians_per_camera,
+            **({"gaussians_per_pixel": self.gaussians_per_pixel} if self.gaussians_per_pixel != 1 else {}),
             "rasterizer": self.rasterizer,
             "opset": self.opset,
             "graphs": self.graphs,
@@ -219,6 +222,7 @@ class Manifest:
                 model_card=dict(d.get("model_card", {})),
                 precision={str(k): str(v) for k, v in dict(d.get("precision", {})).items()},
                 quantization=dict(d.get("quantization", {})),
+                gaussians_per_pixel=int(d.get("gaussians_per_pixel", 1)),
             )
         except (KeyError, TypeError, ValueError, IndexError, OverflowError, AttributeError) as e:
             text = (str(e).splitlines() or [""])[0][:200]
@@ -227,7 +231,8 @@ class Manifest:
         if bad:
             raise ModelDirError(f"{path}: {bad}")
         if m.num_gaussians_per_camera != d["num_gaussians_per_camera"]:
-            raise ModelDirError(f"{path}: num_gaussians_per_camera does not match feature_hw {list(m.feature_hw)}")
+            raise ModelDirError(f"{path}: num_gaussians_per_camera does not match feature_hw {list(m.feature_hw)}"
+                                + (f" x gaussians_per_pixel {m.gaussians_per_pixel}" if m.gaussians_per_pixel != 1 else ""))
         if m.classes != CLASSES:
             raise ModelDirError(f"{path}: classes {list(m.classes)} differ from this runtime's {list(CLASSES)}")
         ours = rasterizer_constants()

@@ -274,7 +274,7 @@ def test_gradients_reach_every_head_and_the_backbone():
         assert sum(gr.abs().sum().item() for gr in grads) > 0, name
 
 
-@pytest.mark.parametrize("levers", [{}, {"depth_init": "ground", "scale_mode": "pixel"}])
+@pytest.mark.parametrize("levers", [{}, {"depth_init": "ground", "scale_mode": "pixel", "gaussians_per_pixel": 3}])
 def test_generator_exports_to_onnx_with_runtime_parity(tmp_path, levers):
     ort = pytest.importorskip("onnxruntime")
     torch.manual_seed(0)
@@ -378,3 +378,47 @@ def test_lever_settings_round_trip_and_bad_values_are_refused():
                        ({"scale_pixel_range": (2.0, 1.0)}, "scale_pixel_range")):
         with pytest.raises(ValueError, match=match):
             cfg.with_(**bad)
+
+
+@pytest.mark.parametrize("depth_init", ["constant", "ground"])
+def test_k_gaussians_per_pixel_lie_on_the_pixel_ray_spread_in_depth(depth_init):
+    torch.manual_seed(0)
+    kk = 3
+    cfg = get_preset("tiny").with_(offset_head=False, depth_init=depth_init, gaussians_per_pixel=kk, depth_spread=0.4)
+    gen = GaussianGenerator(cfg).eval()
+    _zero_output(gen.disparity_head)
+    with torch.no_grad():  # the spread alone: the start biases of the K disparities
+        gen.disparity_head[-1].bias.copy_(torch.tensor([0.4, 0.0, -0.4]))
+        _zero_output(gen.opacity_head)  # equal opacities: the pixel's depth is the plain geometric mean
+    n, h, w = 2, 32, 48
+    k, t = small_rig(n, h, w)
+    with torch.no_grad():
+        g, z = gen(torch.randn(n, 3, h, w), k, t)
+    hf, wf = h // 8, w // 8
+    assert [tuple(x.shape) for x in g] == [(n * kk * hf * wf, 3), (n * kk * hf * wf, 3), (n * kk * hf * wf, 4),
+                                           (n * kk * hf * wf, 1), (n * kk * hf * wf, cfg.embed_dim)]
+    assert z.shape == (n, hf, wf)
+    pos = g.positions.reshape(n, kk, hf * wf, 3)
+    feats = g.features.reshape(n, kk, hf * wf, -1)
+    depths = []
+    for cam in range(n):
+        for j in range(kk):  # (camera, k, row, column) order: every one of the K reprojects onto its own pixel
+            uv, d = geo.project_points(k[cam].double().numpy(), geo.invert_pose(t[cam].double().numpy()),
+                                       pos[cam, j].double().numpy())
+            rows, cols = np.meshgrid(np.arange(hf), np.arange(wf), indexing="ij")
+            np.testing.assert_allclose(uv, np.c_[8 * cols.ravel() + 4, 8 * rows.ravel() + 4], atol=1e-3)
+            depths.append(d)
+        torch.testing.assert_close(feats[cam, 1], feats[cam, 0])  # the pixel's one feature, shared
+    depths = np.asarray(depths).reshape(n, kk, -1)
+    # logit shifts of +0.4, 0, -0.4 scale the start depth by e^-0.4, 1, e^0.4 (where no clamp binds)
+    np.testing.assert_allclose(depths[:, 0] / depths[:, 1], np.exp(-0.4), rtol=1e-4)
+    np.testing.assert_allclose(depths[:, 2] / depths[:, 1], np.exp(0.4), rtol=1e-4)
+    np.testing.assert_allclose(z.reshape(n, -1).numpy(), depths[:, 1], rtol=1e-4)  # geometric mean = the middle
+
+
+def test_k_gaussians_start_spread_by_depth_spread():
+    cfg = get_preset("tiny").with_(gaussians_per_pixel=3, depth_spread=0.5)
+    bias = GaussianGenerator(cfg).disparity_head[-1].bias.detach()
+    torch.testing.assert_close(bias, torch.tensor([0.5, 0.0, -0.5]))
+    with pytest.raises(ValueError, match="gaussians_per_pixel"):
+        cfg.with_(gaussians_per_pixel=0)

@@ -94,8 +94,8 @@ def test_valid_mask_ignores_only_low_visibility_objects():
 
 
 def test_a_model_with_the_lift_levers_runs_in_the_runtime_as_in_torch(scene, tmp_path, tiny_config, random_model):
-    """depth_init=ground and scale_mode=pixel live in the exported generator (calibration is an input): the
-    torch-free runtime gives torch's IoU counts and the manifest records the lift's settings."""
+    """depth_init=ground, scale_mode=pixel and K gaussians per pixel live in the exported generator (calibration
+    is an input): the torch-free runtime gives torch's IoU counts and the manifest records the lift's settings."""
     pytest.importorskip("onnx", reason="exporting needs the train extra")
     from gaussianbev.checkpoint import save_checkpoint
     from gaussianbev.evaluate import evaluate_checkpoint
@@ -104,12 +104,14 @@ def test_a_model_with_the_lift_levers_runs_in_the_runtime_as_in_torch(scene, tmp
     from gaussianbev.runtime.manifest import read_manifest
     from gaussianbev.runtime.pipeline import Pipeline
 
-    cfg = tiny_config().with_(depth_init="ground", scale_mode="pixel")
+    cfg = tiny_config().with_(depth_init="ground", scale_mode="pixel", gaussians_per_pixel=2)
     ckpt = tmp_path / "levers.pt"
     save_checkpoint(ckpt, random_model(cfg).state_dict(), cfg, step=3)
     model_dir = export_checkpoint(ckpt).out_dir
-    config = read_manifest(model_dir).config
-    assert (config["depth_init"], config["scale_mode"]) == ("ground", "pixel")
+    manifest = read_manifest(model_dir)
+    assert (manifest.config["depth_init"], manifest.config["scale_mode"]) == ("ground", "pixel")
+    h, w = cfg.feature_hw
+    assert (manifest.gaussians_per_pixel, manifest.num_gaussians_per_camera) == (2, 2 * h * w)
     torch_res = evaluate_checkpoint(ckpt, scene, device="cpu")
     rt_res = evaluate_pipeline(Pipeline(model_dir, splat="numpy"), scene)
     for name, c in torch_res["counts"].items():
