@@ -114,6 +114,8 @@ def train(
     scale_mode: Annotated[str | None, typer.Option("--scale-mode",
         help="Gaussian lift: free (|head| in metres, the paper's) or pixel (a bounded multiple of the pixel's "
              "footprint at its depth).")] = None,
+    gaussians_per_pixel: Annotated[int | None, typer.Option("--gaussians-per-pixel", min=1,
+        help="Gaussian lift: K gaussians per feature pixel along its ray (1 = the paper's).")] = None,
     head_hidden: Annotated[int | None, typer.Option("--head-hidden", min=1,
         help="Width of the gaussian heads (default: the preset's).")] = None,
     lambda_depth: Annotated[float | None, typer.Option("--lambda-depth",
@@ -165,7 +167,8 @@ def train(
                        ("rotation_head", rotation_head), ("offset_head", offset_head),
                        ("depth_supervision", depth_supervision), ("early_supervision", early_supervision),
                        ("lambda_depth", lambda_depth), ("lift", lift), ("depth_init", depth_init),
-                       ("scale_mode", scale_mode), ("head_hidden", head_hidden)):
+                       ("scale_mode", scale_mode), ("head_hidden", head_hidden),
+                       ("gaussians_per_pixel", gaussians_per_pixel)):
         if value is not None:
             over[key] = value
     if pos_weight is not None:

@@ -227,3 +227,25 @@ def test_run_steps_yield_one_record_per_step_and_resume_keeps_the_how(toy, tmp_p
         assert run.opts.adamw == "foreach" and run.opts.layout == saved["layout"]
         first = next(run.steps())  # a drain may stop early: nothing is written for the steps not taken
         assert first.step == 4
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--depth-init", "lidar"], "--depth-init must be one of constant, ground"),
+    (["--scale-mode", "huge"], "--scale-mode must be one of free, pixel"),
+])
+def test_lift_lever_flags_refuse_unknown_values_in_one_line(tmp_path, args, match):
+    res = CliRunner().invoke(app, ["train", "--data", str(tmp_path), "--out", str(tmp_path / "run"), *args])
+    assert isinstance(res.exception, UserError) and match in str(res.exception)
+    assert not (tmp_path / "run").exists()
+
+
+def test_lift_lever_flags_reach_the_run_config(toy, tmp_path):
+    run = tmp_path / "run"
+    res = CliRunner().invoke(app, ["train", "--data", str(toy[0]), "--out", str(run), "--steps", "1", "--batch-size", "1",
+                                   "--input-size", "32x64", "--bev-range", "6", "--depth-init", "ground",
+                                   "--scale-mode", "pixel", "--gaussians-per-pixel", "2", "--head-hidden", "8",
+                                   "--no-progress", "--threads", "1"])
+    assert res.exit_code == 0, res.output
+    model = json.loads((run / "config.json").read_text())["model"]
+    assert (model["depth_init"], model["scale_mode"], model["gaussians_per_pixel"], model["head_hidden"]) == (
+        "ground", "pixel", 2, 8)
