@@ -16,12 +16,35 @@ WORK="${WORK:-build/default_model}"
 PRECISION="${PRECISION:-auto}"
 STEPS1="${STEPS1:-4000}"
 STEPS2="${STEPS2:-6000}"
+# Resumable, stage by stage: a stage whose metrics.jsonl ends at its schedule's last step is kept, one stopped
+# part-way (a session ended, or STOP_AFTER=N stopped it at step N) resumes from its last.pt bit for bit, and the
+# next stage starts only when the one before has finished. To continue a build, run the same command again;
+# to start over, remove $WORK.
+STOP_AFTER="${STOP_AFTER:-}"
 mkdir -p "$WORK"
-gbev synth --out "$WORK/train" --frames 800 --seed 1 --workers 2 --overwrite
-gbev synth --out "$WORK/val" --frames 60 --seed 1000 --workers 2 --overwrite
-COMMON=(--data "$WORK/train" --val-data "$WORK/val" --preset tiny --overwrite --batch-size 2 --threads 2
+[ -f "$WORK/train/calib.json" ] || gbev synth --out "$WORK/train" --frames 800 --seed 1 --workers 2 --overwrite
+[ -f "$WORK/val/calib.json" ] || gbev synth --out "$WORK/val" --frames 60 --seed 1000 --workers 2 --overwrite
+COMMON=(--data "$WORK/train" --val-data "$WORK/val" --preset tiny --batch-size 2 --threads 2
   --workers 1 --seed 0 --val-every 500 --log-every 20 --precision "$PRECISION")
-gbev train "${COMMON[@]}" --out "$WORK/run" --steps "$STEPS1" --lr 1e-3
-gbev train "${COMMON[@]}" --out "$WORK/run2" --steps "$STEPS2" --lr 5e-4 --init "$WORK/run/last.pt" \
-  --pos-weight 2.13,30,2.13,2.13
+finished() {  # metrics.jsonl ends with a "final" line at the schedule's last step (not a --stop-after stop)
+  [ -f "$1/metrics.jsonl" ] && python - "$1/metrics.jsonl" <<'PY'
+import json, sys
+finals = [json.loads(line)["final"] for line in open(sys.argv[1]) if '"final"' in line]
+sys.exit(0 if finals and finals[-1]["step"] >= finals[-1]["total_steps"] else 1)
+PY
+}
+stage() {  # stage OUT ARGS...: train OUT to the end of its schedule, resuming where it stopped
+  local out="$1"; shift
+  if finished "$out"; then echo "$out: finished, kept"; return 0; fi
+  local start=--overwrite stop=()
+  [ -f "$out/last.pt" ] && start=--resume
+  [ -n "$STOP_AFTER" ] && stop=(--stop-after "$STOP_AFTER")
+  gbev train "${COMMON[@]}" --out "$out" "$start" "${stop[@]}" "$@"
+  if ! finished "$out"; then
+    echo "$out: stopped before the end of its schedule; run this script again to continue" >&2
+    exit 0
+  fi
+}
+stage "$WORK/run" --steps "$STEPS1" --lr 1e-3
+stage "$WORK/run2" --steps "$STEPS2" --lr 5e-4 --init "$WORK/run/last.pt" --pos-weight 2.13,30,2.13,2.13
 python scripts/ship_default_model.py --run "$WORK/run" --run "$WORK/run2" --train-data "$WORK/train" --val-data "$WORK/val"
