@@ -3,7 +3,7 @@ cell and footprint size by ring of distance from the ego car, at initialisation 
 docs/ablation.md ("Levers") quotes it: the cold start and the thin far field of issue 26 in numbers.
 
     python scripts/lift_coverage.py --data VAL [--frames 10] [--ckpt CKPT | --preset tiny
-        [--depth-init ground] [--scale-mode pixel] [--seed 0]]
+        [--depth-init ground] [--scale-mode pixel] [--gaussians-per-pixel K] [--seed 0]]
 
 A cell "receives mass" when the opacity the gaussians composite onto it, 1 - T (the BeV map of unit
 features), exceeds --mass. Footprints are the 1-sigma semi-axes of each gaussian's BeV ellipse (the
@@ -33,7 +33,8 @@ def _model(args):
     from gaussianbev.model import build_model
 
     torch.manual_seed(args.seed)
-    over = {k: v for k, v in (("depth_init", args.depth_init), ("scale_mode", args.scale_mode)) if v}
+    over = {k: v for k, v in (("depth_init", args.depth_init), ("scale_mode", args.scale_mode),
+                              ("gaussians_per_pixel", args.gaussians_per_pixel)) if v}
     cfg = get_preset(args.preset).with_(**over)
     return build_model(cfg).eval(), cfg
 
@@ -92,6 +93,7 @@ def main() -> None:
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--depth-init", default=None)
     ap.add_argument("--scale-mode", default=None)
+    ap.add_argument("--gaussians-per-pixel", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--mass", type=float, default=0.05, help="1 - T above which a cell receives mass")
     ap.add_argument("--threads", type=int, default=1)
