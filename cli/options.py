@@ -62,7 +62,7 @@ def rewrite_aliases(verb: str, args: list[str], note) -> list[str]:
         if a == "--":
             out.extend(args[i:])
             break
-        name, eq, value = a.partition("=")
+        name, eq, value = str(a).partition("=")  # CliRunner callers may pass paths and numbers
         if name in table:
             if name not in noted:
                 note(name, table[name])

@@ -25,7 +25,7 @@ def quantize(
                                                     "like those the model will see.")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Required (except with --list-groups): the "
                                              "quantized model directory to write.")] = None,
-    frames: Annotated[int, typer.Option("--frames", "-n", min=1, help="Calibration frames, spread over "
+    frames: Annotated[int, typer.Option("--frames", "-n", help="Calibration frames, spread over "
                                         "--calib-data.")] = 16,
     graphs: Annotated[str, typer.Option("--graphs", help="Graphs to quantize: generator, head or "
                                         "generator,head.")] = "generator,head",

@@ -202,8 +202,12 @@ def test_root_of_scene_dirs_frames_select_within_each_scene_and_bad_frames(scene
 
 def test_ray_flags_without_ray_and_ray_not_installed(scene, model_dir, tmp_path, run_cli, monkeypatch):
     base = ["infer", "--scene-dir", scene, "--out", tmp_path / "out", "--model", model_dir]
-    code, _, err = run_cli(base + ["--workers", "2"])
-    assert code == 2 and "--workers needs --ray" in err
+    code, _, err = run_cli(base + ["--ray-workers", "2"])
+    assert code == 2 and "--ray-workers needs --ray" in err
+    code, _, err = run_cli(base + ["--workers", "2"])  # the old spelling: one deprecation line, the same error
+    assert code == 2 and err.splitlines() == [
+        "deprecated: --workers is now --ray-workers (the old spelling goes in a later release)",
+        "error: --ray-workers needs --ray"]
     code, _, err = run_cli(base + ["--ray", "--threads", "2"])
     assert code == 2 and "with --ray give --threads-per-worker" in err
     import sys

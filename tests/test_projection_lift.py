@@ -182,10 +182,10 @@ def projection_run(tmp_path_factory):
 def test_gbev_train_lift_projection_writes_a_projection_checkpoint(projection_run):
     from gaussianbev.checkpoint import load_checkpoint, load_model
 
-    cfg, _, rest = load_checkpoint(projection_run / "best.pt")
+    cfg, _, rest = load_checkpoint(projection_run / "last.pt")
     assert cfg.lift == "projection" and rest["step"] == 2
-    assert isinstance(load_model(projection_run / "best.pt").model, ProjectionBeV)
-    res = CliRunner().invoke(app, ["eval", "--ckpt", projection_run / "best.pt", "--data",
+    assert isinstance(load_model(projection_run / "last.pt").model, ProjectionBeV)
+    res = CliRunner().invoke(app, ["eval", "--ckpt", projection_run / "last.pt", "--data",
                                    projection_run.parent / "train"])
     assert res.exit_code == 0 and "IoU" in res.output, res.output  # torch evaluation works as for GaussianBeV
 
@@ -199,9 +199,9 @@ def test_gbev_train_rejects_an_unknown_lift(run_cli, tmp_path):
 def test_gbev_export_refuses_a_projection_checkpoint(run_cli, projection_run, tmp_path):
     for mod in ("onnx", "onnxscript", "onnxruntime"):
         pytest.importorskip(mod, reason="gbev export needs the train extra")
-    code, _, err = run_cli(["export", "--ckpt", projection_run / "best.pt", "--out", tmp_path / "m"])
+    code, _, err = run_cli(["export", "--ckpt", projection_run / "last.pt", "--out", tmp_path / "m"])
     assert code != 0 and "Traceback" not in err
-    assert len(err.strip().splitlines()) == 1 and "projection-lift models" in err and "best.pt" in err
+    assert len(err.strip().splitlines()) == 1 and "projection-lift models" in err and "last.pt" in err
     assert not (tmp_path / "m").exists()
 
 
