@@ -49,13 +49,7 @@ flags() {
     *) echo "unknown row '$1'" >&2; exit 2 ;;
   esac
 }
-finished() {  # metrics.jsonl ends with a "final" line at the schedule's last step (not a --stop-after stop)
-  [ -f "$1/metrics.jsonl" ] && python - "$1/metrics.jsonl" <<'PY'
-import json, sys
-finals = [json.loads(line)["final"] for line in open(sys.argv[1]) if '"final"' in line]
-sys.exit(0 if finals and finals[-1]["step"] >= finals[-1]["total_steps"] else 1)
-PY
-}
+finished() { python scripts/run_finished.py "$1"; }  # at the end of its schedule (not a --stop-after stop)
 for seed in $SEEDS; do
   for row in $ROWS; do
     out="$WORK/runs/$row-seed$seed"

@@ -26,13 +26,7 @@ mkdir -p "$WORK"
 [ -f "$WORK/val/calib.json" ] || gbev synth --out "$WORK/val" --frames 60 --seed 1000 --workers 2 --overwrite
 COMMON=(--data "$WORK/train" --val-data "$WORK/val" --preset tiny --batch-size 2 --threads 2
   --workers 1 --seed 0 --val-every 500 --log-every 20 --precision "$PRECISION")
-finished() {  # metrics.jsonl ends with a "final" line at the schedule's last step (not a --stop-after stop)
-  [ -f "$1/metrics.jsonl" ] && python - "$1/metrics.jsonl" <<'PY'
-import json, sys
-finals = [json.loads(line)["final"] for line in open(sys.argv[1]) if '"final"' in line]
-sys.exit(0 if finals and finals[-1]["step"] >= finals[-1]["total_steps"] else 1)
-PY
-}
+finished() { python scripts/run_finished.py "$1"; }  # at the end of its schedule (not a --stop-after stop)
 stage() {  # stage OUT ARGS...: train OUT to the end of its schedule, resuming where it stopped
   local out="$1"; shift
   if finished "$out"; then echo "$out: finished, kept"; return 0; fi

@@ -99,3 +99,19 @@ def test_records_name_the_variant_and_merge_by_run_step_and_machine(tmp_path):
     assert [(r["run"], r["steps"]) for r in got] == [("projection-seed0", 4000), ("ground-seed1", 500),
                                                     ("ground-seed1", 1000)]
     assert got[1]["iou_all"] == {"vehicle": 12.0}
+
+
+def test_a_run_is_finished_only_at_its_schedules_last_step(tmp_path):
+    """The build scripts skip finished runs: a --stop-after stop writes a "final" line too, at an earlier step."""
+    script = REPO / "scripts" / "run_finished.py"
+
+    def code(lines):
+        run = tmp_path / f"run{len(list(tmp_path.iterdir()))}"
+        run.mkdir()
+        if lines is not None:
+            (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+        return subprocess.run([sys.executable, str(script), str(run)]).returncode
+
+    assert code(None) == 1  # no log yet
+    assert code([{"step": 20}, {"final": {"step": 1500, "total_steps": 4000}}]) == 1  # stopped: resume it
+    assert code([{"final": {"step": 1500, "total_steps": 4000}}, {"final": {"step": 4000, "total_steps": 4000}}]) == 0
