@@ -15,6 +15,7 @@ from typing import Annotated
 import typer
 
 from gaussianbev.runtime.errors import UserError, install_hint
+from gaussianbev.runtime.metrics import check_threshold
 from gaussianbev.runtime.text import plural
 
 from .options import PRECISION_DEFAULT, SPLAT_DEFAULT, Model, NuscenesVersion, Precision, Splat, Threads
@@ -88,8 +89,7 @@ def eval_(
         import torch  # noqa: F401
     except ImportError:
         raise UserError(TORCH_MISSING) from None
-    if not 0.0 < threshold < 1.0:
-        raise UserError(f"--threshold must be in (0, 1), got {threshold}")
+    check_threshold(threshold)  # a ParameterError the CLI renders with --threshold
     if batch_size < 1:
         raise UserError(f"--batch-size must be at least 1, got {batch_size}")
     from contextlib import contextmanager

@@ -43,7 +43,7 @@ ALIASES: dict[str, dict[str, str]] = {
 PARAM_FLAGS: dict[str, dict[str, str]] = {
     "export": {"force": "--overwrite"},
     "quantize": {"force": "--overwrite"},
-    "infer": {"frames": "--frame-range", "workers": "--ray-workers"},
+    "infer": {"frames": "--frame-range", "frame_range": "--frame-range", "workers": "--ray-workers"},
 }
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields, replace
 
 from .runtime.bev_grid import CLASSES, BevGrid
+from .runtime.feature_grid import feature_size
 
 LIFTS = ("gaussian", "projection")  # ModelConfig.lift
 DEPTH_INITS = ("constant", "ground")  # ModelConfig.depth_init
@@ -86,7 +87,7 @@ class ModelConfig:
 
     @property
     def feature_hw(self) -> tuple[int, int]:
-        return self.input_h // 8, self.input_w // 8
+        return feature_size(self.input_h), feature_size(self.input_w)
 
     def to_dict(self) -> dict:
         d = asdict(self)

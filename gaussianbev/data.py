@@ -21,6 +21,7 @@ import numpy as np
 
 from .runtime.bev_grid import BevGrid
 from .runtime.errors import UserError
+from .runtime.feature_grid import FEATURE_STRIDE, feature_cells, feature_centres, feature_size
 from .runtime.frames import FrameSource, SceneFrames
 from .runtime.gt_utils import (
     check_grid_compatible,
@@ -99,8 +100,7 @@ def feature_rays(plan: ResizeCrop, flip: bool, feature_hw: tuple[int, int], stri
     """Source-image coordinates (u (W_F,), v (H_F,)) of the ray each feature pixel sees: the input pixel
     centre (stride c + stride/2, stride r + stride/2) mapped back through the flip and the resize/crop."""
     hf, wf = feature_hw
-    u_in = stride * np.arange(wf) + stride / 2.0
-    v_in = stride * np.arange(hf) + stride / 2.0
+    u_in, v_in = feature_centres(wf, stride), feature_centres(hf, stride)
     if flip:
         u_in = plan.out_w - u_in
     return (u_in + plan.crop_left) / plan.scale_x, (v_in + plan.crop_top) / plan.scale_y
@@ -158,7 +158,7 @@ def sample_depth(depth: np.ndarray, plan: ResizeCrop, flip: bool, feature_hw: tu
         v = (r_d + 0.5) / sy * plan.scale_y - plan.crop_top
         if flip:
             u = plan.out_w - u
-        fc, fr = np.floor(u / stride).astype(np.int64), np.floor(v / stride).astype(np.int64)
+        fc, fr = feature_cells(u, stride), feature_cells(v, stride)
         keep = (fc >= 0) & (fc < wf) & (fr >= 0) & (fr < hf) & np.isfinite(z)
         pooled = np.full(hf * wf, np.inf, dtype=np.float32)
         np.minimum.at(pooled, fr[keep] * wf + fc[keep], z[keep])
@@ -194,7 +194,7 @@ class SceneDataset:
     """
 
     def __init__(self, path: str | os.PathLike, input_hw: tuple[int, int], grid: BevGrid,
-                 augment: Augmentation | None = None, min_visibility: int = 0, seed: int = 0, stride: int = 8,
+                 augment: Augmentation | None = None, min_visibility: int = 0, seed: int = 0, stride: int = FEATURE_STRIDE,
                  nuscenes_version: str = "v1.0-trainval", nuscenes_split: str | None = None,
                  frame_cache: str | os.PathLike | None = None):
         self.input_hw = (int(input_hw[0]), int(input_hw[1]))
@@ -206,7 +206,7 @@ class SceneDataset:
         self.stride = int(stride)
         if self.input_hw[0] % stride or self.input_hw[1] % stride:
             raise UserError(f"input size {self.input_hw} is not a multiple of the feature stride {stride}")
-        self.feature_hw = (self.input_hw[0] // stride, self.input_hw[1] // stride)
+        self.feature_hw = (feature_size(self.input_hw[0], stride), feature_size(self.input_hw[1], stride))
         self.source = open_frames(path, grid, nuscenes_version, nuscenes_split)
         if len(self.source) == 0:
             raise UserError(f"{path}: no frames with ground truth (gt/<frame>.npz)")

@@ -40,7 +40,7 @@ def evaluate_model(model: torch.nn.Module, dataset: SceneDataset, batch_size: in
     try:
         for batch in loader:
             out = model(batch["images"].to(device), batch["intrinsics"].to(device), batch["cam2ego"].to(device))
-            acc.update(out["seg"].float().cpu().numpy(), batch["masks"].numpy(), batch["valid"].numpy() == 0, logits=True)
+            acc.update(out["seg"].float().cpu().numpy(), batch["masks"].numpy(), batch["valid"].numpy(), logits=True)
             if progress is not None:
                 progress(len(batch["index"]))
     finally:

@@ -24,8 +24,7 @@ from .config import ModelConfig
 from .neck import SimpleBevNeck
 from .precision import float32_region
 from .quaternion import matrix_to_quat, quat_from_z_to, quat_multiply, quat_normalize
-
-FEATURE_STRIDE = 8  # input pixels per feature pixel (backbone stride-8 output, Simple-BEV neck)
+from .runtime.feature_grid import FEATURE_STRIDE, feature_centres
 
 
 class Gaussians(NamedTuple):
@@ -58,8 +57,8 @@ def inverse_3x3(m: torch.Tensor) -> torch.Tensor:
 def pixel_rays(k: torch.Tensor, h_f: int, w_f: int, stride: int = FEATURE_STRIDE) -> torch.Tensor:
     """K^-1 [u, v, 1] (N, H_F, W_F, 3) at every feature pixel's centre in input-image coordinates."""
     dtype, device = k.dtype, k.device
-    v = torch.arange(h_f, dtype=dtype, device=device) * stride + stride / 2
-    u = torch.arange(w_f, dtype=dtype, device=device) * stride + stride / 2
+    v = torch.as_tensor(feature_centres(h_f, stride), dtype=dtype, device=device)
+    u = torch.as_tensor(feature_centres(w_f, stride), dtype=dtype, device=device)
     vv, uu = torch.meshgrid(v, u, indexing="ij")
     uv1 = torch.stack([uu, vv, torch.ones_like(uu)], dim=-1)  # (H_F, W_F, 3)
     k_inv = inverse_3x3(k)  # (N, 3, 3)

@@ -22,9 +22,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .generator import FEATURE_STRIDE
 from .precision import float32_region
 from .runtime.bev_grid import BevGrid
+from .runtime.feature_grid import feature_coords
 
 MIN_DEPTH = 0.1  # metres along the camera's optical axis: nearer (or behind) a camera does not see a voxel
 
@@ -79,8 +79,7 @@ def sample_features(feats: torch.Tensor, uv: torch.Tensor, visible: torch.Tensor
     an image point is never blended with zeros.
     """
     _, _, h_f, w_f = feats.shape
-    half = FEATURE_STRIDE / 2
-    f = (uv - half) / FEATURE_STRIDE
+    f = feature_coords(uv)
     norm = torch.stack([2 * f[..., 0] / max(w_f - 1, 1) - 1, 2 * f[..., 1] / max(h_f - 1, 1) - 1], dim=-1)
     norm = torch.where(visible[..., None], norm, torch.zeros_like(norm))  # keep grid_sample's inputs tame
     s = F.grid_sample(feats, norm[:, None], mode="bilinear", padding_mode="border", align_corners=True)[:, :, 0]

@@ -67,7 +67,7 @@ def install_hint(extra: str) -> str:
     The project is on no package index, so naming the extra on the project name alone does not
     resolve; a checkout installs its extras from `.`, a wheel from its own file name.
     """
-    from gaussianbev import __version__
+    from .version import runtime_version
 
     return (f"install the {extra} extra: pip install -e '.[{extra}]' from a checkout, "
-            f"or pip install 'gaussianbev-{__version__}-py3-none-any.whl[{extra}]' from a wheel")
+            f"or pip install 'gaussianbev-{runtime_version()}-py3-none-any.whl[{extra}]' from a wheel")

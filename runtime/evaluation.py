@@ -46,7 +46,7 @@ class Evaluator:
             raise UserError(f"frame {fr.frame_id}: {fr.error}")
         where = self.source.gt_where(fr.index)
         gt = crop_gt(fr.gt, self.grid, where)
-        self.acc.update(fr.result.probs, gt["masks"], ~valid_mask(gt, self.min_visibility, where))
+        self.acc.update(fr.result.probs, gt["masks"], valid_mask(gt, self.min_visibility, where))
         return gt
 
 

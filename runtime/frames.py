@@ -16,7 +16,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from .errors import ParameterError, UserError, warn
-from .scene_format import Calib, SceneDir, find_scene_dirs
+from .scene_format import Calib, SceneDir, SceneFormatError
 
 
 @runtime_checkable
@@ -52,15 +52,10 @@ class FrameRef:
 
     @property
     def name(self) -> str:
-        """`<scene dir name>/<frame id>`: unique over the sorted scene dirs of one root."""
-        return f"{self.scene.root.name}/{self.frame_id}"
-
-    @property
-    def rel_name(self) -> str:
-        """`<scene path relative to the root>/<frame id>` (the bare frame id when the root is the scene):
-        unique over every scene dir found below one root, however deep."""
+        """`<scene path relative to the root>/<frame id>`, unique over every scene dir found below one root
+        however deep; `<scene dir name>/<frame id>` when the root is the scene dir itself."""
         rel = self.scene_rel.as_posix()
-        return self.frame_id if rel == "." else f"{rel}/{self.frame_id}"
+        return f"{self.scene.root.name if rel == '.' else rel}/{self.frame_id}"
 
 
 def frame_input(scene: SceneDir, frame_id: str) -> dict:
@@ -107,6 +102,10 @@ def find_scene_dirs_recursive(path: str | os.PathLike) -> list[Path]:
     return found
 
 
+class NoSceneDirs(SceneFormatError):
+    """A path that is neither a scene dir nor a folder with scene dirs below it."""
+
+
 class SceneFrames:
     """The frames of one scene dir or of a root of scene dirs, scene by scene, frame ids sorted.
 
@@ -114,10 +113,9 @@ class SceneFrames:
     of `Pipeline.stream`, `gbev infer`, training and evaluation). `require_gt` keeps only frames with
     `gt/<frame>.npz` (training, evaluation); `strict=False` lists frames that miss a camera image too
     (they fail one by one when loaded, as `gbev infer` reports them). `frame_ids` are the bare frame
-    ids for a single scene dir and qualified ones for a root, unless `qualified` says otherwise:
-    `<scene dir name>/<frame id>` (`FrameRef.name`) for a scene dir directly below the root,
-    `<scene path relative to the root>/<frame id>` for deeper ones; with `rel_names` always the
-    latter (`FrameRef.rel_name`: the bare frame id when the root is the scene dir itself).
+    ids for a single scene dir and qualified ones (`FrameRef.name`: `<scene path relative to the
+    root>/<frame id>`) for a root, unless `qualified` says otherwise. A root that holds no scene dir
+    raises `NoSceneDirs`.
 
     `skip_bad=True`: a scene dir whose calib.json (or camera folders) cannot be used is left out and
     named in `bad` ((path, reason) pairs) and in one warning line naming every one; the others run.
@@ -125,11 +123,12 @@ class SceneFrames:
     """
 
     def __init__(self, path: str | os.PathLike, require_gt: bool = False, strict: bool = True,
-                 qualified: bool | None = None, rel_names: bool = False, skip_bad: bool = False):
+                 qualified: bool | None = None, skip_bad: bool = False):
         self.root = Path(path)
         dirs = [self.root] if (self.root / "calib.json").is_file() else find_scene_dirs_recursive(self.root)
         if not dirs:
-            dirs = find_scene_dirs(self.root)  # raises the usual one-line error
+            raise NoSceneDirs(f"{self.root}: data directory not found" if not self.root.is_dir() else
+                              f"{self.root}: neither a scene dir (no calib.json) nor a folder of scene dirs")
         self.scenes: list[SceneDir] = []
         self.bad: list[tuple[Path, str]] = []
         for p in dirs:
@@ -148,11 +147,7 @@ class SceneFrames:
         self.refs = [FrameRef(s, s.root.relative_to(self.root), f) for s in self.scenes for f in s.frame_ids
                      if not require_gt or s.has_gt(f)]
         qualified = len(dirs) > 1 or dirs[0] != self.root if qualified is None else qualified
-
-        def name(r: FrameRef) -> str:
-            return r.rel_name if rel_names or len(r.scene_rel.parts) > 1 else r.name
-
-        self.frame_ids = [name(r) if qualified else r.frame_id for r in self.refs]
+        self.frame_ids = [r.name if qualified else r.frame_id for r in self.refs]
 
     @classmethod
     def of_scene(cls, scene: SceneDir, require_gt: bool = False) -> SceneFrames:
@@ -210,8 +205,9 @@ def open_source(source: str | os.PathLike | SceneDir | FrameSource, require_gt: 
     raise ParameterError("source", f"{{name}} must be a scene dir path, a SceneDir or a FrameSource, got {type(source).__name__}")
 
 
-def parse_frames(text: str | None, n: int) -> slice:
-    """`A:B` (python slice semantics over the sorted frame ids), `A:`, `:B`, or a single index `A`."""
+def parse_frames(text: str | None, n: int, param: str = "frames") -> slice:
+    """`A:B` (python slice semantics over the sorted frame ids), `A:`, `:B`, or a single index `A`;
+    a bad text is a ParameterError naming `param`."""
     if text is None:
         return slice(None)
     parts = text.split(":")
@@ -224,15 +220,15 @@ def parse_frames(text: str | None, n: int) -> slice:
             return slice(*(int(p) if p.strip() else None for p in parts))
     except ValueError:
         pass
-    raise ParameterError("frames", f"{{name}} {text!r}: expected A:B, A:, :B or A (indices into the sorted frame ids)")
+    raise ParameterError(param, f"{{name}} {text!r}: expected A:B, A:, :B or A (indices into the sorted frame ids)")
 
 
-def select_frames(frames: str | slice | Sequence[int] | None, n: int) -> list[int] | range:
+def select_frames(frames: str | slice | Sequence[int] | None, n: int, param: str = "frames") -> list[int] | range:
     """Frame indices of a selection: None (all), `A:B` text, a slice, or explicit indices."""
     if frames is None:
         return range(n)
     if isinstance(frames, str):
-        frames = parse_frames(frames, n)
+        frames = parse_frames(frames, n, param)
     if isinstance(frames, slice):
         return range(n)[frames]
     out = [int(i) for i in frames]
@@ -242,24 +238,28 @@ def select_frames(frames: str | slice | Sequence[int] | None, n: int) -> list[in
     return out
 
 
-def open_scene_or_root(scene_dir: str | os.PathLike, frames: str | None = None) -> tuple[FrameSource, list[int]]:
+def open_scene_or_root(scene_dir: str | os.PathLike, frame_range: str | None = None) -> tuple[FrameSource, list[int]]:
     """(frame source, selected source indices) of `gbev infer`'s --scene-dir: the scene dir itself, or
     every scene dir found at any depth below a root without calib.json (frame ids `<scene rel
-    path>/<frame id>`; `frames` selects within each scene dir). Frames missing a camera image are
-    listed (they fail one by one when run)."""
+    path>/<frame id>`). `frame_range` (`A:B`) selects within each scene dir, where `Pipeline.stream`'s
+    `frames` selects over the whole source. Frames missing a camera image are listed (they fail one
+    by one when run)."""
     scene_dir = Path(scene_dir)
-
-    dirs = [] if (scene_dir / "calib.json").is_file() else find_scene_dirs_recursive(scene_dir)
-    if not dirs:  # one scene dir (or the one-line error of a path that is none)
+    src = None
+    if not (scene_dir / "calib.json").is_file():
+        try:
+            src = SceneFrames(scene_dir, strict=False, qualified=True, skip_bad=True)
+        except NoSceneDirs:
+            pass  # not a root of scene dirs: SceneDir below names what is wrong with it as a scene dir
+    if src is None:  # one scene dir (or the one-line error of a path that is none)
         scene = SceneDir(scene_dir, strict=False)
         if not scene.frame_ids:
             raise UserError(f"{scene_dir}: scene dir has no frames (no images in the camera folders)")
-        selected = list(select_frames(frames, len(scene.frame_ids)))
+        selected = list(select_frames(frame_range, len(scene.frame_ids), "frame_range"))
         if not selected:
-            raise ParameterError("frames", f"{{name}} {frames}: selects no frame of the {len(scene.frame_ids)} "
-                                           f"in {scene_dir}")
+            raise ParameterError("frame_range", f"{{name}} {frame_range}: selects no frame of the "
+                                                f"{len(scene.frame_ids)} in {scene_dir}")
         return open_source(scene), selected
-    src = SceneFrames(scene_dir, strict=False, qualified=True, rel_names=True, skip_bad=True)
     empty = [s.root for s in src.scenes if not s.frame_ids]
     if empty:
         more = f" (and {len(empty) - 1} more)" if len(empty) > 1 else ""
@@ -270,9 +270,9 @@ def open_scene_or_root(scene_dir: str | os.PathLike, frames: str | None = None) 
     for scene in src.scenes:  # refs are scene by scene, each scene's frame ids sorted
         n = len(scene.frame_ids)
         if n:
-            selected += [start + i for i in select_frames(frames, n)]
+            selected += [start + i for i in select_frames(frame_range, n, "frame_range")]
         start += n
     if not selected:
-        raise ParameterError("frames", f"{{name}} {frames}: selects no frame in any of the {len(src.scenes)} "
-                                       f"scene dirs under {scene_dir}")
+        raise ParameterError("frame_range", f"{{name}} {frame_range}: selects no frame in any of the "
+                                            f"{len(src.scenes)} scene dirs under {scene_dir}")
     return src, selected

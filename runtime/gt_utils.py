@@ -14,7 +14,7 @@ import numpy as np
 
 from .bev_grid import CLASSES, BevGrid
 from .errors import ParameterError, UserError
-from .metrics import visibility_ignore_mask
+from .metrics import visibility_valid_mask
 
 # Arrays that live on the BeV grid, by how they are resampled.
 _NEAREST_2D = ("visibility", "instance")
@@ -62,7 +62,7 @@ def valid_mask(gt_on_grid: dict[str, np.ndarray], min_visibility: int, where: st
     if min_visibility > 1:
         if "visibility" not in gt_on_grid:
             raise ParameterError("min_visibility", f"{where}: no 'visibility' map, needed for {{name}} {min_visibility}")
-        valid &= ~visibility_ignore_mask(gt_on_grid["visibility"], min_visibility)
+        valid &= visibility_valid_mask(gt_on_grid["visibility"], min_visibility)
     return valid
 
 

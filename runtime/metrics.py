@@ -13,10 +13,19 @@ import math
 import numpy as np
 
 from .bev_grid import CLASSES, OBJECT_CLASSES
+from .errors import ParameterError
 
 
-def visibility_ignore_mask(visibility: np.ndarray, min_visibility: int, classes=CLASSES) -> np.ndarray:
-    """(C, H, W) bool: True where a pixel is ignored for that class.
+def check_threshold(threshold: float) -> float:
+    """The probability at which a cell counts as the class: in (0, 1), or a ParameterError (a ValueError)
+    naming `threshold`; the one range check of the IoU, the pipeline's masks, the run plan and the CLI."""
+    if not 0.0 < threshold < 1.0:
+        raise ParameterError("threshold", f"{{name}} must be in (0, 1), got {threshold}")
+    return float(threshold)
+
+
+def visibility_valid_mask(visibility: np.ndarray, min_visibility: int, classes=CLASSES) -> np.ndarray:
+    """(C, H, W) bool: True where a pixel counts for that class (False = ignored).
 
     `visibility` holds the nuScenes token (1..4, 0 = no object) of the object covering each cell;
     with min_visibility = 2 ("visibility > 40 %") cells of token-1 objects are ignored for the
@@ -25,23 +34,21 @@ def visibility_ignore_mask(visibility: np.ndarray, min_visibility: int, classes=
     visibility = np.asarray(visibility)
     if visibility.ndim != 2:
         raise ValueError(f"visibility map must be (H, W), got shape {visibility.shape}")
-    ignore = np.zeros((len(classes),) + visibility.shape, dtype=bool)
+    valid = np.ones((len(classes),) + visibility.shape, dtype=bool)
     if min_visibility > 1:
         low = (visibility >= 1) & (visibility < min_visibility)
         for c, name in enumerate(classes):
             if name in OBJECT_CLASSES:
-                ignore[c] = low
-    return ignore
+                valid[c] = ~low
+    return valid
 
 
 class IoUAccumulator:
     """Per-class intersection / union / counts summed over all updates."""
 
     def __init__(self, classes=CLASSES, threshold: float = 0.5):
-        if not 0.0 < threshold < 1.0:
-            raise ValueError(f"threshold must be in (0, 1), got {threshold}")
         self.classes = tuple(classes)
-        self.threshold = float(threshold)
+        self.threshold = check_threshold(threshold)
         self.logit_threshold = math.log(threshold / (1.0 - threshold))
         n = len(self.classes)
         self.intersection = np.zeros(n, dtype=np.int64)
@@ -50,32 +57,33 @@ class IoUAccumulator:
         self.pred_pixels = np.zeros(n, dtype=np.int64)
         self.frames = 0
 
-    def update(self, scores: np.ndarray, gt_masks: np.ndarray, ignore_mask: np.ndarray | None = None,
+    def update(self, scores: np.ndarray, gt_masks: np.ndarray, valid: np.ndarray | None = None,
                logits: bool = False) -> None:
         """Add frames: scores (C,H,W) or (B,C,H,W) probabilities (or logits with logits=True).
 
-        gt_masks has the same shape (any dtype, nonzero = positive); ignore_mask is (H,W), (C,H,W)
-        or the batched forms, True where a pixel must not count.
+        gt_masks has the same shape (any dtype, nonzero = positive); valid is (H,W), (C,H,W) or the
+        batched forms, True (nonzero) where a pixel counts: the polarity of `gt_utils.valid_mask` and
+        of the training batches' "valid", so no caller flips it.
         """
         scores = np.asarray(scores)
         gt = np.asarray(gt_masks)
         if scores.ndim == 3:
             scores, gt = scores[None], gt[None]
-            if ignore_mask is not None:
-                ignore_mask = np.asarray(ignore_mask)[None]
+            if valid is not None:
+                valid = np.asarray(valid)[None]
         if scores.ndim != 4 or scores.shape[1] != len(self.classes):
             raise ValueError(f"scores must be (B, {len(self.classes)}, H, W), got {scores.shape}")
         if gt.shape != scores.shape:
             raise ValueError(f"ground truth shape {gt.shape} does not match predictions {scores.shape}")
         pred = scores > (self.logit_threshold if logits else self.threshold)
         gt = gt > 0
-        if ignore_mask is None:
+        if valid is None:
             valid = np.ones_like(gt)
         else:
-            ignore_mask = np.asarray(ignore_mask, dtype=bool)
-            if ignore_mask.ndim == 3:  # (B, H, W): same pixels for every class
-                ignore_mask = ignore_mask[:, None]
-            valid = ~np.broadcast_to(ignore_mask, gt.shape)
+            valid = np.asarray(valid) != 0  # bool, or the training batches' float 0/1 ("valid")
+            if valid.ndim == 3:  # (B, H, W): same pixels for every class
+                valid = valid[:, None]
+            valid = np.broadcast_to(valid, gt.shape)
         pred &= valid
         gt &= valid
         self.intersection += (pred & gt).sum(axis=(0, 2, 3))

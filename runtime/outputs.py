@@ -24,9 +24,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import ParameterError, UserError, WriteError
-from .provenance import RunRecord, existing_output, runtime_version
+from .metrics import check_threshold
+from .provenance import RunRecord, existing_output
 from .result import FrameResult, Timings
 from .text import plural
+from .version import runtime_version
 
 try:
     import fcntl
@@ -181,8 +183,7 @@ def planned_record(model_dir, splat: str, threshold: float, mosaic: bool) -> Run
     from .manifest import read_manifest
     from .splat import resolve_splat
 
-    if not 0.0 < threshold < 1.0:
-        raise ParameterError("threshold", f"{{name}} must be in (0, 1), got {threshold}")
+    check_threshold(threshold)
     return record_for(read_manifest(model_dir), threshold, resolve_splat(splat), mosaic)
 
 

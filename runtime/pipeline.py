@@ -11,7 +11,6 @@ shape of ultralytics' `BasePredictor.stream_inference`: every `gbev` verb that r
 
 from __future__ import annotations
 
-import itertools
 import logging
 import os
 import threading
@@ -34,13 +33,14 @@ from .manifest import (
     check_graphs,
     read_manifest,
 )
+from .metrics import check_threshold
 from .options import DEFAULTS, check_choice, resolve_model_dir
 from .ort_session import SessionConfig, create_session
 from .prefetch import prefetch
 from .result import STAGES, BevResult, FrameResult, Timings
 from .rig import RigInput
 from .scene_format import Calib, SceneDir
-from .splat import SplatStats, get_splatter, resolve_splat, set_splat_threads
+from .splat import SplatStats, select_splatter, set_splat_threads
 
 __all__ = ["STAGES", "BevResult", "FrameResult", "Pipeline", "Timings"]
 
@@ -121,8 +121,7 @@ class Pipeline:
         check_choice("provider", provider)
         check_choice("engine", engine)
         check_choice("splat", splat)
-        if not 0.0 < threshold < 1.0:
-            raise ParameterError("threshold", f"{{name}} must be in (0, 1), got {threshold}")
+        check_threshold(threshold)
         self.model_dir = Path(model_dir)
         self.manifest: Manifest = read_manifest(self.model_dir)
         self.grid = self.manifest.bev_grid
@@ -145,8 +144,7 @@ class Pipeline:
         self.providers = self.generator.get_providers()
         if engine == "onnxruntime":
             warn_int8_saturation(self.model_dir, self.manifest, self.providers)
-        self.splatter = get_splatter(splat)
-        self.splat_backend = resolve_splat(splat)
+        self.splat_backend, self.splatter = select_splatter(splat)
         self.model_label = model_label(self.model_dir.name, self.manifest)  # named in every rendered picture
         self._rig: tuple[Calib, RigInput] | None = None
         # numba's thread count is per calling thread: set once in each thread that splats (this one now)
@@ -239,13 +237,6 @@ class Pipeline:
             )
         return result
 
-    def run_frame(self, scene: SceneDir, frame_id: str, timings: Timings | None = None) -> BevResult:
-        """Decode one scene-dir frame and run it."""
-        t = timings if timings is not None else Timings()
-        with t.stage("decode"):
-            images = scene.load_images(frame_id)
-        return self.run(images, scene.calib, t)
-
     def stream(self, source: str | os.PathLike | SceneDir | FrameSource, frames: str | slice | Iterable[int] | None = None,
                workers: int = 2, ahead: int = 2, with_gt: bool = False, keep_images: bool = False) -> Iterator[FrameResult]:
         """Run frames of `source` (a scene dir path, a folder of scene dirs, a SceneDir or a FrameSource) in order.
@@ -293,7 +284,3 @@ class Pipeline:
                 continue
             yield FrameResult(i, fid, result, None, t, images if keep_images else None, gt, made_from)
 
-
-def cycle_frames(n: int) -> Iterator[int]:
-    """Frame indices 0..n-1 over and over (an endless `frames=` for timing loops)."""
-    return itertools.cycle(range(n))

@@ -22,15 +22,6 @@ PNG_KEY = b"gaussianbev-run"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def runtime_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("gaussianbev")
-    except Exception:  # noqa: BLE001 - not installed as a distribution (a source tree on sys.path)
-        return "unknown"
-
-
 FIELDS = ("input", "model", "threshold", "splat", "precision", "picture", "runtime", "format")  # in message order
 OPTIONAL = ("input",)  # may be absent in a record (a frame source that does not know its files)
 

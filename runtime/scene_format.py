@@ -430,16 +430,3 @@ def write_frame(
         write_image(root / cam.name / f"{frame_id}{ext}", img, jpeg_quality)
     if gt is not None:
         write_gt(root / "gt" / f"{frame_id}.npz", gt)
-
-
-def find_scene_dirs(path: str | os.PathLike) -> list[Path]:
-    """A scene dir, or a folder of scene dirs (each with calib.json), sorted."""
-    path = Path(path)
-    if not path.is_dir():
-        raise SceneFormatError(f"{path}: data directory not found")
-    if (path / "calib.json").is_file():
-        return [path]
-    subs = sorted(p for p in path.iterdir() if p.is_dir() and (p / "calib.json").is_file())
-    if not subs:
-        raise SceneFormatError(f"{path}: neither a scene dir (no calib.json) nor a folder of scene dirs")
-    return subs

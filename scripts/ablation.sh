@@ -9,7 +9,7 @@
 # (--scale-mode pixel), ground_pixel (both), wide_heads (--head-hidden 64, the tiny preset's is 32).
 # STOP_AFTER=N stops every row at step N of its STEPS-step schedule (checkpointed); running again
 # without it (or with a larger one) resumes the rows to the end, so a probe of the first N steps is the
-# start of the full row. GBEV names the gbev command to run (default: gbev).
+# start of the full row. FRAME_CACHE=dir decodes each training image once (the same samples). GBEV names the gbev command to run (default: gbev).
 # TRAIN / VAL point at existing splits instead (e.g. build/default_model/{train,val}, made by
 # scripts/build_default_model.sh with the same seeds and sizes). A finished run (its metrics.jsonl
 # has the final line) is kept and a part-way one resumes from its last.pt (checkpointed every 500
@@ -29,6 +29,7 @@ PRECISION="${PRECISION:-auto}"
 TABLE="${TABLE:-1}"  # TABLE=0 skips the closing table, e.g. for two sweeps side by side at THREADS=1
 STOP_AFTER="${STOP_AFTER:-}"
 GBEV="${GBEV:-gbev}"
+FRAME_CACHE="${FRAME_CACHE:-}"  # a directory: decode each training JPEG once (gbev train --frame-cache), same samples
 TRAIN="${TRAIN:-$WORK/train}"
 VAL="${VAL:-$WORK/val}"
 mkdir -p "$WORK"
@@ -57,10 +58,11 @@ for seed in $SEEDS; do
     # a row stopped part-way (a session ended) continues from its last checkpoint, bit for bit
     if [ -f "$out/last.pt" ]; then start=--resume; else start=--overwrite; fi
     stop=(); [ -n "$STOP_AFTER" ] && stop=(--stop-after "$STOP_AFTER")
+    cache=(); [ -n "$FRAME_CACHE" ] && cache=(--frame-cache "$FRAME_CACHE")
     # shellcheck disable=SC2046
     $GBEV train --data "$TRAIN" --val-data "$VAL" --preset tiny --out "$out" "$start" \
       --steps "$STEPS" --batch-size 2 --lr 1e-3 --threads "$THREADS" --workers 1 --seed "$seed" \
-      --val-every 500 --log-every 20 --precision "$PRECISION" --no-progress "${stop[@]}" $(flags "$row")
+      --val-every 500 --log-every 20 --precision "$PRECISION" --no-progress "${stop[@]}" "${cache[@]}" $(flags "$row")
   done
 done
 if [ "$TABLE" = 1 ]; then python scripts/ablation_table.py --runs "$WORK/runs" --val-data "$VAL"; fi

@@ -99,7 +99,7 @@ def probe(ckpt: str, data: str, cls: int, frames: int, bands: list[tuple[float, 
                 on[k].append(p[gt].mean().item())
             off[k].append(p[valid & ~gt].mean().item())
             for acc in accs[k]:
-                acc.update(p[:, None].numpy(), gt[:, None].numpy(), ~valid[:, None].numpy())
+                acc.update(p[:, None].numpy(), gt[:, None].numpy(), valid[:, None].numpy())
     return [{"band": band, "frames": n, "cells": cells[k], "p_on_class": float(np.mean(on[k])) if on[k] else float("nan"),
              "p_elsewhere": float(np.mean(off[k])),
              "iou": {t: acc.result()["iou"][CLASSES[cls]] for t, acc in zip(THRESHOLDS, accs[k])}}
@@ -163,7 +163,7 @@ def oracle_iou(ckpt: str, data: str, frames: int, threshold: float) -> dict[str,
     for name, oracle in (("own depth", False), ("true depth", True)):
         acc = IoUAccumulator(classes=cfg.classes, threshold=threshold)
         for b, o in _batches(model, cfg, data, frames, oracle_depth=oracle):
-            acc.update(o["seg"].float().numpy(), b["masks"].numpy(), b["valid"].numpy() < 0.5, logits=True)
+            acc.update(o["seg"].float().numpy(), b["masks"].numpy(), b["valid"].numpy() > 0.5, logits=True)
         out[name] = acc.iou()
     return out
 

@@ -222,6 +222,23 @@ Torch and runtime agree to {card['torch_runtime_max_abs_iou_diff']:.3f} IoU poin
 | step |{' stage |' if staged else ''} {' | '.join(classes)} |
 |---|{'---|' if staged else ''}{'---|' * len(classes)}
 {hist}
+
+## How the files are made and verified
+
+- `model.pt` is the last stage's `last.pt` with the weights only, rounded to float16
+  (`scripts/ship_default_model.py`). `generator.onnx` and `head.onnx` are `gbev export` of that
+  checkpoint, run by the same script, so the ONNX graphs carry exactly the float16-rounded weights
+  that the torch IoU above is measured with.
+- `manifest.json` records each ONNX file's sha256 (`files`). `Pipeline.open`, and with it every
+  `gbev` verb, recomputes them and refuses a model dir whose files do not match
+  (`runtime/manifest.py`). The graphs' input and output sizes are checked against it too.
+- Check a copy by hand with `sha256sum runtime/default_model/*.onnx` against `files` in its
+  manifest. `gbev export --ckpt runtime/default_model/model.pt --out DIR` re-exports the graphs.
+  Export repeats the torch = runtime parity check, but the bytes depend on the torch and onnx
+  versions, so do not expect identical sha256s from a re-export.
+- Git stores the model files as binary (`.gitattributes`: `*.onnx`, `*.pt`, `*.npz`). They are
+  rebuilt and committed only when the model changes, because each rebuild adds ~15 MB to the
+  repository's history.
 """
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gaussianbev.runtime.bev_grid import CLASSES
-from gaussianbev.runtime.metrics import IoUAccumulator, visibility_ignore_mask
+from gaussianbev.runtime.metrics import IoUAccumulator, visibility_valid_mask
 
 
 def _stack(*masks):
@@ -50,14 +50,14 @@ def test_threshold_on_probabilities_and_logits():
 
 def test_visibility_filter_ignores_low_visibility_objects_only_for_object_classes():
     vis = np.array([[1, 1, 2], [0, 3, 4], [0, 0, 1]], dtype=np.uint8)
-    ign = visibility_ignore_mask(vis, 2)
+    ign = ~visibility_valid_mask(vis, 2)
     assert ign.shape == (4, 3, 3)
     expect = vis == 1
     np.testing.assert_array_equal(ign[CLASSES.index("vehicle")], expect)
     np.testing.assert_array_equal(ign[CLASSES.index("pedestrian")], expect)
     assert not ign[CLASSES.index("drivable_area")].any() and not ign[CLASSES.index("lane_boundary")].any()
-    assert not visibility_ignore_mask(vis, 0).any() and not visibility_ignore_mask(vis, 1).any()
-    np.testing.assert_array_equal(visibility_ignore_mask(vis, 4)[0], (vis >= 1) & (vis <= 3))
+    assert visibility_valid_mask(vis, 0).all() and visibility_valid_mask(vis, 1).all()
+    np.testing.assert_array_equal(~visibility_valid_mask(vis, 4)[0], (vis >= 1) & (vis <= 3))
 
     # A token-1 vehicle predicted as negative is neither a miss nor, predicted positive, a false alarm.
     gt = np.zeros((4, 3, 3)); gt[0] = vis > 0; gt[2] = 1
@@ -65,7 +65,7 @@ def test_visibility_filter_ignores_low_visibility_objects_only_for_object_classe
     pred[0, 1, 0] = 1  # a false positive on background
     pred[0, 0, 0] = 1  # a hit on an ignored (token-1) cell; the other token-1 cells are misses
     acc = IoUAccumulator()
-    acc.update(pred, gt, ign)
+    acc.update(pred, gt, ~ign)
     c = acc.result()["counts"]["vehicle"]
     # valid vehicle GT = tokens >= 2 (3 cells), all predicted; plus one false positive at (1, 0)
     assert (c["intersection"], c["union"]) == (3, 4)
@@ -75,15 +75,15 @@ def test_visibility_filter_ignores_low_visibility_objects_only_for_object_classe
     assert unfiltered.result()["counts"]["vehicle"]["union"] > 4  # the ignored misses count without the filter
 
 
-def test_ignore_mask_shapes_merge_and_errors():
+def test_valid_mask_shapes_merge_and_errors():
     rng = np.random.default_rng(0)
     p = rng.random((3, 4, 5, 5)); g = rng.random((3, 4, 5, 5)) > 0.6
-    ign2d = rng.random((3, 5, 5)) > 0.7
-    a = IoUAccumulator(); a.update(p, g, ign2d)
-    b = IoUAccumulator(); b.update(p, g, np.repeat(ign2d[:, None], 4, axis=1))
+    valid2d = rng.random((3, 5, 5)) > 0.7
+    a = IoUAccumulator(); a.update(p, g, valid2d)
+    b = IoUAccumulator(); b.update(p, g, np.repeat(valid2d[:, None], 4, axis=1))
     np.testing.assert_array_equal(a.counts_array(), b.counts_array())
-    m = IoUAccumulator(); m.update(p[:1], g[:1], ign2d[:1])
-    n = IoUAccumulator(); n.update(p[1:], g[1:], ign2d[1:])
+    m = IoUAccumulator(); m.update(p[:1], g[:1], valid2d[:1])
+    n = IoUAccumulator(); n.update(p[1:], g[1:], valid2d[1:])
     m.merge(n)
     np.testing.assert_array_equal(m.counts_array(), a.counts_array())
     r = IoUAccumulator(); r.load_counts_array(a.counts_array())

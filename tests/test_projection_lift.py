@@ -15,12 +15,12 @@ from typer.testing import CliRunner
 
 from gaussianbev.cli.main import app
 from gaussianbev.config import ModelConfig, get_preset
-from gaussianbev.generator import FEATURE_STRIDE
 from gaussianbev.losses import GaussianBeVLoss
 from gaussianbev.model import GaussianBeV, ProjectionBeV, build_model
 from gaussianbev.projection_lift import ProjectionLift, height_levels, project_points, voxel_centers
 from gaussianbev.runtime import geometry as geo
 from gaussianbev.runtime.bev_grid import BevGrid
+from gaussianbev.runtime.feature_grid import FEATURE_STRIDE
 from gaussianbev.synth.rig import CameraSpec, make_camera
 
 sys.path.insert(0, str(Path(__file__).parent))

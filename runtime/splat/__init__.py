@@ -35,26 +35,31 @@ def _check(name: str) -> None:
         raise ParameterError("splat", f"unknown splatter backend {name!r} ({{name}}: choose numpy, numba or auto)")
 
 
-def resolve_splat(name: str) -> str:
-    """The backend `get_splatter(name)` runs: `auto` resolved to numba or numpy."""
-    get_splatter(name)  # validates the name and numba's presence
-    return ("numba" if numba_available() else "numpy") if name == "auto" else name
-
-
-def get_splatter(name: str = "auto") -> Splatter:
-    """`numpy`, `numba` (compiled, the `fast` extra) or `auto` (numba when installed)."""
+def select_splatter(name: str = "auto") -> tuple[str, Splatter]:
+    """(backend, splatter) for `numpy`, `numba` (compiled, the `fast` extra) or `auto` (numba when it
+    imports, else numpy): the one place a name is checked and `auto` resolved."""
     _check(name)
     from .numpy_backend import splat_bev
 
     if name == "numpy" or (name == "auto" and not numba_available()):
-        return splat_bev
+        return "numpy", splat_bev
     try:
         from .numba_backend import splat_bev_numba
     except ImportError:
         if name == "auto":
-            return splat_bev
+            return "numpy", splat_bev
         raise UserError("splatter backend 'numba' needs numba: " + install_hint("fast")) from None
-    return splat_bev_numba
+    return "numba", splat_bev_numba
+
+
+def resolve_splat(name: str) -> str:
+    """The backend `get_splatter(name)` runs: `auto` resolved to numba or numpy."""
+    return select_splatter(name)[0]
+
+
+def get_splatter(name: str = "auto") -> Splatter:
+    """The splatter `name` selects (`select_splatter`)."""
+    return select_splatter(name)[1]
 
 
 def set_splat_threads(backend: str, threads: int) -> int | None:
@@ -68,4 +73,4 @@ def set_splat_threads(backend: str, threads: int) -> int | None:
 
 
 __all__ = ["SPLAT_BACKENDS", "SPLAT_CHOICES", "SplatStats", "Splatter", "get_splatter", "numba_available",
-           "resolve_splat", "set_splat_threads"]
+           "resolve_splat", "select_splatter", "set_splat_threads"]
