@@ -14,8 +14,8 @@ from typing import Annotated
 
 import typer
 
+from gaussianbev.runtime.bev_grid import check_threshold
 from gaussianbev.runtime.errors import UserError, install_hint
-from gaussianbev.runtime.metrics import check_threshold
 from gaussianbev.runtime.text import plural
 
 from .options import PRECISION_DEFAULT, SPLAT_DEFAULT, Model, NuscenesVersion, Precision, Splat, Threads

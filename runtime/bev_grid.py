@@ -7,7 +7,9 @@ x in [x_max - (i+1) res, x_max - i res), y in [y_max - (j+1) res, y_max - j res)
 Continuous BeV pixel coordinates are (u, v) = ((y_max - y) / res, (x_max - x) / res), so a cell's
 centre sits at (j + 0.5, i + 0.5) as in 3DGS. That map is written once, in `ego_to_pixel`; everything
 that maps ego points to BeV pixels (the rasterizer, both splatters, the synthetic renderer, the
-pictures) evaluates it through `BevGrid.pixel_map`, so they all round alike.
+pictures) evaluates it through `BevGrid.pixel_map`, so they all round alike. `CLASSES` is the channel
+order of every mask and logit stack, and `check_threshold` the one range check of the probability at
+which a cell counts as a class (masks, IoU, run records, the CLI).
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ from dataclasses import asdict, dataclass
 from typing import NamedTuple
 
 import numpy as np
+
+from .errors import ParameterError
 
 
 def ego_to_pixel(x, y, u0, v0, res):
@@ -131,3 +135,11 @@ class BevGrid:
 # Class order of every BeV mask stack in the project (GT, logits, PNG legend).
 CLASSES = ("vehicle", "pedestrian", "drivable_area", "lane_boundary")
 OBJECT_CLASSES = ("vehicle", "pedestrian")
+
+
+def check_threshold(threshold: float) -> float:
+    """The probability at which a cell counts as the class: in (0, 1), or a ParameterError (a ValueError)
+    naming `threshold`; the one range check of the IoU, the pipeline's masks, the run plan and the CLI."""
+    if not 0.0 < threshold < 1.0:
+        raise ParameterError("threshold", f"{{name}} must be in (0, 1), got {threshold}")
+    return float(threshold)

@@ -12,12 +12,30 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .bev_grid import CLASSES, BevGrid
+from .bev_grid import CLASSES, OBJECT_CLASSES, BevGrid
 from .errors import ParameterError, UserError
-from .metrics import visibility_valid_mask
 
 # Arrays that live on the BeV grid, by how they are resampled.
 _NEAREST_2D = ("visibility", "instance")
+
+
+def visibility_valid_mask(visibility: np.ndarray, min_visibility: int, classes=CLASSES) -> np.ndarray:
+    """(C, H, W) bool: True where a pixel counts for that class (False = ignored).
+
+    `visibility` holds the nuScenes token (1..4, 0 = no object) of the object covering each cell;
+    with min_visibility = 2 ("visibility > 40 %") cells of token-1 objects are ignored for the
+    object classes (vehicle, pedestrian) only; map classes are never affected.
+    """
+    visibility = np.asarray(visibility)
+    if visibility.ndim != 2:
+        raise ValueError(f"visibility map must be (H, W), got shape {visibility.shape}")
+    valid = np.ones((len(classes),) + visibility.shape, dtype=bool)
+    if min_visibility > 1:
+        low = (visibility >= 1) & (visibility < min_visibility)
+        for c, name in enumerate(classes):
+            if name in OBJECT_CLASSES:
+                valid[c] = ~low
+    return valid
 
 
 def gt_grid(gt: dict[str, np.ndarray]) -> BevGrid:

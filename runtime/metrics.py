@@ -12,35 +12,7 @@ import math
 
 import numpy as np
 
-from .bev_grid import CLASSES, OBJECT_CLASSES
-from .errors import ParameterError
-
-
-def check_threshold(threshold: float) -> float:
-    """The probability at which a cell counts as the class: in (0, 1), or a ParameterError (a ValueError)
-    naming `threshold`; the one range check of the IoU, the pipeline's masks, the run plan and the CLI."""
-    if not 0.0 < threshold < 1.0:
-        raise ParameterError("threshold", f"{{name}} must be in (0, 1), got {threshold}")
-    return float(threshold)
-
-
-def visibility_valid_mask(visibility: np.ndarray, min_visibility: int, classes=CLASSES) -> np.ndarray:
-    """(C, H, W) bool: True where a pixel counts for that class (False = ignored).
-
-    `visibility` holds the nuScenes token (1..4, 0 = no object) of the object covering each cell;
-    with min_visibility = 2 ("visibility > 40 %") cells of token-1 objects are ignored for the
-    object classes (vehicle, pedestrian) only; map classes are never affected.
-    """
-    visibility = np.asarray(visibility)
-    if visibility.ndim != 2:
-        raise ValueError(f"visibility map must be (H, W), got shape {visibility.shape}")
-    valid = np.ones((len(classes),) + visibility.shape, dtype=bool)
-    if min_visibility > 1:
-        low = (visibility >= 1) & (visibility < min_visibility)
-        for c, name in enumerate(classes):
-            if name in OBJECT_CLASSES:
-                valid[c] = ~low
-    return valid
+from .bev_grid import CLASSES, check_threshold
 
 
 class IoUAccumulator:

@@ -23,8 +23,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .bev_grid import check_threshold
 from .errors import ParameterError, UserError, WriteError
-from .metrics import check_threshold
 from .provenance import RunRecord, existing_output
 from .result import FrameResult, Timings
 from .text import plural

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from . import cpu_features
+from .bev_grid import check_threshold
 from .errors import ParameterError, UserError
 from .frames import FrameSource, input_of, open_source, select_frames
 from .manifest import (
@@ -33,7 +34,6 @@ from .manifest import (
     check_graphs,
     read_manifest,
 )
-from .metrics import check_threshold
 from .options import DEFAULTS, check_choice, resolve_model_dir
 from .ort_session import SessionConfig, create_session
 from .prefetch import prefetch

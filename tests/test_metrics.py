@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from gaussianbev.runtime.bev_grid import CLASSES
-from gaussianbev.runtime.metrics import IoUAccumulator, visibility_valid_mask
+from gaussianbev.runtime.gt_utils import visibility_valid_mask
+from gaussianbev.runtime.metrics import IoUAccumulator
 
 
 def _stack(*masks):
