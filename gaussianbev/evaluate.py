@@ -24,7 +24,7 @@ def _batches(n: int, batch_size: int, rank: int, world: int) -> list[list[int]]:
 @torch.no_grad()
 def evaluate_model(model: torch.nn.Module, dataset: SceneDataset, batch_size: int = 4, threshold: float = 0.5,
                    workers: int = 0, device: str = "cpu", dist: DistInfo | None = None,
-                   progress=None) -> IoUAccumulator:
+                   progress=None, true_depth: bool = False) -> IoUAccumulator:
     """Accumulate IoU counts of `model` over `dataset` (deterministic preprocessing, no augmentation).
 
     `progress` is an optional callable(n_frames_done) for a progress bar.
@@ -39,7 +39,8 @@ def evaluate_model(model: torch.nn.Module, dataset: SceneDataset, batch_size: in
     )
     try:
         for batch in loader:
-            out = model(batch["images"].to(device), batch["intrinsics"].to(device), batch["cam2ego"].to(device))
+            extra = {"true_depth": batch["depth"].to(device)} if true_depth else {}  # TrainOptions.true_depth
+            out = model(batch["images"].to(device), batch["intrinsics"].to(device), batch["cam2ego"].to(device), **extra)
             acc.update(out["seg"].float().cpu().numpy(), batch["masks"].numpy(), batch["valid"].numpy(), logits=True)
             if progress is not None:
                 progress(len(batch["index"]))

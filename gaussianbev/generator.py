@@ -98,17 +98,22 @@ def decode_gaussians(
     ref_focal: float,
     disparity_eps: float,
     pixel_scale: bool = False,
+    true_depth: torch.Tensor | None = None,
 ) -> tuple[Gaussians, torch.Tensor]:
     """Activated head outputs (N, *, H_F, W_F) + calibration -> (ego-frame Gaussians, depth (N, H_F, W_F)).
 
     disparity in (0, 1) (post-sigmoid), offset metres in the camera frame (None = zero), allocentric
     rotation (N, 4, ...) unit quaternions (None = identity), scale > 0, opacity in (0, 1). With
     pixel_scale, scale is in units of the feature pixel's footprint at the decoded depth, z * stride / f_n.
+    true_depth (N, H_F, W_F) metres, 0 = unknown, replaces the decoded depth where known: a training
+    probe of how much the lift's slow start owes to depth learning (docs/ablation.md), not a model.
     """
     n, _, h_f, w_f = disparity.shape
     d = disparity[:, 0].clamp(disparity_eps, 1.0 - disparity_eps)
     f_n = 0.5 * (k[:, 0, 0] + k[:, 1, 1])  # (N,)
     z = (f_n[:, None, None] / ref_focal) * (1.0 / d - 1.0)  # eq. 1
+    if true_depth is not None:
+        z = torch.where(true_depth > 0, true_depth.to(z.dtype), z)
     if pixel_scale:
         scale = scale * (z * FEATURE_STRIDE / f_n[:, None, None])[:, None]
 
@@ -210,7 +215,11 @@ class GaussianGenerator(nn.Module):
         """F (N, C_F, H/8, W/8)."""
         return self.neck(*self.backbone(images))
 
-    def forward(self, images: torch.Tensor, k: torch.Tensor, cam2ego: torch.Tensor) -> tuple[Gaussians, torch.Tensor]:
+    def forward(self, images: torch.Tensor, k: torch.Tensor, cam2ego: torch.Tensor,
+                true_depth: torch.Tensor | None = None) -> tuple[Gaussians, torch.Tensor]:
+        """true_depth (N, H_F, W_F): the ground-truth depth probe of `decode_gaussians` (one gaussian per pixel)."""
+        if true_depth is not None and self.k_per_pixel > 1:
+            raise ValueError("the true-depth probe decodes one gaussian per pixel (gaussians_per_pixel = 1)")
         feats = self.image_features(images)
         heads = (self.disparity_head(feats), self.offset_head(feats) if self.offset_head is not None else None,
                  self.rotation_head(feats) if self.rotation_head is not None else None, self.scale_head(feats),
@@ -242,6 +251,7 @@ class GaussianGenerator(nn.Module):
                 ref_focal=self.ref_focal,
                 disparity_eps=self.disparity_eps,
                 pixel_scale=self.scale_mode == "pixel",
+                true_depth=true_depth,
             )
             if kk > 1:  # the pixel's depth (eq. 8's prediction): the opacity-weighted geometric mean of its K
                 w = gaussians.opacities.reshape(n, kk, *z.shape[-2:])

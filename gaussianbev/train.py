@@ -64,10 +64,10 @@ LAYOUTS = ("auto", "nhwc", "nchw", "mixed")  # auto: nhwc where bfloat16 is nati
 
 # Options that define the optimisation trajectory: a resumed run takes them from its checkpoint.
 _TRAJECTORY = ("preset", "config_overrides", "steps", "epochs", "batch_size", "lr", "weight_decay", "seed", "init",
-               "augment", "min_visibility", "grad_clip", "precision", "adamw", "layout")
+               "augment", "min_visibility", "grad_clip", "precision", "adamw", "layout", "true_depth")
 # ... and what a checkpoint from before an option existed trained with (layout and AdamW change the
 # rounding, so a resumed run keeps its own to stay bit for bit)
-_TRAJECTORY_BEFORE = {"precision": "fp32", "adamw": "loop", "layout": "nhwc"}
+_TRAJECTORY_BEFORE = {"precision": "fp32", "adamw": "loop", "layout": "nhwc", "true_depth": False}
 
 
 @dataclass
@@ -107,6 +107,9 @@ class TrainOptions:
     layout: str = "auto"
     adamw: str = "foreach"  # bit for bit the loop's update here, fewer kernel calls; fused rounds differently
     frame_cache: str | None = None  # a directory for decoded frames (frame_cache.py); the same samples
+    # A probe, not a model: the ground-truth depth replaces the decoded one where known, in training and
+    # validation (docs/ablation.md, "Locating the gap"); the gaussian lift with one gaussian per pixel only.
+    true_depth: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -138,16 +141,19 @@ def model_config(opts: TrainOptions) -> ModelConfig:
 class TrainStep(nn.Module):
     """Model + loss as one module, so DDP synchronises the uncertainty weights' gradients too."""
 
-    def __init__(self, model: nn.Module, criterion: GaussianBeVLoss, precision: str = "fp32") -> None:
+    def __init__(self, model: nn.Module, criterion: GaussianBeVLoss, precision: str = "fp32",
+                 true_depth: bool = False) -> None:
         super().__init__()
         self.model = model
         self.criterion = criterion
         self.precision = precision
+        self.true_depth = true_depth  # TrainOptions.true_depth: the ground-truth depth probe
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
         device = str(batch["images"].device)
+        extra = {"true_depth": batch["depth"]} if self.true_depth else {}
         with autocast(self.precision, device):
-            out = self.model(batch["images"], batch["intrinsics"], batch["cam2ego"])
+            out = self.model(batch["images"], batch["intrinsics"], batch["cam2ego"], **extra)
         # losses and uncertainty weights in float32, outside autocast (precision.py)
         return self.criterion({k: v.float() for k, v in out.items()}, batch)
 
@@ -232,11 +238,15 @@ def build_module(opts: TrainOptions, cfg: ModelConfig, device: str, fresh: bool)
     """Model + loss on `device`: a fresh run starts from the seed (or --backbone-weights / --init)."""
     from .model import build_model
 
+    if opts.true_depth and (cfg.lift != "gaussian" or cfg.gaussians_per_pixel != 1):
+        raise UserError("--true-depth is a probe of the gaussian lift with one gaussian per pixel "
+                        f"(this run: lift {cfg.lift}, {cfg.gaussians_per_pixel} per pixel)")
     model = build_model(cfg, opts.backbone_weights if fresh else None, rasterizer_backend=opts.rasterizer)
     criterion = GaussianBeVLoss.from_config(cfg)
     if fresh and opts.init:
         _init_from(model, criterion, opts.init)
-    return TrainStep(_with_layout(model, resolve_layout(opts.layout, device)), criterion, opts.precision).to(device)
+    return TrainStep(_with_layout(model, resolve_layout(opts.layout, device)), criterion, opts.precision,
+                     opts.true_depth).to(device)
 
 
 def resolve_layout(layout: str, device: str) -> str:
@@ -388,7 +398,7 @@ class Run:
         if self.data.val is None:
             return None
         res = evaluate_model(self.module.model, self.data.val, self.opts.batch_size, device=self.info.device,
-                             dist=self.info).result()
+                             dist=self.info, true_depth=self.opts.true_depth).result()
         score = res["mean_iou"] if not math.isnan(res["mean_iou"]) else -math.inf
         improved = score > self.best
         self.best = max(self.best, score)

@@ -152,6 +152,19 @@ def test_every_centre_reprojects_onto_its_pixel_with_decoded_depth():
     np.testing.assert_allclose(depth, (155.0 / REF_FOCAL) * (1 / 0.3 - 1), atol=1e-12)  # f_n = mean(fx, fy)
 
 
+def test_true_depth_probe_replaces_the_decoded_depth_where_known():
+    ones = torch.ones((1, 1, H_F, W_F), dtype=D)
+    truth = torch.zeros((1, H_F, W_F), dtype=D)
+    truth[0, 1, 2], truth[0, 0, 0] = 7.5, 23.0  # 0 = unknown: the decoded depth stays
+    args = (torch.full((1, 1, H_F, W_F), 0.5, dtype=D), None, None, ones.expand(1, 3, H_F, W_F), 0.5 * ones,
+            ones.expand(1, 2, H_F, W_F), torch.as_tensor(K_PP, dtype=D)[None], torch.eye(4, dtype=D)[None])
+    g, z = decode_gaussians(*args, ref_focal=REF_FOCAL, disparity_eps=1e-3, true_depth=truth)
+    expect = torch.full_like(z, F_N / REF_FOCAL)
+    expect[0, 1, 2], expect[0, 0, 0] = 7.5, 23.0
+    torch.testing.assert_close(z, expect)
+    torch.testing.assert_close(g.positions[PP_INDEX], torch.tensor([0.0, 0.0, 7.5], dtype=D))  # on its ray
+
+
 def test_offset_is_added_in_camera_frame_before_the_pose():
     cam2ego = geo.pose_matrix([1.0, 2.0, 1.5], geo.matrix_to_quat(geo.camera_rotation(0.7, 0.2)))
     g0, _ = decode(0.5, K_PP, cam2ego)

@@ -249,3 +249,18 @@ def test_lift_lever_flags_reach_the_run_config(toy, tmp_path):
     model = json.loads((run / "config.json").read_text())["model"]
     assert (model["depth_init"], model["scale_mode"], model["gaussians_per_pixel"], model["head_hidden"]) == (
         "ground", "pixel", 2, 8)
+
+
+def test_true_depth_probe_trains_on_the_known_depth_and_refuses_other_lifts(toy, tmp_path):
+    run = tmp_path / "probe"
+    train(_opts(toy, run, steps=2, true_depth=True, val_every=2))
+    steps = [r for r in _log(run) if "total" in r]
+    free = tmp_path / "free"
+    train(_opts(toy, free, steps=2, val_every=2))
+    # the toy scenes' depth is known on most feature pixels: with it in place of the decoded depth the
+    # depth loss (eq. 8) starts far lower than the head's constant ~10 m guess
+    assert steps[0]["depth"] < 0.5 * [r for r in _log(free) if "total" in r][0]["depth"]
+    assert json.loads((run / "config.json").read_text())["train"]["true_depth"] is True
+    with pytest.raises(UserError, match="probe of the gaussian lift"):
+        train(_opts(toy, tmp_path / "proj", steps=1, true_depth=True,
+                    config_overrides={**SMALL, "lift": "projection"}))
