@@ -4,10 +4,18 @@ Same results and stats as `numpy_backend.splat_bev`, in the same three stages: `
 hygiene + footprint, parallel), `bin_tiles` (a stable counting sort of the gaussians into 16x16 tile
 lists, serial, small) and `composite`, parallel over tiles: each tile bins its list into per-row lists,
 then walks each row's list front to back, one gaussian on all 16 cells of the row at a time (`_visit`),
-keeps the gaussians with a non-zero weight, and composites their features with the row's accumulators
-in registers (`_accumulate`), straight into the (C, H, W) map. The three per-row steps numba's loop
-vectorizer gets wrong (it unrolls 16-lane loops into scalar code) are written as LLVM vector IR through
-`numba.extending.intrinsic`; a machine without 512-bit vectors splits them (same results).
+keeps the gaussians with a non-zero weight, and composites their features (`_accumulate`), straight
+into the (C, H, W) map.
+
+The compositing has two builds with bit-identical results. The fast one (`composite_ir`) writes the
+three per-row steps numba's loop vectorizer gets wrong (it unrolls 16-lane loops into scalar code)
+as LLVM vector IR through `numba.extending.intrinsic`, with llvmlite's typed pointers, which a numba /
+llvmlite upgrade may drop; a machine without 512-bit vectors splits the vectors (same results). The
+plain one (`composite`) is ordinary numba code, the same operations in the same order (~5x slower
+splat, docs/performance.md). The first splat of a process builds the fast one and checks it against the plain one
+on a small scene (`_select_composite`); on any failure it runs the plain one and warns once.
+GAUSSIANBEV_SPLAT_PLAIN=1 asks for the plain one.
+
 numba's compile cache goes to a user cache dir
 (~/.cache/gaussianbev/numba or $XDG_CACHE_HOME/gaussianbev/numba), not the install dir, unless
 NUMBA_CACHE_DIR is already set; OMP_WAIT_POLICY defaults to PASSIVE (see below).
@@ -31,16 +39,14 @@ os.environ.setdefault("NUMBA_CACHE_DIR", _default_cache_dir())
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numba
-import numba.extending
 import numpy as np
-from llvmlite import ir
 from numba import njit, prange
-from numba.core import cgutils
 
 if not numba.config.CACHE_DIR:  # numba was imported before this module, without NUMBA_CACHE_DIR:
     numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]  # it reads the setting lazily, per function
 
 from ..bev_grid import BevGrid, ego_to_pixel
+from ..errors import warn
 from .contract import (
     ALPHA_MAX,
     ALPHA_MIN,
@@ -180,182 +186,76 @@ def bin_tiles(order, rng, tile, ntx, nty):
     return starts, lists
 
 
-# float32 exp for `_visit` (vector IR: libm's scalar expf would not vectorize). Cody-Waite reduction
-# x = n ln2 + r, |r| <= ln2/2, then a degree-7 Taylor polynomial (error ~5e-9 relative, well under
-# float32's half ulp, so results differ from NumPy's exp by at most an ulp) and 2^n by exponent bits.
+# float32 exp for `_visit`: Cody-Waite reduction x = n ln2 + r, |r| <= ln2/2, then a degree-7 Taylor
+# polynomial (error ~5e-9 relative, well under float32's half ulp, so results differ from NumPy's exp
+# by at most an ulp) and 2^n by exponent bits (libm's scalar expf would not vectorize).
 _LOG2E = np.float32(1.4426950408889634)
 _LN2_HI = np.float32(0.693359375)
 _LN2_LO = np.float32(-2.12194440e-4)
 _C = (np.float32(1.0), np.float32(1.0), np.float32(1 / 2), np.float32(1 / 6), np.float32(1 / 24),
       np.float32(1 / 120), np.float32(1 / 720), np.float32(1 / 5040))
+# float32 constants keep the plain kernels' arithmetic in float32 (numba freezes globals)
+_F0, _F1, _HALF, _MHALF = np.float32(0.0), np.float32(1.0), np.float32(0.5), np.float32(-0.5)
+_AMAX, _AMIN, _TMIN = np.float32(ALPHA_MAX), np.float32(ALPHA_MIN), np.float32(T_MIN)
 
 
-_F32, _I32, _I64, _I8P = ir.FloatType(), ir.IntType(32), ir.IntType(64), ir.IntType(8).as_pointer()
-_VEC = ir.VectorType(_F32, LANES)
+# ---- the plain build: ordinary numba code ----
+
+@njit(cache=True, inline="always")
+def _visit(colc, trans, wgt, k, u, dy, py, ca, cb, rad, op, x_lo):
+    """One gaussian on one tile row, lane by lane: the NumPy splatter's float32 alpha with its exact
+    tests (square rule, power <= 0, alpha >= ALPHA_MIN; same operation order, no fused or reassociated
+    math, so the discrete choices stay NumPy's), then the front-to-back step T' = T (1 - alpha): where
+    T' < T_MIN the gaussian is not composited and the pixel stops (T' = 0, so every later weight there
+    is 0). Writes wgt[k] = alpha T where composited, updates trans; returns (pairs composited, pixels
+    live). `_visit_ir` is the same, operation for operation, as vector IR."""
+    pairs = 0
+    live = 0
+    hca = _MHALF * ca
+    for lj in range(LANES):
+        dx = colc[lj] - u
+        power = hca * dx * dx + py  # ((-0.5 A) dx) dx + py
+        power = power - cb * dx * dy  # - (B dx) dy
+        x = x_lo if x_lo > power else power  # Python max(power, x_lo)
+        n = np.floor(x * _LOG2E + _HALF)
+        r = (x - n * _LN2_HI) - n * _LN2_LO
+        e = _C[7]
+        for i in range(6, -1, -1):  # Horner, innermost first: C0 + r (C1 + r (... + r C7))
+            e = _C[i] + r * e
+        two_n = np.int32((np.int32(n) + 127) << 23).view(np.float32)  # 2^n by exponent bits
+        raw = op * (e * two_n)
+        alpha = _AMAX if _AMAX < raw else raw  # Python min(raw, ALPHA_MAX)
+        a = alpha if (abs(dx) <= rad) & (power <= _F0) & (alpha >= _AMIN) else _F0
+        tr = trans[lj]
+        t_new = tr * (_F1 - a)
+        go = t_new >= _TMIN
+        w = a * tr if go else _F0
+        tr2 = t_new if go else _F0
+        trans[lj] = tr2
+        wgt[k, lj] = w
+        pairs += w != _F0
+        live += tr2 != _F0
+    return pairs, live
 
 
-def _llvm_fn(builder, name, ret, args):
-    """An LLVM intrinsic (or other function) declared once per module."""
-    return cgutils.get_or_insert_function(builder.module, ir.FunctionType(ret, args), name)
-
-
-def _vec_at(builder, base, index):
-    """Pointer to the LANES floats at base[index] (a float* plus an element offset)."""
-    return builder.bitcast(builder.gep(base, [index]), _VEC.as_pointer())
-
-
-def _splat(builder, x):
-    """A scalar broadcast to all LANES lanes."""
-    undef = ir.Constant(_VEC, None)
-    lane0 = builder.insert_element(undef, x, ir.Constant(_I32, 0))
-    return builder.shuffle_vector(lane0, undef, ir.Constant(ir.VectorType(_I32, LANES), [0] * LANES))
-
-
-def _unpack(context, builder, signature, args):
-    """An intrinsic's arguments: array structs (.data, .shape) for arrays, plain values otherwise."""
-    return [context.make_array(ty)(context, builder, a) if isinstance(ty, numba.types.Array) else a
-            for ty, a in zip(signature.args, args)]
-
-
-def _prefetch(builder, base, index, write):
-    """Prefetch the cache line of base[index] into all cache levels (for a write or a read)."""
-    fn = _llvm_fn(builder, "llvm.prefetch.p0i8", ir.VoidType(), [_I8P, _I32, _I32, _I32])
-    ptr = builder.bitcast(builder.gep(base, [index]), _I8P)
-    builder.call(fn, [ptr, ir.Constant(_I32, int(write)), ir.Constant(_I32, 3), ir.Constant(_I32, 1)])
-
-
-@numba.extending.intrinsic
-def _accumulate(typingctx, wgt_t, fea_t, gid_t, n_t, acc_t):
+@njit(cache=True, fastmath={"contract"})
+def _accumulate(wgt, fea, gid, n, acc):
     """acc (C, LANES) = sum over k < n of fea[gid[k], :, None] * wgt[k, None, :], C a multiple of LANES.
 
-    The register-blocked core of the compositing, emitted as LLVM IR because numba has no vector
-    types: per block of LANES channels the LANES x LANES accumulators (one <LANES x float> per
-    channel, across the row's pixels) live in registers for the whole list, and each visit costs one
-    vector load of its weights plus LANES broadcast-FMAs. Written to memory once per block, already
-    channel-major, as the (C, H, W) map wants it. A narrower machine splits the vectors (slower, same
-    result).
-    """
-    sig = numba.types.void(wgt_t, fea_t, gid_t, n_t, acc_t)
-
-    def codegen(context, builder, signature, args):
-        wgt, fea, gid, n, acc = _unpack(context, builder, signature, args)
-        i64, vec = _I64, _VEC
-        lanes = ir.Constant(i64, LANES)
-        chans = builder.extract_value(fea.shape, 1)
-        fmuladd = _llvm_fn(builder, f"llvm.fmuladd.v{LANES}f32", vec, [vec, vec, vec])
-        slots = [cgutils.alloca_once(builder, vec) for _ in range(LANES)]  # promoted to registers
-        with cgutils.for_range(builder, builder.udiv(chans, lanes)) as block:
-            c0 = builder.mul(block.index, lanes)
-            for s in slots:
-                builder.store(ir.Constant(vec, None), s)
-            with cgutils.for_range(builder, n) as visit:
-                k = visit.index
-                ahead = builder.add(k, ir.Constant(i64, PREFETCH_AHEAD))  # gid is padded past n
-                ga = builder.sext(builder.load(builder.gep(gid.data, [ahead])), i64)
-                _prefetch(builder, fea.data, builder.add(builder.mul(ga, chans), c0), write=False)
-                wv = builder.load(_vec_at(builder, wgt.data, builder.mul(k, lanes)), align=4)
-                g = builder.sext(builder.load(builder.gep(gid.data, [k])), i64)
-                row = builder.gep(fea.data, [builder.add(builder.mul(g, chans), c0)])
-                for j, s in enumerate(slots):
-                    f = builder.load(builder.gep(row, [ir.Constant(i64, j)]))
-                    builder.store(builder.call(fmuladd, [_splat(builder, f), wv, builder.load(s)]), s)
-            for j, s in enumerate(slots):
-                dst = _vec_at(builder, acc.data, builder.mul(builder.add(c0, ir.Constant(i64, j)), lanes))
-                builder.store(builder.load(s), dst, align=4)
-        return context.get_dummy_value()
-
-    return sig, codegen
-
-
-@numba.extending.intrinsic
-def _visit(typingctx, colc_t, trans_t, wgt_t, k_t, u_t, dy_t, py_t, ca_t, cb_t, rad_t, op_t, xlo_t):
-    """One gaussian on one tile row, all LANES pixels at once, as vector IR (numba turns such short
-    loops into scalar code): the NumPy splatter's float32 alpha with its exact tests (square rule,
-    power <= 0, alpha >= ALPHA_MIN; same operation order, no fused or reassociated math, so the
-    discrete choices stay NumPy's), then the front-to-back step T' = T (1 - alpha): where T' < T_MIN
-    the gaussian is not composited and the pixel stops (T' = 0, so every later weight there is 0).
-    Writes wgt[k] = alpha T where composited, updates trans; returns (pairs composited, pixels live).
-    """
-    sig = numba.types.UniTuple(numba.types.int64, 2)(colc_t, trans_t, wgt_t, k_t, u_t, dy_t, py_t, ca_t,
-                                                     cb_t, rad_t, op_t, xlo_t)
-
-    def codegen(context, builder, signature, args):
-        colc, trans, wgt, k, u, dy, py, ca, cb, rad, op, x_lo = _unpack(context, builder, signature, args)
-        i64, vec = _I64, _VEC
-        ivec = ir.VectorType(_I32, LANES)
-        zero_i = ir.Constant(i64, 0)
-
-        def const(x):
-            return ir.Constant(vec, [float(np.float32(x))] * LANES)
-
-        def splat(x):
-            return _splat(builder, x)
-
-        def vfun(name, *xs):
-            return builder.call(_llvm_fn(builder, f"llvm.{name}.v{LANES}f32", vec, [vec] * len(xs)), list(xs))
-
-        mul, add, sub = builder.fmul, builder.fadd, builder.fsub
-        zero = const(0.0)
-        dx = sub(builder.load(_vec_at(builder, colc.data, zero_i), align=4), splat(u))
-        power = add(mul(mul(mul(const(-0.5), splat(ca)), dx), dx), splat(py))  # ((-0.5 A) dx) dx + py
-        power = sub(power, mul(mul(splat(cb), dx), splat(dy)))  # - (B dx) dy
-        xl = splat(x_lo)
-        x = builder.select(builder.fcmp_ordered(">", xl, power), xl, power)  # Python max(power, x_lo)
-        n = vfun("floor", add(mul(x, const(_LOG2E)), const(0.5)))
-        r = sub(sub(x, mul(n, const(_LN2_HI))), mul(n, const(_LN2_LO)))
-        e = const(_C[7])
-        for cf in _C[6::-1]:  # Horner, innermost first: C0 + r (C1 + r (... + r C7))
-            e = add(const(cf), mul(r, e))
-        two_n = builder.bitcast(builder.shl(builder.add(builder.fptosi(n, ivec), ir.Constant(ivec, [127] * LANES)),
-                                            ir.Constant(ivec, [23] * LANES)), vec)
-        raw = mul(splat(op), mul(e, two_n))
-        amax = const(ALPHA_MAX)
-        alpha = builder.select(builder.fcmp_ordered("<", amax, raw), amax, raw)  # Python min(raw, amax)
-        ok = builder.and_(builder.and_(builder.fcmp_ordered("<=", vfun("fabs", dx), splat(rad)),
-                                       builder.fcmp_ordered("<=", power, zero)),
-                          builder.fcmp_ordered(">=", alpha, const(ALPHA_MIN)))
-        a = builder.select(ok, alpha, zero)
-        tptr = _vec_at(builder, trans.data, zero_i)
-        tr = builder.load(tptr, align=4)
-        t_new = mul(tr, sub(const(1.0), a))
-        go = builder.fcmp_ordered(">=", t_new, const(T_MIN))
-        wv = builder.select(go, mul(a, tr), zero)
-        tr2 = builder.select(go, t_new, zero)
-        builder.store(tr2, tptr, align=4)
-        builder.store(wv, _vec_at(builder, wgt.data, builder.mul(k, ir.Constant(i64, LANES))), align=4)
-        mask = ir.IntType(LANES)
-        ctpop = _llvm_fn(builder, f"llvm.ctpop.i{LANES}", mask, [mask])
-
-        def count(bits):
-            return builder.zext(builder.call(ctpop, [builder.bitcast(bits, mask)]), i64)
-
-        pairs = count(builder.fcmp_unordered("!=", wv, zero))
-        live = count(builder.fcmp_unordered("!=", tr2, zero))
-        return context.make_tuple(builder, signature.return_type, [pairs, live])
-
-    return sig, codegen
-
-
-@numba.extending.intrinsic
-def _prefetch_row(typingctx, out_t, i_t, j0_t, tw_t):
-    """Prefetch-for-write of out[:, i, j0:j0 + tw]: a row's C segments lie in C different pages of the
-    (C, H, W) map, and stores missing the cache drain one at a time (measured: ~115 cycles per
-    segment, more than all of the row's compositing), so they are requested while the row computes."""
-    sig = numba.types.void(out_t, i_t, j0_t, tw_t)
-
-    def codegen(context, builder, signature, args):
-        out, i, j0, tw = _unpack(context, builder, signature, args)
-        h = builder.extract_value(out.shape, 1)
-        w = builder.extract_value(out.shape, 2)
-        first = builder.add(builder.mul(i, w), j0)
-        last = builder.add(first, builder.sub(tw, ir.Constant(_I64, 1)))
-        with cgutils.for_range(builder, builder.extract_value(out.shape, 0)) as ch:
-            plane = builder.mul(ch.index, builder.mul(h, w))
-            for off in (first, last):  # a 16-cell segment may straddle two lines
-                _prefetch(builder, out.data, builder.add(plane, off), write=True)
-        return context.get_dummy_value()
-
-    return sig, codegen
+    Accumulated in acc, visit by visit, each step a multiply-add that may fuse (`contract`, as the
+    IR's `llvm.fmuladd`: fused where the machine has FMA), so the sums are `_accumulate_ir`'s bit for
+    bit. Not inlined: numba's inlining would drop the fastmath flag."""
+    for b in range(fea.shape[1] // LANES):
+        c0 = b * LANES
+        for j in range(LANES):
+            for lj in range(LANES):
+                acc[c0 + j, lj] = _F0
+        for k in range(n):
+            g = gid[k]
+            for j in range(LANES):
+                f = fea[g, c0 + j]
+                for lj in range(LANES):
+                    acc[c0 + j, lj] = f * wgt[k, lj] + acc[c0 + j, lj]
 
 
 @njit(cache=True)
@@ -366,21 +266,11 @@ def _row_out(acc, out, i, j0, tw):
             out[ch, i, j0 + lj] = acc[ch, lj]
 
 
-@njit(cache=True)
-def _tile(t, out, starts, lists, geo, row_rng, fea, ntx, h, w):
-    """Composite tile t row by row, each row front to back, into out; returns its pairs.
-
-    A first pass bins the tile's list into per-row lists (the rows `project` bounded). Per row,
-    `_visit` takes each listed gaussian on all TILE cells at once (alphas, exact tests,
-    transmittance, weights), the gaussians that composited anything are kept with their weight
-    vectors, `_accumulate` composites their features in registers and `_row_out` writes the row.
-    """
-    half, one, pt5, zero = np.float32(-0.5), np.float32(1.0), np.float32(0.5), np.float32(0.0)
-    ty, tx = t // ntx, t % ntx
-    i0, j0 = ty * TILE, tx * TILE
-    th, tw = min(TILE, h - i0), min(TILE, w - j0)
+@njit(cache=True, inline="always")
+def _row_lists(t, starts, lists, row_rng, i0, th):
+    """Tile t's list binned into per-row lists (the rows `project` bounded), depth order kept."""
     s0, s1 = starts[t], starts[t + 1]
-    rows = np.empty((TILE, s1 - s0), np.int32)  # per-row lists of gaussians, depth order kept
+    rows = np.empty((TILE, s1 - s0), np.int32)
     rcnt = np.zeros(TILE, np.int64)
     for s in range(s0, s1):
         g = lists[s]
@@ -389,10 +279,268 @@ def _tile(t, out, starts, lists, geo, row_rng, fea, ntx, h, w):
         for li in range(li0, li1 + 1):
             rows[li, rcnt[li]] = g
             rcnt[li] += 1
-    c = fea.shape[1]
-    wgt = np.empty((max(1, s1 - s0), TILE), np.float32)  # the row's kept weight vectors
-    gid = np.zeros(max(1, s1 - s0) + PREFETCH_AHEAD, np.int32)  # padded: prefetched ahead
-    acc = np.empty((c, TILE), np.float32)
+    return rows, rcnt
+
+
+@njit(cache=True)
+def _tile(t, out, starts, lists, geo, row_rng, fea, ntx, h, w):
+    """Composite tile t row by row, each row front to back, into out; returns its pairs.
+
+    Per row, `_visit` takes each listed gaussian on all TILE cells (alphas, exact tests,
+    transmittance, weights), the gaussians that composited anything are kept with their weight
+    vectors, `_accumulate` composites their features and `_row_out` writes the row. `_tile_ir` is
+    the same walk with the IR kernels.
+    """
+    half, one, pt5, zero = np.float32(-0.5), np.float32(1.0), np.float32(0.5), np.float32(0.0)
+    ty, tx = t // ntx, t % ntx
+    i0, j0 = ty * TILE, tx * TILE
+    th, tw = min(TILE, h - i0), min(TILE, w - j0)
+    rows, rcnt = _row_lists(t, starts, lists, row_rng, i0, th)
+    n_list = starts[t + 1] - starts[t]
+    wgt = np.empty((max(1, n_list), TILE), np.float32)  # the row's kept weight vectors
+    gid = np.zeros(max(1, n_list), np.int32)
+    acc = np.empty((fea.shape[1], TILE), np.float32)
+    trans = np.empty(TILE, np.float32)
+    colc = np.empty(TILE, np.float32)
+    for lj in range(TILE):
+        colc[lj] = np.float32(j0 + lj) + pt5
+    n_pairs = 0
+    for li in range(th):
+        for lj in range(TILE):
+            trans[lj] = one if lj < tw else zero  # columns past the grid never composite
+        cy = np.float32(i0 + li) + pt5
+        n_kept = 0
+        for r in range(rcnt[li]):
+            g = rows[li, r]
+            v = np.float32(geo[g, COL_V])
+            rad = np.float32(geo[g, COL_RADIUS])
+            dy = cy - v
+            if abs(dy) > rad:
+                continue
+            u = np.float32(geo[g, COL_U])
+            ca, cb = np.float32(geo[g, COL_CON_A]), np.float32(geo[g, COL_CON_B])
+            cc = np.float32(geo[g, COL_CON_C])
+            op = np.float32(geo[g, COL_OPACITY])
+            x_lo = np.float32(geo[g, COL_POWER_FLOOR])
+            py = half * cc * dy * dy
+            cnt, live = _visit(colc, trans, wgt, n_kept, u, dy, py, ca, cb, rad, op, x_lo)
+            gid[n_kept] = g  # kept iff cnt > 0, without a branch (see `_tile_ir`)
+            n_kept += min(cnt, 1)
+            n_pairs += cnt
+            if live == 0:  # every pixel of the row has stopped
+                break
+        _accumulate(wgt, fea, gid, n_kept, acc)
+        _row_out(acc, out, i0 + li, j0, tw)
+    return n_pairs
+
+
+@njit(parallel=True, cache=True)
+def composite(starts, lists, geo, row_rng, fea, order, ntx, h, w, out):
+    """numba twin of `numpy_backend.composite`: fills out (C, H, W), tile by tile (`_tile`); pairs per
+    tile. Tiles go in `order` to whichever thread is free (the caller sets a parallel chunk size of one
+    tile). `composite_ir` is the same with the IR kernels."""
+    n_tiles = order.shape[0]
+    pairs = np.zeros(n_tiles, np.int64)
+    for s in prange(n_tiles):
+        t = order[s]
+        pairs[t] = _tile(t, out, starts, lists, geo, row_rng, fea, ntx, h, w)
+    return pairs
+
+
+# ---- the fast build: the three per-row steps as LLVM vector IR (llvmlite, typed pointers) ----
+# Guarded: an llvmlite without these APIs fails here or when `composite_ir` compiles, and
+# `_select_composite` then runs the plain build.
+
+try:
+    import numba.extending
+    from llvmlite import ir
+    from numba.core import cgutils
+
+    _F32, _I32, _I64, _I8P = ir.FloatType(), ir.IntType(32), ir.IntType(64), ir.IntType(8).as_pointer()
+    _VEC = ir.VectorType(_F32, LANES)
+
+
+    def _llvm_fn(builder, name, ret, args):
+        """An LLVM intrinsic (or other function) declared once per module."""
+        return cgutils.get_or_insert_function(builder.module, ir.FunctionType(ret, args), name)
+
+
+    def _vec_at(builder, base, index):
+        """Pointer to the LANES floats at base[index] (a float* plus an element offset)."""
+        return builder.bitcast(builder.gep(base, [index]), _VEC.as_pointer())
+
+
+    def _splat(builder, x):
+        """A scalar broadcast to all LANES lanes."""
+        undef = ir.Constant(_VEC, None)
+        lane0 = builder.insert_element(undef, x, ir.Constant(_I32, 0))
+        return builder.shuffle_vector(lane0, undef, ir.Constant(ir.VectorType(_I32, LANES), [0] * LANES))
+
+
+    def _unpack(context, builder, signature, args):
+        """An intrinsic's arguments: array structs (.data, .shape) for arrays, plain values otherwise."""
+        return [context.make_array(ty)(context, builder, a) if isinstance(ty, numba.types.Array) else a
+                for ty, a in zip(signature.args, args)]
+
+
+    def _prefetch(builder, base, index, write):
+        """Prefetch the cache line of base[index] into all cache levels (for a write or a read)."""
+        fn = _llvm_fn(builder, "llvm.prefetch.p0i8", ir.VoidType(), [_I8P, _I32, _I32, _I32])
+        ptr = builder.bitcast(builder.gep(base, [index]), _I8P)
+        builder.call(fn, [ptr, ir.Constant(_I32, int(write)), ir.Constant(_I32, 3), ir.Constant(_I32, 1)])
+
+
+    @numba.extending.intrinsic
+    def _accumulate_ir(typingctx, wgt_t, fea_t, gid_t, n_t, acc_t):
+        """acc (C, LANES) = sum over k < n of fea[gid[k], :, None] * wgt[k, None, :], C a multiple of LANES.
+
+        The register-blocked core of the compositing, emitted as LLVM IR because numba has no vector
+        types: per block of LANES channels the LANES x LANES accumulators (one <LANES x float> per
+        channel, across the row's pixels) live in registers for the whole list, and each visit costs one
+        vector load of its weights plus LANES broadcast-FMAs. Written to memory once per block, already
+        channel-major, as the (C, H, W) map wants it. A narrower machine splits the vectors (slower, same
+        result).
+        """
+        sig = numba.types.void(wgt_t, fea_t, gid_t, n_t, acc_t)
+
+        def codegen(context, builder, signature, args):
+            wgt, fea, gid, n, acc = _unpack(context, builder, signature, args)
+            i64, vec = _I64, _VEC
+            lanes = ir.Constant(i64, LANES)
+            chans = builder.extract_value(fea.shape, 1)
+            fmuladd = _llvm_fn(builder, f"llvm.fmuladd.v{LANES}f32", vec, [vec, vec, vec])
+            slots = [cgutils.alloca_once(builder, vec) for _ in range(LANES)]  # promoted to registers
+            with cgutils.for_range(builder, builder.udiv(chans, lanes)) as block:
+                c0 = builder.mul(block.index, lanes)
+                for s in slots:
+                    builder.store(ir.Constant(vec, None), s)
+                with cgutils.for_range(builder, n) as visit:
+                    k = visit.index
+                    ahead = builder.add(k, ir.Constant(i64, PREFETCH_AHEAD))  # gid is padded past n
+                    ga = builder.sext(builder.load(builder.gep(gid.data, [ahead])), i64)
+                    _prefetch(builder, fea.data, builder.add(builder.mul(ga, chans), c0), write=False)
+                    wv = builder.load(_vec_at(builder, wgt.data, builder.mul(k, lanes)), align=4)
+                    g = builder.sext(builder.load(builder.gep(gid.data, [k])), i64)
+                    row = builder.gep(fea.data, [builder.add(builder.mul(g, chans), c0)])
+                    for j, s in enumerate(slots):
+                        f = builder.load(builder.gep(row, [ir.Constant(i64, j)]))
+                        builder.store(builder.call(fmuladd, [_splat(builder, f), wv, builder.load(s)]), s)
+                for j, s in enumerate(slots):
+                    dst = _vec_at(builder, acc.data, builder.mul(builder.add(c0, ir.Constant(i64, j)), lanes))
+                    builder.store(builder.load(s), dst, align=4)
+            return context.get_dummy_value()
+
+        return sig, codegen
+
+
+    @numba.extending.intrinsic
+    def _visit_ir(typingctx, colc_t, trans_t, wgt_t, k_t, u_t, dy_t, py_t, ca_t, cb_t, rad_t, op_t, xlo_t):
+        """One gaussian on one tile row, all LANES pixels at once, as vector IR (numba turns such short
+        loops into scalar code): the NumPy splatter's float32 alpha with its exact tests (square rule,
+        power <= 0, alpha >= ALPHA_MIN; same operation order, no fused or reassociated math, so the
+        discrete choices stay NumPy's), then the front-to-back step T' = T (1 - alpha): where T' < T_MIN
+        the gaussian is not composited and the pixel stops (T' = 0, so every later weight there is 0).
+        Writes wgt[k] = alpha T where composited, updates trans; returns (pairs composited, pixels live).
+        """
+        sig = numba.types.UniTuple(numba.types.int64, 2)(colc_t, trans_t, wgt_t, k_t, u_t, dy_t, py_t, ca_t,
+                                                         cb_t, rad_t, op_t, xlo_t)
+
+        def codegen(context, builder, signature, args):
+            colc, trans, wgt, k, u, dy, py, ca, cb, rad, op, x_lo = _unpack(context, builder, signature, args)
+            i64, vec = _I64, _VEC
+            ivec = ir.VectorType(_I32, LANES)
+            zero_i = ir.Constant(i64, 0)
+
+            def const(x):
+                return ir.Constant(vec, [float(np.float32(x))] * LANES)
+
+            def splat(x):
+                return _splat(builder, x)
+
+            def vfun(name, *xs):
+                return builder.call(_llvm_fn(builder, f"llvm.{name}.v{LANES}f32", vec, [vec] * len(xs)), list(xs))
+
+            mul, add, sub = builder.fmul, builder.fadd, builder.fsub
+            zero = const(0.0)
+            dx = sub(builder.load(_vec_at(builder, colc.data, zero_i), align=4), splat(u))
+            power = add(mul(mul(mul(const(-0.5), splat(ca)), dx), dx), splat(py))  # ((-0.5 A) dx) dx + py
+            power = sub(power, mul(mul(splat(cb), dx), splat(dy)))  # - (B dx) dy
+            xl = splat(x_lo)
+            x = builder.select(builder.fcmp_ordered(">", xl, power), xl, power)  # Python max(power, x_lo)
+            n = vfun("floor", add(mul(x, const(_LOG2E)), const(0.5)))
+            r = sub(sub(x, mul(n, const(_LN2_HI))), mul(n, const(_LN2_LO)))
+            e = const(_C[7])
+            for cf in _C[6::-1]:  # Horner, innermost first: C0 + r (C1 + r (... + r C7))
+                e = add(const(cf), mul(r, e))
+            two_n = builder.bitcast(builder.shl(builder.add(builder.fptosi(n, ivec), ir.Constant(ivec, [127] * LANES)),
+                                                ir.Constant(ivec, [23] * LANES)), vec)
+            raw = mul(splat(op), mul(e, two_n))
+            amax = const(ALPHA_MAX)
+            alpha = builder.select(builder.fcmp_ordered("<", amax, raw), amax, raw)  # Python min(raw, amax)
+            ok = builder.and_(builder.and_(builder.fcmp_ordered("<=", vfun("fabs", dx), splat(rad)),
+                                           builder.fcmp_ordered("<=", power, zero)),
+                              builder.fcmp_ordered(">=", alpha, const(ALPHA_MIN)))
+            a = builder.select(ok, alpha, zero)
+            tptr = _vec_at(builder, trans.data, zero_i)
+            tr = builder.load(tptr, align=4)
+            t_new = mul(tr, sub(const(1.0), a))
+            go = builder.fcmp_ordered(">=", t_new, const(T_MIN))
+            wv = builder.select(go, mul(a, tr), zero)
+            tr2 = builder.select(go, t_new, zero)
+            builder.store(tr2, tptr, align=4)
+            builder.store(wv, _vec_at(builder, wgt.data, builder.mul(k, ir.Constant(i64, LANES))), align=4)
+            mask = ir.IntType(LANES)
+            ctpop = _llvm_fn(builder, f"llvm.ctpop.i{LANES}", mask, [mask])
+
+            def count(bits):
+                return builder.zext(builder.call(ctpop, [builder.bitcast(bits, mask)]), i64)
+
+            pairs = count(builder.fcmp_unordered("!=", wv, zero))
+            live = count(builder.fcmp_unordered("!=", tr2, zero))
+            return context.make_tuple(builder, signature.return_type, [pairs, live])
+
+        return sig, codegen
+
+
+    @numba.extending.intrinsic
+    def _prefetch_row(typingctx, out_t, i_t, j0_t, tw_t):
+        """Prefetch-for-write of out[:, i, j0:j0 + tw]: a row's C segments lie in C different pages of the
+        (C, H, W) map, and stores missing the cache drain one at a time (measured: ~115 cycles per
+        segment, more than all of the row's compositing), so they are requested while the row computes."""
+        sig = numba.types.void(out_t, i_t, j0_t, tw_t)
+
+        def codegen(context, builder, signature, args):
+            out, i, j0, tw = _unpack(context, builder, signature, args)
+            h = builder.extract_value(out.shape, 1)
+            w = builder.extract_value(out.shape, 2)
+            first = builder.add(builder.mul(i, w), j0)
+            last = builder.add(first, builder.sub(tw, ir.Constant(_I64, 1)))
+            with cgutils.for_range(builder, builder.extract_value(out.shape, 0)) as ch:
+                plane = builder.mul(ch.index, builder.mul(h, w))
+                for off in (first, last):  # a 16-cell segment may straddle two lines
+                    _prefetch(builder, out.data, builder.add(plane, off), write=True)
+            return context.get_dummy_value()
+
+        return sig, codegen
+
+    _IR_ERROR: Exception | None = None
+except Exception as e:  # noqa: BLE001 (any failure means: no IR build here)
+    _IR_ERROR = e
+
+
+@njit(cache=True)
+def _tile_ir(t, out, starts, lists, geo, row_rng, fea, ntx, h, w):
+    """`_tile` with the IR kernels: `_visit_ir` on all TILE cells at once, `_accumulate_ir` with the
+    row's accumulators in registers, `_prefetch_row` requesting the row's output lines first."""
+    half, one, pt5, zero = np.float32(-0.5), np.float32(1.0), np.float32(0.5), np.float32(0.0)
+    ty, tx = t // ntx, t % ntx
+    i0, j0 = ty * TILE, tx * TILE
+    th, tw = min(TILE, h - i0), min(TILE, w - j0)
+    rows, rcnt = _row_lists(t, starts, lists, row_rng, i0, th)
+    n_list = starts[t + 1] - starts[t]
+    wgt = np.empty((max(1, n_list), TILE), np.float32)  # the row's kept weight vectors
+    gid = np.zeros(max(1, n_list) + PREFETCH_AHEAD, np.int32)  # padded: prefetched ahead
+    acc = np.empty((fea.shape[1], TILE), np.float32)
     trans = np.empty(TILE, np.float32)
     colc = np.empty(TILE, np.float32)
     for lj in range(TILE):
@@ -417,7 +565,7 @@ def _tile(t, out, starts, lists, geo, row_rng, fea, ntx, h, w):
             op = np.float32(geo[g, COL_OPACITY])
             x_lo = np.float32(geo[g, COL_POWER_FLOOR])
             py = half * cc * dy * dy
-            cnt, live = _visit(colc, trans, wgt, n_kept, u, dy, py, ca, cb, rad, op, x_lo)
+            cnt, live = _visit_ir(colc, trans, wgt, n_kept, u, dy, py, ca, cb, rad, op, x_lo)
             # kept iff cnt > 0, without a branch: cnt resolves at the end of _visit's long dependency
             # chain, and a mispredicted branch on it (~30 % of visits keep nothing) would throw away
             # the overlapped work of the following visits
@@ -426,28 +574,72 @@ def _tile(t, out, starts, lists, geo, row_rng, fea, ntx, h, w):
             n_pairs += cnt
             if live == 0:  # every pixel of the row has stopped
                 break
-        _accumulate(wgt, fea, gid, n_kept, acc)
+        _accumulate_ir(wgt, fea, gid, n_kept, acc)
         _row_out(acc, out, i0 + li, j0, tw)
     return n_pairs
 
 
 @njit(parallel=True, cache=True)
-def composite(starts, lists, geo, row_rng, fea, order, ntx, h, w, out):
-    """numba twin of `numpy_backend.composite`: fills out (C, H, W), tile by tile (`_tile`); pairs per
-    tile. Tiles go in `order` to whichever thread is free (the caller sets a parallel chunk size of one
-    tile)."""
+def composite_ir(starts, lists, geo, row_rng, fea, order, ntx, h, w, out):
+    """`composite` with `_tile_ir`."""
     n_tiles = order.shape[0]
     pairs = np.zeros(n_tiles, np.int64)
     for s in prange(n_tiles):
         t = order[s]
-        pairs[t] = _tile(t, out, starts, lists, geo, row_rng, fea, ntx, h, w)
+        pairs[t] = _tile_ir(t, out, starts, lists, geo, row_rng, fea, ntx, h, w)
     return pairs
 
 
-def splat_bev_numba(positions, scales, rotations, opacities, features, grid: BevGrid,
-                    out: np.ndarray | None = None, threads: int | None = None):
-    """Same contract and stats as `numpy_backend.splat_bev`, compiled; `out` (C, H, W) float32 is reused.
-    `threads`: numba threads for this call (default: numba's current setting)."""
+# ---- which build this process runs ----
+
+PLAIN_ENV = "GAUSSIANBEV_SPLAT_PLAIN"  # =1: run the plain build (no IR compile, no warning)
+_composite_kernel = None  # the build `_select_composite` chose (once per process)
+build = None  # its name, "ir" or "plain", once chosen
+
+
+def _ir_check() -> None:
+    """Build `composite_ir` and hold it to `composite` on a small scene (partial tiles, padded
+    channels): raises on a failed build or on any difference."""
+    from .workload import canonical_workload
+
+    wl = canonical_workload(seed=0, m=300, c=20, grid=BevGrid(-9.0, 9.0, -8.0, 9.5, 0.5))
+    _, args, c = _stages(*wl.arrays(), wl.grid)
+    maps = []
+    for kernel in (composite_ir, composite):
+        out = np.full((c,) + wl.grid.shape, np.nan, np.float32)
+        maps.append((kernel(*args, out), out))
+    (pairs_ir, map_ir), (pairs, map_plain) = maps
+    if not (np.array_equal(pairs_ir, pairs) and np.array_equal(map_ir, map_plain)):
+        raise ArithmeticError("its map differs from the plain build's on the check scene")
+
+
+def _select_composite():
+    """The compositing build of this process, chosen on first use: `composite_ir` when it builds and
+    matches `composite` bit for bit (`_ir_check`), else `composite` with one warning saying why;
+    `composite` without a check when GAUSSIANBEV_SPLAT_PLAIN=1."""
+    global _composite_kernel, build
+    if _composite_kernel is None:
+        why = None
+        if os.environ.get(PLAIN_ENV, "") not in ("", "0"):
+            _composite_kernel, build = composite, "plain"
+            return _composite_kernel
+        try:
+            if _IR_ERROR is not None:
+                raise _IR_ERROR
+            _ir_check()
+        except Exception as e:  # noqa: BLE001 (any failure of the IR build means the plain build)
+            why = f"{type(e).__name__}: {str(e).strip().splitlines()[0] if str(e).strip() else ''}"
+        if why is None:
+            _composite_kernel, build = composite_ir, "ir"
+        else:
+            _composite_kernel, build = composite, "plain"
+            warn(f"numba splatter: its vector-IR compositing does not work with numba {numba.__version__} "
+                 f"({why}); running the plain-numba build (same results, ~5x slower)")
+    return _composite_kernel
+
+
+def _stages(positions, scales, rotations, opacities, features, grid: BevGrid):
+    """`project` and `bin_tiles`: (stats, the compositing's arguments but `out`, C)."""
     pos, sca, rot, opa, fea = as_inputs(positions, scales, rotations, opacities, features)
     h, w = grid.shape
     stats = SplatStats(n_input=pos.shape[0])
@@ -459,20 +651,30 @@ def splat_bev_numba(positions, scales, rotations, opacities, features, grid: Bev
     order = keep[np.argsort(-pos[keep, 2], kind="stable")]  # decreasing height, ties by index
     ntx, nty = -(-w // TILE), -(-h // TILE)
     starts, lists = bin_tiles(order, rng, TILE, ntx, nty)
-    bev = output_buffer(out, fea.shape[1], grid)
+    c = fea.shape[1]
     fea = np.ascontiguousarray(fea, dtype=np.float32)
-    if fea.shape[1] % LANES:  # `_accumulate` works in blocks of LANES channels: zero-pad the rest
+    if c % LANES:  # `_accumulate` works in blocks of LANES channels: zero-pad the rest
         fea = np.pad(fea, ((0, 0), (0, -fea.shape[1] % LANES)))
     # Tiles in raster order, handed out one at a time to whichever thread is free: neighbouring tiles
     # complete each other's output cache lines while those are still cached (3-4 ms better than
     # longest-list-first on one core here; the dynamic hand-out keeps the threads balanced).
-    order = np.arange(ntx * nty)
+    tiles = np.arange(ntx * nty)
+    return stats, (starts, lists, geo, row_rng, fea, tiles, ntx, h, w), c
+
+
+def splat_bev_numba(positions, scales, rotations, opacities, features, grid: BevGrid,
+                    out: np.ndarray | None = None, threads: int | None = None):
+    """Same contract and stats as `numpy_backend.splat_bev`, compiled; `out` (C, H, W) float32 is reused.
+    `threads`: numba threads for this call (default: numba's current setting)."""
+    kernel = _select_composite()
+    stats, args, c = _stages(positions, scales, rotations, opacities, features, grid)
+    bev = output_buffer(out, c, grid)
     previous = numba.set_parallel_chunksize(1)
     previous_threads = numba.get_num_threads()
     if threads is not None:
         numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
     try:
-        pairs = composite(starts, lists, geo, row_rng, fea, order, ntx, h, w, bev)
+        pairs = kernel(*args, bev)
     finally:
         numba.set_parallel_chunksize(previous)
         numba.set_num_threads(previous_threads)
