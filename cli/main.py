@@ -82,11 +82,6 @@ for _info in app.registered_commands:
     _info.cls = _Command if _info.cls in (None, TyperCommand) else _info.cls
 
 
-def flag_of(param: str, verb: str | None = None) -> str:
-    """The command-line flag of a runtime API parameter (`threads` -> `--threads`; `force` -> `--overwrite`)."""
-    return flag_for(verb, param)
-
-
 def _verb(argv: list[str]) -> str | None:
     return next((a for a in argv if not a.startswith("-")), None)
 
@@ -121,7 +116,7 @@ def main() -> None:
     try:
         app()
     except ParameterError as e:  # the runtime names its parameter (`threads`); a user typed the flag
-        typer.secho(f"error: {e.message_for(flag_of(e.param, _verb(sys.argv[1:])))}", fg=typer.colors.RED, err=True)
+        typer.secho(f"error: {e.message_for(flag_for(_verb(sys.argv[1:]), e.param))}", fg=typer.colors.RED, err=True)
         sys.exit(2)
     except UserError as e:
         typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)

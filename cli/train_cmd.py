@@ -24,19 +24,6 @@ def _input_size(value: str | None) -> tuple[int, int] | None:
     return h, w
 
 
-def _class_weights(value: str, n_classes: int, flag: str = "--pos-weight", allow_zero: bool = False) -> list[float]:
-    try:
-        weights = [float(v) for v in value.split(",")]
-    except ValueError:
-        raise UserError(f"{flag} must be numbers separated by commas, got {value!r}") from None
-    if len(weights) == 1:
-        weights *= n_classes
-    kind = "non-negative" if allow_zero else "positive"
-    if len(weights) != n_classes or min(weights) < 0 or (min(weights) == 0 and not allow_zero):
-        raise UserError(f"{flag} {value}: give one {kind} weight or {n_classes} (one per class)")
-    return weights
-
-
 # Boolean flags get metavar="": typer's rich help would otherwise give them a <bool> type column.
 # Help strings say "(default: ...)": rich help reads "[default: ...]" as markup and drops it.
 def train(
@@ -135,64 +122,17 @@ def train(
         help="nuScenes split of --data (train, val, all, ...); --val-data uses 'val'.")] = "train",
 ) -> None:
     """Train a model; the same command runs data-parallel under torchrun (gloo on CPU, nccl on GPU)."""
+    params = dict(locals())  # every flag by its parameter name, for cli/train_options.py
     try:
         import torch  # noqa: F401
     except ImportError:
         raise UserError(TORCH_MISSING) from None
-    from gaussianbev.config import DEPTH_INITS, LIFTS, SCALE_MODES, get_preset
     from gaussianbev.engine import ProgressBar
-    from gaussianbev.runtime.bev_grid import BevGrid
-    from gaussianbev.train import TrainOptions, open_run
+    from gaussianbev.train import open_run
 
-    try:
-        base = get_preset(preset)
-    except ValueError as e:
-        raise UserError(str(e)) from None
-    if lift is not None and lift not in LIFTS:
-        raise UserError(f"--lift must be one of {', '.join(LIFTS)}, got {lift!r}")
-    for flag, value, choices in (("--depth-init", depth_init, DEPTH_INITS), ("--scale-mode", scale_mode, SCALE_MODES)):
-        if value is not None and value not in choices:
-            raise UserError(f"{flag} must be one of {', '.join(choices)}, got {value!r}")
-    over: dict = {}
-    hw = _input_size(input_size)
-    if hw is not None:
-        over["input_h"], over["input_w"] = hw
-    if bev_range is not None:
-        try:
-            res = base.bev.resolution
-            over["bev"] = BevGrid(-bev_range, bev_range, -bev_range, bev_range, res).to_dict()
-        except ValueError as e:
-            raise UserError(f"--bev-range {bev_range}: {e}") from None
-    for key, value in (("bev_backbone", bev_backbone), ("bev_fine_skip", bev_fine_skip),
-                       ("rotation_head", rotation_head), ("offset_head", offset_head),
-                       ("depth_supervision", depth_supervision), ("early_supervision", early_supervision),
-                       ("lambda_depth", lambda_depth), ("lift", lift), ("depth_init", depth_init),
-                       ("scale_mode", scale_mode), ("head_hidden", head_hidden),
-                       ("gaussians_per_pixel", gaussians_per_pixel)):
-        if value is not None:
-            over[key] = value
-    if pos_weight is not None:
-        over["pos_weight"] = _class_weights(pos_weight, len(base.classes))
-    if dice_weight is not None:
-        over["dice_weight"] = _class_weights(dice_weight, len(base.classes), "--dice-weight", allow_zero=True)
-    if depth_object_weight is not None:
-        over["depth_object_weight"] = _class_weights(depth_object_weight, 2, "--depth-object-weight")
-    if init is not None and not init.is_file():
-        raise UserError(f"{init}: checkpoint not found")
-    if backbone_weights is not None and not backbone_weights.is_file():
-        raise UserError(f"{backbone_weights}: backbone weights not found")
-    opts = TrainOptions(
-        data=str(data), out=str(out), preset=preset, val_data=str(val_data) if val_data else None,
-        steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, weight_decay=weight_decay, workers=workers,
-        seed=seed, resume=resume, overwrite=overwrite, val_every=val_every, log_every=log_every,
-        backbone_weights=str(backbone_weights) if backbone_weights else None, init=str(init) if init else None,
-        threads=threads, frame_cache=str(frame_cache) if frame_cache else None,
-        augment=augment, min_visibility=min_visibility, device=device, stop_after=stop_after,
-        progress=progress, precision=precision, config_overrides=over, nuscenes_version=version, split=split,
-    )
-    for name, value in (("--batch-size", batch_size), ("--val-every", val_every), ("--log-every", log_every)):
-        if value < 1:
-            raise UserError(f"{name} must be at least 1, got {value}")
+    from .train_options import train_options
+
+    opts = train_options(params, _input_size)
     with open_run(opts) as run:  # drain the engine: one record per step (gaussianbev/train.py)
         with ProgressBar(opts.progress and run.info.is_main, run.total, run.step) as bar:
             for record in run.steps():

@@ -93,3 +93,35 @@ def checkpoint_matches(ckpt: str | os.PathLike, config: dict) -> bool:
     """Whether a checkpoint's config is the one a model directory's manifest records."""
     cfg, _, _ = load_checkpoint(ckpt)
     return cfg.to_dict() == config
+
+
+def same_config(cfg, manifest_config: dict) -> bool:
+    """Whether a checkpoint's ModelConfig is the manifest's, compared as ModelConfigs: keys added to
+    ModelConfig after the export (bev_fine_skip, dice_weight, ...) take their defaults on both sides."""
+    from gaussianbev.config import ModelConfig
+
+    try:
+        return ModelConfig.from_dict(manifest_config) == cfg
+    except (ValueError, TypeError, KeyError):
+        return False
+
+
+def torch_contenders(pipe, ckpt: str | os.PathLike | None, bf16: bool) -> tuple:
+    """(torch eager, torch bf16 autocast or None) as `runtime.bench.Contender`s for `gbev bench
+    --compare-torch`: the checkpoint `pipe`'s model dir was exported from (`ckpt`, else the one its
+    manifest names), refused when its config differs from the export's."""
+    from gaussianbev.runtime.bench import Contender, source_checkpoint, torch_bf16_meta, torch_meta
+
+    if ckpt is None:
+        ckpt = source_checkpoint(pipe.model_dir, pipe.manifest)
+        if ckpt is None:
+            raise UserError(f"--compare-torch needs the checkpoint {pipe.model_dir} was exported from: pass --ckpt")
+    fn = TorchEager(ckpt, pipe.threads)
+    if not same_config(fn.cfg, pipe.manifest.config):
+        raise UserError(f"{ckpt}: its model config differs from the one {pipe.model_dir} was exported from")
+    eager = Contender(fn, torch_meta(fn.threads, ckpt))
+    if not bf16:
+        return eager, None
+    bf = fn.with_bf16()  # generator and BeV head under bfloat16 autocast; the rasterizer in float32
+    onednn = getattr(torch.backends.mkldnn, "is_available", lambda: False)()
+    return eager, Contender(bf, torch_bf16_meta(bf.threads, onednn))

@@ -6,6 +6,11 @@ beside them, and a comparison interleaves its two contenders iteration by iterat
 both alike. `pipeline_bench` drains `Pipeline.stream` (images read from disk and decoded every
 iteration); `splat_bench` times splatter backends on the canonical workload against the
 matmul-rate bound of `splat.workload`.
+
+`run_pipeline_bench` is the pipeline bench's set-up: open the model, the scene (or one synthetic frame
+that the caller's `synthesize` makes: the synthetic world is not the runtime's), the contenders timed
+against it (the caller's: torch eager lives on the torch side), then the report. The report's fields,
+the torch sections' metadata included, are written here; `write_report` saves it as JSON.
 """
 
 from __future__ import annotations
@@ -16,12 +21,15 @@ import platform
 import resource
 import time
 from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from .cpu_features import cpu_model
 from .errors import ParameterError, UserError
+from .fileio import atomic_write_bytes
 from .frames import FrameSource, open_source
 from .ort_session import physical_cores
 from .pipeline import Pipeline
@@ -34,6 +42,10 @@ STAT_KEYS = ("min", "p50", "p90", "p99", "mean", "max")
 JSON_FORMAT = "gaussianbev-bench/1"
 # Efficiency targets of the canonical splat workload (splat time / matmul bound), per backend.
 SPLAT_TARGETS = {"numpy": 10.0, "numba": 4.0}
+TORCH_MEASURES = ("decode + preprocess + torch eager (generator, torch rasterizer, BeV head, sigmoid) in "
+                  "inference_mode, interleaved with the runtime")
+TORCH_BF16_MEASURES = ("decode + preprocess + torch eager under bfloat16 autocast (generator and BeV head; the "
+                       "rasterizer and the sigmoid in float32), interleaved with the runtime and torch float32")
 
 
 def summarize(seconds) -> dict:
@@ -288,3 +300,86 @@ def splat_bench_report(backends: list[str], loop: Loop, command: list[str], seed
            **splat_bench(backends, loop, seed=seed, threads=n_threads)}
     rep["peak_rss_mib"] = peak_rss_mib()
     return rep
+
+
+def source_checkpoint(model_dir: Path, manifest) -> Path | None:
+    """The checkpoint a model dir was exported from, as its manifest names it (`versions.source.checkpoint`):
+    relative to the dir's parent (a `gbev export` beside its checkpoint, a `gbev quantize` output) or inside
+    the dir (the shipped default model keeps its model.pt there); None when neither is a file."""
+    name = (manifest.versions.get("source") or {}).get("checkpoint")
+    if not name:
+        return None
+    return next((p for p in (model_dir.parent / name, model_dir / name) if p.is_file()), None)
+
+
+def torch_meta(threads: int, checkpoint) -> dict:
+    """The report's `torch` section beside its timings: threads, the checkpoint, what was measured."""
+    return {"threads": threads, "checkpoint": str(checkpoint), "measures": TORCH_MEASURES}
+
+
+def torch_bf16_meta(threads: int, onednn: bool) -> dict:
+    """The report's `torch_bf16` section beside its timings: threads, the autocast, oneDNN, what was measured."""
+    return {"threads": threads, "autocast": "torch.autocast('cpu', dtype=torch.bfloat16)", "onednn": bool(onednn),
+            "measures": TORCH_BF16_MEASURES}
+
+
+@dataclass
+class Contender:
+    """A function timed against the pipeline, interleaved with it: fn(images, K, cam2ego) -> probs (on the
+    pipeline's preprocessed arrays), and the fields its report section gets (`torch_meta`)."""
+
+    fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+    meta: dict
+
+
+def _no_status(text: str) -> AbstractContextManager:
+    return nullcontext()
+
+
+def bench_scene(scene_dir, workdir, synthesize: Callable[[Path], str] | None = None,
+                status: Callable[[str], AbstractContextManager] = _no_status) -> tuple[SceneDir, str]:
+    """(the scene dir to time, its label in the report): `scene_dir`, or for None the frame that
+    `synthesize(path)` writes under `workdir` (it returns the label); UserError for a scene without frames."""
+    label = str(scene_dir)
+    if scene_dir is None:
+        if synthesize is None:
+            raise ParameterError("scene_dir", "{name} is required (no synthesize function to make a frame)")
+        scene_dir = Path(workdir) / "synthetic_scene"
+        with status("generating a synthetic frame"):
+            label = synthesize(scene_dir)
+    scene = SceneDir(scene_dir)
+    if not scene.frame_ids:
+        raise UserError(f"{scene_dir}: scene dir has no frames")
+    return scene, label
+
+
+def run_pipeline_bench(model, loop: Loop, command: list[str], *, workdir=None, scene_dir=None,
+                       weights: str = "checkpoint", provider: str = "cpu", threads: int | None = None,
+                       splat: str = "auto", engine: str = "onnxruntime", spin: bool | None = None,
+                       synthesize: Callable[[Path], str] | None = None,
+                       contenders: Callable[[Pipeline], tuple[Contender | None, Contender | None]] | None = None,
+                       status: Callable[[str], AbstractContextManager] = _no_status) -> dict:
+    """`gbev bench`'s pipeline report, set-up included: open `model` (spin: ONNX Runtime worker
+    spinning, None = the pipeline's default), the scene (`bench_scene`), `contenders(pipe)` -> (torch
+    eager, torch bf16) or None each, and time them interleaved (`pipeline_bench_report`). `status(text)`
+    is a context manager shown while a long step runs (a rich console status)."""
+    session = {} if spin is None else {"allow_spinning": spin}
+    pipe = Pipeline.open(model, provider=provider, threads=threads, splat=splat, engine=engine, **session)
+    scene, label = bench_scene(scene_dir, workdir, synthesize, status)
+    eager, bf16 = contenders(pipe) if contenders is not None else (None, None)
+    what = ("runtime, torch eager float32" + (" and torch bf16 autocast" if bf16 else "") + ", interleaved"
+            if eager else "the runtime")
+    with status(f"timing {what}"):
+        return pipeline_bench_report(pipe, scene, loop, command, weights, label, eager and eager.fn,
+                                     eager and eager.meta, torch_bf16_fn=bf16 and bf16.fn,
+                                     torch_bf16_meta=bf16 and bf16.meta)
+
+
+def write_report(path, rep: dict) -> None:
+    """Write a report as indented JSON, atomically; UserError naming the file when it cannot be written."""
+    import json
+
+    try:
+        atomic_write_bytes(path, (json.dumps(rep, indent=2) + "\n").encode())
+    except OSError as e:
+        raise UserError(f"{path}: cannot write ({e.strerror or e})") from None

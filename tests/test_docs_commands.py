@@ -75,7 +75,8 @@ def test_shipped_models_find_their_checkpoint_and_match_its_config(name):
     path, and configs compared as ModelConfigs (keys added since the export take their defaults)."""
     pytest.importorskip("torch")
     from gaussianbev.checkpoint import load_checkpoint
-    from gaussianbev.cli.bench_cmd import same_config, source_checkpoint
+    from gaussianbev.export.bench_torch import same_config
+    from gaussianbev.runtime.bench import source_checkpoint
     from gaussianbev.runtime.manifest import read_manifest
 
     d = REPO / "runtime" / name

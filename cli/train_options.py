@@ -1,0 +1,92 @@
+"""`gbev train`'s flags -> `gaussianbev.train.TrainOptions`: the checks that name a flag, and the
+overrides of the preset's model config that the flags make.
+
+CLI-only (every message names a flag); `cli/train_cmd.py` declares the flags and drains the run,
+and keeps the --input-size parser (`input_size` below is that function).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from gaussianbev.runtime.errors import UserError
+
+# flags that, given, set the preset's ModelConfig field of the same name as they are
+CONFIG_FLAGS = ("bev_backbone", "bev_fine_skip", "rotation_head", "offset_head", "depth_supervision",
+                "early_supervision", "lambda_depth", "lift", "depth_init", "scale_mode", "head_hidden",
+                "gaussians_per_pixel")
+
+
+def class_weights(value: str, n_classes: int, flag: str = "--pos-weight", allow_zero: bool = False) -> list[float]:
+    try:
+        weights = [float(v) for v in value.split(",")]
+    except ValueError:
+        raise UserError(f"{flag} must be numbers separated by commas, got {value!r}") from None
+    if len(weights) == 1:
+        weights *= n_classes
+    kind = "non-negative" if allow_zero else "positive"
+    if len(weights) != n_classes or min(weights) < 0 or (min(weights) == 0 and not allow_zero):
+        raise UserError(f"{flag} {value}: give one {kind} weight or {n_classes} (one per class)")
+    return weights
+
+
+def config_overrides(p: dict, base, input_size: Callable[[str | None], tuple[int, int] | None]) -> dict:
+    """The ModelConfig fields the flags in `p` (train's parameters by name) change from the preset `base`."""
+    from gaussianbev.config import DEPTH_INITS, LIFTS, SCALE_MODES
+    from gaussianbev.runtime.bev_grid import BevGrid
+
+    lift, bev_range = p["lift"], p["bev_range"]
+    if lift is not None and lift not in LIFTS:
+        raise UserError(f"--lift must be one of {', '.join(LIFTS)}, got {lift!r}")
+    for flag, value, choices in (("--depth-init", p["depth_init"], DEPTH_INITS),
+                                 ("--scale-mode", p["scale_mode"], SCALE_MODES)):
+        if value is not None and value not in choices:
+            raise UserError(f"{flag} must be one of {', '.join(choices)}, got {value!r}")
+    over: dict = {}
+    hw = input_size(p["input_size"])
+    if hw is not None:
+        over["input_h"], over["input_w"] = hw
+    if bev_range is not None:
+        try:
+            res = base.bev.resolution
+            over["bev"] = BevGrid(-bev_range, bev_range, -bev_range, bev_range, res).to_dict()
+        except ValueError as e:
+            raise UserError(f"--bev-range {bev_range}: {e}") from None
+    over.update((key, p[key]) for key in CONFIG_FLAGS if p[key] is not None)
+    if p["pos_weight"] is not None:
+        over["pos_weight"] = class_weights(p["pos_weight"], len(base.classes))
+    if p["dice_weight"] is not None:
+        over["dice_weight"] = class_weights(p["dice_weight"], len(base.classes), "--dice-weight", allow_zero=True)
+    if p["depth_object_weight"] is not None:
+        over["depth_object_weight"] = class_weights(p["depth_object_weight"], 2, "--depth-object-weight")
+    return over
+
+
+def train_options(p: dict, input_size: Callable[[str | None], tuple[int, int] | None]):
+    """`TrainOptions` of `gbev train`'s parameters `p` (by name), every flag checked (UserError naming it)."""
+    from gaussianbev.config import get_preset
+    from gaussianbev.train import TrainOptions
+
+    try:
+        base = get_preset(p["preset"])
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    over = config_overrides(p, base, input_size)
+    init, backbone_weights, val_data, frame_cache = p["init"], p["backbone_weights"], p["val_data"], p["frame_cache"]
+    if init is not None and not init.is_file():
+        raise UserError(f"{init}: checkpoint not found")
+    if backbone_weights is not None and not backbone_weights.is_file():
+        raise UserError(f"{backbone_weights}: backbone weights not found")
+    same = ("preset", "steps", "epochs", "batch_size", "lr", "weight_decay", "workers", "seed", "resume", "overwrite",
+            "val_every", "log_every", "threads", "augment", "min_visibility", "device", "stop_after", "progress",
+            "precision", "split")
+    opts = TrainOptions(
+        data=str(p["data"]), out=str(p["out"]), val_data=str(val_data) if val_data else None,
+        backbone_weights=str(backbone_weights) if backbone_weights else None, init=str(init) if init else None,
+        frame_cache=str(frame_cache) if frame_cache else None, config_overrides=over,
+        nuscenes_version=p["version"], **{k: p[k] for k in same},
+    )
+    for name, key in (("--batch-size", "batch_size"), ("--val-every", "val_every"), ("--log-every", "log_every")):
+        if p[key] < 1:
+            raise UserError(f"{name} must be at least 1, got {p[key]}")
+    return opts

@@ -1,0 +1,165 @@
+"""The batch inference run: `gbev infer` as a library object, so that a batch job gets its behaviour
+(skip-done, refusal of outputs made by other settings, the output lock, the summary) without copying
+the CLI.
+
+`BatchRun` opens a scene dir (or a root of many) and a model, plans where every frame goes
+(`outputs.OutputPlan`), and while held (`with run:`) locks the output, skips the frames whose files
+exist and carry this run's record (`outputs.plan_frames`), checks that the rest can be written, and
+then computes them: locally through `Pipeline.stream` and `outputs.write_results`, or on Ray Data
+actors (`ray_infer`, given `RayOptions`) that write the same files. Iterating the run yields one
+`FrameResult` per computed frame and counts it into `run.summary` (`outputs.RunSummary`).
+
+Progress display is the caller's: the run yields frames, `gbev infer` draws its bar around them.
+May import: the runtime's frames, options, outputs, pipeline and (lazily) ray_infer; never the CLI.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+from . import frames as _frames
+from .errors import ParameterError
+from .options import DEFAULTS, check_choice, resolve_model_dir
+from .outputs import OutputPlan, RunSummary, plan_frames, planned_record, run_record, write_results
+from .result import FrameResult
+
+__all__ = ["BatchRun", "RayOptions", "run_batch"]
+
+
+@dataclass(frozen=True)
+class RayOptions:
+    """Run on Ray Data actors instead of this process (`gaussianbev[ray]`): the cluster to join (None:
+    `$RAY_ADDRESS`, else a new local instance), how many actors (None: the cluster's CPUs /
+    threads_per_worker), and the CPUs each reserves (its ONNX Runtime threads). Every Ray node must
+    mount the scene dirs and the output at the same paths."""
+
+    address: str | None = None
+    workers: int | None = None
+    threads_per_worker: int = 1
+
+    def __post_init__(self):
+        if self.workers is not None and self.workers < 1:
+            raise ParameterError("workers", f"{{name}} must be >= 1, got {self.workers}")
+        if not isinstance(self.threads_per_worker, int) or self.threads_per_worker < 1:
+            raise ParameterError("threads_per_worker", f"{{name}} must be an int >= 1, got {self.threads_per_worker}")
+
+
+class BatchRun:
+    """One batch inference run over `scene_dir` (a scene dir, or a root of scene dirs at any depth)
+    into `out` (a `.png` for one frame, else a directory), with `gbev infer`'s options.
+
+    Opening checks the options, verifies the model and reads the frame list; nothing is written.
+    `with run:` takes the output's lock, plans (frames done by the same settings are skipped; outputs
+    of other settings are refused unless `overwrite`) and checks the output can be written; then
+    `run.todo` lists the source indices to compute, and iterating the run computes and writes them,
+    yielding each frame's `FrameResult` (failures as values, reported in frame order) and counting it
+    into `run.summary`.
+    """
+
+    def __init__(self, scene_dir: str | os.PathLike, out: str | os.PathLike, model: str | os.PathLike | None = None,
+                 *, precision: str = DEFAULTS["precision"], frames: str | None = None, save_npz: bool = False,
+                 overwrite: bool = False, provider: str = DEFAULTS["provider"], threads: int | None = None,
+                 splat: str = DEFAULTS["splat"], threshold: float = DEFAULTS["threshold"], mosaic: bool = True,
+                 decode_workers: int = 2, ray: RayOptions | None = None):
+        if ray is not None and threads is not None:
+            raise ParameterError("threads", "{name} sets the local run's threads; with ray give "
+                                            "RayOptions(threads_per_worker=...)")
+        check_choice("provider", provider)
+        check_choice("splat", splat)
+        check_choice("precision", precision)
+        self.model_dir = resolve_model_dir(model, precision)
+        if ray is not None:
+            from . import ray_infer
+
+            ray_infer.import_ray()  # the install hint before any work
+        self.source, self.selected = _frames.open_scene_or_root(scene_dir, frames)
+        self.frame_ids = [self.source.frame_ids[i] for i in self.selected]
+        self.plan = OutputPlan(out, self.frame_ids, save_npz)
+        self.overwrite, self.provider, self.splat, self.threshold = overwrite, provider, splat, threshold
+        self.mosaic, self.save_npz, self.decode_workers, self.ray = mosaic, save_npz, decode_workers, ray
+        if ray is not None:
+            self.record = planned_record(self.model_dir, splat, threshold, mosaic)
+            self.pipeline = None
+        else:
+            from .pipeline import Pipeline
+
+            self.pipeline = Pipeline.open(self.model_dir, provider=provider, threads=threads, splat=splat,
+                                          threshold=threshold)
+            self.record = run_record(self.pipeline, mosaic)
+        self.todo: list[int] | None = None  # source indices to compute, once planned (`with run:`)
+        self.summary: RunSummary | None = None
+        self._lock = None
+        self._running: Iterator[FrameResult] | None = None
+
+    def __enter__(self) -> BatchRun:
+        self._lock = self.plan.lock()  # a second run into the same output is refused until this one ends
+        self._lock.__enter__()
+        try:
+            self._plan()
+        except BaseException as e:
+            self.__exit__(type(e), e, e.__traceback__)
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        running, self._running = self._running, None
+        if running is not None:
+            running.close()  # a consumer that stopped early: stop the writer (and a Ray instance started here)
+        lock, self._lock = self._lock, None
+        if lock is not None:
+            lock.__exit__(*exc)
+
+    def _plan(self) -> None:
+        src, selected = self.source, self.selected
+        todo_pos, skipped = plan_frames(self.plan, self.frame_ids, self.record, self.overwrite,
+                                        inputs=lambda k: _frames.input_of(src, selected[k]))
+        self.todo = [selected[i] for i in todo_pos]
+        if self.todo:
+            self.plan.preflight(len(self.todo))
+        self.summary = RunSummary(skipped=skipped, bad_sources=[str(p) for p, _ in getattr(src, "bad", [])])
+
+    def __iter__(self) -> Iterator[FrameResult]:
+        self._running = self._frames()
+        return self._running
+
+    def _frames(self) -> Iterator[FrameResult]:
+        if self._lock is None:
+            raise RuntimeError("iterate a BatchRun inside `with run:` (it holds the output's lock and plans the frames)")
+        results, stop = self._results()
+        try:
+            for fr in results:
+                self.summary.add(fr)
+                yield fr
+        finally:
+            if stop is not None:
+                stop()
+        if self.ray is not None:  # rows come back in completion order: report failures in frame order
+            position = {self.source.frame_ids[i]: k for k, i in enumerate(self.todo)}
+            self.summary.failed.sort(key=lambda f: position.get(f, len(position)))
+
+    def _results(self) -> tuple[Iterator[FrameResult], Callable[[], None] | None]:
+        if self.ray is None:
+            stream = self.pipeline.stream(self.source, frames=self.todo, workers=self.decode_workers,
+                                          keep_images=self.mosaic)
+            return write_results(stream, self.plan, mosaic=self.mosaic, record=self.record), None
+        if not self.todo:  # nothing to compute: no Ray to start
+            return iter(()), None
+        from . import ray_infer
+
+        r = self.ray
+        return ray_infer.results(self.source, self.todo, self.model_dir, self.plan, self.record, self.provider,
+                                 self.splat, self.threshold, self.mosaic, self.save_npz, self.decode_workers,
+                                 r.address, r.workers, r.threads_per_worker)
+
+
+def run_batch(scene_dir: str | os.PathLike, out: str | os.PathLike, model: str | os.PathLike | None = None,
+              on_frame: Callable[[FrameResult], None] | None = None, **options) -> RunSummary:
+    """`BatchRun(scene_dir, out, model, **options)` run to the end; `on_frame(fr)` for each computed
+    frame (progress, logging); returns the summary (done, skipped, failed frame ids, frames/s)."""
+    with BatchRun(scene_dir, out, model, **options) as run:
+        for fr in run:
+            if on_frame is not None:
+                on_frame(fr)
+    return run.summary
