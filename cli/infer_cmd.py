@@ -68,7 +68,7 @@ def infer(
             raise UserError(f"{given[0]} needs --ray")
     elif threads is not None:
         raise UserError("--threads sets the local run's threads; with --ray give --threads-per-worker")
-    run = BatchRun(scene_dir, out, model, precision=precision, frames=frames, save_npz=save_npz, overwrite=overwrite,
+    run = BatchRun(scene_dir, out, model, precision=precision, frame_range=frames, save_npz=save_npz, overwrite=overwrite,
                    provider=provider, threads=threads, splat=splat, threshold=threshold, mosaic=mosaic,
                    decode_workers=decode_workers,
                    ray=RayOptions(ray_address, workers, threads_per_worker or 1) if ray else None)

@@ -12,18 +12,6 @@ from gaussianbev.runtime.errors import UserError, install_hint
 TORCH_MISSING = "gbev train needs torch: " + install_hint("train")
 
 
-def _input_size(value: str | None) -> tuple[int, int] | None:
-    if value is None:
-        return None
-    try:
-        h, w = (int(v) for v in value.lower().split("x"))
-    except ValueError:
-        raise UserError(f"--input-size must look like 112x240 (height x width), got {value!r}") from None
-    if h <= 0 or w <= 0 or h % 8 or w % 8:
-        raise UserError(f"--input-size {value}: height and width must be positive multiples of 8")
-    return h, w
-
-
 # Boolean flags get metavar="": typer's rich help would otherwise give them a <bool> type column.
 # Help strings say "(default: ...)": rich help reads "[default: ...]" as markup and drops it.
 def train(
@@ -110,6 +98,9 @@ def train(
     lift: Annotated[str | None, typer.Option("--lift",
         help="View transform: gaussian (GaussianBeV) or projection (Simple-BEV-style bilinear baseline, "
              "training and torch evaluation only).")] = None,
+    true_depth: Annotated[bool, typer.Option("--true-depth", metavar="",
+        help="Probe, not a model: the ground-truth depth replaces the decoded one where known, in training "
+             "and validation (gaussian lift, one gaussian per pixel; docs/ablation.md).")] = False,
     precision: Annotated[str, typer.Option("--precision",
         help="auto (bf16 where the CPU or GPU has native bfloat16, else fp32), fp32, bf16 (autocast: convs "
              "and matmuls in bfloat16) or fp16 (CUDA, with a gradient scaler). Decoding, rasterizer and "
@@ -132,7 +123,7 @@ def train(
 
     from .train_options import train_options
 
-    opts = train_options(params, _input_size)
+    opts = train_options(params)
     with open_run(opts) as run:  # drain the engine: one record per step (gaussianbev/train.py)
         with ProgressBar(opts.progress and run.info.is_main, run.total, run.step) as bar:
             for record in run.steps():

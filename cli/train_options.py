@@ -1,20 +1,31 @@
 """`gbev train`'s flags -> `gaussianbev.train.TrainOptions`: the checks that name a flag, and the
 overrides of the preset's model config that the flags make.
 
-CLI-only (every message names a flag); `cli/train_cmd.py` declares the flags and drains the run,
-and keeps the --input-size parser (`input_size` below is that function).
+CLI-only (every message names a flag); `cli/train_cmd.py` declares the flags and drains the run.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.feature_grid import FEATURE_STRIDE
 
 # flags that, given, set the preset's ModelConfig field of the same name as they are
 CONFIG_FLAGS = ("bev_backbone", "bev_fine_skip", "rotation_head", "offset_head", "depth_supervision",
                 "early_supervision", "lambda_depth", "lift", "depth_init", "scale_mode", "head_hidden",
                 "gaussians_per_pixel")
+
+
+def input_size(value: str | None) -> tuple[int, int] | None:
+    """--input-size HxW: positive multiples of the feature stride (the backbone's stride-8 map)."""
+    if value is None:
+        return None
+    try:
+        h, w = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise UserError(f"--input-size must look like 112x240 (height x width), got {value!r}") from None
+    if h <= 0 or w <= 0 or h % FEATURE_STRIDE or w % FEATURE_STRIDE:
+        raise UserError(f"--input-size {value}: height and width must be positive multiples of {FEATURE_STRIDE}")
+    return h, w
 
 
 def class_weights(value: str, n_classes: int, flag: str = "--pos-weight", allow_zero: bool = False) -> list[float]:
@@ -30,7 +41,7 @@ def class_weights(value: str, n_classes: int, flag: str = "--pos-weight", allow_
     return weights
 
 
-def config_overrides(p: dict, base, input_size: Callable[[str | None], tuple[int, int] | None]) -> dict:
+def config_overrides(p: dict, base) -> dict:
     """The ModelConfig fields the flags in `p` (train's parameters by name) change from the preset `base`."""
     from gaussianbev.config import DEPTH_INITS, LIFTS, SCALE_MODES
     from gaussianbev.runtime.bev_grid import BevGrid
@@ -62,7 +73,7 @@ def config_overrides(p: dict, base, input_size: Callable[[str | None], tuple[int
     return over
 
 
-def train_options(p: dict, input_size: Callable[[str | None], tuple[int, int] | None]):
+def train_options(p: dict):
     """`TrainOptions` of `gbev train`'s parameters `p` (by name), every flag checked (UserError naming it)."""
     from gaussianbev.config import get_preset
     from gaussianbev.train import TrainOptions
@@ -71,7 +82,7 @@ def train_options(p: dict, input_size: Callable[[str | None], tuple[int, int] | 
         base = get_preset(p["preset"])
     except ValueError as e:
         raise UserError(str(e)) from None
-    over = config_overrides(p, base, input_size)
+    over = config_overrides(p, base)
     init, backbone_weights, val_data, frame_cache = p["init"], p["backbone_weights"], p["val_data"], p["frame_cache"]
     if init is not None and not init.is_file():
         raise UserError(f"{init}: checkpoint not found")
@@ -79,7 +90,7 @@ def train_options(p: dict, input_size: Callable[[str | None], tuple[int, int] | 
         raise UserError(f"{backbone_weights}: backbone weights not found")
     same = ("preset", "steps", "epochs", "batch_size", "lr", "weight_decay", "workers", "seed", "resume", "overwrite",
             "val_every", "log_every", "threads", "augment", "min_visibility", "device", "stop_after", "progress",
-            "precision", "split")
+            "precision", "split", "true_depth")
     opts = TrainOptions(
         data=str(p["data"]), out=str(p["out"]), val_data=str(val_data) if val_data else None,
         backbone_weights=str(backbone_weights) if backbone_weights else None, init=str(init) if init else None,

@@ -50,7 +50,8 @@ class BatchRun:
     """One batch inference run over `scene_dir` (a scene dir, or a root of scene dirs at any depth)
     into `out` (a `.png` for one frame, else a directory), with `gbev infer`'s options.
 
-    Opening checks the options, verifies the model and reads the frame list; nothing is written.
+    Opening checks the options, verifies the model and reads the frame list (`frame_range` `A:B`
+    selects within each scene dir, as `--frame-range`); nothing is written.
     `with run:` takes the output's lock, plans (frames done by the same settings are skipped; outputs
     of other settings are refused unless `overwrite`) and checks the output can be written; then
     `run.todo` lists the source indices to compute, and iterating the run computes and writes them,
@@ -59,7 +60,7 @@ class BatchRun:
     """
 
     def __init__(self, scene_dir: str | os.PathLike, out: str | os.PathLike, model: str | os.PathLike | None = None,
-                 *, precision: str = DEFAULTS["precision"], frames: str | None = None, save_npz: bool = False,
+                 *, precision: str = DEFAULTS["precision"], frame_range: str | None = None, save_npz: bool = False,
                  overwrite: bool = False, provider: str = DEFAULTS["provider"], threads: int | None = None,
                  splat: str = DEFAULTS["splat"], threshold: float = DEFAULTS["threshold"], mosaic: bool = True,
                  decode_workers: int = 2, ray: RayOptions | None = None):
@@ -74,7 +75,7 @@ class BatchRun:
             from . import ray_infer
 
             ray_infer.import_ray()  # the install hint before any work
-        self.source, self.selected = _frames.open_scene_or_root(scene_dir, frames)
+        self.source, self.selected = _frames.open_scene_or_root(scene_dir, frame_range)
         self.frame_ids = [self.source.frame_ids[i] for i in self.selected]
         self.plan = OutputPlan(out, self.frame_ids, save_npz)
         self.overwrite, self.provider, self.splat, self.threshold = overwrite, provider, splat, threshold

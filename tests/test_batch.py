@@ -46,7 +46,7 @@ def test_failed_frames_are_counted_and_the_run_goes_on(tmp_path, write_scene):
     write_scene(tmp_path / "s", 3)
     bad = next((tmp_path / "s").glob("*/000001.png"))
     bad.write_bytes(b"not a png")
-    with BatchRun(tmp_path / "s", tmp_path / "out", frames="0:3", **OPTIONS) as run:
+    with BatchRun(tmp_path / "s", tmp_path / "out", frame_range="0:3", **OPTIONS) as run:
         assert run.todo == [0, 1, 2]
         results = list(run)
     assert [fr.ok for fr in results] == [True, False, True] and "not a decodable image" in results[1].error
@@ -55,15 +55,15 @@ def test_failed_frames_are_counted_and_the_run_goes_on(tmp_path, write_scene):
 
 
 def test_the_run_holds_the_output_lock_and_plans_only_inside_with(scene, tmp_path):
-    run = BatchRun(scene, tmp_path / "out", frames="0:1", **OPTIONS)
+    run = BatchRun(scene, tmp_path / "out", frame_range="0:1", **OPTIONS)
     assert run.todo is None and not (tmp_path / "out").exists()  # opening writes nothing
     with pytest.raises(RuntimeError, match="inside `with run:`"):
         next(iter(run))
     with run:
         with pytest.raises(UserError, match="another gbev infer is writing there"):
-            with BatchRun(scene, tmp_path / "out", frames="0:1", **OPTIONS):
+            with BatchRun(scene, tmp_path / "out", frame_range="0:1", **OPTIONS):
                 pass
-    with BatchRun(scene, tmp_path / "out", frames="0:1", **OPTIONS) as again:  # released: a second run may start
+    with BatchRun(scene, tmp_path / "out", frame_range="0:1", **OPTIONS) as again:  # released: a second run may start
         assert again.todo == [0]
 
 
