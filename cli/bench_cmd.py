@@ -1,7 +1,7 @@
 """`gbev bench`: latency of the torch-free pipeline per stage, optionally against torch eager, or of the
 splatter alone on the canonical workload.
 
-Option parsing and printing: the set-up and the reports are `runtime/bench.py`'s (`run_pipeline_bench`,
+Option parsing and printing: the set-up and the reports are `runtime/evaluation/bench.py`'s (`run_pipeline_bench`,
 `splat_bench_report`); this module picks the model (a model dir, the default model, or a random-weight
 export of a preset made in a child process so torch never inflates the bench's RSS) and the torch
 contenders (`export/bench_torch.py`), prints the tables (`bench_print.py`) and writes the JSON.
@@ -16,8 +16,8 @@ from typing import Annotated
 
 import typer
 
+from gaussianbev.runtime.engine.options import DEFAULTS
 from gaussianbev.runtime.errors import UserError
-from gaussianbev.runtime.options import DEFAULTS
 
 from .options import Engine, Model, Precision, Provider, Splat, Threads
 
@@ -72,8 +72,8 @@ def bench(
     """Time the runtime per stage (decode .. postprocess), optionally against torch eager."""
     from rich.console import Console
 
-    from gaussianbev.runtime import bench as rb
-    from gaussianbev.runtime.options import check_choice, resolve_model_dir
+    from gaussianbev.runtime.engine.options import check_choice, resolve_model_dir
+    from gaussianbev.runtime.evaluation import bench as rb
 
     from .bench_print import pipeline_line, print_pipeline, print_splat, splat_line
 

@@ -1,8 +1,8 @@
-"""Tables of `gbev bench` reports for people (the reports themselves are built in `runtime/bench.py`)."""
+"""Tables of `gbev bench` reports for people (the reports themselves are built in `runtime/evaluation/bench.py`)."""
 
 from __future__ import annotations
 
-from gaussianbev.runtime.result import STAGES
+from gaussianbev.runtime.engine.result import STAGES
 
 
 def _fmt_stats(st: dict) -> list[str]:

@@ -2,7 +2,7 @@
 
 `--ckpt` evaluates a torch checkpoint; `--model` (or, with neither, the shipped default model)
 evaluates an exported model directory through the torch-free runtime. Both paths share the ground
-truth handling and the counting (`runtime/gt_utils.py`, `runtime/metrics.py`).
+truth handling and the counting (`runtime/scene/gt_utils.py`, `runtime/evaluation/metrics.py`).
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from typing import Annotated
 
 import typer
 
-from gaussianbev.runtime.bev_grid import check_threshold
 from gaussianbev.runtime.errors import UserError, install_hint
+from gaussianbev.runtime.geometry.bev_grid import check_threshold
 from gaussianbev.runtime.text import plural
 
 from .options import PRECISION_DEFAULT, SPLAT_DEFAULT, Model, NuscenesVersion, Precision, Splat, Threads
@@ -80,7 +80,7 @@ def eval_(
         if str(data).startswith("nuscenes:"):
             raise UserError("the runtime path reads scene dirs: convert with `gbev nuscenes-to-scene-dir`, "
                             "or evaluate the checkpoint with --ckpt")
-        from gaussianbev.runtime.options import check_choice, resolve_model_dir
+        from gaussianbev.runtime.engine.options import check_choice, resolve_model_dir
 
         check_choice("precision", precision)
         _eval_runtime(resolve_model_dir(model, precision), data, min_visibility, threshold, splat, threads, json_out)
@@ -115,9 +115,9 @@ def eval_(
 
 def _eval_runtime(model: Path | None, data: Path, min_visibility: int, threshold: float, splat: str,
                   threads: int | None, json_out: Path | None) -> None:
-    from gaussianbev.runtime.evaluation import evaluate_pipeline, frames_with_gt
+    from gaussianbev.runtime.engine.pipeline import Pipeline
+    from gaussianbev.runtime.evaluation.evaluator import evaluate_pipeline, frames_with_gt
     from gaussianbev.runtime.fileio import atomic_write_bytes
-    from gaussianbev.runtime.pipeline import Pipeline
 
     from .options import progress_bar
 

@@ -1,6 +1,6 @@
 """`gbev infer`: run an exported model over a scene dir (or a root of many), torch-free, and write BeV PNGs (and npz).
 
-A thin shell over `runtime.batch.BatchRun` (where each frame goes, skip-done, the local stream or Ray
+A thin shell over `runtime.outputs.batch.BatchRun` (where each frame goes, skip-done, the local stream or Ray
 Data, the summary): this module parses the flags, draws the progress bar and prints the summary line.
 """
 
@@ -11,7 +11,7 @@ from typing import Annotated
 
 import typer
 
-from gaussianbev.runtime.options import DEFAULTS
+from gaussianbev.runtime.engine.options import DEFAULTS
 
 from .options import Model, Precision, Provider, Splat, Threads
 
@@ -56,8 +56,8 @@ def infer(
     from rich.markup import escape
     from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
 
-    from gaussianbev.runtime.batch import BatchRun, RayOptions
     from gaussianbev.runtime.errors import UserError
+    from gaussianbev.runtime.outputs.batch import BatchRun, RayOptions
 
     from .options import progress_bar
 

@@ -41,8 +41,8 @@ def nuscenes_to_scene_dir(
 
     from gaussianbev.nuscenes.adapter import NuScenesFrames
     from gaussianbev.nuscenes.convert import convert_to_scene_dirs
-    from gaussianbev.runtime.bev_grid import BevGrid
     from gaussianbev.runtime.errors import UserError
+    from gaussianbev.runtime.geometry.bev_grid import BevGrid
     from gaussianbev.runtime.text import plural
 
     from .options import progress_bar

@@ -26,7 +26,7 @@ from typing import Annotated
 
 import typer
 
-from gaussianbev.runtime.options import CHOICES, DEFAULTS
+from gaussianbev.runtime.engine.options import CHOICES, DEFAULTS
 
 # verb -> {old flag: new flag}; rewritten before parsing (main._Command), not shown in --help.
 ALIASES: dict[str, dict[str, str]] = {

@@ -65,8 +65,8 @@ def quantize(
     if list_groups:
         import onnx
 
-        from gaussianbev.runtime.manifest import read_manifest
-        from gaussianbev.runtime.options import resolve_model_dir
+        from gaussianbev.runtime.engine.manifest import read_manifest
+        from gaussianbev.runtime.engine.options import resolve_model_dir
 
         src = resolve_model_dir(model)
         if read_manifest(src).quantization.get("compact"):

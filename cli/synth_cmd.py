@@ -32,8 +32,8 @@ def synth(
     """Generate synthetic multi-camera driving frames with BeV ground truth."""
     from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
 
-    from gaussianbev.runtime.bev_grid import BevGrid
     from gaussianbev.runtime.errors import UserError
+    from gaussianbev.runtime.geometry.bev_grid import BevGrid
     from gaussianbev.runtime.text import plural
     from gaussianbev.synth import SynthParams, generate_scene_dir
     from gaussianbev.synth.preview import write_preview

@@ -7,7 +7,7 @@ CLI-only (every message names a flag); `cli/train_cmd.py` declares the flags and
 from __future__ import annotations
 
 from gaussianbev.runtime.errors import UserError
-from gaussianbev.runtime.feature_grid import FEATURE_STRIDE
+from gaussianbev.runtime.geometry.feature_grid import FEATURE_STRIDE
 
 # flags that, given, set the preset's ModelConfig field of the same name as they are
 CONFIG_FLAGS = ("bev_backbone", "bev_fine_skip", "rotation_head", "offset_head", "depth_supervision",
@@ -44,7 +44,7 @@ def class_weights(value: str, n_classes: int, flag: str = "--pos-weight", allow_
 def config_overrides(p: dict, base) -> dict:
     """The ModelConfig fields the flags in `p` (train's parameters by name) change from the preset `base`."""
     from gaussianbev.config import DEPTH_INITS, LIFTS, SCALE_MODES
-    from gaussianbev.runtime.bev_grid import BevGrid
+    from gaussianbev.runtime.geometry.bev_grid import BevGrid
 
     lift, bev_range = p["lift"], p["bev_range"]
     if lift is not None and lift not in LIFTS:

@@ -107,10 +107,10 @@ def same_config(cfg, manifest_config: dict) -> bool:
 
 
 def torch_contenders(pipe, ckpt: str | os.PathLike | None, bf16: bool) -> tuple:
-    """(torch eager, torch bf16 autocast or None) as `runtime.bench.Contender`s for `gbev bench
+    """(torch eager, torch bf16 autocast or None) as `runtime.evaluation.bench.Contender`s for `gbev bench
     --compare-torch`: the checkpoint `pipe`'s model dir was exported from (`ckpt`, else the one its
     manifest names), refused when its config differs from the export's."""
-    from gaussianbev.runtime.bench import Contender, source_checkpoint, torch_bf16_meta, torch_meta
+    from gaussianbev.runtime.evaluation.bench import Contender, source_checkpoint, torch_bf16_meta, torch_meta
 
     if ckpt is None:
         ckpt = source_checkpoint(pipe.model_dir, pipe.manifest)

@@ -35,8 +35,7 @@ from gaussianbev import __version__
 from gaussianbev.checkpoint import load_model
 from gaussianbev.config import ModelConfig
 from gaussianbev.generator import GeneratorExport
-from gaussianbev.runtime.errors import ParameterError, UserError
-from gaussianbev.runtime.manifest import (
+from gaussianbev.runtime.engine.manifest import (
     GENERATOR_FILE,
     GENERATOR_INPUTS,
     GENERATOR_OUTPUTS,
@@ -50,7 +49,8 @@ from gaussianbev.runtime.manifest import (
     read_manifest,
     write_manifest,
 )
-from gaussianbev.runtime.staging import preflight, staging_dir
+from gaussianbev.runtime.errors import ParameterError, UserError
+from gaussianbev.runtime.outputs.staging import preflight, staging_dir
 
 DEFAULT_OPSET = 18
 MIN_OPSET = 18  # the torch.export-based exporter emits opset >= 18 only

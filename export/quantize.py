@@ -44,8 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from gaussianbev.runtime import cpu_features
-from gaussianbev.runtime.errors import ParameterError, UserError, install_hint
-from gaussianbev.runtime.manifest import (
+from gaussianbev.runtime.engine.manifest import (
     GENERATOR_FILE,
     HEAD_FILE,
     MANIFEST_NAME,
@@ -56,7 +55,8 @@ from gaussianbev.runtime.manifest import (
     read_manifest,
     write_manifest,
 )
-from gaussianbev.runtime.staging import MARKER, preflight, staging_dir
+from gaussianbev.runtime.errors import ParameterError, UserError, install_hint
+from gaussianbev.runtime.outputs.staging import MARKER, preflight, staging_dir
 
 GRAPHS = {"generator": GENERATOR_FILE, "head": HEAD_FILE}
 METHODS = ("minmax", "entropy", "percentile")
@@ -207,7 +207,7 @@ def spread(n_total: int, n: int | None) -> list[int]:
 
 def calibration_source(data: str | os.PathLike):
     """The frames of `data` (a scene dir or a folder of them) as a SceneFrames; UserError when there are none."""
-    from gaussianbev.runtime.frames import SceneFrames
+    from gaussianbev.runtime.scene.frames import SceneFrames
 
     path = Path(data)
     if not path.exists():
@@ -574,8 +574,8 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
     import onnx
     import onnxruntime as ort
 
-    from gaussianbev.runtime.options import resolve_model_dir
-    from gaussianbev.runtime.pipeline import Pipeline
+    from gaussianbev.runtime.engine.options import resolve_model_dir
+    from gaussianbev.runtime.engine.pipeline import Pipeline
 
     t0 = time.perf_counter()
     graphs = parse_graphs(graphs)
@@ -614,7 +614,7 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
     log(f"calibrating on {calib_data}")
     calib = collect_calibration(pipe, source, frames, need_bev="head" in graphs, log=log)
 
-    # the shared staging dir (runtime/staging.py): umask modes, removed on error or SIGTERM / SIGINT, a killed
+    # the shared staging dir (runtime/outputs/staging.py): umask modes, removed on error or SIGTERM / SIGINT, a killed
     # run's dir removed by the next run into `out`; an existing `out` (--force) replaced only at the end
     with staging_dir(out) as tmp:
         reports = {}
@@ -646,7 +646,7 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
         # verified and shape-checked like any model dir (no optimized-graph cache saved: this machine's
         # caches must not ship in the dir); its 8-bit-weights warning would name the temporary dir, so
         # describe() says it instead, of the dir written
-        with _quiet_logger("gaussianbev.runtime.pipeline"):
+        with _quiet_logger("gaussianbev.runtime.engine.pipeline"):
             quant = Pipeline(tmp, threads=threads, splat=splat, save_optimized=False)
         if val_data is not None:
             log(f"validating float and quantized models on {val_data}")
@@ -661,7 +661,7 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
 
 def validate(float_pipe, quant_pipe, val_data: str | os.PathLike, frames: int | None = None) -> dict:
     """IoU (threshold 0.5, all objects) of the float and the quantized model on the same frames, and the drop."""
-    from gaussianbev.runtime.evaluation import Evaluator, frames_with_gt
+    from gaussianbev.runtime.evaluation.evaluator import Evaluator, frames_with_gt
 
     source = frames_with_gt(val_data)
     idx = spread(len(source), frames)

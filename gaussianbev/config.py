@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields, replace
 
-from .runtime.bev_grid import CLASSES, BevGrid
-from .runtime.feature_grid import feature_size
+from .runtime.geometry.bev_grid import CLASSES, BevGrid
+from .runtime.geometry.feature_grid import feature_size
 
 LIFTS = ("gaussian", "projection")  # ModelConfig.lift
 DEPTH_INITS = ("constant", "ground")  # ModelConfig.depth_init

@@ -19,11 +19,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .runtime.bev_grid import BevGrid
 from .runtime.errors import UserError
-from .runtime.feature_grid import FEATURE_STRIDE, feature_cells, feature_centres, feature_size
-from .runtime.frames import FrameSource, SceneFrames
-from .runtime.gt_utils import (
+from .runtime.geometry.bev_grid import BevGrid
+from .runtime.geometry.feature_grid import FEATURE_STRIDE, feature_cells, feature_centres, feature_size
+from .runtime.geometry.preprocess import ResizeCrop, apply_resize_crop, normalize_bgr, plan_resize_crop
+from .runtime.scene.frames import FrameSource, SceneFrames
+from .runtime.scene.gt_utils import (
     check_grid_compatible,
     ego_motion_2d,
     ego_motion_4x4,
@@ -31,7 +32,6 @@ from .runtime.gt_utils import (
     valid_mask,
     warp_gt,
 )
-from .runtime.preprocess import ResizeCrop, apply_resize_crop, normalize_bgr, plan_resize_crop
 
 # Camera-frame mirror of x: with the image flipped horizontally the camera's x axis points left.
 _FLIP_CAM_X = np.diag([-1.0, 1.0, 1.0, 1.0])

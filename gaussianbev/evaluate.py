@@ -1,6 +1,6 @@
 """Validation IoU of a torch model over a scene-dir split (the PointBeV / Simple-BEV protocol).
 
-The counting lives in `runtime/metrics.py` (NumPy) so the torch-free runtime's evaluation shares it;
+The counting lives in `runtime/evaluation/metrics.py` (NumPy) so the torch-free runtime's evaluation shares it;
 here only the forward pass and, under DDP, the sum of the counts over processes.
 """
 
@@ -13,7 +13,7 @@ import torch
 
 from .data import Augmentation, SceneDataset, collate
 from .distributed import DistInfo, all_reduce_sum
-from .runtime.metrics import IoUAccumulator
+from .runtime.evaluation.metrics import IoUAccumulator
 
 
 def _batches(n: int, batch_size: int, rank: int, world: int) -> list[list[int]]:

@@ -24,7 +24,7 @@ from .config import ModelConfig
 from .neck import SimpleBevNeck
 from .precision import float32_region
 from .quaternion import matrix_to_quat, quat_from_z_to, quat_multiply, quat_normalize
-from .runtime.feature_grid import FEATURE_STRIDE, feature_centres
+from .runtime.geometry.feature_grid import FEATURE_STRIDE, feature_centres
 
 
 class Gaussians(NamedTuple):

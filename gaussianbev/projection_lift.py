@@ -23,8 +23,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from .precision import float32_region
-from .runtime.bev_grid import BevGrid
-from .runtime.feature_grid import feature_coords
+from .runtime.geometry.bev_grid import BevGrid
+from .runtime.geometry.feature_grid import feature_coords
 
 MIN_DEPTH = 0.1  # metres along the camera's optical axis: nearer (or behind) a camera does not see a voxel
 

@@ -1,4 +1,4 @@
-"""Torch quaternion ops, (w, x, y, z) Hamilton convention as in `runtime/geometry.py`.
+"""Torch quaternion ops, (w, x, y, z) Hamilton convention as in `runtime/geometry/transforms.py`.
 
 Everything is batched over leading dims and branch-free (no Python control flow on tensor values),
 so it traces into ONNX with `torch.onnx.export(..., dynamo=True)`.

@@ -50,9 +50,9 @@ from .engine import (
 from .evaluate import evaluate_model
 from .losses import GaussianBeVLoss
 from .precision import autocast, check_precision, grad_scaler, native_bf16
-from .runtime.bev_grid import BevGrid
 from .runtime.errors import UserError
 from .runtime.fileio import atomic_write_bytes
+from .runtime.geometry.bev_grid import BevGrid
 
 DEFAULT_EPOCHS = 20
 ONE_CYCLE_PCT_START = 0.05  # warm-up fraction of PointBeV's / Simple-BEV's one-cycle schedule

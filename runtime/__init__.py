@@ -11,10 +11,10 @@ from __future__ import annotations
 import importlib
 
 _PUBLIC = {
-    "Pipeline": ".pipeline", "BevResult": ".result", "FrameResult": ".result", "Timings": ".result",
-    "FrameSource": ".frames", "SceneFrames": ".frames", "SceneDir": ".scene_format", "Calib": ".scene_format",
-    "BevGrid": ".bev_grid", "UserError": ".errors", "ParameterError": ".errors", "CHOICES": ".options",
-    "default_model_dir": ".options", "BatchRun": ".batch", "RayOptions": ".batch", "run_batch": ".batch",
+    "Pipeline": ".engine.pipeline", "BevResult": ".engine.result", "FrameResult": ".engine.result", "Timings": ".engine.result",
+    "FrameSource": ".scene.frames", "SceneFrames": ".scene.frames", "SceneDir": ".scene.scene_format", "Calib": ".scene.scene_format",
+    "BevGrid": ".geometry.bev_grid", "UserError": ".errors", "ParameterError": ".errors", "CHOICES": ".engine.options",
+    "default_model_dir": ".engine.options", "BatchRun": ".outputs.batch", "RayOptions": ".outputs.batch", "run_batch": ".outputs.batch",
 }
 __all__ = sorted(_PUBLIC)
 

@@ -31,8 +31,8 @@ import torch
 
 from gaussianbev.checkpoint import load_model
 from gaussianbev.data import Augmentation, SceneDataset, collate
-from gaussianbev.runtime.bev_grid import CLASSES, OBJECT_CLASSES
-from gaussianbev.runtime.metrics import IoUAccumulator
+from gaussianbev.runtime.evaluation.metrics import IoUAccumulator
+from gaussianbev.runtime.geometry.bev_grid import CLASSES, OBJECT_CLASSES
 
 THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
 

@@ -22,10 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from gaussianbev.runtime.manifest import GENERATOR_FILE, HEAD_FILE
-from gaussianbev.runtime.ort_session import SessionConfig, create_session
-from gaussianbev.runtime.pipeline import Pipeline
-from gaussianbev.runtime.scene_format import SceneDir
+from gaussianbev.runtime.engine.manifest import GENERATOR_FILE, HEAD_FILE
+from gaussianbev.runtime.engine.ort_session import SessionConfig, create_session
+from gaussianbev.runtime.engine.pipeline import Pipeline
+from gaussianbev.runtime.scene.scene_format import SceneDir
 
 
 def ort_runner(path: Path, threads: int):
@@ -109,7 +109,7 @@ def main() -> None:
         for name, v in r.items():
             print(f"| {graph} | {name} | {v['ms_p50']:.1f} | {v['ms_min']:.1f} | {base / v['ms_p50']:.2f}x |")
     if args.json:
-        from gaussianbev.runtime.bench import machine_info
+        from gaussianbev.runtime.evaluation.bench import machine_info
 
         args.json.write_text(json.dumps({"command": sys.argv, "rows": rows, "machine": machine_info(),
                                          "threads": args.threads, "repeats": args.repeats}, indent=1) + "\n")

@@ -25,9 +25,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
 
-from gaussianbev.runtime.pipeline import Pipeline
-from gaussianbev.runtime.result import Timings
-from gaussianbev.runtime.scene_format import SceneDir
+from gaussianbev.runtime.engine.pipeline import Pipeline
+from gaussianbev.runtime.engine.result import Timings
+from gaussianbev.runtime.scene.scene_format import SceneDir
 
 
 def main() -> None:
@@ -94,7 +94,7 @@ def main() -> None:
         g = [f"{v[s + '_ms_p50']:.1f}" if s + "_ms_p50" in v else "-" for s in ("generator", "splat", "head")]
         print(f"| {n} | {' | '.join(g)} | {v['e2e_ms_p50']:.1f} | {vs[0]} | {vs[1]} |")
     if args.json:
-        from gaussianbev.runtime.bench import machine_info
+        from gaussianbev.runtime.evaluation.bench import machine_info
 
         args.json.write_text(json.dumps({"command": sys.argv, "rows": out, "rounds": args.rounds,
                                          "threads": args.threads, "machine": machine_info()}, indent=1) + "\n")

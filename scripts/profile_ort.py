@@ -1,7 +1,7 @@
 """Where ONNX Runtime spends a model directory's time: per op type and the slowest nodes.
 
 Runs generator.onnx and head.onnx of a `gbev export` directory with the runtime's own session
-options (`runtime.ort_session.session_options`) plus ORT's profiler, on the export's sample inputs
+options (`runtime.engine.ort_session.session_options`) plus ORT's profiler, on the export's sample inputs
 (generator) and a random BeV map (head), and prints milliseconds per run. The source of the
 "What dominates" figures in docs/performance.md:
 
@@ -25,8 +25,8 @@ import onnxruntime as ort
 
 from gaussianbev.config import ModelConfig
 from gaussianbev.export.onnx_export import sample_inputs
-from gaussianbev.runtime.manifest import read_manifest
-from gaussianbev.runtime.ort_session import SessionConfig, session_options
+from gaussianbev.runtime.engine.manifest import read_manifest
+from gaussianbev.runtime.engine.ort_session import SessionConfig, session_options
 
 
 def profile(path: Path, arrays: tuple[np.ndarray, ...], threads: int, runs: int, prefix: str) -> list[dict]:

@@ -23,10 +23,10 @@ from pathlib import Path
 import numpy as np
 
 from gaussianbev.export import quantize as qz
-from gaussianbev.runtime.evaluation import Evaluator, frames_with_gt
-from gaussianbev.runtime.manifest import read_manifest, write_manifest
-from gaussianbev.runtime.ort_session import SessionConfig, create_session
-from gaussianbev.runtime.pipeline import Pipeline
+from gaussianbev.runtime.engine.manifest import read_manifest, write_manifest
+from gaussianbev.runtime.engine.ort_session import SessionConfig, create_session
+from gaussianbev.runtime.engine.pipeline import Pipeline
+from gaussianbev.runtime.evaluation.evaluator import Evaluator, frames_with_gt
 
 DECODE = ["generator.out", "generator.decode"]
 
@@ -106,7 +106,7 @@ def main() -> None:
 
     import onnx
 
-    from gaussianbev.runtime.options import resolve_model_dir
+    from gaussianbev.runtime.engine.options import resolve_model_dir
 
     src = resolve_model_dir(args.model)
     groups = {g: qz.all_groups(onnx.load(str(src / f)), g) for g, f in qz.GRAPHS.items()}
@@ -126,7 +126,7 @@ def main() -> None:
 
     def save():
         if args.json:
-            from gaussianbev.runtime.bench import machine_info
+            from gaussianbev.runtime.evaluation.bench import machine_info
 
             args.json.write_text(json.dumps({"command": sys.argv, "float_iou": float_iou, "rows": rows, "groups": groups,
                                              "calibration": calib.record(), "threads": args.threads,

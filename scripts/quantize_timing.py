@@ -22,8 +22,8 @@ import numpy as np
 from quantize_study import configs
 
 from gaussianbev.export import quantize as qz
-from gaussianbev.runtime.ort_session import SessionConfig, create_session
-from gaussianbev.runtime.pipeline import Pipeline
+from gaussianbev.runtime.engine.ort_session import SessionConfig, create_session
+from gaussianbev.runtime.engine.pipeline import Pipeline
 
 
 def main() -> None:
@@ -39,7 +39,7 @@ def main() -> None:
 
     import onnx
 
-    from gaussianbev.runtime.options import resolve_model_dir
+    from gaussianbev.runtime.engine.options import resolve_model_dir
 
     src = resolve_model_dir(args.model)
     groups = {g: qz.all_groups(onnx.load(str(src / f)), g) for g, f in qz.GRAPHS.items()}
@@ -82,7 +82,7 @@ def main() -> None:
                 print(f"| {graph} | {k} | {1e3 * w:.1f} | {1e3 * float(np.min(wall[k])):.1f} | {base_w / w:.2f}x | "
                       f"{1e3 * c:.1f} | {base_c / c:.2f}x |", flush=True)
     if args.json:
-        from gaussianbev.runtime.bench import machine_info
+        from gaussianbev.runtime.evaluation.bench import machine_info
 
         args.json.write_text(json.dumps({"command": sys.argv, "rows": out, "machine": machine_info(),
                                          "rounds": args.rounds, "threads": args.threads}, indent=1) + "\n")

@@ -98,9 +98,9 @@ def main() -> None:
 
     from gaussianbev.evaluate import evaluate_checkpoint
     from gaussianbev.export.onnx_export import export_checkpoint
-    from gaussianbev.runtime.evaluation import evaluate_pipeline
-    from gaussianbev.runtime.manifest import read_manifest, write_manifest
-    from gaussianbev.runtime.pipeline import Pipeline
+    from gaussianbev.runtime.engine.manifest import read_manifest, write_manifest
+    from gaussianbev.runtime.engine.pipeline import Pipeline
+    from gaussianbev.runtime.evaluation.evaluator import evaluate_pipeline
 
     tmp = Path(tempfile.mkdtemp(prefix="gbev-ship-"))
     ckpt = tmp / "model.pt"
@@ -231,7 +231,7 @@ Torch and runtime agree to {card['torch_runtime_max_abs_iou_diff']:.3f} IoU poin
   that the torch IoU above is measured with.
 - `manifest.json` records each ONNX file's sha256 (`files`). `Pipeline.open`, and with it every
   `gbev` verb, recomputes them and refuses a model dir whose files do not match
-  (`runtime/manifest.py`). The graphs' input and output sizes are checked against it too.
+  (`runtime/engine/manifest.py`). The graphs' input and output sizes are checked against it too.
 - Check a copy by hand with `sha256sum runtime/default_model/*.onnx` against `files` in its
   manifest. `gbev export --ckpt runtime/default_model/model.pt --out DIR` re-exports the graphs.
   Export repeats the torch = runtime parity check, but the bytes depend on the torch and onnx

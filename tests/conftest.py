@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 if TYPE_CHECKING:
-    from gaussianbev.runtime.scene_format import Calib
+    from gaussianbev.runtime.scene.scene_format import Calib
 
 SEED = 0
 CAMERA_WH = (96, 54)  # source images: cover-resized to 64x36 then cropped to 64x32 by prepare_frame
@@ -55,7 +55,7 @@ class Exported:
 
 def _tiny_config():
     from gaussianbev.config import get_preset
-    from gaussianbev.runtime.bev_grid import BevGrid
+    from gaussianbev.runtime.geometry.bev_grid import BevGrid
 
     return get_preset("tiny").with_(
         input_h=32, input_w=64, neck_channels=16, neck_hidden=16, embed_dim=8, head_hidden=8, bev_width=8,
@@ -100,7 +100,7 @@ def _smooth_images(n: int, seed: int, wh=CAMERA_WH) -> list[np.ndarray]:
 
 def _write_scene(root: Path, n_frames: int, n_cams: int = 6, ext: str = ".png") -> Calib:
     """A scene dir of `n_frames` frames (frame ids 000000, ...) on the synthetic rig."""
-    from gaussianbev.runtime.scene_format import Calib, write_calib, write_frame
+    from gaussianbev.runtime.scene.scene_format import Calib, write_calib, write_frame
 
     calib = Calib(cameras=_rig(n=n_cams))
     write_calib(root / "calib.json", calib)

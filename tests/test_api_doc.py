@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gaussianbev.runtime.options import default_model_dir
+from gaussianbev.runtime.engine.options import default_model_dir
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "api.md"
 pytestmark = pytest.mark.skipif(default_model_dir() is None, reason="the examples use the shipped default model")

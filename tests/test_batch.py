@@ -1,4 +1,4 @@
-"""`runtime.batch`: the batch run as a library object gives what `gbev infer` gives (the same files,
+"""`runtime.outputs.batch`: the batch run as a library object gives what `gbev infer` gives (the same files,
 skip-done, the summary), and refuses what it refuses."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from gaussianbev.runtime import BatchRun, ParameterError, RayOptions, UserError, run_batch
-from gaussianbev.runtime.options import default_model_dir
+from gaussianbev.runtime.engine.options import default_model_dir
 
 pytestmark = pytest.mark.skipif(default_model_dir() is None, reason="uses the shipped default model")
 OPTIONS = {"splat": "numpy", "threads": 1, "save_npz": True}
@@ -81,8 +81,8 @@ def test_ray_branch_hands_the_planned_frames_over_and_reports_failures_in_frame_
                                                                                       monkeypatch):
     """Without the ray extra: the run's Ray branch with `ray_infer`'s two entry points stubbed (tests/test_ray.py
     runs the real one where Ray is installed)."""
-    from gaussianbev.runtime import ray_infer
-    from gaussianbev.runtime.result import FrameResult, Timings
+    from gaussianbev.runtime.engine.result import FrameResult, Timings
+    from gaussianbev.runtime.outputs import ray_infer
 
     write_scene(tmp_path / "s", 3)
     calls, stopped = [], []

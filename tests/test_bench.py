@@ -9,9 +9,9 @@ import shutil
 import numpy as np
 import pytest
 
-from gaussianbev.runtime import bench as rb
+from gaussianbev.runtime.engine.pipeline import STAGES, Pipeline
 from gaussianbev.runtime.errors import UserError, install_hint
-from gaussianbev.runtime.pipeline import STAGES, Pipeline
+from gaussianbev.runtime.evaluation import bench as rb
 
 STAT_FIELDS = set(rb.STAT_KEYS) | {"n"}
 

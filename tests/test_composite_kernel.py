@@ -15,7 +15,7 @@ pytest.importorskip("numba", reason="needs numba (the fast extra)")
 from test_rasterizer import random_scene, reference_splat  # noqa: E402
 
 from gaussianbev.rasterizer import rasterize_bev  # noqa: E402
-from gaussianbev.runtime.bev_grid import BevGrid  # noqa: E402
+from gaussianbev.runtime.geometry.bev_grid import BevGrid  # noqa: E402
 
 
 def _render(scene, grid, backend, seed=1, **kw):
@@ -69,7 +69,7 @@ def test_results_do_not_depend_on_thread_count_and_torch_keeps_its_count():
         "import hashlib, sys, numpy as np, torch; sys.path.insert(0, 'tests')\n"
         "from test_rasterizer import random_scene\n"
         "from test_composite_kernel import _render\n"
-        "from gaussianbev.runtime.bev_grid import BevGrid\n"
+        "from gaussianbev.runtime.geometry.bev_grid import BevGrid\n"
         "torch.set_num_threads(int(sys.argv[1]))\n"
         "g = BevGrid(-10.0, 10.0, -10.0, 10.0, 0.5)\n"
         "out, grads = _render(random_scene(np.random.default_rng(5), 300, 4, g), g, 'numba')\n"

@@ -12,12 +12,17 @@ import numpy as np
 import pytest
 
 from gaussianbev.data import Augmentation, SceneDataset, depth_objects, draw_augment, sample_depth
-from gaussianbev.runtime.bev_grid import CLASSES, BevGrid
 from gaussianbev.runtime.errors import UserError
-from gaussianbev.runtime.geometry import camera_rotation, invert_pose, matrix_to_quat, project_points
-from gaussianbev.runtime.gt_utils import crop_gt, ego_motion_2d, warp_gt
-from gaussianbev.runtime.preprocess import IMAGENET_MEAN_RGB, IMAGENET_STD_RGB, plan_resize_crop
-from gaussianbev.runtime.scene_format import Calib, Camera, write_frame
+from gaussianbev.runtime.geometry.bev_grid import CLASSES, BevGrid
+from gaussianbev.runtime.geometry.preprocess import IMAGENET_MEAN_RGB, IMAGENET_STD_RGB, plan_resize_crop
+from gaussianbev.runtime.geometry.transforms import (
+    camera_rotation,
+    invert_pose,
+    matrix_to_quat,
+    project_points,
+)
+from gaussianbev.runtime.scene.gt_utils import crop_gt, ego_motion_2d, warp_gt
+from gaussianbev.runtime.scene.scene_format import Calib, Camera, write_frame
 
 TOY_GRID = BevGrid(-8.0, 8.0, -8.0, 8.0, 0.5)
 MODEL_GRID = BevGrid(-6.0, 6.0, -6.0, 6.0, 0.5)  # an exact crop of TOY_GRID
@@ -107,7 +112,7 @@ def toy_frame(rng: np.random.Generator, cams: list[Camera], grid: BevGrid = TOY_
 def write_toy_scene(root, frames: int = 4, seed: int = 0, grid: BevGrid = TOY_GRID, cams=None):
     cams = cams or toy_rig()
     calib = Calib(cams, bev_grid=grid)
-    from gaussianbev.runtime.scene_format import write_calib
+    from gaussianbev.runtime.scene.scene_format import write_calib
 
     write_calib(root / "calib.json", calib)
     rng = np.random.default_rng(seed)
@@ -128,7 +133,7 @@ def _denorm(img_chw):
 
 
 def test_crop_is_exact_and_mismatched_grids_are_refused(toy_scene):
-    from gaussianbev.runtime.scene_format import read_gt
+    from gaussianbev.runtime.scene.scene_format import read_gt
 
     gt = read_gt(toy_scene / "gt" / "0000.npz")
     c = crop_gt(gt, MODEL_GRID)
@@ -144,7 +149,7 @@ def test_crop_is_exact_and_mismatched_grids_are_refused(toy_scene):
 
 
 def test_warp_matches_exact_grid_motions(toy_scene):
-    from gaussianbev.runtime.scene_format import read_gt
+    from gaussianbev.runtime.scene.scene_format import read_gt
 
     gt = read_gt(toy_scene / "gt" / "0001.npz")
     # translation by +1 m in x (2 cells): the world moves forward, so row r shows the old row r + 2
@@ -205,7 +210,7 @@ def test_augmented_poses_and_ground_truth_stay_aligned_with_pixels(toy_scene):
 
 
 def test_depth_targets_match_rays_through_feature_centres(toy_scene):
-    from gaussianbev.runtime.scene_format import read_gt
+    from gaussianbev.runtime.scene.scene_format import read_gt
 
     gt = read_gt(toy_scene / "gt" / "0000.npz")
     cam = toy_rig()[0]
@@ -252,7 +257,7 @@ def test_samples_are_deterministic_per_seed_epoch_index(toy_scene):
     assert a["masks"].shape == a["valid"].shape == (4, 24, 24)
     val = SceneDataset(toy_scene, (48, 96), MODEL_GRID, None, min_visibility=2)
     s = val[0]
-    from gaussianbev.runtime.scene_format import read_gt
+    from gaussianbev.runtime.scene.scene_format import read_gt
 
     gt = crop_gt(read_gt(toy_scene / "gt" / "0000.npz"), MODEL_GRID)
     low = (gt["visibility"] == 1)
@@ -266,7 +271,7 @@ def test_user_errors_name_the_file(tmp_path, toy_scene):
     (tmp_path / "empty").mkdir()
     with pytest.raises(UserError, match="neither a scene dir"):
         SceneDataset(tmp_path / "empty", (48, 96), MODEL_GRID)
-    from gaussianbev.runtime.scene_format import read_gt, write_gt
+    from gaussianbev.runtime.scene.scene_format import read_gt, write_gt
 
     root = write_toy_scene(tmp_path / "novis", frames=1)
     gt = read_gt(root / "gt" / "0000.npz")
@@ -277,7 +282,7 @@ def test_user_errors_name_the_file(tmp_path, toy_scene):
 
 
 def test_frames_of_scene_dirs_are_a_frame_source_with_gt_only(tmp_path):
-    from gaussianbev.runtime.frames import FrameSource
+    from gaussianbev.runtime.scene.frames import FrameSource
 
     one = write_toy_scene(tmp_path / "one" / "scene_a", frames=2)
     (one / "gt" / "0001.npz").unlink()  # a frame without ground truth is not a training frame

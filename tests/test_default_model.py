@@ -10,8 +10,8 @@ from typer.testing import CliRunner
 
 from gaussianbev.cli.main import app
 from gaussianbev.config import ModelConfig
-from gaussianbev.runtime.manifest import read_manifest
-from gaussianbev.runtime.options import default_model_dir
+from gaussianbev.runtime.engine.manifest import read_manifest
+from gaussianbev.runtime.engine.options import default_model_dir
 
 runner = CliRunner()
 MODEL = default_model_dir()

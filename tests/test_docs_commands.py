@@ -76,8 +76,8 @@ def test_shipped_models_find_their_checkpoint_and_match_its_config(name):
     pytest.importorskip("torch")
     from gaussianbev.checkpoint import load_checkpoint
     from gaussianbev.export.bench_torch import same_config
-    from gaussianbev.runtime.bench import source_checkpoint
-    from gaussianbev.runtime.manifest import read_manifest
+    from gaussianbev.runtime.engine.manifest import read_manifest
+    from gaussianbev.runtime.evaluation.bench import source_checkpoint
 
     d = REPO / "runtime" / name
     if not (d / "manifest.json").is_file():

@@ -18,7 +18,7 @@ from gaussianbev.config import ModelConfig
 from gaussianbev.export import onnx_export
 from gaussianbev.export.onnx_export import ExportError, HeadExport, sample_inputs
 from gaussianbev.generator import GeneratorExport
-from gaussianbev.runtime.manifest import MANIFEST_FORMAT, read_manifest, sha256_file
+from gaussianbev.runtime.engine.manifest import MANIFEST_FORMAT, read_manifest, sha256_file
 
 
 def session(path: Path) -> ort.InferenceSession:

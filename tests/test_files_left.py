@@ -24,9 +24,9 @@ from pathlib import Path
 
 import pytest
 
-from gaussianbev.runtime import staging
 from gaussianbev.runtime.fileio import atomic_write_bytes, file_mode
-from gaussianbev.runtime.staging import MARKER, Terminated, remove_stale, staging_dir
+from gaussianbev.runtime.outputs import staging
+from gaussianbev.runtime.outputs.staging import MARKER, Terminated, remove_stale, staging_dir
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -91,7 +91,7 @@ def test_exported_model_dir_has_umask_modes(tmp_path, tiny_config, random_model)
 HOLDER = textwrap.dedent(
     """
     import os, signal, sys, time
-    from gaussianbev.runtime.staging import staging_dir
+    from gaussianbev.runtime.outputs.staging import staging_dir
 
     with staging_dir(sys.argv[1]) as d:
         print(d, flush=True)
@@ -119,7 +119,7 @@ def _fake_staging(parent: Path, name: str, record: dict | None) -> Path:
 
 
 def test_next_run_removes_a_dead_owners_staging_dir_and_keeps_a_live_ones(tmp_path):
-    from gaussianbev.runtime.bev_grid import BevGrid
+    from gaussianbev.runtime.geometry.bev_grid import BevGrid
     from gaussianbev.synth import SynthParams, generate_scene_dir
 
     target = tmp_path / "scene"
@@ -181,7 +181,7 @@ class _FakeNuScenes:
     def __init__(self, on_load=None):
         from types import SimpleNamespace
 
-        from gaussianbev.runtime.bev_grid import BevGrid
+        from gaussianbev.runtime.geometry.bev_grid import BevGrid
         from gaussianbev.synth import SynthParams, make_frame
         from gaussianbev.synth.generate import calib_for
 

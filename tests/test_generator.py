@@ -24,7 +24,7 @@ from gaussianbev.quaternion import (
     quat_rotate,
     quat_to_matrix,
 )
-from gaussianbev.runtime import geometry as geo
+from gaussianbev.runtime.geometry import transforms as geo
 
 D = torch.float64
 

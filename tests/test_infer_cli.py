@@ -8,11 +8,11 @@ import cv2
 import numpy as np
 import pytest
 
+from gaussianbev.runtime.engine.pipeline import Pipeline
+from gaussianbev.runtime.engine.visualize import CLASS_COLORS
 from gaussianbev.runtime.errors import UserError
-from gaussianbev.runtime.frames import parse_frames
-from gaussianbev.runtime.pipeline import Pipeline
-from gaussianbev.runtime.scene_format import SceneDir
-from gaussianbev.runtime.visualize import CLASS_COLORS
+from gaussianbev.runtime.scene.frames import parse_frames
+from gaussianbev.runtime.scene.scene_format import SceneDir
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +106,7 @@ def test_user_errors(case, scene, model_dir, tmp_path, run_cli, monkeypatch):
         args["--out"] = tmp_path / "x.png"
         expect = f"{tmp_path / 'x.png'}: --out is a .png file but 4 frames are selected; give a directory"
     elif case == "no_model":  # an install without the shipped default model
-        import gaussianbev.runtime.options as options
+        import gaussianbev.runtime.engine.options as options
 
         monkeypatch.setattr(options, "default_model_dir", lambda: None)
         del args["--model"]

@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from gaussianbev.runtime.manifest import read_manifest
-from gaussianbev.runtime.provenance import PNG_KEY, RunRecord, existing_output, png_record
+from gaussianbev.runtime.engine.manifest import read_manifest
+from gaussianbev.runtime.engine.provenance import PNG_KEY, RunRecord, existing_output, png_record
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +59,7 @@ def test_rerun_with_other_settings_is_refused_then_overwritten(scene, exported, 
 
 def test_another_model_is_a_difference(scene, exported, tmp_path, run_cli):
     onnx = pytest.importorskip("onnx", reason="re-saving a graph needs onnx (the train extra)")
-    from gaussianbev.runtime.manifest import sha256_file
+    from gaussianbev.runtime.engine.manifest import sha256_file
 
     out = tmp_path / "out"
     assert run_cli(infer_args(scene, out, exported.model_dir, "--frame-range", "0"))[0] == 0
@@ -111,7 +111,7 @@ def test_unwritable_output_is_reported_before_any_frame(scene, exported, tmp_pat
     code, stdout, err = run_cli(infer_args(scene, blocker / "out", exported.model_dir))
     assert code == 2 and f"{blocker / 'out'}: cannot write outputs there" in err and stdout == ""
 
-    from gaussianbev.runtime import outputs
+    from gaussianbev.runtime.outputs import files as outputs
 
     monkeypatch.setattr(outputs.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10 << 30, 10 << 30, 1 << 20))
     code, stdout, err = run_cli(infer_args(scene, tmp_path / "out", exported.model_dir, "--save-npz"))
@@ -120,7 +120,7 @@ def test_unwritable_output_is_reported_before_any_frame(scene, exported, tmp_pat
 
 
 def test_png_record_roundtrip_and_damage():
-    from gaussianbev.runtime.provenance import png_with_record
+    from gaussianbev.runtime.engine.provenance import png_with_record
 
     ok, buf = cv2.imencode(".png", np.full((4, 5, 3), 7, np.uint8))
     rec = RunRecord(model={"a.onnx": "f" * 64}, threshold=0.5, splat="numba", precision="float32", picture="bev")

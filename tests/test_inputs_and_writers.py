@@ -27,8 +27,8 @@ import warnings
 import numpy as np
 import pytest
 
+from gaussianbev.runtime.engine.provenance import png_record
 from gaussianbev.runtime.errors import GbevWarning, ParameterError, UserError
-from gaussianbev.runtime.provenance import png_record
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_MODEL = os.path.join(REPO, "runtime", "default_model")
@@ -148,7 +148,7 @@ def test_edited_calibration_or_replaced_image_is_not_taken_as_done(exported, tmp
 
 
 def test_a_second_run_into_a_running_ones_output_is_refused(scene, exported, tmp_path, run_cli):
-    from gaussianbev.runtime.outputs import LOCK_NAME, OutputPlan
+    from gaussianbev.runtime.outputs.files import LOCK_NAME, OutputPlan
 
     out = tmp_path / "out"
     with OutputPlan(out, ["000000", "000001"]).lock():  # a run in progress (flock: per open file)
@@ -178,7 +178,7 @@ def roots(tmp_path_factory, write_scene):
 
 
 def test_stream_finds_the_scene_dirs_the_cli_finds(roots, exported, tmp_path, run_cli):
-    from gaussianbev.runtime.pipeline import Pipeline
+    from gaussianbev.runtime.engine.pipeline import Pipeline
 
     pipe = Pipeline.open(exported.model_dir, splat="numpy", threads=1)
     for name, want in (("r1", ["deep/er/scene/000000", "deep/er/scene/000001"]),
@@ -192,7 +192,7 @@ def test_stream_finds_the_scene_dirs_the_cli_finds(roots, exported, tmp_path, ru
 
 
 def test_a_root_with_broken_calibrations_runs_the_others_and_names_each(roots, exported, tmp_path, run_cli):
-    from gaussianbev.runtime.pipeline import Pipeline
+    from gaussianbev.runtime.engine.pipeline import Pipeline
 
     pipe = Pipeline.open(exported.model_dir, splat="numpy", threads=1)
     with warnings.catch_warnings(record=True) as caught:
@@ -212,7 +212,7 @@ def test_a_root_with_broken_calibrations_runs_the_others_and_names_each(roots, e
 
 
 def test_a_root_whose_every_scene_is_broken_is_one_error(roots, tmp_path):
-    from gaussianbev.runtime.frames import SceneFrames
+    from gaussianbev.runtime.scene.frames import SceneFrames
 
     broken = tmp_path / "broken"
     shutil.copytree(roots / "bad" / "b", broken / "b")
@@ -233,7 +233,7 @@ def _edit(model, fn):
 
 
 def test_a_bev_grid_that_disagrees_with_the_training_grid_is_refused(tmp_path):
-    from gaussianbev.runtime.manifest import ModelDirError, read_manifest
+    from gaussianbev.runtime.engine.manifest import ModelDirError, read_manifest
 
     model = _copy_model(DEFAULT_MODEL, tmp_path / "m")
     # the same 100x100 cells at another scale: the graphs' shapes cannot tell
@@ -244,7 +244,7 @@ def test_a_bev_grid_that_disagrees_with_the_training_grid_is_refused(tmp_path):
 
 
 def test_a_precision_label_must_describe_the_graphs(tmp_path):
-    from gaussianbev.runtime.manifest import ModelDirError, read_manifest
+    from gaussianbev.runtime.engine.manifest import ModelDirError, read_manifest
 
     floats = _copy_model(DEFAULT_MODEL, tmp_path / "f")
     _edit(floats, lambda m: m.update(precision={"generator": "int8", "head": "int8"}))
@@ -302,7 +302,7 @@ def test_demo_on_a_read_only_or_full_disk_or_a_file(tmp_path, run_cli, read_only
     (tmp_path / "f").write_text("x")
     code, _, err = run_cli(["demo", "--out", tmp_path / "f", "--frames", "1"])
     one_line_error(code, err, "exists and is not a directory")
-    from gaussianbev.runtime import staging
+    from gaussianbev.runtime.outputs import staging
 
     monkeypatch.setattr(staging.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(1 << 30, 1 << 30, 1 << 20))
     code, _, err = run_cli(["demo", "--out", tmp_path / "d", "--frames", "2"])
@@ -323,7 +323,7 @@ def test_export_checks_its_output_before_exporting(exported, tmp_path, run_cli, 
     (tmp_path / "f").write_text("x")
     code, _, err = run_cli(["export", "--ckpt", exported.ckpt, "--out", tmp_path / "f", replace_flag(run_cli, "export")])
     one_line_error(code, err, "exists and is not a directory")
-    from gaussianbev.runtime import staging
+    from gaussianbev.runtime.outputs import staging
 
     monkeypatch.setattr(staging.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(1 << 30, 1 << 30, 1 << 20))
     code, _, err = run_cli(["export", "--ckpt", exported.ckpt, "--out", tmp_path / "m"])
@@ -352,7 +352,7 @@ def test_quantize_checks_its_output_before_calibrating(exported, scene, tmp_path
     (tmp_path / "notes" / "a.txt").write_text("mine")
     code, _, err = run_cli(base + ["--out", tmp_path / "notes", force])
     one_line_error(code, err, "not a model directory")
-    from gaussianbev.runtime import staging
+    from gaussianbev.runtime.outputs import staging
 
     monkeypatch.setattr(staging.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(1 << 30, 1 << 30, 1 << 20))
     code, _, err = run_cli(base + ["--out", tmp_path / "q"])
@@ -397,8 +397,8 @@ def test_a_killed_quantize_is_cleaned_by_the_next_run(exported, scene, tmp_path,
 def test_a_tiff_named_jpg_is_refused_without_decoding(tmp_path, write_scene, monkeypatch):
     import cv2
 
-    from gaussianbev.runtime import scene_format
-    from gaussianbev.runtime.scene_format import SceneDir, SceneFormatError
+    from gaussianbev.runtime.scene import scene_format
+    from gaussianbev.runtime.scene.scene_format import SceneDir, SceneFormatError
 
     write_scene(tmp_path / "s", 1, ext=".jpg")
     img = tmp_path / "s" / "CAM_FRONT" / "000000.jpg"
@@ -415,8 +415,8 @@ def test_a_tiff_named_jpg_is_refused_without_decoding(tmp_path, write_scene, mon
 
 
 def test_writing_stops_at_the_first_write_without_room(exported, tmp_path, run_cli, write_scene, monkeypatch):
-    from gaussianbev.runtime import result
-    from gaussianbev.runtime.pipeline import Pipeline
+    from gaussianbev.runtime.engine import result
+    from gaussianbev.runtime.engine.pipeline import Pipeline
 
     scene = tmp_path / "s"
     write_scene(scene, 8, n_cams=2)
@@ -434,7 +434,7 @@ def test_writing_stops_at_the_first_write_without_room(exported, tmp_path, run_c
 
 
 def test_stream_with_an_index_out_of_range_is_a_parameter_error(scene, exported):
-    from gaussianbev.runtime.pipeline import Pipeline
+    from gaussianbev.runtime.engine.pipeline import Pipeline
 
     pipe = Pipeline.open(exported.model_dir, splat="numpy", threads=1)
     got = []
@@ -472,7 +472,7 @@ def test_a_checkpoint_with_nan_weights_is_named_as_such(exported, tmp_path, run_
 
 
 def test_ctrl_c_prints_interrupted(scene, exported, tmp_path, run_cli, monkeypatch):
-    from gaussianbev.runtime import frames
+    from gaussianbev.runtime.scene import frames
 
     def interrupt(*a, **k):
         raise KeyboardInterrupt
@@ -483,7 +483,7 @@ def test_ctrl_c_prints_interrupted(scene, exported, tmp_path, run_cli, monkeypat
 
 
 def test_an_unreachable_ray_address_fails_within_seconds(scene, exported, tmp_path, run_cli):
-    from gaussianbev.runtime.ray_infer import check_reachable
+    from gaussianbev.runtime.outputs.ray_infer import check_reachable
 
     t0 = time.perf_counter()
     with pytest.raises(UserError, match=r"Ray at 127\.0\.0\.1:1: cannot connect"):

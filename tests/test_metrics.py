@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from gaussianbev.runtime.bev_grid import CLASSES
-from gaussianbev.runtime.gt_utils import visibility_valid_mask
-from gaussianbev.runtime.metrics import IoUAccumulator
+from gaussianbev.runtime.evaluation.metrics import IoUAccumulator
+from gaussianbev.runtime.geometry.bev_grid import CLASSES
+from gaussianbev.runtime.scene.gt_utils import visibility_valid_mask
 
 
 def _stack(*masks):
@@ -97,7 +97,7 @@ def test_valid_mask_shapes_merge_and_errors():
 
 def test_valid_mask_polarity_visibility_filter_and_missing_map():
     from gaussianbev.runtime.errors import UserError
-    from gaussianbev.runtime.gt_utils import valid_mask
+    from gaussianbev.runtime.scene.gt_utils import valid_mask
 
     inside = np.ones((3, 4), dtype=bool)
     inside[:, 0] = False  # cells warped in from outside the ground truth

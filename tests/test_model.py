@@ -12,9 +12,9 @@ from gaussianbev.checkpoint import CheckpointError, load_checkpoint, load_weight
 from gaussianbev.config import get_preset
 from gaussianbev.model import GaussianBeV, build_model
 from gaussianbev.rasterizer import rasterize_bev
-from gaussianbev.runtime import geometry as geo
-from gaussianbev.runtime.bev_grid import BevGrid
 from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.geometry import transforms as geo
+from gaussianbev.runtime.geometry.bev_grid import BevGrid
 
 GRID = BevGrid(-8.0, 8.0, -8.0, 8.0, 0.5)  # 32 x 32
 H, W = 32, 64

@@ -21,16 +21,16 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from gaussianbev.runtime import ort_session
-from gaussianbev.runtime.manifest import ModelDirError, check_graphs, read_manifest
-from gaussianbev.runtime.ort_session import (
+from gaussianbev.runtime.engine import ort_session
+from gaussianbev.runtime.engine.manifest import ModelDirError, check_graphs, read_manifest
+from gaussianbev.runtime.engine.ort_session import (
     ENGINE_RECORD,
     engine_cache_key,
     record_engine_cache,
     tensorrt_options,
     verify_engine_cache,
 )
-from gaussianbev.runtime.pipeline import Pipeline
+from gaussianbev.runtime.engine.pipeline import Pipeline
 
 LOGGER = "gaussianbev.runtime"
 
@@ -259,7 +259,7 @@ def test_engines_written_on_a_run_are_recorded(exported, tmp_path):
     """Dynamic-shape engines are built (and rebuilt for new shapes) on a run, not at session creation."""
     import onnxruntime as ort
 
-    from gaussianbev.runtime.ort_session import _record_engines_as_written
+    from gaussianbev.runtime.engine.ort_session import _record_engines_as_written
 
     d = tmp_path / "engines"
     d.mkdir()

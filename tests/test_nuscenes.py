@@ -25,10 +25,10 @@ from gaussianbev.nuscenes.adapter import NuScenesFrames
 from gaussianbev.nuscenes.convert import convert_to_scene_dirs
 from gaussianbev.nuscenes.tables import CAMERA_CHANNELS
 from gaussianbev.nuscenes.writer import SceneSpec, write_nuscenes
-from gaussianbev.runtime.bev_grid import CLASSES, BevGrid
 from gaussianbev.runtime.errors import UserError
-from gaussianbev.runtime.geometry import invert_pose, transform_points
-from gaussianbev.runtime.scene_format import SceneDir, decode_image
+from gaussianbev.runtime.geometry.bev_grid import CLASSES, BevGrid
+from gaussianbev.runtime.geometry.transforms import invert_pose, transform_points
+from gaussianbev.runtime.scene.scene_format import SceneDir, decode_image
 from gaussianbev.synth import SynthParams, make_frame
 from gaussianbev.synth.rig import make_rig
 from gaussianbev.synth.roads import region_cells
@@ -110,7 +110,7 @@ def test_calibration_matches_the_rig(frames):
 
 
 def test_is_a_frame_source(frames):
-    from gaussianbev.runtime.frames import FrameSource
+    from gaussianbev.runtime.scene.frames import FrameSource
 
     assert isinstance(frames, FrameSource)
     assert frames.gt_where(2) == f"synth-0001/000000 ground truth (nuScenes {VERSION} sample {frames.sample_token(2)})"

@@ -26,10 +26,7 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from gaussianbev.runtime import scene_format
-from gaussianbev.runtime.bev_grid import CLASSES
-from gaussianbev.runtime.errors import UserError
-from gaussianbev.runtime.manifest import (
+from gaussianbev.runtime.engine.manifest import (
     MANIFEST_FORMAT,
     MANIFEST_NAME,
     Manifest,
@@ -38,8 +35,12 @@ from gaussianbev.runtime.manifest import (
     read_manifest,
     sha256_file,
 )
-from gaussianbev.runtime.rig import RigInput
-from gaussianbev.runtime.scene_format import (
+from gaussianbev.runtime.engine.options import DEFAULT_MODEL_DIR
+from gaussianbev.runtime.engine.rig import RigInput
+from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.geometry.bev_grid import CLASSES
+from gaussianbev.runtime.scene import scene_format
+from gaussianbev.runtime.scene.scene_format import (
     FORMAT_TAG,
     MAX_IMAGE_SIDE,
     Calib,
@@ -58,7 +59,7 @@ PROPERTY = settings(
 )
 FEW = settings(PROPERTY, max_examples=max(1, round(60 * SCALE)))
 
-DEFAULT_MODEL = Path(scene_format.__file__).parent / "default_model"
+DEFAULT_MODEL = DEFAULT_MODEL_DIR
 SHIPPED_MANIFEST = json.loads((DEFAULT_MODEL / MANIFEST_NAME).read_text())
 GRAPH_FILES = ("generator.onnx", "head.onnx")
 
@@ -521,7 +522,7 @@ def test_manifest_round_trip(tmp_path):
     assert again == m
 
 
-# The manifest bugs these found (now fixed in runtime/manifest.py), each as the minimal mutation of the
+# The manifest bugs these found (now fixed in runtime/engine/manifest.py), each as the minimal mutation of the
 # shipped manifest that showed it: conversions that raised OverflowError / AttributeError outside the
 # caught types, `graphs` checked outside the try, no range checks (NaN, non-positive sizes, short
 # mean/std), a file name with a newline printed raw.

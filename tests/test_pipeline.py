@@ -15,18 +15,18 @@ import pytest
 torch = pytest.importorskip("torch", reason="the torch model is the reference (gaussianbev[train])")
 
 from gaussianbev.rasterizer import rasterize_bev  # noqa: E402
-from gaussianbev.runtime.errors import UserError  # noqa: E402
-from gaussianbev.runtime.manifest import read_manifest  # noqa: E402
-from gaussianbev.runtime.ort_session import (  # noqa: E402
+from gaussianbev.runtime.engine.manifest import read_manifest  # noqa: E402
+from gaussianbev.runtime.engine.ort_session import (  # noqa: E402
     ProviderError,
     SessionConfig,
     resolve_providers,
     session_options,
 )
-from gaussianbev.runtime.pipeline import STAGES, Pipeline  # noqa: E402
-from gaussianbev.runtime.prefetch import prefetch  # noqa: E402
-from gaussianbev.runtime.preprocess import prepare_frame  # noqa: E402
-from gaussianbev.runtime.scene_format import Calib  # noqa: E402
+from gaussianbev.runtime.engine.pipeline import STAGES, Pipeline  # noqa: E402
+from gaussianbev.runtime.engine.prefetch import prefetch  # noqa: E402
+from gaussianbev.runtime.errors import UserError  # noqa: E402
+from gaussianbev.runtime.geometry.preprocess import prepare_frame  # noqa: E402
+from gaussianbev.runtime.scene.scene_format import Calib  # noqa: E402
 
 NO_NUMBA = pytest.mark.skipif(importlib.util.find_spec("numba") is None, reason="numba not installed (gaussianbev[fast])")
 

@@ -18,9 +18,9 @@ from gaussianbev.config import ModelConfig, get_preset
 from gaussianbev.losses import GaussianBeVLoss
 from gaussianbev.model import GaussianBeV, ProjectionBeV, build_model
 from gaussianbev.projection_lift import ProjectionLift, height_levels, project_points, voxel_centers
-from gaussianbev.runtime import geometry as geo
-from gaussianbev.runtime.bev_grid import BevGrid
-from gaussianbev.runtime.feature_grid import FEATURE_STRIDE
+from gaussianbev.runtime.geometry import transforms as geo
+from gaussianbev.runtime.geometry.bev_grid import BevGrid
+from gaussianbev.runtime.geometry.feature_grid import FEATURE_STRIDE
 from gaussianbev.synth.rig import CameraSpec, make_camera
 
 sys.path.insert(0, str(Path(__file__).parent))

@@ -21,10 +21,10 @@ import pytest
 pytest.importorskip("onnx", reason="gbev quantize needs the quantize extra (onnx)")
 
 from gaussianbev.export import quantize as qz
-from gaussianbev.runtime.bev_grid import BevGrid
-from gaussianbev.runtime.manifest import PRECISION_FLOAT, PRECISION_INT8, ModelDirError, read_manifest
-from gaussianbev.runtime.pipeline import Pipeline
-from gaussianbev.runtime.scene_format import SceneDir
+from gaussianbev.runtime.engine.manifest import PRECISION_FLOAT, PRECISION_INT8, ModelDirError, read_manifest
+from gaussianbev.runtime.engine.pipeline import Pipeline
+from gaussianbev.runtime.geometry.bev_grid import BevGrid
+from gaussianbev.runtime.scene.scene_format import SceneDir
 
 GRID = BevGrid(-10.0, 10.0, -10.0, 10.0, 1.0)  # the test model's grid (conftest._tiny_config)
 MAX_PROB_DIFF, MEAN_PROB_DIFF, MAX_IOU_DROP = 0.05, 0.01, 2.0
@@ -120,7 +120,8 @@ def int8_weight_peak(path) -> int:
 def test_full_range_weights_warn_on_a_cpu_without_vnni(exported, frames, tmp_path, caplog, monkeypatch):
     import logging
 
-    from gaussianbev.runtime import cpu_features, pipeline
+    from gaussianbev.runtime import cpu_features
+    from gaussianbev.runtime.engine import pipeline
 
     full = qz.quantize_model(exported.model_dir, frames / "calib", tmp_path / "full", frames=2, graphs=["head"],
                              reduce_range=False, threads=1, splat="numpy")
@@ -286,7 +287,7 @@ def test_engine_choice_is_checked(exported):
 
 
 def test_shipped_int8_default_model_fits_and_records_its_validation():
-    from gaussianbev.runtime.options import DEFAULT_MODEL_DIRS, default_model_dir
+    from gaussianbev.runtime.engine.options import DEFAULT_MODEL_DIRS, default_model_dir
 
     if default_model_dir("int8") is None:
         pytest.skip("no INT8 default model in runtime/default_model_int8/")

@@ -26,8 +26,8 @@ def scene(tmp_path_factory, tiny_config):
 
 def test_runtime_iou_counts_match_torch(scene, exported):
     from gaussianbev.evaluate import evaluate_checkpoint
-    from gaussianbev.runtime.evaluation import evaluate_pipeline
-    from gaussianbev.runtime.pipeline import Pipeline
+    from gaussianbev.runtime.engine.pipeline import Pipeline
+    from gaussianbev.runtime.evaluation.evaluator import evaluate_pipeline
 
     ex = exported
     for min_vis in (0, 2):
@@ -80,7 +80,7 @@ def test_demo_end_to_end_with_given_model(tmp_path, exported):
 
 
 def test_valid_mask_ignores_only_low_visibility_objects():
-    from gaussianbev.runtime.evaluation import valid_mask
+    from gaussianbev.runtime.evaluation.evaluator import valid_mask
 
     vis = np.array([[0, 1, 2], [3, 4, 1]], np.uint8)
     gt = {"inside": np.ones((2, 3), bool), "visibility": vis}
@@ -100,9 +100,9 @@ def test_a_model_with_the_lift_levers_runs_in_the_runtime_as_in_torch(scene, tmp
     from gaussianbev.checkpoint import save_checkpoint
     from gaussianbev.evaluate import evaluate_checkpoint
     from gaussianbev.export.onnx_export import export_checkpoint
-    from gaussianbev.runtime.evaluation import evaluate_pipeline
-    from gaussianbev.runtime.manifest import read_manifest
-    from gaussianbev.runtime.pipeline import Pipeline
+    from gaussianbev.runtime.engine.manifest import read_manifest
+    from gaussianbev.runtime.engine.pipeline import Pipeline
+    from gaussianbev.runtime.evaluation.evaluator import evaluate_pipeline
 
     cfg = tiny_config().with_(depth_init="ground", scale_mode="pixel", gaussians_per_pixel=2)
     ckpt = tmp_path / "levers.pt"

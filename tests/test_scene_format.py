@@ -8,9 +8,9 @@ import shutil
 import numpy as np
 import pytest
 
-from gaussianbev.runtime.bev_grid import BevGrid
-from gaussianbev.runtime.geometry import camera_rotation, matrix_to_quat
-from gaussianbev.runtime.scene_format import (
+from gaussianbev.runtime.geometry.bev_grid import BevGrid
+from gaussianbev.runtime.geometry.transforms import camera_rotation, matrix_to_quat
+from gaussianbev.runtime.scene.scene_format import (
     Calib,
     Camera,
     SceneDir,

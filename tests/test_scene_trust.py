@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from gaussianbev.runtime.errors import GbevWarning
-from gaussianbev.runtime.image_header import image_size
-from gaussianbev.runtime.scene_format import SceneDir, SceneFormatError, read_calib, write_calib
+from gaussianbev.runtime.scene.image_header import image_size
+from gaussianbev.runtime.scene.scene_format import SceneDir, SceneFormatError, read_calib, write_calib
 
 
 @pytest.mark.parametrize("ext,params", [(".jpg", []), (".jpg", [cv2.IMWRITE_JPEG_PROGRESSIVE, 1]), (".png", [])])
@@ -32,7 +32,7 @@ def test_a_huge_jpeg_is_refused_without_decoding(tmp_path, write_scene, monkeypa
     sof = b"\xff\xc0\x00\x11\x08" + (20000).to_bytes(2, "big") * 2 + b"\x03" + b"\x01\x22\x00\x02\x11\x01\x03\x11\x01"
     path.write_bytes(b"\xff\xd8" + sof + b"\xff\xd9")
     scene = SceneDir(tmp_path)
-    import gaussianbev.runtime.scene_format as sf
+    import gaussianbev.runtime.scene.scene_format as sf
 
     def no_decode(*a, **k):
         raise AssertionError("decoded")

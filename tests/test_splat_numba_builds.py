@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 pytest.importorskip("numba", reason="needs numba (the fast extra)")
-from gaussianbev.runtime.bev_grid import BevGrid  # noqa: E402
 from gaussianbev.runtime.errors import GbevWarning  # noqa: E402
+from gaussianbev.runtime.geometry.bev_grid import BevGrid  # noqa: E402
 from gaussianbev.runtime.splat import numba_backend as nb  # noqa: E402
 from gaussianbev.runtime.splat.workload import canonical_workload  # noqa: E402
 

@@ -12,8 +12,8 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 from gaussianbev.rasterizer import rasterize_bev
-from gaussianbev.runtime.bev_grid import BevGrid
 from gaussianbev.runtime.errors import UserError, install_hint
+from gaussianbev.runtime.geometry.bev_grid import BevGrid
 from gaussianbev.runtime.splat import get_splatter
 from gaussianbev.runtime.splat.numpy_backend import splat_bev
 from gaussianbev.runtime.splat.workload import benchmark, bound_seconds, canonical_workload, matmul_rate

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gaussianbev.runtime.bev_grid import CLASSES, BevGrid
-from gaussianbev.runtime.geometry import invert_pose, project_points
-from gaussianbev.runtime.scene_format import GT_KEYS, SceneDir, read_calib, write_calib
+from gaussianbev.runtime.geometry.bev_grid import CLASSES, BevGrid
+from gaussianbev.runtime.geometry.transforms import invert_pose, project_points
+from gaussianbev.runtime.scene.scene_format import GT_KEYS, SceneDir, read_calib, write_calib
 from gaussianbev.synth import SynthParams, frame_rng, generate_scene_dir, make_frame, renderer_for, synthesize
 from gaussianbev.synth.generate import calib_for
 from gaussianbev.synth.ground_truth import bev_ground_truth

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gaussianbev.runtime.bev_grid import CLASSES, BevGrid
-from gaussianbev.runtime.visualize import (
+from gaussianbev.runtime.engine.visualize import (
     BACKGROUND,
     CLASS_COLORS,
     EGO_COLOR,
@@ -14,6 +13,7 @@ from gaussianbev.runtime.visualize import (
     colorize_bev,
     side_by_side,
 )
+from gaussianbev.runtime.geometry.bev_grid import CLASSES, BevGrid
 
 GRID = BevGrid(-10.0, 10.0, -10.0, 10.0, 0.5)  # 40 x 40 cells
 
@@ -108,7 +108,7 @@ SHIPPED = BevGrid(-25.0, 25.0, -25.0, 25.0, 0.5)  # the default model's grid
 
 
 def test_metre_labels_are_symmetric_and_outlined():
-    from gaussianbev.runtime.visualize import bev_scale, grid_label_positions
+    from gaussianbev.runtime.engine.visualize import bev_scale, grid_label_positions
 
     scale = bev_scale(SHIPPED)
     h, w = SHIPPED.height * scale, SHIPPED.width * scale
@@ -129,7 +129,7 @@ def test_metre_labels_are_symmetric_and_outlined():
 
 
 def test_result_picture_titles_and_names_the_model(monkeypatch):
-    from gaussianbev.runtime import visualize
+    from gaussianbev.runtime.engine import visualize
 
     seen = {}
     real = visualize.side_by_side

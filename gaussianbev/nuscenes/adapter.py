@@ -5,14 +5,14 @@ what each sample needs (file names, calibration, ego poses, annotation boxes and
 as plain arrays and lets the devkit go, so the object is small and pickles into DataLoader workers.
 Per frame it serves:
 
-- `calib(i)`: a `runtime.scene_format.Calib` in rig order (CAM_FRONT, CAM_FRONT_RIGHT,
+- `calib(i)`: a `runtime.scene.scene_format.Calib` in rig order (CAM_FRONT, CAM_FRONT_RIGHT,
   CAM_BACK_RIGHT, CAM_BACK, CAM_BACK_LEFT, CAM_FRONT_LEFT); K = camera_intrinsic with +0.5 on
   cx, cy (nuScenes puts pixel centres on integers, we at +0.5), cam2ego = calibrated_sensor;
 - `load_images(i)`: the six BGR images;
-- `load_gt(i)`: the arrays of `runtime.scene_format.GT_KEYS` on the requested grid;
+- `load_gt(i)`: the arrays of `runtime.scene.scene_format.GT_KEYS` on the requested grid;
 - `gt_where(i)`: names that ground truth in messages (it has no file).
 
-That is the `runtime.frames.FrameSource` protocol, so training and evaluation read it like scene dirs.
+That is the `runtime.scene.frames.FrameSource` protocol, so training and evaluation read it like scene dirs.
 
 The BeV frame is the ego pose of the keyframe's `ref_channel` sample_data, LIDAR_TOP by default as
 in Simple-BEV / PointBeV. Like them, cam2ego is the calibration alone: the ego motion between the
@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from gaussianbev.runtime.bev_grid import BevGrid
 from gaussianbev.runtime.errors import UserError
-from gaussianbev.runtime.preprocess import ResizeCrop, apply_resize_crop
-from gaussianbev.runtime.scene_format import Calib, Camera, decode_image
+from gaussianbev.runtime.geometry.bev_grid import BevGrid
+from gaussianbev.runtime.geometry.preprocess import ResizeCrop, apply_resize_crop
+from gaussianbev.runtime.scene.scene_format import Calib, Camera, decode_image
 
 from .devkit import check_dataroot, check_map_expansion, open_map, open_nuscenes, split_scenes
 from .ground_truth import boxes_to_ego, sample_ground_truth

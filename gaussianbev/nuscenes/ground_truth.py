@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from gaussianbev.runtime.bev_grid import CLASSES, BevGrid
-from gaussianbev.runtime.geometry import quat_to_matrix
+from gaussianbev.runtime.geometry.bev_grid import CLASSES, BevGrid
+from gaussianbev.runtime.geometry.transforms import quat_to_matrix
 from gaussianbev.synth.ground_truth import bev_ground_truth
 from gaussianbev.synth.world import Thing, World
 
@@ -47,7 +47,7 @@ def boxes_to_ego(center: np.ndarray, wlh: np.ndarray, quat: np.ndarray, ego_pose
 def sample_ground_truth(boxes: np.ndarray, classes: np.ndarray, vis_tokens: np.ndarray, grid: BevGrid,
                         drivable: np.ndarray | None, lane_boundary: np.ndarray | None,
                         depth: np.ndarray) -> dict[str, np.ndarray]:
-    """The arrays of `runtime.scene_format.GT_KEYS` for one sample.
+    """The arrays of `runtime.scene.scene_format.GT_KEYS` for one sample.
 
     boxes (K, 7) ego frame, classes (K,) 0 vehicle / 1 pedestrian, vis_tokens (K,) 1..4; drivable and
     lane_boundary masks on `grid` (None: left empty); depth (N, h, w) sparse camera-z metres.

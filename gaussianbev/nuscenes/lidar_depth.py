@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from gaussianbev.runtime.errors import UserError
-from gaussianbev.runtime.geometry import invert_pose
+from gaussianbev.runtime.geometry.transforms import invert_pose
 
 MIN_DEPTH = 1.0  # metres in front of the camera, as the devkit's map_pointcloud_to_image
 

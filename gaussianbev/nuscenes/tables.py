@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from gaussianbev.runtime.fileio import atomic_write_bytes
-from gaussianbev.runtime.geometry import matrix_to_quat, pose_matrix
+from gaussianbev.runtime.geometry.transforms import matrix_to_quat, pose_matrix
 
 # The rig order of every tensor the model sees (= the synthetic rig's, = calib.json's camera order).
 CAMERA_CHANNELS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT")

@@ -26,8 +26,8 @@ import numpy as np
 
 from gaussianbev.runtime.errors import UserError
 from gaussianbev.runtime.fileio import atomic_write_bytes, encode_image
-from gaussianbev.runtime.geometry import invert_pose, pose_matrix, transform_points, yaw_matrix
-from gaussianbev.runtime.scene_format import Camera
+from gaussianbev.runtime.geometry.transforms import invert_pose, pose_matrix, transform_points, yaw_matrix
+from gaussianbev.runtime.scene.scene_format import Camera
 from gaussianbev.synth.ground_truth import visibility_token
 
 from .map_writer import MapExpansionBuilder, cut_dividers

@@ -2,7 +2,7 @@
 
 Frame i is a pure function of (seed, i, parameters): its random stream is SeedSequence([seed, i]),
 so output is byte-identical for a seed whatever the number of worker processes. The dir is built
-next to `out` under a temporary name and renamed into place at the end (runtime.staging): an
+next to `out` under a temporary name and renamed into place at the end (runtime.outputs.staging): an
 interrupted run never leaves a half-written scene dir, and a killed one's leftovers go on the next run.
 """
 
@@ -19,10 +19,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from gaussianbev.runtime.bev_grid import BevGrid
 from gaussianbev.runtime.errors import ParameterError, UserError
-from gaussianbev.runtime.scene_format import Calib, write_calib, write_frame
-from gaussianbev.runtime.staging import preflight, staging_dir
+from gaussianbev.runtime.geometry.bev_grid import BevGrid
+from gaussianbev.runtime.outputs.staging import preflight, staging_dir
+from gaussianbev.runtime.scene.scene_format import Calib, write_calib, write_frame
 
 from .ground_truth import bev_ground_truth
 from .renderer import Frame, Renderer

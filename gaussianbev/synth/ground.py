@@ -13,7 +13,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from gaussianbev.runtime.bev_grid import BevGrid
+from gaussianbev.runtime.geometry.bev_grid import BevGrid
 
 from .roads import dashes, draw_lines, fill_polys, others_drivable
 from .world import World

@@ -1,4 +1,4 @@
-"""Ground truth of a synthetic frame on a BeV grid, in the arrays of `runtime.scene_format.GT_KEYS`.
+"""Ground truth of a synthetic frame on a BeV grid, in the arrays of `runtime.scene.scene_format.GT_KEYS`.
 
 Map layers come from the road polygons (roads.map_layers), objects from their boxes: a vehicle
 covers the cells whose centres lie inside its footprint (its bottom corners), a pedestrian at least
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gaussianbev.runtime.bev_grid import CLASSES, BevGrid
+from gaussianbev.runtime.geometry.bev_grid import CLASSES, BevGrid
 
 from .roads import map_layers
 from .world import World

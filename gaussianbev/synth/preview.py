@@ -8,11 +8,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from gaussianbev.runtime.bev_grid import BevGrid
+from gaussianbev.runtime.engine.visualize import CLASS_COLORS, camera_mosaic, colorize_bev, side_by_side
 from gaussianbev.runtime.fileio import write_image
-from gaussianbev.runtime.geometry import invert_pose, project_points
-from gaussianbev.runtime.scene_format import Camera, SceneDir, SceneFormatError
-from gaussianbev.runtime.visualize import CLASS_COLORS, camera_mosaic, colorize_bev, side_by_side
+from gaussianbev.runtime.geometry.bev_grid import BevGrid
+from gaussianbev.runtime.geometry.transforms import invert_pose, project_points
+from gaussianbev.runtime.scene.scene_format import Camera, SceneDir, SceneFormatError
 
 from .world import box_corners_3d
 

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from gaussianbev.runtime.bev_grid import BevGrid, ego_to_pixel
-from gaussianbev.runtime.scene_format import Camera
+from gaussianbev.runtime.geometry.bev_grid import BevGrid, ego_to_pixel
+from gaussianbev.runtime.scene.scene_format import Camera
 
 from . import world as W
 from .ground import COARSE, FINE, paint_ground

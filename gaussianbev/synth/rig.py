@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gaussianbev.runtime.geometry import camera_rotation, matrix_to_quat, quat_to_matrix
-from gaussianbev.runtime.scene_format import Camera
+from gaussianbev.runtime.geometry.transforms import camera_rotation, matrix_to_quat, quat_to_matrix
+from gaussianbev.runtime.scene.scene_format import Camera
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from gaussianbev.runtime.bev_grid import BevGrid, ego_to_pixel
+from gaussianbev.runtime.geometry.bev_grid import BevGrid, ego_to_pixel
 
 SHIFT = 4  # fixed-point bits for cv2 drawing: polygons keep 1/16-pixel precision
 

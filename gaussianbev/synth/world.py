@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gaussianbev.runtime.bev_grid import BevGrid
+from gaussianbev.runtime.geometry.bev_grid import BevGrid
 
 from .roads import (
     Crosswalk,

@@ -4,6 +4,8 @@
 (`gaussianbev[fast]`), loaded only when asked for, because importing numba costs ~0.3 s and it must
 see its cache dir first. `workload` is the canonical benchmark workload, its bound and the timing
 harness.
+
+May import: `geometry` and the runtime's base modules (errors, text); nothing else of the runtime.
 """
 
 from __future__ import annotations

@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ..bev_grid import BevGrid
+from ..geometry.bev_grid import BevGrid
 
 LOWPASS = 0.3  # px^2 added to the 2D covariance diagonal (3DGS anti-aliasing low-pass)
 EIG_FLOOR = 0.1  # floor under the eigenvalue discriminant, as in 3DGS

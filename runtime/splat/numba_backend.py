@@ -45,8 +45,8 @@ from numba import njit, prange
 if not numba.config.CACHE_DIR:  # numba was imported before this module, without NUMBA_CACHE_DIR:
     numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]  # it reads the setting lazily, per function
 
-from ..bev_grid import BevGrid, ego_to_pixel
 from ..errors import warn
+from ..geometry.bev_grid import BevGrid, ego_to_pixel
 from .contract import (
     ALPHA_MAX,
     ALPHA_MIN,

@@ -26,7 +26,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..bev_grid import BevGrid, ego_to_pixel
+from ..geometry.bev_grid import BevGrid, ego_to_pixel
 from .contract import (
     ALPHA_MAX,
     ALPHA_MIN,

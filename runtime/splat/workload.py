@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..bev_grid import BevGrid
+from ..geometry.bev_grid import BevGrid
 from .contract import SplatStats
 
 
@@ -131,7 +131,7 @@ def time_backend(backend: str, wl: SplatWorkload, loop: Callable[[Callable[[int]
 
     One untimed call first compiles numba's kernels (or loads them from its cache); then `loop(step)`
     calls step(i) for i < 0 (warm-up, not recorded) and i >= 0 (recorded): `fixed_loop(n)` or
-    `gaussianbev.runtime.bench.Loop.run` (iterations or a duration).
+    `gaussianbev.runtime.evaluation.bench.Loop.run` (iterations or a duration).
     """
     from . import get_splatter
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import UserError, install_hint
+from ..errors import UserError, install_hint
 
 PRECISIONS = ("bf16", "f32")  # OpenVINO INFERENCE_PRECISION_HINT values offered
 

@@ -17,10 +17,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .bev_grid import BevGrid
-from .errors import UserError, warn
-from .fileio import atomic_write_bytes, read_json, write_image, write_npz
-from .geometry import pose_matrix, quat_to_matrix
+from ..errors import UserError, warn
+from ..fileio import atomic_write_bytes, read_json, write_image, write_npz
+from ..geometry.bev_grid import BevGrid
+from ..geometry.transforms import pose_matrix, quat_to_matrix
 from .image_header import image_kind, image_size
 
 FORMAT_TAG = "gaussianbev-scene/1"

@@ -23,12 +23,12 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .bev_grid import check_threshold
-from .errors import ParameterError, UserError, WriteError
-from .provenance import RunRecord, existing_output
-from .result import FrameResult, Timings
-from .text import plural
-from .version import runtime_version
+from ..engine.provenance import RunRecord, existing_output
+from ..engine.result import FrameResult, Timings
+from ..errors import ParameterError, UserError, WriteError
+from ..geometry.bev_grid import check_threshold
+from ..text import plural
+from ..version import runtime_version
 
 try:
     import fcntl
@@ -180,8 +180,8 @@ def record_for(manifest, threshold: float, splat_backend: str, mosaic: bool) -> 
 def planned_record(model_dir, splat: str, threshold: float, mosaic: bool) -> RunRecord:
     """The record a run with these settings would give, from the verified manifest alone (no sessions:
     a driver that only plans, as `gbev infer --ray`, may lack the workers' execution provider)."""
-    from .manifest import read_manifest
-    from .splat import resolve_splat
+    from ..engine.manifest import read_manifest
+    from ..splat import resolve_splat
 
     check_threshold(threshold)
     return record_for(read_manifest(model_dir), threshold, resolve_splat(splat), mosaic)

@@ -12,8 +12,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .bev_grid import CLASSES, OBJECT_CLASSES, BevGrid
-from .errors import ParameterError, UserError
+from ..errors import ParameterError, UserError
+from ..geometry.bev_grid import CLASSES, OBJECT_CLASSES, BevGrid
 
 # Arrays that live on the BeV grid, by how they are resampled.
 _NEAREST_2D = ("visibility", "instance")

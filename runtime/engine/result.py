@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .bev_grid import CLASSES, BevGrid
-from .errors import WriteError
-from .fileio import atomic_write_bytes, encode_image, npz_bytes
+from ..errors import WriteError
+from ..fileio import atomic_write_bytes, encode_image, npz_bytes
+from ..geometry.bev_grid import CLASSES, BevGrid
 from .provenance import RunRecord, png_with_record, record_array
 
 STAGES = ("decode", "preprocess", "generator", "splat", "head", "postprocess")

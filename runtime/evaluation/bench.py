@@ -27,16 +27,16 @@ from pathlib import Path
 
 import numpy as np
 
-from .cpu_features import cpu_model
-from .errors import ParameterError, UserError
-from .fileio import atomic_write_bytes
-from .frames import FrameSource, open_source
-from .ort_session import physical_cores
-from .pipeline import Pipeline
-from .result import STAGES
-from .scene_format import SceneDir
-from .splat import numba_available, resolve_splat, set_splat_threads  # noqa: F401 - resolve/set re-exported for the CLI
-from .splat.workload import bound_rate, bound_seconds, canonical_workload, time_backend
+from ..cpu_features import cpu_model
+from ..engine.ort_session import physical_cores
+from ..engine.pipeline import Pipeline
+from ..engine.result import STAGES
+from ..errors import ParameterError, UserError
+from ..fileio import atomic_write_bytes
+from ..scene.frames import FrameSource, open_source
+from ..scene.scene_format import SceneDir
+from ..splat import numba_available, resolve_splat, set_splat_threads  # noqa: F401 - resolve/set re-exported for the CLI
+from ..splat.workload import bound_rate, bound_seconds, canonical_workload, time_backend
 
 STAT_KEYS = ("min", "p50", "p90", "p99", "mean", "max")
 JSON_FORMAT = "gaussianbev-bench/1"

@@ -11,9 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import UserError
-from .preprocess import ResizeCrop, normalize_bgr, plan_resize_crop, resize_crop_image
-from .scene_format import Calib
+from ..errors import UserError
+from ..geometry.preprocess import ResizeCrop, normalize_bgr, plan_resize_crop, resize_crop_image
+from ..scene.scene_format import Calib
 
 
 @dataclass(frozen=True)

@@ -19,11 +19,11 @@ import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
-from . import frames as _frames
-from .errors import ParameterError
-from .options import DEFAULTS, check_choice, resolve_model_dir
-from .outputs import OutputPlan, RunSummary, plan_frames, planned_record, run_record, write_results
-from .result import FrameResult
+from ..engine.options import DEFAULTS, check_choice, resolve_model_dir
+from ..engine.result import FrameResult
+from ..errors import ParameterError
+from ..scene import frames as _frames
+from .files import OutputPlan, RunSummary, plan_frames, planned_record, run_record, write_results
 
 __all__ = ["BatchRun", "RayOptions", "run_batch"]
 
@@ -84,7 +84,7 @@ class BatchRun:
             self.record = planned_record(self.model_dir, splat, threshold, mosaic)
             self.pipeline = None
         else:
-            from .pipeline import Pipeline
+            from ..engine.pipeline import Pipeline
 
             self.pipeline = Pipeline.open(self.model_dir, provider=provider, threads=threads, splat=splat,
                                           threshold=threshold)

@@ -12,7 +12,7 @@ import math
 import cv2
 import numpy as np
 
-from .bev_grid import CLASSES, BevGrid
+from ..geometry.bev_grid import CLASSES, BevGrid
 
 BACKGROUND = (28, 28, 28)
 GRID_LINE = (70, 70, 70)

@@ -18,11 +18,11 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .bev_grid import CLASSES, BevGrid
-from .errors import UserError
-from .fileio import atomic_write_bytes, read_json
-from .preprocess import IMAGENET_MEAN_RGB, IMAGENET_STD_RGB, plan_resize_crop
-from .splat import contract
+from ..errors import UserError
+from ..fileio import atomic_write_bytes, read_json
+from ..geometry.bev_grid import CLASSES, BevGrid
+from ..geometry.preprocess import IMAGENET_MEAN_RGB, IMAGENET_STD_RGB, plan_resize_crop
+from ..splat import contract
 
 MANIFEST_FORMAT = "gaussianbev-model/1"
 MANIFEST_NAME = "manifest.json"

@@ -15,13 +15,13 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .bev_grid import BevGrid
-from .errors import UserError
-from .frames import FrameSource, SceneFrames
-from .gt_utils import crop_gt, valid_mask
+from ..engine.pipeline import Pipeline
+from ..engine.result import FrameResult
+from ..errors import UserError
+from ..geometry.bev_grid import BevGrid
+from ..scene.frames import FrameSource, SceneFrames
+from ..scene.gt_utils import crop_gt, valid_mask
 from .metrics import IoUAccumulator
-from .pipeline import Pipeline
-from .result import FrameResult
 
 
 def frames_with_gt(data: str | os.PathLike) -> SceneFrames:

@@ -42,7 +42,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from .errors import WriteError
+from ..errors import WriteError
 
 try:
     import fcntl

@@ -19,10 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from . import cpu_features
-from .bev_grid import check_threshold
-from .errors import ParameterError, UserError
-from .frames import FrameSource, input_of, open_source, select_frames
+from .. import cpu_features
+from ..errors import ParameterError, UserError
+from ..geometry.bev_grid import check_threshold
+from ..scene.frames import FrameSource, input_of, open_source, select_frames
+from ..scene.scene_format import Calib, SceneDir
+from ..splat import SplatStats, select_splatter, set_splat_threads
 from .manifest import (
     GENERATOR_FILE,
     GENERATOR_OUTPUTS,
@@ -39,8 +41,6 @@ from .ort_session import SessionConfig, create_session
 from .prefetch import prefetch
 from .result import STAGES, BevResult, FrameResult, Timings
 from .rig import RigInput
-from .scene_format import Calib, SceneDir
-from .splat import SplatStats, select_splatter, set_splat_threads
 
 __all__ = ["STAGES", "BevResult", "FrameResult", "Pipeline", "Timings"]
 

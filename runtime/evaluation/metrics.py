@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from .bev_grid import CLASSES, check_threshold
+from ..geometry.bev_grid import CLASSES, check_threshold
 
 
 class IoUAccumulator:

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .errors import ParameterError
+from ..errors import ParameterError
+from ..splat import SPLAT_CHOICES
 from .ort_session import PROVIDER_CHOICES
-from .splat import SPLAT_CHOICES
 
 CHOICES: dict[str, tuple[str, ...]] = {
     "provider": PROVIDER_CHOICES,  # cpu, cuda, tensorrt, auto (the best available)
@@ -20,8 +20,9 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "engine": ("onnxruntime", "openvino"),  # what runs the graphs (openvino: optional extra, bf16 on AMX)
 }
 DEFAULTS = {"provider": "cpu", "splat": "auto", "threshold": 0.5, "precision": "float32", "engine": "onnxruntime"}
-DEFAULT_MODEL_DIR = Path(__file__).parent / "default_model"
-DEFAULT_MODEL_DIRS = {"float32": DEFAULT_MODEL_DIR, "int8": Path(__file__).parent / "default_model_int8"}
+_RUNTIME = Path(__file__).parent.parent  # the shipped models sit at the top of runtime/ (package-data)
+DEFAULT_MODEL_DIR = _RUNTIME / "default_model"
+DEFAULT_MODEL_DIRS = {"float32": DEFAULT_MODEL_DIR, "int8": _RUNTIME / "default_model_int8"}
 
 
 def check_choice(param: str, value: str) -> str:

@@ -15,7 +15,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from .errors import ParameterError, UserError, warn
+from ..errors import ParameterError, UserError, warn
 from .scene_format import Calib, SceneDir, SceneFormatError
 
 

@@ -33,10 +33,10 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import ParameterError, UserError, WriteError, install_hint
-from .manifest import MANIFEST_NAME, read_manifest
-from .provenance import RunRecord
-from .result import FrameResult, Timings
+from ..engine.manifest import MANIFEST_NAME, read_manifest
+from ..engine.provenance import RunRecord
+from ..engine.result import FrameResult, Timings
+from ..errors import ParameterError, UserError, WriteError, install_hint
 
 MAX_BATCH = 16  # frames per map_batches call: small enough for a live progress bar, large enough
 # to spread Ray's per-call cost (and a killed job loses at most one batch per worker, uncommitted)
@@ -166,7 +166,7 @@ class _BatchFrames:
         return str(self._scenes(scene).gt_path(frame))
 
     def input_of(self, i: int) -> dict:
-        from .frames import frame_input
+        from ..scene.frames import frame_input
 
         scene, frame, _ = self.tasks[i]
         return frame_input(self._scenes(scene), frame)
@@ -184,7 +184,7 @@ class InferWorker:
     def __init__(self, model, options: WorkerOptions):
         import ray
 
-        from .outputs import run_record
+        from .files import run_record
 
         self.options = options
         self.host = socket.gethostname()
@@ -197,12 +197,12 @@ class InferWorker:
             self._cleanup = weakref.finalize(self, shutil.rmtree, tmp, ignore_errors=True)
             for name, data in files.items():
                 (Path(tmp) / name).write_bytes(data)
-            from .pipeline import Pipeline
+            from ..engine.pipeline import Pipeline
 
             self.pipe = Pipeline.open(tmp, provider=options.provider, threads=options.threads, splat=options.splat,
                                       threshold=options.threshold)
             if options.model_name:
-                from .pipeline import model_label
+                from ..engine.pipeline import model_label
 
                 self.pipe.model_label = model_label(options.model_name, self.pipe.manifest)
             self.record = run_record(self.pipe, options.mosaic)
@@ -215,7 +215,7 @@ class InferWorker:
             self.fatal = f"Ray worker on {self.host}: {e}"
 
     def _scene(self, path: str):
-        from .scene_format import SceneDir
+        from ..scene.scene_format import SceneDir
 
         if path in self._scene_errors:
             raise self._scene_errors[path]
@@ -232,7 +232,7 @@ class InferWorker:
         return scene
 
     def __call__(self, batch: dict) -> dict:
-        from .outputs import OutputPlan, write_results
+        from .files import OutputPlan, write_results
 
         names = [str(x) for x in batch["name"]]
         orders = [int(x) for x in batch["order"]]

@@ -41,7 +41,7 @@ from pathlib import Path
 import onnxruntime as ort
 from onnxruntime.capi import onnxruntime_pybind11_state as _ort_state
 
-from .errors import ParameterError, UserError
+from ..errors import ParameterError, UserError
 
 log = logging.getLogger(__name__)
 _warned: set[tuple[str, str]] = set()

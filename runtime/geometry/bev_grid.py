@@ -20,7 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .errors import ParameterError
+from ..errors import ParameterError
 
 
 def ego_to_pixel(x, y, u0, v0, res):
