@@ -10,7 +10,8 @@ A run is colon-separated tokens, each from one group (unset = `gbev train`'s def
 precision fp32 | bf16 | fp16 (CUDA); layout nhwc (channels-last, the default) | nchw | mixed (image
 encoder NHWC, BeV side NCHW); compositing
 auto | torch | numba; AdamW loop (the default) | foreach | fused; `cache` (decoded frames from a
-memory-mapped uint8 cache, `--frame-cache`). Prints medians of the whole step (data included) and of
+memory-mapped uint8 cache, `--frame-cache`); `compile` (torch.compile, inductor, of the image encoder
+and the BeV head: the parts without the rasterizer's custom autograd). Prints medians of the whole step (data included) and of
 its compute (forward + backward + optimizer), and the ratios to the first run.
 """
 
@@ -28,7 +29,8 @@ from gaussianbev.distributed import DistInfo
 from gaussianbev.train import ADAMW_IMPLS, LAYOUTS, Run, TrainOptions
 
 GROUPS = {"precision": ("fp32", "bf16", "fp16"), "layout": LAYOUTS,
-          "rasterizer": ("auto", "torch", "numba"), "adamw": ADAMW_IMPLS, "cache": ("cache",)}
+          "rasterizer": ("auto", "torch", "numba"), "adamw": ADAMW_IMPLS, "cache": ("cache",),
+          "compile": ("compile",)}
 
 
 def run_options(spec: str, base: dict, tmp: Path) -> TrainOptions:
@@ -37,11 +39,23 @@ def run_options(spec: str, base: dict, tmp: Path) -> TrainOptions:
         group = next((g for g, vocab in GROUPS.items() if token in vocab), None)
         if group is None:
             raise SystemExit(f"unknown run token {token!r} in {spec!r}")
+        if group == "compile":
+            continue  # applied to the built run (compiled)
         if group == "cache":
             kw["frame_cache"] = str(tmp / "frame_cache")  # shared by the runs that use it: filled once
         else:
             kw[group] = token
     return TrainOptions(**kw)
+
+
+def compiled(run: Run) -> Run:
+    """The run with its image encoder and BeV head under torch.compile (the first steps compile)."""
+    model = run.module.model
+    parts = [model.generator, "backbone"], [model.generator, "neck"], [model, "bev_head"]
+    for owner, name in parts:
+        if hasattr(owner, name):
+            setattr(owner, name, torch.compile(getattr(owner, name)))
+    return run
 
 
 def main() -> None:
@@ -63,6 +77,7 @@ def main() -> None:
     info = DistInfo(device=args.device)
     with tempfile.TemporaryDirectory() as tmp:
         runs = {spec: Run.fresh(run_options(spec, base, Path(tmp)), info) for spec in args.runs.split(",")}
+        runs = {spec: compiled(run) if "compile" in spec.split(":") else run for spec, run in runs.items()}
         gens = {spec: run.steps() for spec, run in runs.items()}
         times: dict[str, list[dict]] = {spec: [] for spec in runs}
         for i in range(steps):
