@@ -50,6 +50,7 @@ from .engine import (
 from .evaluate import evaluate_model
 from .losses import GaussianBeVLoss
 from .precision import autocast, check_precision, grad_scaler, native_bf16
+from .run_log import segment_record
 from .runtime.errors import UserError
 from .runtime.fileio import atomic_write_bytes
 from .runtime.geometry.bev_grid import BevGrid
@@ -321,6 +322,9 @@ class Run:
             os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # deterministic cuBLAS
         torch.manual_seed(opts.seed)
         torch.use_deterministic_algorithms(True, warn_only=True)
+        # Deterministic mode also NaN-fills every new tensor (a debugging aid for reads of uninitialised
+        # memory): 4 % of a CPU step's time (issue 29's profile), and the weights are the same without it.
+        torch.utils.deterministic.fill_uninitialized_memory = False
         self.opts, self.cfg, self.info, self.out = opts, cfg, info, Path(opts.out)
         self.data = build_data(opts, cfg, info)
         self.module = build_module(opts, cfg, info.device, fresh)
@@ -374,6 +378,9 @@ class Run:
             atomic_write_bytes(self.out / "config.json", (json.dumps(
                 {"model": self.cfg.to_dict(), "train": self.opts.to_dict(), "world_size": self.info.world_size},
                 indent=2) + "\n").encode())
+            # where this stretch of the run trains (a run resumed elsewhere gets another line): run_log.py
+            append_jsonl(self.metrics_path, {"segment": segment_record(
+                self.step, self.info.device, self.opts.precision, self.info.world_size)})
         barrier(self.info)
         self.runner: nn.Module = self.module
         if self.info.enabled:

@@ -55,31 +55,29 @@ def _meta(scene: Path) -> dict:
     return json.loads((scene / "calib.json").read_text()).get("meta", {})
 
 
-def _run_log(run: Path) -> dict:
-    lines = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
-    final = next((d["final"] for d in reversed(lines) if "final" in d), {})
-    wall = (run / "metrics.jsonl").stat().st_mtime - (run / "config.json").stat().st_mtime
-    return {"final": final, "wall_seconds": wall, "val_history": [d for d in lines if "val" in d and "step" in d]}
-
-
 def _stages(runs: list[Path]) -> tuple[list[dict], list[dict], float]:
-    """Each stage's options and steps, the validation history on one step axis, the summed wall time."""
+    """Each stage's options, steps and segments (machine, precision, wall time of each start or resume),
+    the validation history on one step axis, the summed wall time."""
     from gaussianbev.checkpoint import load_checkpoint
+    from gaussianbev.run_log import read_run_log
 
     stages, history, offset, wall = [], [], 0, 0.0
     for i, run in enumerate(runs):
         _, _, rest = load_checkpoint(run / "last.pt")
         opts, steps = rest.get("train_options", {}), int(rest["step"])
         cfg = json.loads((run / "config.json").read_text())
-        log = _run_log(run)
+        log = read_run_log(run)
+        segments = [{"steps": [s.first_step, s.last_step], "machine": s.machine, "wall_seconds": round(s.wall_seconds, 1),
+                     **{k: s.info[k] for k in ("device", "precision", "threads", "simd", "native_bf16", "started_utc")
+                        if k in s.info}, "summary": s.describe()} for s in log.segments]
         stages.append({"run": str(run), "steps": steps, "lr": opts.get("lr"), "batch_size": opts.get("batch_size"),
                        "seed": opts.get("seed"), "threads": opts.get("threads"),
                        "precision": opts.get("precision", "fp32"), "init": opts.get("init"),
                        "pos_weight": (cfg.get("model") or cfg).get("pos_weight"),
-                       "wall_seconds": round(log["wall_seconds"], 1)})
-        history += [{"stage": i + 1, "step": offset + h["step"], "val": h["val"]} for h in log["val_history"]]
+                       "wall_seconds": round(log.wall_seconds, 1), "segments": segments})
+        history += [{"stage": i + 1, "step": offset + h["step"], "val": h["val"]} for h in log.val_history]
         offset += steps
-        wall += log["wall_seconds"]
+        wall += log.wall_seconds
     return stages, history, wall
 
 
@@ -134,7 +132,8 @@ def main() -> None:
                      "lr": opts.get("lr"), "threads": opts.get("threads"), "seed": opts.get("seed"),
                      "precision": opts.get("precision", "fp32"),
                      "pos_weight": json.loads((model_dir / "manifest.json").read_text())["config"].get("pos_weight"),
-                     "wall_seconds": round(wall, 1), "machine": "2-core CPU, no GPU",
+                     "wall_seconds": round(wall, 1),
+                     "machine": ", ".join(sorted({g["machine"] for st in stages for g in st["segments"]})),
                      "stages": stages, "val_history": history},
         "targets": TARGETS,
         "iou": results,
@@ -161,7 +160,8 @@ def main() -> None:
 def _stage_line(i: int, st: dict) -> str:
     start = "from scratch" if not st.get("init") else f"`--init` from stage {i - 1}'s last.pt"
     return (f"  - stage {i}: {st['steps']} steps {start}, AdamW one-cycle peak lr {st['lr']}, BCE positive "
-            f"weights {st.get('pos_weight') or 2.13}, {st['wall_seconds'] / 60:.0f} min")
+            f"weights {st.get('pos_weight') or 2.13}, precision {st['precision']}, {st['wall_seconds'] / 60:.0f} min"
+            + "".join(f"\n    - {g['summary']}" for g in st.get("segments", [])))
 
 
 def render_card(card: dict) -> str:
@@ -183,7 +183,7 @@ def render_card(card: dict) -> str:
     reached = card["iou"]["torch_vis0"]["iou"]
     targets = card["targets"]
     met = {c: reached[c] >= targets[c] for c in classes if c in targets}
-    stage_lines = ("\n" + "\n".join(_stage_line(i + 1, st) for i, st in enumerate(t["stages"]))) if staged else ""
+    stage_lines = "\n" + "\n".join(_stage_line(i + 1, st) for i, st in enumerate(t["stages"]))
     lr = "per stage below" if staged else t["lr"]
     return f"""# Model card: the shipped default model
 
@@ -198,7 +198,7 @@ reproduces the ONNX files from it). The same card is stored in `manifest.json` u
 - Training: {t['steps']} steps, batch {t['batch_size']}, AdamW one-cycle peak lr {lr}, seed
   {t['seed']}, {t['threads']} torch threads, precision {t.get('precision', 'fp32')} (`gbev train --precision`),
   BCE positive weights {t.get('pos_weight') or 2.13}{' (last stage)' if staged else ''} (vehicle, pedestrian, drivable area, lane boundary),
-  {t['wall_seconds'] / 60:.0f} min wall time on this {t['machine']} (shared with other jobs while it ran).{stage_lines}
+  {t['wall_seconds'] / 60:.0f} min wall time (summed over the logged windows) on {t['machine']}.{stage_lines}
 - Reproduce from scratch: `{card['reproduce']}`.
 
 ## IoU on the validation split (threshold 0.5, intersection / union over the split)

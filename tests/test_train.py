@@ -18,6 +18,8 @@ from typer.testing import CliRunner
 
 from gaussianbev.checkpoint import CheckpointError
 from gaussianbev.cli.main import app
+from gaussianbev.run_log import UNRECORDED, read_run_log
+from gaussianbev.runtime.cpu_features import cpu_model
 from gaussianbev.runtime.errors import UserError
 from gaussianbev.train import TrainOptions, train
 
@@ -98,6 +100,21 @@ def test_resume_continues_exactly_like_an_uninterrupted_run(toy, tmp_path):
     for k, v in a["loss"].items():
         assert torch.equal(v, b["loss"][k]), k
     assert a["scheduler"]["last_epoch"] == b["scheduler"]["last_epoch"]
+    # each start writes where that stretch ran; the wall time is the logged windows', per stretch
+    log = read_run_log(split)
+    assert [(g.first_step, g.last_step) for g in log.segments] == [(0, 3), (3, 6)]
+    assert all(g.info["precision"] == "fp32" and g.info["threads"] == 1 and g.info["device"] == "cpu"
+               and g.machine == cpu_model() for g in log.segments)
+    assert all(g.wall_seconds > 0 for g in log.segments)
+    windows = [r for r in _log(split) if "sec_per_step" in r]  # log_every=1: one step per window
+    assert log.wall_seconds == pytest.approx(sum(r["sec_per_step"] for r in windows))
+    assert "steps 3-6 on" in log.segments[1].describe()
+    legacy = tmp_path / "legacy"  # a log from before segment lines: one stretch, machine unknown
+    legacy.mkdir()
+    (legacy / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in (
+        {"step": 20, "sec_per_step": 1.5}, {"step": 20, "val": {}}, {"step": 40, "sec_per_step": 0.5})))
+    old = read_run_log(legacy)
+    assert [(g.first_step, g.last_step, g.wall_seconds, g.machine) for g in old.segments] == [(0, 40, 40.0, UNRECORDED)]
     with pytest.raises(UserError, match="no checkpoint to resume from"):
         train(_opts(toy, tmp_path / "fresh", steps=2, resume=True))
 
