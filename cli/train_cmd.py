@@ -101,6 +101,10 @@ def train(
     true_depth: Annotated[bool, typer.Option("--true-depth", metavar="",
         help="Probe, not a model: the ground-truth depth replaces the decoded one where known, in training "
              "and validation (gaussian lift, one gaussian per pixel; docs/ablation.md).")] = False,
+    depth_teacher: Annotated[int, typer.Option("--depth-teacher", metavar="STEPS",
+        help="Depth teacher forcing: for the first STEPS steps the ground-truth depth replaces the decoded one "
+             "where known, for a share of pixels falling linearly from 1 to 0; validation and the shipped "
+             "model use the decoded depth (gaussian lift, one gaussian per pixel). 0 = off.")] = 0,
     precision: Annotated[str, typer.Option("--precision",
         help="auto (bf16 where the CPU or GPU has native bfloat16, else fp32), fp32, bf16 (autocast: convs "
              "and matmuls in bfloat16) or fp16 (CUDA, with a gradient scaler). Decoding, rasterizer and "

@@ -99,6 +99,7 @@ def decode_gaussians(
     disparity_eps: float,
     pixel_scale: bool = False,
     true_depth: torch.Tensor | None = None,
+    keep_decoded_depth: bool = False,
 ) -> tuple[Gaussians, torch.Tensor]:
     """Activated head outputs (N, *, H_F, W_F) + calibration -> (ego-frame Gaussians, depth (N, H_F, W_F)).
 
@@ -107,11 +108,13 @@ def decode_gaussians(
     pixel_scale, scale is in units of the feature pixel's footprint at the decoded depth, z * stride / f_n.
     true_depth (N, H_F, W_F) metres, 0 = unknown, replaces the decoded depth where known: a training
     probe of how much the lift's slow start owes to depth learning (docs/ablation.md), not a model.
+    keep_decoded_depth returns the decoded depth all the same (eq. 8 keeps teaching the head where the
+    gaussians sit at the true depth: depth teacher forcing, `TrainOptions.depth_teacher`).
     """
     n, _, h_f, w_f = disparity.shape
     d = disparity[:, 0].clamp(disparity_eps, 1.0 - disparity_eps)
     f_n = 0.5 * (k[:, 0, 0] + k[:, 1, 1])  # (N,)
-    z = (f_n[:, None, None] / ref_focal) * (1.0 / d - 1.0)  # eq. 1
+    z_decoded = z = (f_n[:, None, None] / ref_focal) * (1.0 / d - 1.0)  # eq. 1
     if true_depth is not None:
         z = torch.where(true_depth > 0, true_depth.to(z.dtype), z)
     if pixel_scale:
@@ -139,7 +142,7 @@ def decode_gaussians(
         return flat(t.permute(0, 2, 3, 1))
 
     g = Gaussians(flat(p_ego), flat_chw(scale), flat(q_ego), flat_chw(opacity), flat_chw(embedding))
-    return g, z
+    return g, z_decoded if keep_decoded_depth else z
 
 
 def per_gaussian(t: torch.Tensor | None, kk: int) -> torch.Tensor | None:
@@ -216,10 +219,12 @@ class GaussianGenerator(nn.Module):
         return self.neck(*self.backbone(images))
 
     def forward(self, images: torch.Tensor, k: torch.Tensor, cam2ego: torch.Tensor,
-                true_depth: torch.Tensor | None = None) -> tuple[Gaussians, torch.Tensor]:
-        """true_depth (N, H_F, W_F): the ground-truth depth probe of `decode_gaussians` (one gaussian per pixel)."""
-        if true_depth is not None and self.k_per_pixel > 1:
-            raise ValueError("the true-depth probe decodes one gaussian per pixel (gaussians_per_pixel = 1)")
+                true_depth: torch.Tensor | None = None, teacher_depth: torch.Tensor | None = None,
+                ) -> tuple[Gaussians, torch.Tensor]:
+        """true_depth (N, H_F, W_F): the ground-truth depth probe of `decode_gaussians`; teacher_depth: the
+        same placement, but the returned depth (eq. 8's prediction) is the decoded one. One gaussian per pixel."""
+        if (true_depth is not None or teacher_depth is not None) and self.k_per_pixel > 1:
+            raise ValueError("the true depth replaces one gaussian per pixel's (gaussians_per_pixel = 1)")
         feats = self.image_features(images)
         heads = (self.disparity_head(feats), self.offset_head(feats) if self.offset_head is not None else None,
                  self.rotation_head(feats) if self.rotation_head is not None else None, self.scale_head(feats),
@@ -251,7 +256,8 @@ class GaussianGenerator(nn.Module):
                 ref_focal=self.ref_focal,
                 disparity_eps=self.disparity_eps,
                 pixel_scale=self.scale_mode == "pixel",
-                true_depth=true_depth,
+                true_depth=true_depth if teacher_depth is None else teacher_depth,
+                keep_decoded_depth=teacher_depth is not None,
             )
             if kk > 1:  # the pixel's depth (eq. 8's prediction): the opacity-weighted geometric mean of its K
                 w = gaussians.opacities.reshape(n, kk, *z.shape[-2:])

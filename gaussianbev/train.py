@@ -65,10 +65,12 @@ LAYOUTS = ("auto", "nhwc", "nchw", "mixed")  # auto: nhwc where bfloat16 is nati
 
 # Options that define the optimisation trajectory: a resumed run takes them from its checkpoint.
 _TRAJECTORY = ("preset", "config_overrides", "steps", "epochs", "batch_size", "lr", "weight_decay", "seed", "init",
-               "augment", "min_visibility", "grad_clip", "precision", "adamw", "layout", "true_depth")
+               "augment", "min_visibility", "grad_clip", "precision", "adamw", "layout", "true_depth",
+               "depth_teacher")
 # ... and what a checkpoint from before an option existed trained with (layout and AdamW change the
 # rounding, so a resumed run keeps its own to stay bit for bit)
-_TRAJECTORY_BEFORE = {"precision": "fp32", "adamw": "loop", "layout": "nhwc", "true_depth": False}
+_TRAJECTORY_BEFORE = {"precision": "fp32", "adamw": "loop", "layout": "nhwc", "true_depth": False,
+                      "depth_teacher": 0}
 
 
 @dataclass
@@ -111,6 +113,11 @@ class TrainOptions:
     # A probe, not a model: the ground-truth depth replaces the decoded one where known, in training and
     # validation (docs/ablation.md, "Locating the gap"); the gaussian lift with one gaussian per pixel only.
     true_depth: bool = False
+    # A lever, not a probe: depth teacher forcing. For the first `depth_teacher` steps the ground-truth depth
+    # replaces the decoded one where known, for a random share of the pixels that falls linearly from 1 at
+    # step 0 to 0 at that step (scheduled sampling); validation, and the model that is shipped, use the
+    # decoded depth only. 0 = off (the paper's training).
+    depth_teacher: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -149,10 +156,15 @@ class TrainStep(nn.Module):
         self.criterion = criterion
         self.precision = precision
         self.true_depth = true_depth  # TrainOptions.true_depth: the ground-truth depth probe
+        self.teacher_share = 0.0  # TrainOptions.depth_teacher: share of pixels given the true depth this step
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
         device = str(batch["images"].device)
         extra = {"true_depth": batch["depth"]} if self.true_depth else {}
+        if self.teacher_share > 0 and self.training:
+            depth = batch["depth"]  # 0 = unknown; the pixels not drawn this step keep their decoded depth
+            drawn = torch.rand(depth.shape, device=depth.device) < self.teacher_share
+            extra = {"teacher_depth": torch.where(drawn, depth, torch.zeros_like(depth))}
         with autocast(self.precision, device):
             out = self.model(batch["images"], batch["intrinsics"], batch["cam2ego"], **extra)
         # losses and uncertainty weights in float32, outside autocast (precision.py)
@@ -239,9 +251,14 @@ def build_module(opts: TrainOptions, cfg: ModelConfig, device: str, fresh: bool)
     """Model + loss on `device`: a fresh run starts from the seed (or --backbone-weights / --init)."""
     from .model import build_model
 
-    if opts.true_depth and (cfg.lift != "gaussian" or cfg.gaussians_per_pixel != 1):
-        raise UserError("--true-depth is a probe of the gaussian lift with one gaussian per pixel "
-                        f"(this run: lift {cfg.lift}, {cfg.gaussians_per_pixel} per pixel)")
+    for flag, on in (("--true-depth", opts.true_depth), ("--depth-teacher", opts.depth_teacher)):
+        if on and (cfg.lift != "gaussian" or cfg.gaussians_per_pixel != 1):
+            raise UserError(f"{flag} needs the gaussian lift with one gaussian per pixel "
+                            f"(this run: lift {cfg.lift}, {cfg.gaussians_per_pixel} per pixel)")
+    if opts.depth_teacher < 0:
+        raise UserError(f"--depth-teacher must be a number of steps >= 0, got {opts.depth_teacher}")
+    if opts.true_depth and opts.depth_teacher:
+        raise UserError("--true-depth and --depth-teacher exclude each other (the probe gives the true depth always)")
     model = build_model(cfg, opts.backbone_weights if fresh else None, rasterizer_backend=opts.rasterizer)
     criterion = GaussianBeVLoss.from_config(cfg)
     if fresh and opts.init:
@@ -436,6 +453,8 @@ class Run:
 
     def _train_step(self, batch: dict, epoch: int, watch: Stopwatch) -> StepRecord:
         watch.lap("data")
+        if self.opts.depth_teacher:
+            self.module.teacher_share = max(0.0, 1.0 - self.step / self.opts.depth_teacher)
         lr = self.optimizer.param_groups[0]["lr"]
         logs = optimizer_step(self.runner, batch, self.optimizer, self.scaler, list(self.module.parameters()),
                               self.opts.grad_clip, watch)

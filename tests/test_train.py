@@ -278,6 +278,43 @@ def test_true_depth_probe_trains_on_the_known_depth_and_refuses_other_lifts(toy,
     # depth loss (eq. 8) starts far lower than the head's constant ~10 m guess
     assert steps[0]["depth"] < 0.5 * [r for r in _log(free) if "total" in r][0]["depth"]
     assert json.loads((run / "config.json").read_text())["train"]["true_depth"] is True
-    with pytest.raises(UserError, match="probe of the gaussian lift"):
+    with pytest.raises(UserError, match="needs the gaussian lift with one gaussian per pixel"):
         train(_opts(toy, tmp_path / "proj", steps=1, true_depth=True,
                     config_overrides={**SMALL, "lift": "projection"}))
+
+
+def test_depth_teacher_places_gaussians_at_the_true_depth_but_keeps_teaching_the_head(toy, tmp_path):
+    from gaussianbev.config import get_preset
+    from gaussianbev.data import SceneDataset, collate
+    from gaussianbev.distributed import DistInfo
+    from gaussianbev.model import build_model
+    from gaussianbev.train import Run
+
+    cfg = get_preset("tiny").with_(**{**SMALL, "bev": MODEL_GRID})
+    batch = collate([SceneDataset(toy[0], (48, 96), MODEL_GRID)[i] for i in range(2)])
+    model = build_model(cfg).eval()
+    args = batch["images"], batch["intrinsics"], batch["cam2ego"]
+    with torch.no_grad():
+        plain, probe = model(*args), model(*args, true_depth=batch["depth"])
+        teacher = model(*args, teacher_depth=batch["depth"])
+    assert (batch["depth"] > 0).float().mean() > 0.3  # the toy scenes' depth is known on many feature pixels
+    assert torch.equal(teacher["bev"], probe["bev"]) and not torch.equal(teacher["bev"], plain["bev"])
+    assert torch.equal(teacher["depth"], plain["depth"])  # eq. 8 sees the head's depth, not the truth
+    assert not torch.equal(probe["depth"], plain["depth"])
+
+    # the share of pixels given the true depth falls linearly to 0 at --depth-teacher; validation never has it
+    run = Run.fresh(_opts(toy, tmp_path / "run", steps=4, depth_teacher=2, val_data=None), DistInfo(device="cpu"))
+    seen = [run.module.teacher_share for _ in run.steps()]
+    assert seen == [1.0, 0.5, 0.0, 0.0]
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["train"]["depth_teacher"] == 2
+    for bad, match in (({"depth_teacher": 2, "true_depth": True}, "exclude each other"),
+                       ({"depth_teacher": -1}, "number of steps"),
+                       ({"depth_teacher": 2, "config_overrides": {**SMALL, "gaussians_per_pixel": 2}},
+                        "one gaussian per pixel")):
+        with pytest.raises(UserError, match=match):
+            Run.fresh(_opts(toy, tmp_path / "bad", steps=2, val_data=None, **bad), DistInfo(device="cpu"))
+    res = CliRunner().invoke(app, ["train", "--data", str(toy[0]), "--out", str(tmp_path / "cli"), "--steps", "1",
+                                   "--batch-size", "1", "--input-size", "32x64", "--bev-range", "6",
+                                   "--depth-teacher", "5", "--no-progress", "--threads", "1"])
+    assert res.exit_code == 0, res.output
+    assert json.loads((tmp_path / "cli" / "config.json").read_text())["train"]["depth_teacher"] == 5
