@@ -219,11 +219,11 @@ class GaussianGenerator(nn.Module):
         return self.neck(*self.backbone(images))
 
     def forward(self, images: torch.Tensor, k: torch.Tensor, cam2ego: torch.Tensor,
-                true_depth: torch.Tensor | None = None, teacher_depth: torch.Tensor | None = None,
+                true_depth: torch.Tensor | None = None, keep_decoded_depth: bool = False,
                 ) -> tuple[Gaussians, torch.Tensor]:
-        """true_depth (N, H_F, W_F): the ground-truth depth probe of `decode_gaussians`; teacher_depth: the
-        same placement, but the returned depth (eq. 8's prediction) is the decoded one. One gaussian per pixel."""
-        if (true_depth is not None or teacher_depth is not None) and self.k_per_pixel > 1:
+        """true_depth (N, H_F, W_F): the ground-truth depth probe of `decode_gaussians`; with keep_decoded_depth
+        the returned depth (eq. 8's prediction) is the decoded one (depth teacher forcing). One gaussian per pixel."""
+        if true_depth is not None and self.k_per_pixel > 1:
             raise ValueError("the true depth replaces one gaussian per pixel's (gaussians_per_pixel = 1)")
         feats = self.image_features(images)
         heads = (self.disparity_head(feats), self.offset_head(feats) if self.offset_head is not None else None,
@@ -256,8 +256,8 @@ class GaussianGenerator(nn.Module):
                 ref_focal=self.ref_focal,
                 disparity_eps=self.disparity_eps,
                 pixel_scale=self.scale_mode == "pixel",
-                true_depth=true_depth if teacher_depth is None else teacher_depth,
-                keep_decoded_depth=teacher_depth is not None,
+                true_depth=true_depth,
+                keep_decoded_depth=keep_decoded_depth,
             )
             if kk > 1:  # the pixel's depth (eq. 8's prediction): the opacity-weighted geometric mean of its K
                 w = gaussians.opacities.reshape(n, kk, *z.shape[-2:])

@@ -38,13 +38,14 @@ class GaussianBeV(nn.Module):
 
     def forward(self, images: torch.Tensor, k: torch.Tensor, cam2ego: torch.Tensor,
                 true_depth: torch.Tensor | None = None,
-                teacher_depth: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                keep_decoded_depth: bool = False) -> dict[str, torch.Tensor]:
         """images (B, N, 3, H, W) normalised, K (B, N, 3, 3) in input pixels, cam2ego (B, N, 4, 4);
         true_depth (B, N, H_F, W_F), 0 = unknown: the training probe that replaces the decoded depth;
-        teacher_depth: the same placement with the decoded depth kept for eq. 8 (depth teacher forcing)."""
+        keep_decoded_depth: the same placement with the decoded depth kept for eq. 8 (depth teacher forcing)."""
         b, n = images.shape[:2]
-        td, tt = (t.flatten(0, 1) if t is not None else None for t in (true_depth, teacher_depth))
-        gaussians, depth = self.generator(images.flatten(0, 1), k.flatten(0, 1), cam2ego.flatten(0, 1), td, tt)
+        td = true_depth.flatten(0, 1) if true_depth is not None else None
+        gaussians, depth = self.generator(images.flatten(0, 1), k.flatten(0, 1), cam2ego.flatten(0, 1), td,
+                                          keep_decoded_depth)
         per_sample = gaussians.positions.shape[0] // b  # (camera, row, column) order keeps samples contiguous
         ctx, gaussians = float32_region(*gaussians)  # compositing stays float32 (precision.py)
         with ctx:

@@ -164,7 +164,7 @@ class TrainStep(nn.Module):
         if self.teacher_share > 0 and self.training:
             depth = batch["depth"]  # 0 = unknown; the pixels not drawn this step keep their decoded depth
             drawn = torch.rand(depth.shape, device=depth.device) < self.teacher_share
-            extra = {"teacher_depth": depth * drawn}
+            extra = {"true_depth": depth * drawn, "keep_decoded_depth": True}
         with autocast(self.precision, device):
             out = self.model(batch["images"], batch["intrinsics"], batch["cam2ego"], **extra)
         # losses and uncertainty weights in float32, outside autocast (precision.py)

@@ -296,7 +296,7 @@ def test_depth_teacher_places_gaussians_at_the_true_depth_but_keeps_teaching_the
     args = batch["images"], batch["intrinsics"], batch["cam2ego"]
     with torch.no_grad():
         plain, probe = model(*args), model(*args, true_depth=batch["depth"])
-        teacher = model(*args, teacher_depth=batch["depth"])
+        teacher = model(*args, true_depth=batch["depth"], keep_decoded_depth=True)
     assert (batch["depth"] > 0).float().mean() > 0.3  # the toy scenes' depth is known on many feature pixels
     assert torch.equal(teacher["bev"], probe["bev"]) and not torch.equal(teacher["bev"], plain["bev"])
     assert torch.equal(teacher["depth"], plain["depth"])  # eq. 8 sees the head's depth, not the truth
