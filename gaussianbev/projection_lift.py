@@ -17,9 +17,10 @@ is centred on input pixel (8c + 4, 8r + 4), so feature coordinates are f = (p - 
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from .precision import float32_region
@@ -70,20 +71,43 @@ def project_points(points_ego: torch.Tensor, k: torch.Tensor, cam2ego: torch.Ten
     return uv, visible
 
 
-def sample_features(feats: torch.Tensor, uv: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
-    """Bilinear samples (N, C, P) of feature maps (N, C, H_F, W_F) at input pixels uv (N, P, 2); 0 where unseen.
+def sampling_matrix(uv: torch.Tensor, visible: torch.Tensor, cameras: int, feat_hw: tuple[int, int]) -> torch.Tensor:
+    """The lift as one sparse CSR matrix (B*P, B*N*H_F*W_F): row (b, p) holds the bilinear weights of voxel p's
+    feature samples in sample b's N cameras, each divided by the number of cameras that see p.
 
-    Feature coordinates f = (p - 4) / 8 (pixel-centre convention), then grid_sample's normalised
-    coordinates with align_corners=True: x_n = 2 f_x / (W_F - 1) - 1. The half feature pixel between
-    the outermost feature centres and the image edge takes the edge feature (padding "border"), so
-    an image point is never blended with zeros.
+    uv (B*N, P, 2) input pixels, visible (B*N, P). Bilinear as grid_sample(align_corners=True, padding
+    "border"): feature coordinates f = (p - 4) / 8 clamped to the outermost feature centres, so the half
+    feature pixel beyond them takes the edge feature and an image point is never blended with zeros. A
+    voxel no camera sees has an empty row (0). One matrix product then samples and averages in a single
+    pass, forward and backward; grid_sample's backward scatter over the (B*N, C, P) samples cost 3x more.
     """
-    _, _, h_f, w_f = feats.shape
+    h_f, w_f = feat_hw
+    bn, p = visible.shape
+    b = bn // cameras
     f = feature_coords(uv)
-    norm = torch.stack([2 * f[..., 0] / max(w_f - 1, 1) - 1, 2 * f[..., 1] / max(h_f - 1, 1) - 1], dim=-1)
-    norm = torch.where(visible[..., None], norm, torch.zeros_like(norm))  # keep grid_sample's inputs tame
-    s = F.grid_sample(feats, norm[:, None], mode="bilinear", padding_mode="border", align_corners=True)[:, :, 0]
-    return torch.where(visible[:, None], s, torch.zeros_like(s))
+    fx, fy = f[..., 0].clamp(0, w_f - 1), f[..., 1].clamp(0, h_f - 1)
+    x0, y0 = fx.floor().clamp(max=max(w_f - 2, 0)), fy.floor().clamp(max=max(h_f - 2, 0))
+    wx, wy = fx - x0, fy - y0
+    x0, y0 = x0.long(), y0.long()
+    x1, y1 = (x0 + 1).clamp(max=w_f - 1), (y0 + 1).clamp(max=h_f - 1)
+    first = (torch.arange(bn, device=uv.device) * (h_f * w_f))[:, None]  # the camera's first column
+    cols = torch.stack([first + y0 * w_f + x0, first + y0 * w_f + x1, first + y1 * w_f + x0,
+                        first + y1 * w_f + x1], dim=-1)  # (B*N, P, 4)
+    weights = torch.stack([(1 - wx) * (1 - wy), wx * (1 - wy), (1 - wx) * wy, wx * wy], dim=-1)
+    seen = visible.reshape(b, cameras, p)
+    weights = weights / seen.sum(1).clamp_min(1).repeat_interleave(cameras, 0)[..., None].to(weights.dtype)
+
+    def order(t: torch.Tensor) -> torch.Tensor:  # rows in (b, p) order, entries in (camera, corner) order
+        return t.reshape(b, cameras, p, 4).transpose(1, 2)
+
+    keep = order(visible[..., None].expand(bn, p, 4))
+    counts = keep.reshape(b * p, -1).sum(1)
+    crow = torch.zeros(b * p + 1, dtype=torch.int64, device=uv.device)
+    crow[1:] = torch.cumsum(counts, 0)
+    with warnings.catch_warnings():  # torch calls its CSR layout beta; its matmul and backward are what is used
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+        return torch.sparse_csr_tensor(crow, order(cols)[keep], order(weights)[keep], (b * p, bn * h_f * w_f),
+                                       check_invariants=False)
 
 
 class ProjectionLift(nn.Module):
@@ -113,11 +137,12 @@ class ProjectionLift(nn.Module):
         h, w = self.grid.shape
         ctx, (feats, k, cam2ego, voxels) = float32_region(feats, k, cam2ego, self.voxels)
         with ctx:
-            uv, visible = project_points(voxels, k.flatten(0, 1), cam2ego.flatten(0, 1), image_hw, self.min_depth)
-            samples = sample_features(feats.flatten(0, 1), uv, visible)  # (B*N, C, P)
-            total = samples.reshape(b, n, c, -1).sum(dim=1)
-            seen = visible.reshape(b, n, -1).sum(dim=1).clamp_min(1).to(total.dtype)  # cameras per voxel
-            return (total / seen[:, None]).reshape(b, c, self.z, h, w)
+            with torch.no_grad():  # the calibration takes no gradient
+                uv, visible = project_points(voxels, k.flatten(0, 1), cam2ego.flatten(0, 1), image_hw,
+                                             self.min_depth)
+                mat = sampling_matrix(uv, visible, n, feats.shape[-2:])
+            pixels = feats.permute(0, 1, 3, 4, 2).reshape(-1, c)  # (B*N*H_F*W_F, C)
+            return (mat @ pixels).reshape(b, self.z, h, w, c).permute(0, 4, 1, 2, 3)
 
     def forward(self, feats: torch.Tensor, k: torch.Tensor, cam2ego: torch.Tensor,
                 image_hw: tuple[int, int]) -> torch.Tensor:

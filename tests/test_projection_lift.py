@@ -126,6 +126,32 @@ def _six_camera_rig(b: int, n: int = 6):
     return rig(b, n, pitch=0.1)
 
 
+def test_the_sparse_lift_equals_grid_sample_values_and_gradients():
+    """The sampling matrix against torch's bilinear sampler (align_corners, border padding), camera-averaged
+    by hand: every voxel of a 6-camera rig, two samples, and the gradient reaching the feature maps."""
+    import torch.nn.functional as F
+
+    b, n, c = 2, 6, 5
+    k, t = _six_camera_rig(b, n)
+    lift = ProjectionLift(GRID, height_levels(-1.0, 3.0, 3), c, 4)
+    feats = torch.randn(b, n, c, H // 8, W // 8, generator=torch.Generator().manual_seed(3), requires_grad=True)
+    uv, vis = project_points(lift.voxels, k.flatten(0, 1), t.flatten(0, 1), (H, W))
+    assert vis.any(0).float().mean() > 0.5 and (vis.sum(0) >= 2).any()  # seen, some voxels by two cameras
+    f = (uv - 4) / 8
+    norm = torch.stack([2 * f[..., 0] / (W // 8 - 1) - 1, 2 * f[..., 1] / (H // 8 - 1) - 1], -1)
+    s = F.grid_sample(feats.flatten(0, 1), norm[:, None], mode="bilinear", padding_mode="border",
+                      align_corners=True)[:, :, 0] * vis[:, None]  # (B*N, C, P)
+    ref = s.reshape(b, n, c, -1).sum(1) / vis.reshape(b, n, -1).sum(1).clamp_min(1)[:, None]
+    got = lift.volume(feats, k, t, (H, W))
+    assert got.shape == (b, c, 3, *GRID.shape)
+    torch.testing.assert_close(got.reshape(b, c, -1), ref, atol=1e-5, rtol=1e-5)
+    g = torch.randn(got.shape, generator=torch.Generator().manual_seed(4))
+    grad_ref, = torch.autograd.grad(ref, feats, g.reshape(b, c, -1))
+    grad_got, = torch.autograd.grad(got, feats, g)
+    assert grad_ref.abs().sum() > 0
+    torch.testing.assert_close(grad_got, grad_ref, atol=1e-5, rtol=1e-5)
+
+
 def test_config_lift_choices_and_loss_depth_rule(tiny_config):
     cfg = tiny_config().with_(lift="projection")
     assert ModelConfig.from_dict(cfg.to_dict()) == cfg
