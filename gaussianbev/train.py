@@ -262,7 +262,7 @@ def build_module(opts: TrainOptions, cfg: ModelConfig, device: str, fresh: bool)
     model = build_model(cfg, opts.backbone_weights if fresh else None, rasterizer_backend=opts.rasterizer)
     criterion = GaussianBeVLoss.from_config(cfg)
     if fresh and opts.init:
-        _init_from(model, criterion, opts.init)
+        _init_from(model, criterion, opts.init, cfg)
     return TrainStep(_with_layout(model, resolve_layout(opts.layout, device)), criterion, opts.precision,
                      opts.true_depth).to(device)
 
@@ -287,9 +287,22 @@ def _with_layout(model: nn.Module, layout: str) -> nn.Module:
     return model
 
 
-def _init_from(model: nn.Module, criterion: GaussianBeVLoss, ckpt: str) -> None:
+# How the heads' outputs become gaussians: same weights read under another setting are another model, and
+# a fine-tune that forgot a lift flag would train it silently. The flag that sets each, where there is one.
+_DECODING = {"lift": "--lift", "depth_init": "--depth-init", "scale_mode": "--scale-mode",
+             "gaussians_per_pixel": "--gaussians-per-pixel", "scale_pixel_range": None, "depth_spread": None,
+             "ref_focal": None, "disparity_eps": None}
+
+
+def _init_from(model: nn.Module, criterion: GaussianBeVLoss, ckpt: str, cfg: ModelConfig) -> None:
     """--init: a checkpoint's model weights (zero-started branches may be missing) and its loss weights."""
-    _, state, rest = load_checkpoint(ckpt)
+    init_cfg, state, rest = load_checkpoint(ckpt)
+    for key, flag in _DECODING.items():
+        theirs, ours = getattr(init_cfg, key), getattr(cfg, key)
+        if theirs != ours:
+            how = f"pass {flag} {theirs}" if flag else "use the checkpoint's model options"
+            raise UserError(f"--init {ckpt}: the checkpoint decodes its gaussians with {key} = {theirs!r}, "
+                            f"this run with {ours!r}; {how}")
     load_weights(model, state, ckpt, zero_started(model))
     init_loss = rest.get("loss")
     if init_loss is not None and set(init_loss) == set(criterion.state_dict()):

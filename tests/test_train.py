@@ -82,6 +82,12 @@ def test_fine_tune_adds_the_bev_fine_skip_to_a_checkpoint_without_it(toy, tmp_pa
                            payload["model"]["bev_head.encoder.layer1.0.conv1.weight"])
     with pytest.raises(CheckpointError, match="weights do not fit"):  # the other way round is not a fine-tune
         train(_opts(toy, tmp_path / "back", steps=1, val_data=None, init=str(run / "last.pt")))
+    # same weights, another decoding of them (a lift flag forgotten in a fine-tune): refused, naming the flag
+    with pytest.raises(UserError, match=r"decodes its gaussians with depth_init = 'constant', this run with "
+                                        r"'ground'; pass --depth-init constant"):
+        train(_opts(toy, tmp_path / "lift", steps=1, val_data=None, init=str(init),
+                    config_overrides={**SMALL, "depth_init": "ground"}))
+    assert not (tmp_path / "lift" / "last.pt").exists()
 
 
 def test_resume_continues_exactly_like_an_uninterrupted_run(toy, tmp_path):
