@@ -1,13 +1,17 @@
 #!/usr/bin/env bash
-# Regenerate the synthetic data, train the tiny preset from scratch in two stages and ship it as the
-# default model (runtime/default_model/ + docs/model-card.md):
-#   stage 1: 4000 steps from scratch, one-cycle peak lr 1e-3, pedestrian BCE weight 10 (the preset's);
+# Regenerate the synthetic data, train the default model v2 (issue 31) in stages and ship it
+# (runtime/default_model/ + docs/model-card.md). The lift is issue 26's: the gaussian lift with its depth
+# started on the ground plane and its footprints tied to the pixel (--depth-init ground --scale-mode pixel,
+# docs/ablation.md); the projection lift has no export, so the shipped model is a gaussian one.
+#   stage 1: 4000 steps from scratch, one-cycle peak lr 1e-3, pedestrian BCE weight 10 (the preset's): the
+#            ablation protocol's `ground_pixel` row, so STAGE1_FROM=build/ablation/runs/ground_pixel-seed0
+#            adopts that finished run instead of training it again (scripts/adopt_run.py checks the recipe);
 #   stage 2: 6000 steps fine-tuning from stage 1's last.pt (weights and learned loss weights), peak lr
 #            5e-4, pedestrian weight 30 (docs/training.md, "Pedestrians").
-# About 150 minutes on a 2-core CPU with bfloat16 autocast (AVX-512-BF16 / AMX) and the [fast] extra's
-# compiled compositing. PRECISION=auto (the default) takes bf16 only where it is native and fp32
-# elsewhere: on an AVX2-only CPU emulated bf16 is ~8x slower than fp32 (docs/training.md). The shipped
-# model was trained in bf16; PRECISION=bf16 forces it. STEPS1 / STEPS2 shorten a trial.
+# Every stage passes the lift flags: `gbev train --init` refuses a checkpoint whose gaussians decode otherwise.
+# PRECISION=auto (the default) takes bf16 only where it is native and fp32 elsewhere: on an AVX2-only CPU
+# emulated bf16 is ~8x slower than fp32 (docs/training.md). STEPS1 / STEPS2 shorten a trial, THREADS sets
+# torch's threads (2).
 # Then rebuild its INT8 twin (and the card's INT8 section): bash scripts/build_default_model_int8.sh
 # Needs the training extras: pip install torch==2.13.0 && pip install -e ".[train,fast]"
 set -euo pipefail
@@ -16,16 +20,19 @@ WORK="${WORK:-build/default_model}"
 PRECISION="${PRECISION:-auto}"
 STEPS1="${STEPS1:-4000}"
 STEPS2="${STEPS2:-6000}"
+THREADS="${THREADS:-2}"
+STAGE1_FROM="${STAGE1_FROM:-}"
 # Resumable, stage by stage: a stage whose metrics.jsonl ends at its schedule's last step is kept, one stopped
 # part-way (a session ended, or STOP_AFTER=N stopped it at step N) resumes from its last.pt bit for bit, and the
 # next stage starts only when the one before has finished. To continue a build, run the same command again;
-# to start over, remove $WORK.
+# to start over, remove $WORK/v2-stage*.
 STOP_AFTER="${STOP_AFTER:-}"
+LIFT=(--depth-init ground --scale-mode pixel)
 mkdir -p "$WORK"
 [ -f "$WORK/train/calib.json" ] || gbev synth --out "$WORK/train" --frames 800 --seed 1 --workers 2 --overwrite
 [ -f "$WORK/val/calib.json" ] || gbev synth --out "$WORK/val" --frames 60 --seed 1000 --workers 2 --overwrite
-COMMON=(--data "$WORK/train" --val-data "$WORK/val" --preset tiny --batch-size 2 --threads 2
-  --workers 1 --seed 0 --val-every 500 --log-every 20 --precision "$PRECISION")
+COMMON=(--data "$WORK/train" --val-data "$WORK/val" --preset tiny --batch-size 2 --threads "$THREADS"
+  --workers 1 --seed 0 --val-every 500 --log-every 20 --precision "$PRECISION" "${LIFT[@]}")
 finished() { python scripts/run_finished.py "$1"; }  # at the end of its schedule (not a --stop-after stop)
 stage() {  # stage OUT ARGS...: train OUT to the end of its schedule, resuming where it stopped
   local out="$1"; shift
@@ -39,6 +46,13 @@ stage() {  # stage OUT ARGS...: train OUT to the end of its schedule, resuming w
     exit 0
   fi
 }
-stage "$WORK/run" --steps "$STEPS1" --lr 1e-3
-stage "$WORK/run2" --steps "$STEPS2" --lr 5e-4 --init "$WORK/run/last.pt" --pos-weight 2.13,30,2.13,2.13
-python scripts/ship_default_model.py --run "$WORK/run" --run "$WORK/run2" --train-data "$WORK/train" --val-data "$WORK/val"
+S1="$WORK/v2-stage1"
+S2="$WORK/v2-stage2"
+if [ -n "$STAGE1_FROM" ] && [ ! -e "$S1" ]; then
+  python scripts/adopt_run.py "$STAGE1_FROM" "$S1" --expect "{\"preset\": \"tiny\", \"steps\": $STEPS1,
+    \"batch_size\": 2, \"lr\": 0.001, \"seed\": 0, \"init\": null, \"augment\": true, \"data\": \"$WORK/train\",
+    \"config_overrides\": {\"depth_init\": \"ground\", \"scale_mode\": \"pixel\"}}"
+fi
+stage "$S1" --steps "$STEPS1" --lr 1e-3
+stage "$S2" --steps "$STEPS2" --lr 5e-4 --init "$S1/last.pt" --pos-weight 2.13,30,2.13,2.13
+python scripts/ship_default_model.py --run "$S1" --run "$S2" --train-data "$WORK/train" --val-data "$WORK/val"

@@ -27,8 +27,11 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 DEST = REPO / "runtime" / "default_model"
 CARD = REPO / "docs" / "model-card.md"
-# issue 15's bar for the default model: validation split, all objects, threshold 0.5
-TARGETS = {"vehicle": 45.0, "pedestrian": 10.0, "drivable_area": 88.0, "lane_boundary": 35.0}
+# issue 31's bar for the default model v2: validation split, all objects, threshold 0.5
+TARGETS = {"vehicle": 50.0, "pedestrian": 12.0, "drivable_area": 90.0, "lane_boundary": 45.0}
+TARGETS_FROM = "issue 31"
+# The lift's settings the card names (ModelConfig fields; docs/ablation.md, "Levers on the gaussian lift")
+LIFT_FIELDS = ("lift", "depth_init", "scale_mode", "gaussians_per_pixel")
 
 
 def slim_checkpoint(run: Path, out: Path) -> dict:
@@ -74,11 +77,21 @@ def _stages(runs: list[Path]) -> tuple[list[dict], list[dict], float]:
                        "seed": opts.get("seed"), "threads": opts.get("threads"),
                        "precision": opts.get("precision", "fp32"), "init": opts.get("init"),
                        "pos_weight": (cfg.get("model") or cfg).get("pos_weight"),
-                       "wall_seconds": round(log.wall_seconds, 1), "segments": segments})
+                       "wall_seconds": round(log.wall_seconds, 1), "segments": segments,
+                       "adopted_from": _adopted(run)})
         history += [{"stage": i + 1, "step": offset + h["step"], "val": h["val"]} for h in log.val_history]
         offset += steps
         wall += log.wall_seconds
     return stages, history, wall
+
+
+def _adopted(run: Path) -> str | None:
+    """The run a stage was adopted from (scripts/adopt_run.py), as a path relative to the repository."""
+    note = run / "adopted_from.txt"
+    if not note.is_file():
+        return None
+    src = Path(note.read_text().strip())
+    return str(src.relative_to(REPO)) if src.is_relative_to(REPO) else str(src)
 
 
 def _fmt(v: float) -> str:
@@ -123,8 +136,10 @@ def main() -> None:
     stages, history, wall = _stages(args.run)
     tm, vm = _meta(args.train_data), _meta(args.val_data)
     opts = info["train_options"]
+    shipped_cfg = json.loads((model_dir / "manifest.json").read_text())["config"]
     card = {
-        "preset": json.loads((model_dir / "manifest.json").read_text())["config"]["name"],
+        "preset": shipped_cfg["name"],
+        "lift": {k: shipped_cfg.get(k) for k in LIFT_FIELDS},
         "data": {"generator": tm.get("generator"), "generator_version": tm.get("version"),
                  "train": {"seed": tm.get("seed"), "frames": tm.get("frames")},
                  "val": {"seed": vm.get("seed"), "frames": vm.get("frames")}},
@@ -136,6 +151,7 @@ def main() -> None:
                      "machine": ", ".join(sorted({g["machine"] for st in stages for g in st["segments"]})),
                      "stages": stages, "val_history": history},
         "targets": TARGETS,
+        "targets_from": TARGETS_FROM,
         "iou": results,
         "torch_runtime_max_abs_iou_diff": agreement,
         "weights": "float16-rounded in model.pt; ONNX exported from those weights",
@@ -159,9 +175,26 @@ def main() -> None:
 
 def _stage_line(i: int, st: dict) -> str:
     start = "from scratch" if not st.get("init") else f"`--init` from stage {i - 1}'s last.pt"
+    if st.get("adopted_from"):
+        start += f" (adopted, not retrained: the finished run `{st['adopted_from']}`, same recipe)"
     return (f"  - stage {i}: {st['steps']} steps {start}, AdamW one-cycle peak lr {st['lr']}, BCE positive "
             f"weights {st.get('pos_weight') or 2.13}, precision {st['precision']}, {st['wall_seconds'] / 60:.0f} min"
             + "".join(f"\n    - {g['summary']}" for g in st.get("segments", [])))
+
+
+def _lift_line(lift: dict | None) -> str:
+    if not lift:
+        return "gaussian (the paper's)"
+    if lift.get("lift", "gaussian") != "gaussian":
+        return str(lift["lift"])
+    levers = [f"depth_init {lift['depth_init']}" if lift.get("depth_init", "constant") != "constant" else "",
+              f"scale_mode {lift['scale_mode']}" if lift.get("scale_mode", "free") != "free" else "",
+              f"{lift['gaussians_per_pixel']} gaussians per pixel" if lift.get("gaussians_per_pixel", 1) != 1 else ""]
+    levers = [v for v in levers if v]
+    if not levers:
+        return "gaussian, the paper's (one gaussian per feature pixel, depth from the disparity head alone)"
+    return ("gaussian with issue 26's levers: " + ", ".join(levers) +
+            " (docs/ablation.md, \"Levers on the gaussian lift\")")
 
 
 def render_card(card: dict) -> str:
@@ -192,6 +225,7 @@ def render_card(card: dict) -> str:
 reproduces the ONNX files from it). The same card is stored in `manifest.json` under `model_card`.
 
 - Preset: `{card['preset']}` (see `gaussianbev/config.py`).
+- Lift: {_lift_line(card.get('lift'))}.
 - Data: the synthetic world ({d['generator']} version {d['generator_version']}), training split seed
   {d['train']['seed']} ({d['train']['frames']} frames), validation split seed {d['val']['seed']}
   ({d['val']['frames']} frames, a seed training never saw).
@@ -209,7 +243,7 @@ reproduces the ONNX files from it). The same card is stored in `manifest.json` u
 
 Torch and runtime agree to {card['torch_runtime_max_abs_iou_diff']:.3f} IoU points at most.
 
-## Against the targets (issue 15: all objects, threshold 0.5)
+## Against the targets ({card.get('targets_from', 'issue 15')}: all objects, threshold 0.5)
 
 | | {' | '.join(classes)} |
 |---|{'---|' * len(classes)}

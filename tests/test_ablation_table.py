@@ -115,3 +115,37 @@ def test_a_run_is_finished_only_at_its_schedules_last_step(tmp_path):
     assert code(None) == 1  # no log yet
     assert code([{"step": 20}, {"final": {"step": 1500, "total_steps": 4000}}]) == 1  # stopped: resume it
     assert code([{"final": {"step": 1500, "total_steps": 4000}}, {"final": {"step": 4000, "total_steps": 4000}}]) == 0
+
+
+def test_a_build_adopts_a_finished_run_only_with_the_stages_recipe(tmp_path):
+    """scripts/adopt_run.py: a finished run with the stage's recipe is copied; otherwise one line, nothing copied."""
+    script = REPO / "scripts" / "adopt_run.py"
+    data = tmp_path / "train"
+    data.mkdir()
+    src = tmp_path / "ablation-run"
+    src.mkdir()
+    (src / "config.json").write_text(json.dumps({"train": {
+        "steps": 4000, "lr": 0.001, "threads": 1, "data": str(data),
+        "config_overrides": {"depth_init": "ground", "scale_mode": "pixel"}}}))
+    (src / "last.pt").write_bytes(b"weights")
+    final = json.dumps({"final": {"step": 4000, "total_steps": 4000}}) + "\n"
+    expect = {"steps": 4000, "lr": 0.001, "data": str(tmp_path / "." / "train"),
+              "config_overrides": {"depth_init": "ground", "scale_mode": "pixel"}}
+
+    def adopt(dest, want):
+        return subprocess.run([sys.executable, str(script), str(src), str(dest), "--expect", json.dumps(want)],
+                              capture_output=True, text=True)
+
+    (src / "metrics.jsonl").write_text(json.dumps({"final": {"step": 1500, "total_steps": 4000}}) + "\n")
+    res = adopt(tmp_path / "stage1", expect)
+    assert res.returncode == 1 and "not a finished run" in res.stderr and not (tmp_path / "stage1").exists()
+    (src / "metrics.jsonl").write_text(final)
+    res = adopt(tmp_path / "stage1", {**expect, "config_overrides": {"depth_init": "ground"}})
+    assert res.returncode == 1 and not (tmp_path / "stage1").exists()
+    assert "trained with config_overrides = {'depth_init': 'ground', 'scale_mode': 'pixel'}, the stage needs" in res.stderr
+    res = adopt(tmp_path / "stage1", expect)  # threads differ: they do not change the model
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "stage1" / "last.pt").read_bytes() == b"weights"
+    assert (tmp_path / "stage1" / "adopted_from.txt").read_text().strip() == str(src.resolve())
+    res = adopt(tmp_path / "stage1", expect)
+    assert res.returncode == 1 and "already exists" in res.stderr
