@@ -67,7 +67,10 @@ class RunLog:
 
     @property
     def val_history(self) -> list[dict]:
-        return [d for d in self.lines if "val" in d and "step" in d]
+        """One validation per step, in step order: a run killed past its last checkpoint logged steps that
+        its resumed run logs again, and the resumed run's line is the one its weights belong to."""
+        by_step = {int(d["step"]): d for d in self.lines if "val" in d and "step" in d}
+        return [by_step[s] for s in sorted(by_step)]
 
     @property
     def final(self) -> dict:

@@ -121,6 +121,12 @@ def test_resume_continues_exactly_like_an_uninterrupted_run(toy, tmp_path):
         {"step": 20, "sec_per_step": 1.5}, {"step": 20, "val": {}}, {"step": 40, "sec_per_step": 0.5})))
     old = read_run_log(legacy)
     assert [(g.first_step, g.last_step, g.wall_seconds, g.machine) for g in old.segments] == [(0, 40, 40.0, UNRECORDED)]
+    killed = tmp_path / "killed"  # killed after a validation its checkpoint did not follow, then resumed
+    killed.mkdir()
+    (killed / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in (
+        {"step": 500, "val": {"vehicle": 1.0}}, {"step": 1000, "val": {"vehicle": 2.0}},
+        {"segment": {"step": 500}}, {"step": 1000, "val": {"vehicle": 3.0}})))
+    assert [(h["step"], h["val"]["vehicle"]) for h in read_run_log(killed).val_history] == [(500, 1.0), (1000, 3.0)]
     with pytest.raises(UserError, match="no checkpoint to resume from"):
         train(_opts(toy, tmp_path / "fresh", steps=2, resume=True))
 
