@@ -7,7 +7,8 @@
 # supervision), no_depth (no depth loss), no_offset (no 3D offset), no_rotation (identity rotation);
 # the gaussian lift's levers (docs/ablation.md, "Levers"): ground (--depth-init ground), pixel_scale
 # (--scale-mode pixel), ground_pixel (both), ground_pixel_k3 (both, 3 gaussians per pixel), true_depth (ground_pixel with the ground-truth depth where known: a probe), ground_pixel_teacher
-# (ground_pixel with depth teacher forcing to step 1000, --depth-teacher 1000), wide_heads (--head-hidden 64, the tiny preset's is 32).
+# (ground_pixel with depth teacher forcing to step 1000, --depth-teacher 1000), wide_heads (--head-hidden 64, the tiny preset's is 32),
+# ground_pixel_wide (ground_pixel with --head-hidden 64).
 # STOP_AFTER=N stops every row at step N of its STEPS-step schedule (checkpointed); running again
 # without it (or with a larger one) resumes the rows to the end, so a probe of the first N steps is the
 # start of the full row. FRAME_CACHE=dir decodes each training image once (the same samples). GBEV names the gbev command to run (default: gbev).
@@ -51,6 +52,7 @@ flags() {
     true_depth) echo "--depth-init ground --scale-mode pixel --true-depth" ;;  # a probe: ground-truth depth where known
     ground_pixel_teacher) echo "--depth-init ground --scale-mode pixel --depth-teacher 1000" ;;  # true depth for a share falling to 0 at step 1000
     wide_heads) echo "--head-hidden 64" ;;
+    ground_pixel_wide) echo "--depth-init ground --scale-mode pixel --head-hidden 64" ;;
     *) echo "unknown row '$1'" >&2; exit 2 ;;
   esac
 }
