@@ -27,7 +27,11 @@ STAGE1_FROM="${STAGE1_FROM:-}"
 # next stage starts only when the one before has finished. To continue a build, run the same command again;
 # to start over, remove $WORK/v2-stage*.
 STOP_AFTER="${STOP_AFTER:-}"
-LIFT=(--depth-init ground --scale-mode pixel)
+# issue 26's lift as ModelConfig fields, stated once: the stages get it as gbev train flags (field depth_init is
+# flag --depth-init) and adopt_run.py checks an adopted run's config_overrides against it
+LIFT_CONFIG='{"depth_init": "ground", "scale_mode": "pixel"}'
+read -ra LIFT <<< "$(python -c 'import json, sys
+print(" ".join("--" + k.replace("_", "-") + " " + str(v) for k, v in json.loads(sys.argv[1]).items()))' "$LIFT_CONFIG")"
 mkdir -p "$WORK"
 [ -f "$WORK/train/calib.json" ] || gbev synth --out "$WORK/train" --frames 800 --seed 1 --workers 2 --overwrite
 [ -f "$WORK/val/calib.json" ] || gbev synth --out "$WORK/val" --frames 60 --seed 1000 --workers 2 --overwrite
@@ -51,7 +55,7 @@ S2="$WORK/v2-stage2"
 if [ -n "$STAGE1_FROM" ] && [ ! -e "$S1" ]; then
   python scripts/adopt_run.py "$STAGE1_FROM" "$S1" --expect "{\"preset\": \"tiny\", \"steps\": $STEPS1,
     \"batch_size\": 2, \"lr\": 0.001, \"seed\": 0, \"init\": null, \"augment\": true, \"data\": \"$WORK/train\",
-    \"config_overrides\": {\"depth_init\": \"ground\", \"scale_mode\": \"pixel\"}}"
+    \"config_overrides\": $LIFT_CONFIG}"
 fi
 stage "$S1" --steps "$STEPS1" --lr 1e-3
 stage "$S2" --steps "$STEPS2" --lr 5e-4 --init "$S1/last.pt" --pos-weight 2.13,30,2.13,2.13
