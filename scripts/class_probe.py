@@ -63,11 +63,11 @@ def _batches(model, cfg, data: str, frames: int, batch: int = 2, oracle_depth: b
     """The model's outputs on the split's first `frames` frames, un-augmented: (batch, outputs) pairs."""
     ds = SceneDataset(data, (cfg.input_h, cfg.input_w), cfg.bev, Augmentation.none(), 0)
     n = min(frames, len(ds))
-    if oracle_depth and not hasattr(model, "generator"):
-        raise SystemExit("--oracle-depth needs the gaussian lift (the projection lift has no disparity head)")
-    gen = getattr(model, "generator", None)  # None: the projection lift, which has no depth to swap
-    own_head = gen.disparity_head if gen is not None else None
     if oracle_depth:
+        if not hasattr(model, "generator"):
+            raise SystemExit("--oracle-depth needs the gaussian lift (the projection lift has no disparity head)")
+        gen = model.generator
+        own_head = gen.disparity_head
         gen.disparity_head = _OracleDisparity(own_head, gen.ref_focal)
     try:
         with torch.no_grad():
@@ -78,7 +78,7 @@ def _batches(model, cfg, data: str, frames: int, batch: int = 2, oracle_depth: b
                     gen.disparity_head.k = b["intrinsics"].flatten(0, 1)
                 yield b, model(b["images"], b["intrinsics"], b["cam2ego"])
     finally:
-        if gen is not None:
+        if oracle_depth:
             gen.disparity_head = own_head
 
 
