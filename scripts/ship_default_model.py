@@ -27,6 +27,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 DEST = REPO / "runtime" / "default_model"
 CARD = REPO / "docs" / "model-card.md"
+ABLATION = REPO / "docs" / "ablation.json"
 # issue 31's bar for the default model v2: validation split, all objects, threshold 0.5
 TARGETS = {"vehicle": 50.0, "pedestrian": 12.0, "drivable_area": 90.0, "lane_boundary": 45.0}
 TARGETS_FROM = "issue 31"
@@ -62,7 +63,7 @@ def _stages(runs: list[Path]) -> tuple[list[dict], list[dict], float]:
     """Each stage's options, steps and segments (machine, precision, wall time of each start or resume),
     the validation history on one step axis, the summed wall time."""
     from gaussianbev.checkpoint import load_checkpoint
-    from gaussianbev.run_log import read_run_log
+    from gaussianbev.run_log import UNRECORDED, read_run_log
 
     stages, history, offset, wall = [], [], 0, 0.0
     for i, run in enumerate(runs):
@@ -70,6 +71,15 @@ def _stages(runs: list[Path]) -> tuple[list[dict], list[dict], float]:
         opts, steps = rest.get("train_options", {}), int(rest["step"])
         cfg = json.loads((run / "config.json").read_text())
         log = read_run_log(run)
+        adopted = _adopted(run)
+        for s in log.segments:
+            if s.machine == UNRECORDED and adopted:
+                machine = ablation_machine(Path(adopted).name, steps, ABLATION)
+                if machine:
+                    n = opts.get("threads")
+                    threads = f", {n} torch thread{'s' * (n != 1)}" if n else ""
+                    s.info = {**s.info, "machine": f"{machine}{threads} (docs/ablation.json and the run's "
+                                                   "options; its log predates segment records)"}
         segments = [{"steps": [s.first_step, s.last_step], "machine": s.machine, "wall_seconds": round(s.wall_seconds, 1),
                      **{k: s.info[k] for k in ("device", "precision", "threads", "simd", "native_bf16", "started_utc")
                         if k in s.info}, "summary": s.describe()} for s in log.segments]
@@ -78,11 +88,22 @@ def _stages(runs: list[Path]) -> tuple[list[dict], list[dict], float]:
                        "precision": opts.get("precision", "fp32"), "init": opts.get("init"),
                        "pos_weight": (cfg.get("model") or cfg).get("pos_weight"),
                        "wall_seconds": round(log.wall_seconds, 1), "segments": segments,
-                       "adopted_from": _adopted(run)})
+                       "adopted_from": adopted})
         history += [{"stage": i + 1, "step": offset + h["step"], "val": h["val"]} for h in log.val_history]
         offset += steps
         wall += log.wall_seconds
     return stages, history, wall
+
+
+def ablation_machine(run_name: str, steps: int, ablation_json: Path) -> str | None:
+    """The machine docs/ablation.json records for run `run_name` at `steps`: an adopted ablation run trained
+    before run logs recorded their machine still has it named there."""
+    if not ablation_json.is_file():
+        return None
+    for rec in json.loads(ablation_json.read_text()):
+        if rec.get("run") == run_name and rec.get("steps") == steps and rec.get("machine"):
+            return rec["machine"]
+    return None
 
 
 def _adopted(run: Path) -> str | None:
@@ -148,7 +169,8 @@ def main() -> None:
                      "precision": opts.get("precision", "fp32"),
                      "pos_weight": json.loads((model_dir / "manifest.json").read_text())["config"].get("pos_weight"),
                      "wall_seconds": round(wall, 1),
-                     "machine": ", ".join(sorted({g["machine"] for st in stages for g in st["segments"]})),
+                     "machine": ", ".join(sorted({g["machine"].split(" (")[0] for st in stages
+                                                  for g in st["segments"]})),
                      "stages": stages, "val_history": history},
         "targets": TARGETS,
         "targets_from": TARGETS_FROM,
@@ -179,7 +201,20 @@ def _stage_line(i: int, st: dict) -> str:
         start += f" (adopted, not retrained: the finished run `{st['adopted_from']}`, same recipe)"
     return (f"  - stage {i}: {st['steps']} steps {start}, AdamW one-cycle peak lr {st['lr']}, BCE positive "
             f"weights {st.get('pos_weight') or 2.13}, precision {st['precision']}, {st['wall_seconds'] / 60:.0f} min"
-            + "".join(f"\n    - {g['summary']}" for g in st.get("segments", [])))
+            + "".join(f"\n    - {g['summary']}" for g in st.get("segments", [])) + _segments_note(st.get("segments", [])))
+
+
+def _segments_note(segments: list[dict]) -> str:
+    """What a reader of the segment lines should know: a resume restarts at the last checkpoint (so the steps
+    overlap), and a change of thread count changes the float reduction order, not the recipe."""
+    notes = []
+    if any(b["steps"][0] < a["steps"][1] for a, b in zip(segments, segments[1:])):
+        notes.append("a resume restarts from the last checkpoint, so the steps after it were run twice "
+                     "and the second run's are the ones kept")
+    if len({g["threads"] for g in segments if "threads" in g}) > 1:
+        notes.append("the thread count changed between segments: a change of float reduction order, "
+                     "not of the recipe")
+    return "".join(f"\n    - ({n})" for n in notes)
 
 
 def _lift_line(lift: dict | None) -> str:
@@ -218,6 +253,7 @@ def render_card(card: dict) -> str:
     met = {c: reached[c] >= targets[c] for c in classes if c in targets}
     stage_lines = "\n" + "\n".join(_stage_line(i + 1, st) for i, st in enumerate(t["stages"]))
     lr = "per stage below" if staged else t["lr"]
+    threads = "torch threads per segment below" if staged else f"{t['threads']} torch threads"
     return f"""# Model card: the shipped default model
 
 `runtime/default_model/` (the default `--model` of `gbev infer`, `gbev eval`, `gbev bench`,
@@ -230,7 +266,7 @@ reproduces the ONNX files from it). The same card is stored in `manifest.json` u
   {d['train']['seed']} ({d['train']['frames']} frames), validation split seed {d['val']['seed']}
   ({d['val']['frames']} frames, a seed training never saw).
 - Training: {t['steps']} steps, batch {t['batch_size']}, AdamW one-cycle peak lr {lr}, seed
-  {t['seed']}, {t['threads']} torch threads, precision {t.get('precision', 'fp32')} (`gbev train --precision`),
+  {t['seed']}, {threads}, precision {t.get('precision', 'fp32')} (`gbev train --precision`),
   BCE positive weights {t.get('pos_weight') or 2.13}{' (last stage)' if staged else ''} (vehicle, pedestrian, drivable area, lane boundary),
   {t['wall_seconds'] / 60:.0f} min wall time (summed over the logged windows) on {t['machine']}.{stage_lines}
 - Reproduce from scratch: `{card['reproduce']}`.

@@ -47,3 +47,23 @@ def test_the_card_names_the_lift_the_adopted_stage_and_issue_31s_targets():
     paper = mod.render_card(_card(mod, {"lift": "gaussian", "depth_init": "constant", "scale_mode": "free",
                                         "gaussians_per_pixel": 1}))
     assert "- Lift: gaussian, the paper's" in paper
+
+
+def test_an_adopted_stage_takes_its_machine_from_the_ablation_record(tmp_path):
+    mod = _ship()
+    records = tmp_path / "ablation.json"
+    records.write_text('[{"run": "ground_pixel-seed0", "steps": 2000, "machine": "a Xeon"}, '
+                       '{"run": "ground_pixel-seed0", "steps": 4000, "machine": "AMD EPYC, float32"}]')
+    assert mod.ablation_machine("ground_pixel-seed0", 4000, records) == "AMD EPYC, float32"
+    assert mod.ablation_machine("ground_pixel-seed1", 4000, records) is None
+    assert mod.ablation_machine("ground_pixel-seed0", 4000, tmp_path / "missing.json") is None
+
+
+def test_segment_lines_say_when_steps_were_rerun_and_threads_changed():
+    mod = _ship()
+    segs = [{"steps": [0, 3580], "threads": 1, "summary": "steps 0-3580 on X"},
+            {"steps": [3500, 6000], "threads": 2, "summary": "steps 3500-6000 on X"}]
+    note = mod._segments_note(segs)
+    assert "run twice" in note and "reduction order" in note
+    assert mod._segments_note([{**segs[0], "steps": [0, 3500]}, segs[1]]).count("\n") == 1
+    assert mod._segments_note(segs[:1]) == ""
