@@ -130,6 +130,16 @@ def merge_records(path: Path, new: list[dict]) -> None:
     path.write_text(json.dumps(kept + new, indent=1) + "\n")
 
 
+def recorded_machine(path: Path, run_name: str, steps: int) -> str | None:
+    """The machine the records at `path` name for run `run_name` at `steps`; None if there is no such record."""
+    if not path.is_file():
+        return None
+    for rec in json.loads(path.read_text()):
+        if rec.get("run") == run_name and rec.get("steps") == steps and rec.get("machine"):
+            return rec["machine"]
+    return None
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=Path, required=True)

@@ -20,9 +20,13 @@ import argparse
 import json
 import math
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from ablation_table import recorded_machine  # noqa: E402  (docs/ablation.json's reader lives with its writer)
 
 REPO = Path(__file__).resolve().parent.parent
 DEST = REPO / "runtime" / "default_model"
@@ -72,14 +76,15 @@ def _stages(runs: list[Path]) -> tuple[list[dict], list[dict], float]:
         cfg = json.loads((run / "config.json").read_text())
         log = read_run_log(run)
         adopted = _adopted(run)
-        for s in log.segments:
-            if s.machine == UNRECORDED and adopted:
-                machine = ablation_machine(Path(adopted).name, steps, ABLATION)
-                if machine:
-                    n = opts.get("threads")
-                    threads = f", {n} torch thread{'s' * (n != 1)}" if n else ""
-                    s.info = {**s.info, "machine": f"{machine}{threads} (docs/ablation.json and the run's "
-                                                   "options; its log predates segment records)"}
+        unrecorded = [s for s in log.segments if s.machine == UNRECORDED]
+        # an adopted ablation run trained before run logs recorded their machine still has it in docs/ablation.json
+        machine = recorded_machine(ABLATION, Path(adopted).name, steps) if adopted and unrecorded else None
+        if machine:
+            n = opts.get("threads")
+            threads = f", {n} torch thread{'s' * (n != 1)}" if n else ""
+            for s in unrecorded:
+                s.info = {**s.info, "machine": f"{machine}{threads} (docs/ablation.json and the run's "
+                                               "options; its log predates segment records)"}
         segments = [{"steps": [s.first_step, s.last_step], "machine": s.machine, "wall_seconds": round(s.wall_seconds, 1),
                      **{k: s.info[k] for k in ("device", "precision", "threads", "simd", "native_bf16", "started_utc")
                         if k in s.info}, "summary": s.describe()} for s in log.segments]
@@ -93,17 +98,6 @@ def _stages(runs: list[Path]) -> tuple[list[dict], list[dict], float]:
         offset += steps
         wall += log.wall_seconds
     return stages, history, wall
-
-
-def ablation_machine(run_name: str, steps: int, ablation_json: Path) -> str | None:
-    """The machine docs/ablation.json records for run `run_name` at `steps`: an adopted ablation run trained
-    before run logs recorded their machine still has it named there."""
-    if not ablation_json.is_file():
-        return None
-    for rec in json.loads(ablation_json.read_text()):
-        if rec.get("run") == run_name and rec.get("steps") == steps and rec.get("machine"):
-            return rec["machine"]
-    return None
 
 
 def _adopted(run: Path) -> str | None:

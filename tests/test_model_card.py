@@ -54,9 +54,9 @@ def test_an_adopted_stage_takes_its_machine_from_the_ablation_record(tmp_path):
     records = tmp_path / "ablation.json"
     records.write_text('[{"run": "ground_pixel-seed0", "steps": 2000, "machine": "a Xeon"}, '
                        '{"run": "ground_pixel-seed0", "steps": 4000, "machine": "AMD EPYC, float32"}]')
-    assert mod.ablation_machine("ground_pixel-seed0", 4000, records) == "AMD EPYC, float32"
-    assert mod.ablation_machine("ground_pixel-seed1", 4000, records) is None
-    assert mod.ablation_machine("ground_pixel-seed0", 4000, tmp_path / "missing.json") is None
+    assert mod.recorded_machine(records, "ground_pixel-seed0", 4000) == "AMD EPYC, float32"
+    assert mod.recorded_machine(records, "ground_pixel-seed1", 4000) is None
+    assert mod.recorded_machine(tmp_path / "missing.json", "ground_pixel-seed0", 4000) is None
 
 
 def test_segment_lines_say_when_steps_were_rerun_and_threads_changed():
