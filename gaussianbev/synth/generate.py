@@ -13,7 +13,7 @@ import os
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -26,22 +26,36 @@ from gaussianbev.runtime.scene.scene_format import Calib, write_calib, write_fra
 
 from .ground_truth import bev_ground_truth
 from .renderer import Frame, Renderer
-from .rig import DEFAULT_HEIGHT, DEFAULT_WIDTH, make_rig
+from .rig import DEFAULT_HEIGHT, DEFAULT_WIDTH, Rig, make_rig
 from .world import World, random_world
 
 SYNTH_VERSION = "3"  # 2: NumPy ground truth and layout (OpenCV-independent); 3: pedestrian groups
 
 
+# Camera gains are drawn for at least this many cameras (the default rig's), so that a rig of up to six
+# cameras sees the very frame nuscenes6 sees (roads, objects and look), whatever its camera count.
+LOOK_CAMERAS = 6
+
+
 @dataclass(frozen=True)
 class SynthParams:
+    """What a scene dir is rendered with; `rig` None is the default rig (nuscenes6) at width x height."""
+
     width: int = DEFAULT_WIDTH
     height: int = DEFAULT_HEIGHT
     grid: BevGrid = field(default_factory=BevGrid)
     jpeg_quality: int = 92
+    rig: Rig | None = None
+
+    def cameras(self) -> list:
+        return list(self.rig.cameras) if self.rig is not None else make_rig(self.width, self.height)
 
     def to_dict(self) -> dict:
-        d = asdict(self)
+        d = asdict(replace(self, rig=None))
+        del d["rig"]
         d["grid"] = self.grid.to_dict()
+        if self.rig is not None:  # the cameras are calib.json's; width / height are the default rig's
+            d = {"rig": self.rig.name, "grid": d["grid"], "jpeg_quality": self.jpeg_quality}
         return d
 
 
@@ -53,14 +67,15 @@ def frame_rng(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), int(index)]))
 
 
-_RENDERERS: dict[tuple[int, int], Renderer] = {}
+_RENDERERS: dict[object, Renderer] = {}
 
 
-def renderer_for(width: int, height: int) -> Renderer:
-    """The per-process renderer of the synthetic rig at this image size (its ray tables are cached)."""
-    key = (width, height)
+def renderer_for(width: int, height: int, rig: Rig | None = None) -> Renderer:
+    """The per-process renderer of a rig (default: the synthetic rig at this image size); its ray tables
+    are cached."""
+    key = (width, height) if rig is None else rig.key()
     if key not in _RENDERERS:
-        _RENDERERS[key] = Renderer(make_rig(width, height))
+        _RENDERERS[key] = Renderer(make_rig(width, height) if rig is None else list(rig.cameras))
     return _RENDERERS[key]
 
 
@@ -73,8 +88,8 @@ def synthesize(world: World, renderer: Renderer, grid: BevGrid, rng: np.random.G
 def make_frame(seed: int, index: int, params: SynthParams = SynthParams()) -> tuple[World, Frame, dict]:
     """Frame `index` of the scene generated from `seed`: its world, rendering and ground truth."""
     rng = frame_rng(seed, index)
-    renderer = renderer_for(params.width, params.height)
-    world = random_world(rng, len(renderer.cameras))
+    renderer = renderer_for(params.width, params.height, params.rig)
+    world = random_world(rng, max(len(renderer.cameras), LOOK_CAMERAS))
     frame, gt = synthesize(world, renderer, params.grid, rng)
     return world, frame, gt
 
@@ -82,7 +97,7 @@ def make_frame(seed: int, index: int, params: SynthParams = SynthParams()) -> tu
 def calib_for(params: SynthParams, seed: int, frames: int) -> Calib:
     meta = {"generator": "gaussianbev.synth", "version": SYNTH_VERSION, "seed": int(seed), "frames": int(frames),
             "params": params.to_dict()}
-    return Calib(cameras=make_rig(params.width, params.height), bev_grid=params.grid, meta=meta)
+    return Calib(cameras=params.cameras(), bev_grid=params.grid, meta=meta)
 
 
 def _write_one(args) -> int:
@@ -120,6 +135,8 @@ def generate_scene_dir(
         raise ParameterError("frames", f"{{name}} must be at least 1, got {frames}")
     if workers < 1:
         raise ParameterError("workers", f"{{name}} must be at least 1, got {workers}")
+    if params.rig is not None:
+        params.rig.check(params.grid)  # a camera that sees none of the grid, before anything is written
     _prepare_out(out, overwrite)
     preflight(out, 0, "the scene dir")  # a read-only filesystem or a file in the way, before any frame
     t0 = time.perf_counter()
