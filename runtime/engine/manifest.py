@@ -28,6 +28,7 @@ MANIFEST_FORMAT = "gaussianbev-model/1"
 MANIFEST_NAME = "manifest.json"
 GENERATOR_FILE = "generator.onnx"
 HEAD_FILE = "head.onnx"
+MODEL_FILE = "model.onnx"  # generator + splat + head in one graph (`single_graph`), optional
 
 # Numerics of a graph (`Manifest.precision`): float32 as exported, or INT8 QDQ (`gbev quantize`).
 PRECISION_FLOAT = "float32"
@@ -39,6 +40,7 @@ GENERATOR_INPUTS = ("images", "K", "cam2ego")
 GENERATOR_OUTPUTS = ("positions", "scales", "rotations", "opacities", "features")
 HEAD_INPUTS = ("bev",)
 HEAD_OUTPUTS = ("seg", "center", "offset")
+MODEL_OUTPUTS = HEAD_OUTPUTS + ("splat_stats",)  # model.onnx: the head's logits and the splat's counts
 
 # The one resize/crop rule the runtime implements (`preprocess.prepare_frame`): scale so the output
 # is covered, centre horizontally, keep the bottom rows. Read from plan_resize_crop's defaults so the
@@ -272,6 +274,13 @@ class Manifest:
                 raise ModelDirError(f"{path}: graph '{name}' interface differs from {file} {list(inputs)} -> {list(outputs)}")
             if file not in m.files:
                 raise ModelDirError(f"{path}: 'files' has no sha256 for {file}")
+        single = m.graphs.get("model")
+        if single is not None or MODEL_FILE in m.files:
+            if not isinstance(single, dict) or single.get("file") != MODEL_FILE or MODEL_FILE not in m.files \
+                    or tuple(single.get("inputs") or ()) != GENERATOR_INPUTS \
+                    or tuple(single.get("outputs") or ()) != MODEL_OUTPUTS:
+                raise ModelDirError(f"{path}: graph 'model' must list {MODEL_FILE} {list(GENERATOR_INPUTS)} -> "
+                                    f"{list(MODEL_OUTPUTS)} in 'graphs' and its sha256 in 'files'")
         return m
 
 
@@ -324,7 +333,11 @@ def read_manifest(model_dir: str | os.PathLike, verify: bool = True) -> Manifest
                 raise ModelDirError(f"{f}: listed in {MANIFEST_NAME} but missing")
             sha, quantized[name] = scan_file(f)
             if sha != digest:
-                raise ModelDirError(f"{f}: sha256 does not match {MANIFEST_NAME} (file modified or corrupt)")
+                hint = (f"; rewrite it with `gbev export --model {model_dir} --single-graph`"
+                        if name == MODEL_FILE else "")
+                raise ModelDirError(f"{f}: sha256 does not match {MANIFEST_NAME} (file modified, corrupt or from "
+                                    f"another model dir{hint})" if name == MODEL_FILE else
+                                    f"{f}: sha256 does not match {MANIFEST_NAME} (file modified or corrupt)")
         for graph, prec in m.precisions.items():  # the label every output records must be the graphs' own
             file = m.graphs[graph]["file"]
             if quantized.get(file) != (prec == PRECISION_INT8):

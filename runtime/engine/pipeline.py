@@ -2,7 +2,9 @@
 
 decode -> preprocess (`RigInput`: K adjusted exactly as in training, once per calibration) ->
 generator.onnx (one gaussian per feature-map pixel) -> splat (NumPy / numba, the same function as the
-torch rasterizer) -> head.onnx -> sigmoid / threshold. Every stage is timed into `BevResult.timings`.
+torch rasterizer) -> head.onnx -> sigmoid / threshold. With `splat="graph"` the middle three are one
+ONNX Runtime call of the dir's single-graph model.onnx (`single_graph`), timed as the `graph` stage.
+Every stage is timed into `BevResult.timings`.
 
 `Pipeline.open(...)` is the one way in; `run` does one frame from memory, `stream` owns the frame
 loop over a scene dir or any `FrameSource` (decode prefetch, per-frame errors as values), in the
@@ -25,12 +27,15 @@ from ..geometry.bev_grid import check_threshold
 from ..scene.frames import FrameSource, input_of, open_source, select_frames
 from ..scene.scene_format import Calib, SceneDir
 from ..splat import SplatStats, select_splatter, set_splat_threads
+from ..splat.onnx_graph import STAT_FIELDS
+from . import single_graph
 from .manifest import (
     GENERATOR_FILE,
     GENERATOR_OUTPUTS,
     HEAD_FILE,
     HEAD_OUTPUTS,
     MANIFEST_NAME,
+    MODEL_OUTPUTS,
     PRECISION_INT8,
     Manifest,
     check_graphs,
@@ -91,7 +96,7 @@ def _reason(e: BaseException) -> str:
 
 
 class Pipeline:
-    """A loaded model directory: two ONNX Runtime sessions and a splatter."""
+    """A loaded model directory: two ONNX Runtime sessions and a splatter, or one session of model.onnx."""
 
     @classmethod
     def open(cls, model: str | os.PathLike | None = None, provider: str = DEFAULTS["provider"],
@@ -100,8 +105,9 @@ class Pipeline:
         """Open a model dir (None = the model shipped with this install), verified against its manifest.
 
         provider: cpu, cuda, tensorrt or auto; threads: ONNX Runtime and numba splatter threads (set
-        once per thread that runs frames), None = the physical cores; splat: numpy, numba or auto; threshold: probability at which a cell is the
-        class. `allow_spinning` / `save_optimized` tune the ONNX Runtime sessions (`ort_session`).
+        once per thread that runs frames), None = the physical cores; splat: numpy, numba, auto, or graph
+        (the dir's single-graph model.onnx, composed into the user cache on first use where the dir has
+        none: `single_graph`); threshold: probability at which a cell is the class. `allow_spinning` / `save_optimized` tune the ONNX Runtime sessions (`ort_session`).
         engine: onnxruntime, or openvino (bfloat16 on AMX CPUs; `ov_session`, the openvino extra).
         """
         return cls(resolve_model_dir(model), provider=provider, threads=threads, splat=splat, threshold=threshold,
@@ -132,19 +138,33 @@ class Pipeline:
         self.session_config = cfg
         # the verified sha256s let the sessions reuse a saved optimized graph (ort_session)
         self.engine = engine
-        if engine == "openvino":
-            from .ov_session import OpenVinoSession
-
-            self.generator = OpenVinoSession(self.model_dir / GENERATOR_FILE, cfg.intra_op_threads)
-            self.head = OpenVinoSession(self.model_dir / HEAD_FILE, cfg.intra_op_threads)
+        self.single = None  # model.onnx's session when splat == "graph"
+        self.generator = self.head = None
+        if splat == "graph":
+            if engine != "onnxruntime":
+                raise ParameterError("engine", f"{{name}} {engine}: splat 'graph' runs model.onnx in ONNX Runtime "
+                                               "(engine onnxruntime)")
+            path, digest = single_graph.locate(self.model_dir, self.manifest, log.info)
+            self.single = create_session(path, cfg, digest)
+            single_graph.check_session(path, self.manifest, self.single)  # its sources, grid and interface
+            self.model_file = path
+            self.providers = self.single.get_providers()
+            self.splat_backend, self.splatter = "graph", None
         else:
-            self.generator = create_session(self.model_dir / GENERATOR_FILE, cfg, self.manifest.files[GENERATOR_FILE])
-            self.head = create_session(self.model_dir / HEAD_FILE, cfg, self.manifest.files[HEAD_FILE])
-        check_graphs(self.model_dir, self.manifest, self.generator, self.head)  # sizes the sha256s do not cover
-        self.providers = self.generator.get_providers()
+            if engine == "openvino":
+                from .ov_session import OpenVinoSession
+
+                self.generator = OpenVinoSession(self.model_dir / GENERATOR_FILE, cfg.intra_op_threads)
+                self.head = OpenVinoSession(self.model_dir / HEAD_FILE, cfg.intra_op_threads)
+            else:
+                self.generator = create_session(self.model_dir / GENERATOR_FILE, cfg,
+                                                self.manifest.files[GENERATOR_FILE])
+                self.head = create_session(self.model_dir / HEAD_FILE, cfg, self.manifest.files[HEAD_FILE])
+            check_graphs(self.model_dir, self.manifest, self.generator, self.head)  # sizes the sha256s do not cover
+            self.providers = self.generator.get_providers()
+            self.splat_backend, self.splatter = select_splatter(splat)
         if engine == "onnxruntime":
             warn_int8_saturation(self.model_dir, self.manifest, self.providers)
-        self.splat_backend, self.splatter = select_splatter(splat)
         self.model_label = model_label(self.model_dir.name, self.manifest)  # named in every rendered picture
         self._rig: tuple[Calib, RigInput] | None = None
         # numba's thread count is per calling thread: set once in each thread that splats (this one now)
@@ -168,8 +188,14 @@ class Pipeline:
         rig = self.rig(calib)
         return rig.prepare(images), rig.k, rig.cam2ego
 
+    def _three_piece(self, what: str) -> None:
+        if self.single is not None:
+            raise UserError(f"{self.model_dir}: {what} is not a separate stage with splat 'graph' (model.onnx runs "
+                            "generator, splat and head in one call); open the pipeline with splat numpy or numba")
+
     def gaussians(self, images: np.ndarray, k: np.ndarray, cam2ego: np.ndarray) -> dict[str, np.ndarray]:
         """generator.onnx on float32 inputs: the gaussians (positions, scales, rotations, opacities, features) by name."""
+        self._three_piece("the generator")
         out = self.generator.run(list(GENERATOR_OUTPUTS), {"images": images, "K": k, "cam2ego": cam2ego})
         return dict(zip(GENERATOR_OUTPUTS, out))
 
@@ -183,12 +209,14 @@ class Pipeline:
         return count
 
     def splat(self, g: dict[str, np.ndarray]) -> tuple[np.ndarray, SplatStats]:
+        self._three_piece("the splat")
         if self.splat_backend == "numba" and threading.get_ident() not in self._splat_threads_set:
             self._apply_splat_threads()
         return self.splatter(g["positions"], g["scales"], g["rotations"], g["opacities"], g["features"], self.grid)
 
     def head_logits(self, bev: np.ndarray) -> dict[str, np.ndarray]:
         """head.onnx on one float32 BeV map (C, H_B, W_B): seg (4,H,W), center (1,H,W), offset (2,H,W) logits."""
+        self._three_piece("the head")
         out = self.head.run(list(HEAD_OUTPUTS), {"bev": bev[None]})
         return {name: v[0] for name, v in zip(HEAD_OUTPUTS, out)}
 
@@ -212,13 +240,25 @@ class Pipeline:
         f32 = [np.ascontiguousarray(a, dtype=np.float32) for a in (images, k, cam2ego)]
         return self._infer(*f32, timings if timings is not None else Timings())
 
+    def single_graph_logits(self, images: np.ndarray, k: np.ndarray, cam2ego: np.ndarray) -> tuple[dict, SplatStats]:
+        """model.onnx on float32 inputs (splat 'graph'): the head's logits by name and the splat's stats."""
+        seg, center, offset, counts = self.single.run(list(MODEL_OUTPUTS), {"images": images, "K": k, "cam2ego": cam2ego})
+        stats = SplatStats(**{f: int(c) for f, c in zip(STAT_FIELDS, counts)})
+        return {"seg": seg[0], "center": center[0], "offset": offset[0]}, stats
+
     def _infer(self, x: np.ndarray, k: np.ndarray, cam2ego: np.ndarray, t: Timings, cameras=()) -> BevResult:
-        with t.stage("generator"):
-            g = self.gaussians(x, k, cam2ego)
-        with t.stage("splat"):
-            bev, stats = self.splat(g)
-        with t.stage("head"):
-            logits = self.head_logits(bev)
+        if self.single is not None:
+            with t.stage("graph"):
+                logits, stats = self.single_graph_logits(x, k, cam2ego)
+            n_gaussians = stats.n_input
+        else:
+            with t.stage("generator"):
+                g = self.gaussians(x, k, cam2ego)
+            with t.stage("splat"):
+                bev, stats = self.splat(g)
+            with t.stage("head"):
+                logits = self.head_logits(bev)
+            n_gaussians = int(g["positions"].shape[0])
         with t.stage("postprocess"):
             probs = _sigmoid(logits["seg"])
             result = BevResult(
@@ -227,7 +267,7 @@ class Pipeline:
                 center=_sigmoid(logits["center"][0]),
                 offset=logits["offset"].astype(np.float32),
                 grid=self.grid,
-                num_gaussians=int(g["positions"].shape[0]),
+                num_gaussians=n_gaussians,
                 dropped=stats.n_dropped,
                 splat_stats=stats.to_dict(),
                 threshold=self.threshold,

@@ -20,7 +20,9 @@ from ..fileio import atomic_write_bytes, encode_image, npz_bytes
 from ..geometry.bev_grid import CLASSES, BevGrid
 from .provenance import RunRecord, png_with_record, record_array
 
-STAGES = ("decode", "preprocess", "generator", "splat", "head", "postprocess")
+STAGES = ("decode", "preprocess", "generator", "splat", "head", "graph", "postprocess")
+# the stages model.onnx runs in one ONNX Runtime call (splat "graph"): each 0 there, `graph` 0 elsewhere
+THREE_PIECE = ("generator", "splat", "head")
 
 
 class Timings(dict):

@@ -2,8 +2,10 @@
 
 `numpy_backend` is vectorized NumPy (always there); `numba_backend` is the compiled twin
 (`gaussianbev[fast]`), loaded only when asked for, because importing numba costs ~0.3 s and it must
-see its cache dir first. `workload` is the canonical benchmark workload, its bound and the timing
-harness.
+see its cache dir first; `onnx_graph` is the same contract as a standard-op ONNX graph (built with
+the `onnx` package of `gaussianbev[graph]`), the splat inside a model dir's single-graph model.onnx
+and, run alone, the `graph` backend. `workload` is the canonical benchmark workload, its bound and
+the timing harness.
 
 May import: `geometry` and the runtime's base modules (errors, text); nothing else of the runtime.
 """
@@ -19,8 +21,8 @@ import numpy as np
 from ..errors import ParameterError, UserError, install_hint
 from .contract import SplatStats
 
-SPLAT_BACKENDS = ("numpy", "numba")
-SPLAT_CHOICES = SPLAT_BACKENDS + ("auto",)  # auto = numba when installed, else numpy
+SPLAT_BACKENDS = ("numpy", "numba", "graph")
+SPLAT_CHOICES = SPLAT_BACKENDS + ("auto",)  # auto = numba when installed, else numpy (never graph)
 
 Splatter = Callable[..., "tuple[np.ndarray, SplatStats]"]
 
@@ -34,15 +36,21 @@ def numba_available() -> bool:
 
 def _check(name: str) -> None:
     if name not in SPLAT_CHOICES:
-        raise ParameterError("splat", f"unknown splatter backend {name!r} ({{name}}: choose numpy, numba or auto)")
+        raise ParameterError("splat", f"unknown splatter backend {name!r} ({{name}}: choose numpy, numba, graph or auto)")
 
 
 def select_splatter(name: str = "auto") -> tuple[str, Splatter]:
-    """(backend, splatter) for `numpy`, `numba` (compiled, the `fast` extra) or `auto` (numba when it
-    imports, else numpy): the one place a name is checked and `auto` resolved."""
+    """(backend, splatter) for `numpy`, `numba` (compiled, the `fast` extra), `graph` (the ONNX splat graph
+    alone in ONNX Runtime; building it needs the `graph` extra) or `auto` (numba when it imports, else
+    numpy): the one place a name is checked and `auto` resolved."""
     _check(name)
     from .numpy_backend import splat_bev
 
+    if name == "graph":
+        from .onnx_graph import require_onnx, splat_bev_graph
+
+        require_onnx()
+        return "graph", splat_bev_graph
     if name == "numpy" or (name == "auto" and not numba_available()):
         return "numpy", splat_bev
     try:
