@@ -64,6 +64,19 @@ def train(
         help="cpu or cuda (default: cuda when available).")] = None,
     augment: Annotated[bool, typer.Option("--augment/--no-augment", metavar="",
         help="Image (scale, crop, flip) and BeV (rotation, translation) augmentation.")] = True,
+    rig_turn: Annotated[str | None, typer.Option("--rig-turn", metavar="DEG",
+        help="Rig augmentation: turn each camera by up to +-DEG (one number, or YAW,PITCH,ROLL) at random; its "
+             "image is warped to match, exactly (docs/rigs.md). Off by default.")] = None,
+    rig_shift: Annotated[str | None, typer.Option("--rig-shift", metavar="M",
+        help="Rig augmentation: move each camera's pose by up to +-M metres (one number, or X,Y,Z; Z is the "
+             "height); the images stay, so this is calibration noise, not a new viewpoint. Off by default.")] = None,
+    rig_focal: Annotated[float, typer.Option("--rig-focal", metavar="F",
+        help="Rig augmentation: scale each camera's focal length by 1 +- F (the image is resized with it).")] = 0.0,
+    rig_principal: Annotated[float, typer.Option("--rig-principal", metavar="F",
+        help="Rig augmentation: move each principal point by up to +-F x the input size (the crop window "
+             "moves with it).")] = 0.0,
+    camera_dropout: Annotated[int, typer.Option("--camera-dropout", metavar="MIN",
+        help="Rig augmentation: each batch keeps a random MIN..N of the N cameras (0 = all, the default).")] = 0,
     min_visibility: Annotated[int, typer.Option("--min-visibility", help="Ignore objects with a visibility "
         "token below this (2 = 'visibility > 40 %') in loss and validation.")] = 0,
     input_size: Annotated[str | None, typer.Option("--input-size",

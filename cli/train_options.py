@@ -41,6 +41,46 @@ def class_weights(value: str, n_classes: int, flag: str = "--pos-weight", allow_
     return weights
 
 
+def _ranges(value: str | None, flag: str, what: str) -> list[float] | None:
+    """--rig-turn / --rig-shift: one non-negative number for all three axes, or three."""
+    if value is None:
+        return None
+    try:
+        ranges = [float(v) for v in value.split(",")]
+    except ValueError:
+        raise UserError(f"{flag} must be numbers separated by commas, got {value!r}") from None
+    if len(ranges) == 1:
+        ranges *= 3
+    if len(ranges) != 3 or not all(0 <= r < float("inf") for r in ranges):
+        raise UserError(f"{flag} {value}: give one non-negative {what} or three")
+    return ranges
+
+
+def rig_augment(p: dict) -> dict:
+    """The `data.Augmentation` fields of the rig augmentation flags that are on (empty: off, the shipped recipe)."""
+    out: dict = {}
+    turn = _ranges(p["rig_turn"], "--rig-turn", "angle in degrees (yaw, pitch, roll)")
+    if turn is not None and max(turn) > 0:
+        if max(turn) >= 45:
+            raise UserError(f"--rig-turn {p['rig_turn']}: turns must stay below 45 degrees")
+        out["turn_deg"] = turn
+    shift = _ranges(p["rig_shift"], "--rig-shift", "distance in metres (x, y, z)")
+    if shift is not None and max(shift) > 0:
+        out["shift_m"] = shift
+    for flag, key, field_, ok, span in (("--rig-focal", "rig_focal", "focal", lambda v: 0 <= v < 1, "[0, 1)"),
+                                        ("--rig-principal", "rig_principal", "principal", lambda v: 0 <= v <= 0.5,
+                                         "[0, 0.5]")):
+        if not ok(p[key]):
+            raise UserError(f"{flag} must be in {span}, got {p[key]}")
+        if p[key] > 0:
+            out[field_] = p[key]
+    if p["camera_dropout"] < 0:
+        raise UserError(f"--camera-dropout must be a number of cameras >= 0 (0 = off), got {p['camera_dropout']}")
+    if p["camera_dropout"] > 0:
+        out["min_cameras"] = p["camera_dropout"]
+    return out
+
+
 def config_overrides(p: dict, base) -> dict:
     """The ModelConfig fields the flags in `p` (train's parameters by name) change from the preset `base`."""
     from gaussianbev.config import DEPTH_INITS, LIFTS, SCALE_MODES
@@ -94,7 +134,7 @@ def train_options(p: dict):
     opts = TrainOptions(
         data=str(p["data"]), out=str(p["out"]), val_data=str(val_data) if val_data else None,
         backbone_weights=str(backbone_weights) if backbone_weights else None, init=str(init) if init else None,
-        frame_cache=str(frame_cache) if frame_cache else None, config_overrides=over,
+        frame_cache=str(frame_cache) if frame_cache else None, config_overrides=over, rig_augment=rig_augment(p),
         nuscenes_version=p["version"], **{k: p[k] for k in same},
     )
     for name, key in (("--batch-size", "batch_size"), ("--val-every", "val_every"), ("--log-every", "log_every")):

@@ -7,7 +7,9 @@ intrinsic matrix, depth target and BeV raster of a sample describe the same, mov
 
 - image resize + crop: each camera gets its own `plan_resize_crop`, K follows exactly;
 - flip: mirrors the whole rig at once (images, K, cam2ego) and the BeV ground truth (y -> -y);
-- BeV motion: a rigid ego-frame motion M left-multiplies every cam2ego and warps the ground truth.
+- BeV motion: a rigid ego-frame motion M left-multiplies every cam2ego and warps the ground truth;
+- rig augmentation (off by default; `rig_augment.py`): cameras turned (images warped), moved (poses only),
+  refocused (the resize / crop plan) and dropped (`collate`).
 Randomness comes from one RNG per sample seeded with (seed, epoch, index): reproducible and
 independent of worker count and order.
 """
@@ -15,10 +17,11 @@ independent of worker count and order.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .rig_augment import CameraTurn, drop_cameras, jittered_poses
 from .runtime.errors import UserError
 from .runtime.geometry.bev_grid import BevGrid
 from .runtime.geometry.feature_grid import FEATURE_STRIDE, feature_cells, feature_centres, feature_size
@@ -47,6 +50,24 @@ class Augmentation:
     yaw_deg: float = 5.0  # BeV rotation in [-yaw, yaw]
     translate_m: float = 1.5  # BeV translation in [-t, t] along x and y
     flip_prob: float = 0.5  # mirror the rig and the BeV left <-> right
+    # Rig augmentation (rig_augment.py, issue 40), off by default; per camera, uniform in +-range:
+    turn_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # yaw, pitch, roll; the image is warped (exact)
+    shift_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # x, y, z (height) of the pose only (calibration noise)
+    focal: float = 0.0  # focal length x (1 +- focal), on top of `scale`: the image is resized with it (exact)
+    principal: float = 0.0  # principal point moved by +- this x the input size: the crop window moves (exact)
+    min_cameras: int = 0  # camera dropout: each batch keeps a random count in [min_cameras, N]; 0 = all
+
+    def __post_init__(self) -> None:
+        for key in ("turn_deg", "shift_m"):  # JSON (checkpoints, config.json) gives lists
+            value = tuple(float(v) for v in getattr(self, key))
+            if len(value) != 3 or min(value) < 0:
+                raise ValueError(f"Augmentation.{key} must be 3 non-negative ranges, got {getattr(self, key)}")
+            object.__setattr__(self, key, value)
+        if not 0 <= self.focal < 1 or not self.principal >= 0 or max(self.turn_deg) >= 45:
+            raise ValueError(f"Augmentation: focal in [0, 1), principal >= 0 and turns below 45 deg, got "
+                             f"focal {self.focal}, principal {self.principal}, turn_deg {self.turn_deg}")
+        if not (isinstance(self.min_cameras, int) and self.min_cameras >= 0):
+            raise ValueError(f"Augmentation.min_cameras must be an integer >= 0, got {self.min_cameras!r}")
 
     @classmethod
     def none(cls) -> Augmentation:
@@ -59,11 +80,16 @@ class Augmentation:
 
 @dataclass(frozen=True)
 class RigAugment:
-    """One sample's drawn augmentation: a resize/crop plan per camera, the flip and the BeV motion."""
+    """One sample's drawn augmentation: a resize/crop plan per camera, the flip and the BeV motion, and the
+    rig augmentation's per-camera turns and shifts and camera dropout (None / 0 when off)."""
 
     plans: tuple[ResizeCrop, ...]
     flip: bool
     motion: np.ndarray  # 3x3 ego (x, y) -> augmented ego, including the flip's mirror
+    turns_deg: np.ndarray | None = None  # (N, 3) yaw, pitch, roll per camera
+    shifts_m: np.ndarray | None = None  # (N, 3) ego x, y, z per camera (the pose only)
+    camera_order: np.ndarray | None = None  # (N,) a random order of the cameras ...
+    camera_count: int = 0  # ... of which a batch keeps the first camera_count (its first sample's)
 
     def cam2ego(self, cam2ego: np.ndarray) -> np.ndarray:
         """Augmented poses (N, 4, 4): M c2e (F_cam when flipped); det stays +1 (two mirrors)."""
@@ -78,13 +104,29 @@ def draw_augment(rng: np.random.Generator, src_sizes: list[tuple[int, int]], out
         lo, hi = lo_hi
         return float(lo) if lo == hi else float(rng.uniform(lo, hi))
 
-    plans = tuple(
-        plan_resize_crop(wh, out_hw, scale=u(aug.scale), crop_x=u(aug.crop_x), crop_y=u(aug.crop_y)) for wh in src_sizes
-    )
+    def box(ranges) -> np.ndarray | None:  # (n, 3) uniform in +-ranges; no draw when all are 0
+        return rng.uniform(-1.0, 1.0, (n, 3)) * np.asarray(ranges) if max(ranges) > 0 else None
+
+    n = len(src_sizes)
+    # drawn in the order of the recipe before rig augmentation existed, so its samples stay the same
+    resize = [(u(aug.scale), u(aug.crop_x), u(aug.crop_y)) for _ in src_sizes]
     flip = bool(aug.flip_prob > 0 and rng.random() < aug.flip_prob)
     yaw = np.deg2rad(u((-aug.yaw_deg, aug.yaw_deg)))
     tx, ty = u((-aug.translate_m, aug.translate_m)), u((-aug.translate_m, aug.translate_m))
-    return RigAugment(plans, flip, ego_motion_2d(yaw, tx, ty, flip_y=flip))
+    turns, shifts = box(aug.turn_deg), box(aug.shift_m)
+    focal = rng.uniform(1 - aug.focal, 1 + aug.focal, n) if aug.focal > 0 else np.ones(n)
+    principal = rng.uniform(-aug.principal, aug.principal, (n, 2)) if aug.principal > 0 else np.zeros((n, 2))
+    order, count = None, 0
+    if aug.min_cameras:
+        order, count = rng.permutation(n), int(rng.integers(min(aug.min_cameras, n), n + 1))
+    plans = []
+    for wh, (scale, crop_x, crop_y), f, (px, py) in zip(src_sizes, resize, focal, principal):
+        plan = plan_resize_crop(wh, out_hw, scale=scale * f, crop_x=crop_x, crop_y=crop_y)
+        if px or py:  # the crop window moves against the principal point
+            plan = replace(plan, crop_left=plan.crop_left - int(round(px * out_hw[1])),
+                           crop_top=plan.crop_top - int(round(py * out_hw[0])))
+        plans.append(plan)
+    return RigAugment(tuple(plans), flip, ego_motion_2d(yaw, tx, ty, flip_y=flip), turns, shifts, order, count)
 
 
 def flip_image_k(image: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -131,12 +173,13 @@ def depth_objects(depth: np.ndarray, u_src: np.ndarray, v_src: np.ndarray, K: np
 
 
 def sample_depth(depth: np.ndarray, plan: ResizeCrop, flip: bool, feature_hw: tuple[int, int],
-                 stride: int) -> np.ndarray:
+                 stride: int, turn: CameraTurn | None = None) -> np.ndarray:
     """Ground-truth depth (H_F, W_F) at each feature pixel, 0 where unknown.
 
     A feature pixel (r, c) sees the ray through input pixel centre (stride c + stride/2, stride r +
-    stride/2); that point is mapped back through the flip and the resize/crop plan into the depth
-    map (nearest, so metric depth is never blended across edges). Sparse (LiDAR-like) maps rarely
+    stride/2); that point is mapped back through the flip and the resize/crop plan (and, for a camera
+    the rig augmentation turned, through the turn's homography, the depth following the ray) into the
+    depth map (nearest, so metric depth is never blended across edges). Sparse (LiDAR-like) maps rarely
     have a value exactly there, so feature pixels left empty take the nearest surface (minimum
     depth) among the known depth pixels that fall inside them, as BEVDepth pools LiDAR depth.
     """
@@ -144,18 +187,31 @@ def sample_depth(depth: np.ndarray, plan: ResizeCrop, flip: bool, feature_hw: tu
     dh, dw = depth.shape
     sx, sy = dw / plan.src_w, dh / plan.src_h  # depth-map pixels per source-image pixel
     u_src, v_src = feature_rays(plan, flip, feature_hw, stride)
-    cols, rows = np.floor(u_src * sx).astype(np.int64), np.floor(v_src * sy).astype(np.int64)
-    ok_c, ok_r = (cols >= 0) & (cols < dw), (rows >= 0) & (rows < dh)
-    out = depth[np.clip(rows, 0, dh - 1)][:, np.clip(cols, 0, dw - 1)].astype(np.float32)
-    out[~ok_r] = 0.0
-    out[:, ~ok_c] = 0.0
+    if turn is None:
+        cols, rows = np.floor(u_src * sx).astype(np.int64), np.floor(v_src * sy).astype(np.int64)
+        ok_c, ok_r = (cols >= 0) & (cols < dw), (rows >= 0) & (rows < dh)
+        out = depth[np.clip(rows, 0, dh - 1)][:, np.clip(cols, 0, dw - 1)].astype(np.float32)
+        out[~ok_r] = 0.0
+        out[:, ~ok_c] = 0.0
+    else:  # the turned camera's feature rays, looked up in the old camera's depth map
+        u_old, v_old, factor = turn.to_old(*np.meshgrid(u_src, v_src))
+        with np.errstate(invalid="ignore"):
+            cols = np.floor(np.nan_to_num(u_old * sx, nan=-1.0)).astype(np.int64)
+            rows = np.floor(np.nan_to_num(v_old * sy, nan=-1.0)).astype(np.int64)
+        ok = (cols >= 0) & (cols < dw) & (rows >= 0) & (rows < dh) & np.isfinite(factor)
+        out = depth[np.clip(rows, 0, dh - 1), np.clip(cols, 0, dw - 1)].astype(np.float32) * np.nan_to_num(factor)
+        out = np.where(ok, out, 0.0).astype(np.float32)
     out[~np.isfinite(out) | (out < 0)] = 0.0
     known = depth > 0
     if known.mean() < 0.5:  # sparse: pool the known pixels into the feature cells
         r_d, c_d = np.nonzero(known)
         z = depth[r_d, c_d].astype(np.float32)
-        u = (c_d + 0.5) / sx * plan.scale_x - plan.crop_left
-        v = (r_d + 0.5) / sy * plan.scale_y - plan.crop_top
+        u_img, v_img = (c_d + 0.5) / sx, (r_d + 0.5) / sy
+        if turn is not None:
+            u_img, v_img, z = turn.from_old(u_img, v_img, z.astype(np.float64))
+            z = np.where(z > 0, z, np.nan).astype(np.float32)
+        u = u_img * plan.scale_x - plan.crop_left
+        v = v_img * plan.scale_y - plan.crop_top
         if flip:
             u = plan.out_w - u
         fc, fr = feature_cells(u, stride), feature_cells(v, stride)
@@ -221,6 +277,9 @@ class SceneDataset:
         if len(n_cams) > 1:
             raise UserError(f"{path}: scene dirs have different camera counts {sorted(n_cams)}; they cannot be batched")
         self.num_cameras = n_cams.pop()
+        if self.augment.min_cameras > self.num_cameras:
+            raise UserError(f"{path}: camera dropout keeps at least {self.augment.min_cameras} cameras, "
+                            f"but the frames have {self.num_cameras}")
 
     def __len__(self) -> int:
         return len(self.source)
@@ -242,14 +301,17 @@ class SceneDataset:
         cams = calib.cameras
         aug = draw_augment(self.rng(index), [(c.width, c.height) for c in cams], self.input_hw, self.augment)
 
+        turns, true_c2e, told_c2e = jittered_poses(cams, aug.turns_deg, aug.shifts_m)
         out_imgs = np.empty((len(cams), 3) + self.input_hw, dtype=np.float32)
         ks = np.empty((len(cams), 3, 3), dtype=np.float64)
         for n, (img, cam, plan) in enumerate(zip(images, cams, aug.plans)):
+            if turns[n] is not None:
+                img = turns[n].warp(img)
             img, k = apply_resize_crop(img, cam.K, plan)
             if aug.flip:
                 img, k = flip_image_k(img, k)
             out_imgs[n], ks[n] = normalize_bgr(img), k
-        cam2ego = aug.cam2ego(calib.cam2ego())
+        cam2ego = aug.cam2ego(told_c2e)
 
         depth = np.zeros((len(cams),) + self.feature_hw, dtype=np.float32)
         depth_obj = np.full(depth.shape, -1, dtype=np.int8)
@@ -259,16 +321,19 @@ class SceneDataset:
             boxes = gt.get("obj_box", np.zeros((0, 7)))
             classes = gt.get("obj_class", np.zeros(0, np.int8))
             for n, plan in enumerate(aug.plans):
-                depth[n] = sample_depth(gt["depth"][n], plan, aug.flip, self.feature_hw, self.stride)
+                depth[n] = sample_depth(gt["depth"][n], plan, aug.flip, self.feature_hw, self.stride, turns[n])
                 u_src, v_src = feature_rays(plan, aug.flip, self.feature_hw, self.stride)
-                # source geometry (calibration K and cam2ego): the boxes are in the un-augmented ego frame
-                depth_obj[n] = depth_objects(depth[n], u_src, v_src, cams[n].K, cams[n].cam2ego, boxes, classes)
+                # source geometry (calibration K, the true - turned, not shifted - cam2ego): the boxes are
+                # in the un-augmented ego frame
+                depth_obj[n] = depth_objects(depth[n], u_src, v_src, cams[n].K, true_c2e[n], boxes, classes)
 
         bev = warp_gt(gt, self.grid, aug.motion, where=gt_file)
         hb, wb = self.grid.shape
         valid = valid_mask(bev, self.min_visibility, gt_file)
         has_instance = "center" in bev and "offset" in bev
-        return {
+        dropout = {} if aug.camera_order is None else {"camera_order": aug.camera_order.astype(np.int64),
+                                                         "camera_count": np.int64(aug.camera_count)}
+        return dropout | {
             "images": out_imgs,
             "intrinsics": ks.astype(np.float32),
             "cam2ego": cam2ego.astype(np.float32),
@@ -288,7 +353,8 @@ class SceneDataset:
 
 
 def collate(samples: list[dict[str, np.ndarray]]) -> dict:
-    """Stack sample dicts into a batch of torch tensors."""
+    """Stack sample dicts into a batch of torch tensors (after camera dropout, when the samples drew one)."""
     import torch
 
+    samples = drop_cameras(samples)
     return {k: torch.from_numpy(np.stack([s[k] for s in samples])) for k in samples[0]}

@@ -66,11 +66,11 @@ LAYOUTS = ("auto", "nhwc", "nchw", "mixed")  # auto: nhwc where bfloat16 is nati
 # Options that define the optimisation trajectory: a resumed run takes them from its checkpoint.
 _TRAJECTORY = ("preset", "config_overrides", "steps", "epochs", "batch_size", "lr", "weight_decay", "seed", "init",
                "augment", "min_visibility", "grad_clip", "precision", "adamw", "layout", "true_depth",
-               "depth_teacher")
+               "depth_teacher", "rig_augment")
 # ... and what a checkpoint from before an option existed trained with (layout and AdamW change the
 # rounding, so a resumed run keeps its own to stay bit for bit)
 _TRAJECTORY_BEFORE = {"precision": "fp32", "adamw": "loop", "layout": "nhwc", "true_depth": False,
-                      "depth_teacher": 0}
+                      "depth_teacher": 0, "rig_augment": {}}
 
 
 @dataclass
@@ -118,6 +118,10 @@ class TrainOptions:
     # step 0 to 0 at that step (scheduled sampling); validation, and the model that is shipped, use the
     # decoded depth only. 0 = off (the paper's training).
     depth_teacher: int = 0
+    # Rig augmentation (issue 40, gaussianbev/rig_augment.py): `data.Augmentation` fields on top of the
+    # image / BeV augmentation (turn_deg, shift_m, focal, principal, min_cameras); empty = off, the recipe
+    # of the shipped model.
+    rig_augment: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -206,7 +210,10 @@ class TrainData:
 
 def build_data(opts: TrainOptions, cfg: ModelConfig, info: DistInfo) -> TrainData:
     """The training split (augmented, seeded) and the optional validation split, on the model grid."""
-    augment = Augmentation() if opts.augment else Augmentation.none()
+    try:
+        augment = replace(Augmentation() if opts.augment else Augmentation.none(), **opts.rig_augment)
+    except (TypeError, ValueError) as e:
+        raise UserError(f"rig augmentation {opts.rig_augment}: {e}") from None
     cache = Path(opts.frame_cache) if opts.frame_cache else None
     train_set = SceneDataset(opts.data, (cfg.input_h, cfg.input_w), cfg.bev, augment, opts.min_visibility, opts.seed,
                              nuscenes_version=opts.nuscenes_version, nuscenes_split=opts.split,

@@ -98,7 +98,7 @@ def test_jitter_moves_every_camera_within_its_bounds_reproducibly():
         assert np.all(np.abs(shift) <= 0.1) and np.linalg.norm(shift) > 0
         rel = orig.rotation_matrix.T @ cam.rotation_matrix
         angle = np.degrees(np.arccos(np.clip((np.trace(rel) - 1) / 2, -1, 1)))
-        assert 0 < angle <= 3 * np.sqrt(3) + 1e-9
+        assert 0 < angle <= 3 * 3 + 1e-9  # three turns of at most 3 degrees
         r = quat_to_matrix(cam.rotation)
         assert np.allclose(r.T @ r, np.eye(3)) and np.linalg.det(r) == pytest.approx(1.0)
         assert np.array_equal(cam.K, orig.K)
