@@ -87,7 +87,10 @@ def bench(
     if splat_only:
         if model or preset or compare_torch:
             raise UserError("--splat-only times the splatter alone: drop --model / --preset / --compare-torch")
-        backends = ["numpy", "numba"] if splat == "auto" and rb.numba_available() else [rb.resolve_splat(splat)]
+        if splat == "auto":  # every backend this install has, the splat graph where onnx can build it
+            backends = ["numpy"] + ["numba"] * rb.numba_available() + ["graph"] * rb.onnx_available()
+        else:
+            backends = [rb.resolve_splat(splat)]
         with console.status("timing the splatter (numba compiles on first use)"):
             rep = rb.splat_bench_report(backends, loop, command, seed=seed, threads=threads)
         print_splat(console, rep)

@@ -2,7 +2,15 @@
 
 from __future__ import annotations
 
-from gaussianbev.runtime.engine.result import STAGES
+from gaussianbev.runtime.engine.result import STAGES, THREE_PIECE
+
+GRAPH_ROW = "model.onnx"  # the graph stage's row: generator, splat and head in one ONNX Runtime call
+
+
+def shown_stages(rep: dict) -> list[str]:
+    """The stages a report's pipeline has: the three pieces, or model.onnx in their place (--splat graph)."""
+    graph = rep["settings"]["splat"] == "graph"
+    return [s for s in STAGES if (s not in THREE_PIECE if graph else s != "graph")]
 
 
 def _fmt_stats(st: dict) -> list[str]:
@@ -18,9 +26,9 @@ def print_pipeline(console, rep: dict) -> None:
     for col in ("stage", "min ms", "p50 ms", "p90 ms", "p99 ms", "mean ms", "share"):
         table.add_column(col, justify="left" if col == "stage" else "right")
     total = rep["e2e"]["mean"]
-    for name in STAGES:
+    for name in shown_stages(rep):
         s = rep["stages"][name]
-        table.add_row(name, *_fmt_stats(s), f"{100 * s['mean'] / total:.0f} %")
+        table.add_row(GRAPH_ROW if name == "graph" else name, *_fmt_stats(s), f"{100 * s['mean'] / total:.0f} %")
     table.add_row("end to end", *_fmt_stats(rep["e2e"]), "100 %", style="bold")
     table.add_row("compute (no decode)", *_fmt_stats(rep["compute"]), "")
     if "torch" in rep:
@@ -28,6 +36,10 @@ def print_pipeline(console, rep: dict) -> None:
     if "torch_bf16" in rep:
         table.add_row("torch bf16 e2e", *_fmt_stats(rep["torch_bf16"]["e2e"]), "", style="yellow")
     console.print(table)
+    if st["splat"] == "graph":
+        console.print(f"{GRAPH_ROW}: generator, splat and head in one ONNX Runtime call, timed as one stage (the "
+                      "splat's own share is inside it; `gbev bench --splat-only` times the splat graph alone)",
+                      highlight=False)
     mach = rep["machine"]
     rows = [
         ("model", f"{m['dir']} ({m['preset']}, weights {m['weights']})"),
@@ -89,8 +101,10 @@ def precision_text(model: dict) -> str:
 def pipeline_line(rep: dict) -> str:
     """The one-line summary of a pipeline report."""
     line = (f"{rep['model']['preset']}: end to end p50 {rep['e2e']['p50']:.1f} ms ({rep['fps']:.2f} fps), "
-            f"splat {rep['stages']['splat']['p50']:.1f} ms ({rep['settings']['splat']}), "
-            f"peak RSS {rep['peak_rss_mib']:.0f} MiB")
+            + (f"model.onnx {rep['stages']['graph']['p50']:.1f} ms (generator + splat + head), "
+               if rep['settings']['splat'] == "graph" else
+               f"splat {rep['stages']['splat']['p50']:.1f} ms ({rep['settings']['splat']}), ")
+            + f"peak RSS {rep['peak_rss_mib']:.0f} MiB")
     if "torch" in rep:
         t = rep["torch"]
         line += (f"; torch eager p50 {t['e2e']['p50']:.1f} ms: speedup {t['speedup_p50']:.2f}x at p50, "

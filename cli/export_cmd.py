@@ -15,15 +15,28 @@ TORCH_MISSING = "gbev export needs torch: " + install_hint("train")
 
 # Boolean flags get metavar="": typer's rich help would otherwise give them a <bool> type column.
 def export(
-    ckpt: Annotated[Path, typer.Option("--ckpt", help="Training checkpoint (.pt) written by `gbev train`.")],
+    ckpt: Annotated[Path | None, typer.Option("--ckpt", help="Training checkpoint (.pt) written by `gbev train`.")] = None,
+    model: Annotated[Path | None, typer.Option("--model", "-m", help="An existing model dir to add model.onnx to "
+                                               "(with --single-graph; torch-free, needs the graph extra).")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o",
-        help="Model directory to write (default: <ckpt stem>_onnx/ next to the checkpoint).")] = None,
+        help="Model directory to write (default: <ckpt stem>_onnx/ next to the checkpoint); with --model: a new "
+             "model dir holding a copy plus model.onnx, or a file name ending in .onnx for the graph alone "
+             "(default: into the --model dir).")] = None,
     opset: Annotated[int, typer.Option("--opset",
         help="ONNX opset of both graphs (18..23).")] = DEFAULT_OPSET,
+    single_graph: Annotated[bool, typer.Option("--single-graph/--no-single-graph",
+        help="Also write model.onnx: generator, splat and head in one standard-op graph that any ONNX Runtime "
+             "runs (docs/deployment.md).")] = True,
     force: Annotated[bool, typer.Option("--overwrite", metavar="",
         help="Replace an existing model directory.")] = False,
 ) -> None:
-    """Export generator.onnx + head.onnx + manifest.json, checked against torch with ONNX Runtime."""
+    """Export generator.onnx + head.onnx (+ model.onnx) + manifest.json, checked against torch with ONNX Runtime;
+    or, with --model, add the single-graph model.onnx to an existing model dir."""
+    if (ckpt is None) == (model is None):
+        raise UserError("give --ckpt CKPT (export a checkpoint) or --model DIR (add model.onnx to a model dir)"
+                        + (", not both" if ckpt is not None else ""))
+    if model is not None:
+        return _single_graph(model, out, single_graph, force)
     try:
         import torch  # noqa: F401
     except ImportError:
@@ -39,7 +52,8 @@ def export(
 
     console = Console(stderr=True)
     with console.status("exporting") as status:
-        report = export_checkpoint(ckpt, out, opset=opset, force=force, log=lambda msg: status.update(msg))
+        report = export_checkpoint(ckpt, out, opset=opset, force=force, single_graph=single_graph,
+                                   log=lambda msg: status.update(msg))
     gen = report.parity["generator"]
     worst_gen = max(d["max_abs_diff"] for per_n in gen.values() for d in per_n.values())
     worst_head = max(d["max_abs_diff"] for d in report.parity["head"].values())
@@ -47,7 +61,28 @@ def export(
     typer.echo(
         f"wrote {report.out_dir} ({mb:.1f} MB, opset {opset}) in {report.seconds:.1f} s; ONNX Runtime vs "
         f"torch max abs diff: gaussians {worst_gen:.2e} ({', '.join(gen)}), head {worst_head:.2e}"
+        + (f"; model.onnx vs the three pieces: {_worst(report.parity['single_graph']):.2e}"
+           if "single_graph" in report.parity else "")
     )
+
+
+def _worst(parity: dict) -> float:
+    return max(d["max_abs_diff"] for d in parity.values() if isinstance(d, dict))
+
+
+def _single_graph(model: Path, out: Path | None, single_graph: bool, force: bool) -> None:
+    if not single_graph:
+        raise UserError("--model with --no-single-graph has nothing to do (--model adds model.onnx)")
+    from rich.console import Console
+
+    from gaussianbev.export.single_graph import write_single_graph
+    from gaussianbev.runtime.splat.onnx_graph import require_onnx
+
+    require_onnx()
+    with Console(stderr=True).status("composing model.onnx"):
+        report = write_single_graph(model, out, force=force)
+    where = f"; listed in {report.model_dir / 'manifest.json'}" if report.model_dir is not None else ""
+    typer.echo(f"wrote {report.path} ({report.size / 1e6:.1f} MB, generator + splat + head of {model}){where}")
 
 
 def register(app: typer.Typer) -> None:

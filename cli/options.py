@@ -79,7 +79,8 @@ Precision = Annotated[str, typer.Option("--precision", help="Which shipped defau
 Threads = Annotated[int | None, typer.Option("--threads", min=1, help="Threads for ONNX Runtime and the compiled "
                                              "splatter (default: the physical cores).")]
 Splat = Annotated[str, typer.Option("--splat", help=f"BeV splatter: {', '.join(CHOICES['splat'])} "
-                                    "(auto = numba when installed).")]
+                                    "(auto = numba when installed; graph = the single-graph model.onnx, splat "
+                                    "inside, in ONNX Runtime).")]
 Provider = Annotated[str, typer.Option("--provider", help="ONNX Runtime execution provider: "
                                        f"{', '.join(CHOICES['provider'])}.")]
 Engine = Annotated[str, typer.Option("--engine", help=f"What runs the graphs: {', '.join(CHOICES['engine'])} "

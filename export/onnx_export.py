@@ -49,6 +49,7 @@ from gaussianbev.runtime.engine.manifest import (
     read_manifest,
     write_manifest,
 )
+from gaussianbev.runtime.engine.single_graph import add_to_dir as add_single_graph
 from gaussianbev.runtime.errors import ParameterError, UserError
 from gaussianbev.runtime.outputs.staging import preflight, staging_dir
 
@@ -177,7 +178,8 @@ def _versions() -> dict:
 
 
 def export_model(model, cfg: ModelConfig, out_dir: str | os.PathLike, opset: int = DEFAULT_OPSET,
-                 force: bool = False, source: dict | None = None, log=lambda msg: None) -> ExportReport:
+                 force: bool = False, source: dict | None = None, log=lambda msg: None,
+                 single_graph: bool = True) -> ExportReport:
     """Export a GaussianBeV module into `out_dir` (written in a staging dir, renamed into place when verified)."""
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -261,18 +263,23 @@ def export_model(model, cfg: ModelConfig, out_dir: str | os.PathLike, opset: int
         if source:
             manifest.versions["source"] = source
         write_manifest(tmp, manifest)
+        if single_graph:
+            log("composing model.onnx")
+            add_single_graph(tmp)  # checked against the three pieces, listed in the manifest
+            manifest = read_manifest(tmp)
+            parity = manifest.parity
         read_manifest(tmp)  # what the runtime will do: parse and verify every sha256
-    sizes = {f: (out_dir / f).stat().st_size for f in (GENERATOR_FILE, HEAD_FILE)}
+    sizes = {f: (out_dir / f).stat().st_size for f in manifest.files}
     return ExportReport(out_dir, parity, time.perf_counter() - t_start, manifest, sizes)
 
 
 def _export_bytes(model) -> int:
-    """A generous bound of what the model dir takes: both graphs hold every weight as float32."""
-    return 2 * sum(p.numel() for p in model.state_dict().values()) * 4 + (8 << 20)
+    """A generous bound of what the model dir takes: the graphs (and model.onnx again) hold every weight as float32."""
+    return 4 * sum(p.numel() for p in model.state_dict().values()) * 4 + (8 << 20)
 
 
 def export_checkpoint(ckpt: str | os.PathLike, out_dir: str | os.PathLike | None = None, opset: int = DEFAULT_OPSET,
-                      force: bool = False, log=lambda msg: None) -> ExportReport:
+                      force: bool = False, log=lambda msg: None, single_graph: bool = True) -> ExportReport:
     """Load a checkpoint (CheckpointError for unusable files or weights that do not fit) and export it."""
     ckpt = Path(ckpt)
     model, cfg, rest = load_model(ckpt)
@@ -286,4 +293,5 @@ def export_checkpoint(ckpt: str | os.PathLike, out_dir: str | os.PathLike | None
     source = {"checkpoint": ckpt.name}
     if "step" in rest and isinstance(rest["step"], int):
         source["step"] = rest["step"]
-    return export_model(model, cfg, out_dir, opset=opset, force=force, source=source, log=log)
+    return export_model(model, cfg, out_dir, opset=opset, force=force, source=source, log=log,
+                        single_graph=single_graph)

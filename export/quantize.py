@@ -48,6 +48,7 @@ from gaussianbev.runtime.engine.manifest import (
     GENERATOR_FILE,
     HEAD_FILE,
     MANIFEST_NAME,
+    MODEL_FILE,
     PRECISION_FLOAT,
     PRECISION_INT8,
     Manifest,
@@ -55,6 +56,7 @@ from gaussianbev.runtime.engine.manifest import (
     read_manifest,
     write_manifest,
 )
+from gaussianbev.runtime.engine.single_graph import add_to_dir as add_single_graph
 from gaussianbev.runtime.errors import ParameterError, UserError, install_hint
 from gaussianbev.runtime.outputs.staging import MARKER, preflight, staging_dir
 
@@ -555,6 +557,14 @@ def _relative_checkpoint(m: Manifest, src: Path, out: Path) -> None:
         m.versions = {**m.versions, "source": source}
 
 
+def check_method_and_splat(method: str, splat: str) -> None:
+    if method not in METHODS:
+        raise ParameterError("method", f"{{name}} {method!r}: choose from {', '.join(METHODS)}")
+    if splat == "graph":  # calibration feeds each graph its own inputs: it needs the separate stages
+        raise ParameterError("splat", "{name} graph: quantizing calibrates the generator and the head apart; "
+                                      "choose numpy, numba or auto (the INT8 dir still gets its model.onnx)")
+
+
 def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLike, out: str | os.PathLike,
                    frames: int | None = DEFAULT_FRAMES, graphs: Sequence[str] = DEFAULT_GRAPHS,
                    method: str = DEFAULT_METHOD, keep_float: Sequence[str] | None = None,
@@ -579,8 +589,7 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
 
     t0 = time.perf_counter()
     graphs = parse_graphs(graphs)
-    if method not in METHODS:
-        raise ParameterError("method", f"{{name}} {method!r}: choose from {', '.join(METHODS)}")
+    check_method_and_splat(method, splat)
     keep = tuple(DEFAULT_KEEP_FLOAT if keep_float is None else keep_float)
     op_types = tuple(DEFAULT_OP_TYPES if op_types is None else op_types)
     check_op_types(op_types)
@@ -628,6 +637,10 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
             else:
                 shutil.copyfile(src / file, tmp / file)
         m = read_manifest(src)
+        single = MODEL_FILE in m.files  # the float model.onnx: composed again from the INT8 graphs below
+        m.files.pop(MODEL_FILE, None)
+        m.graphs.pop("model", None)
+        m.parity.pop("single_graph", None)
         precision = {g: (PRECISION_INT8 if g in graphs else manifest.graph_precision(g)) for g in GRAPHS}
         m.precision = precision
         _relative_checkpoint(m, src, out)
@@ -653,6 +666,10 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
             m.quantization["validation"] = validate(pipe, quant, val_data, val_frames)
             write_manifest(tmp, m)
         del quant
+        if single:
+            log(f"composing {MODEL_FILE} from the quantized graphs")
+            add_single_graph(tmp)
+            m = read_manifest(tmp)
         for extra in sorted(set(os.listdir(tmp)) - set(m.files) - {MANIFEST_NAME, MARKER}):
             p = tmp / extra  # anything else a tool left (ONNX Runtime caches, calibration scratch)
             shutil.rmtree(p) if p.is_dir() else p.unlink()

@@ -15,7 +15,7 @@ from .ort_session import PROVIDER_CHOICES
 
 CHOICES: dict[str, tuple[str, ...]] = {
     "provider": PROVIDER_CHOICES,  # cpu, cuda, tensorrt, auto (the best available)
-    "splat": SPLAT_CHOICES,  # numpy, numba, auto (numba when installed)
+    "splat": SPLAT_CHOICES,  # numpy, numba, graph (model.onnx), auto (numba when installed)
     "precision": ("float32", "int8"),  # which shipped default model (int8: `gbev quantize` of the float one)
     "engine": ("onnxruntime", "openvino"),  # what runs the graphs (openvino: optional extra, bf16 on AMX)
 }

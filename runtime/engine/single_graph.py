@@ -25,6 +25,8 @@ import logging
 import os
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import UserError
 from ..fileio import atomic_write_bytes
 from ..splat import onnx_graph
@@ -104,6 +106,10 @@ def compose(model_dir: str | os.PathLike, manifest: Manifest | None = None) -> b
     except ValueError as e:
         raise ModelDirError(f"{model_dir}: its graphs cannot be composed into {MODEL_FILE} "
                             f"({str(e).splitlines()[0]})") from None
+    by_name = {o.name: o for o in merged.graph.output}
+    outputs = [by_name[n] for n in MODEL_OUTPUTS]  # the head's logits first, as the manifest lists them
+    del merged.graph.output[:]
+    merged.graph.output.extend(outputs)
     merged.graph.name = "gaussianbev"
     merged.producer_name = "gaussianbev"
     props = {META_FORMAT: FORMAT, META_SPLAT: onnx_graph.GRAPH_VERSION,
@@ -121,15 +127,71 @@ def compose(model_dir: str | os.PathLike, manifest: Manifest | None = None) -> b
     return data
 
 
+def sample_rig(manifest: Manifest, cameras: int = 6, seed: int = 0):
+    """A fixed input for parity checks: seeded noise images, cameras every 360/N degrees at 1.5 m looking
+    outwards with a 70-degree field of view (plausible enough that the gaussians land on the grid)."""
+    h, w = manifest.input.height, manifest.input.width
+    images = np.random.default_rng(seed).standard_normal((cameras, 3, h, w)).astype(np.float32)
+    f = (w / 2) / np.tan(np.radians(35.0))
+    k = np.tile(np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]], np.float32), (cameras, 1, 1))
+    cam2ego = np.zeros((cameras, 4, 4), np.float32)
+    for i in range(cameras):
+        yaw = 2 * np.pi * i / cameras
+        fwd, left = np.array([np.cos(yaw), np.sin(yaw), 0.0]), np.array([-np.sin(yaw), np.cos(yaw), 0.0])
+        cam2ego[i, :3, :3] = np.stack([-left, [0.0, 0.0, -1.0], fwd], axis=1)  # camera x right, y down, z forward
+        cam2ego[i, :3, 3] = [0.0, 0.0, 1.5]
+        cam2ego[i, 3, 3] = 1.0
+    return images, k, cam2ego
+
+
+def parity(model_dir: str | os.PathLike, manifest: Manifest, data: bytes) -> dict:
+    """Max abs difference (and the output's scale) of model.onnx against generator.onnx -> NumPy splat ->
+    head.onnx on `sample_rig`: the record a manifest keeps of its single graph."""
+    import onnxruntime as ort
+
+    from ..splat.numpy_backend import splat_bev
+
+    model_dir = Path(model_dir)
+    so = ort.SessionOptions()
+    so.log_severity_level = 3
+    cpu = ["CPUExecutionProvider"]
+    gen = ort.InferenceSession(str(model_dir / GENERATOR_FILE), so, providers=cpu)
+    head = ort.InferenceSession(str(model_dir / HEAD_FILE), so, providers=cpu)
+    single = ort.InferenceSession(data, so, providers=cpu)
+    images, k, cam2ego = sample_rig(manifest)
+    feeds = {"images": images, "K": k, "cam2ego": cam2ego}
+    g = gen.run(list(GENERATOR_OUTPUTS), feeds)
+    bev, _ = splat_bev(*g, manifest.bev_grid)
+    ref = dict(zip(HEAD_OUTPUTS, head.run(list(HEAD_OUTPUTS), {"bev": bev[None]})))
+    ours = dict(zip(MODEL_OUTPUTS, single.run(list(MODEL_OUTPUTS), feeds)))
+    out = {"reference": "generator.onnx -> NumPy splat -> head.onnx", "provider": cpu[0],
+           "input": f"{images.shape[0]} cameras of seeded noise (single_graph.sample_rig)"}
+    for name in HEAD_OUTPUTS:
+        out[name] = {"max_abs_diff": float(np.abs(ours[name] - ref[name]).max()),
+                     "scale": float(np.abs(ref[name]).max())}
+    return out
+
+
+PARITY_RTOL = 1e-4  # model.onnx against the three pieces, relative to the output's scale
+
+
 def add_to_dir(model_dir: str | os.PathLike) -> Path:
-    """Compose model.onnx into a model dir and list it (sha256, interface) in its manifest."""
+    """Compose model.onnx into a model dir, check it against the dir's three pieces and list it (sha256,
+    interface, parity) in its manifest; ModelDirError when the two disagree."""
     model_dir = Path(model_dir)
     manifest = read_manifest(model_dir)
     data = compose(model_dir, manifest)
+    diffs = parity(model_dir, manifest, data)
+    for name in HEAD_OUTPUTS:
+        d = diffs[name]
+        if not d["max_abs_diff"] <= PARITY_RTOL * max(d["scale"], 1.0):
+            raise ModelDirError(f"{model_dir}: the composed {MODEL_FILE} differs from the three-piece pipeline on "
+                                f"{name} by {d['max_abs_diff']:.3g} (scale {d['scale']:.3g}); not written")
     atomic_write_bytes(model_dir / MODEL_FILE, data)
     manifest.files[MODEL_FILE] = ""
     manifest.graphs["model"] = {"file": MODEL_FILE, "inputs": list(GENERATOR_INPUTS), "outputs": list(MODEL_OUTPUTS),
-                                "opset": max(manifest.opset, onnx_graph.OPSET), "splat_graph": onnx_graph.GRAPH_VERSION}
+                                "splat_graph": onnx_graph.GRAPH_VERSION}
+    manifest.parity = {**manifest.parity, "single_graph": diffs}
     write_manifest(model_dir, manifest)
     return model_dir / MODEL_FILE
 

@@ -35,7 +35,7 @@ from ..errors import ParameterError, UserError
 from ..fileio import atomic_write_bytes
 from ..scene.frames import FrameSource, open_source
 from ..scene.scene_format import SceneDir
-from ..splat import numba_available, resolve_splat, set_splat_threads  # noqa: F401 - resolve/set re-exported for the CLI
+from ..splat import numba_available, onnx_available, resolve_splat, set_splat_threads  # noqa: F401 - re-exported for the CLI
 from ..splat.workload import bound_rate, bound_seconds, canonical_workload, time_backend
 
 STAT_KEYS = ("min", "p50", "p90", "p99", "mean", "max")

@@ -34,6 +34,11 @@ def numba_available() -> bool:
     return importlib.util.find_spec("numba") is not None
 
 
+def onnx_available() -> bool:
+    """Whether the onnx package (which builds the splat graph) is installed, without importing it."""
+    return importlib.util.find_spec("onnx") is not None
+
+
 def _check(name: str) -> None:
     if name not in SPLAT_CHOICES:
         raise ParameterError("splat", f"unknown splatter backend {name!r} ({{name}}: choose numpy, numba, graph or auto)")
@@ -82,5 +87,5 @@ def set_splat_threads(backend: str, threads: int) -> int | None:
     return numba.get_num_threads()
 
 
-__all__ = ["SPLAT_BACKENDS", "SPLAT_CHOICES", "SplatStats", "Splatter", "get_splatter", "numba_available",
+__all__ = ["SPLAT_BACKENDS", "SPLAT_CHOICES", "SplatStats", "Splatter", "get_splatter", "numba_available", "onnx_available",
            "resolve_splat", "select_splatter", "set_splat_threads"]

@@ -1,29 +1,31 @@
 """The splatting contract (`contract`) as a standard-op ONNX graph: the splat any ONNX Runtime can run.
 
 Why: a model dir's three pieces (generator.onnx, a Python splat, head.onnx) cannot leave this package;
-with the splat written in ONNX ops (opset 18, no custom op, no contrib op) the whole model is one graph
+with the splat written in ONNX ops (opset >= 18, no custom or contrib op) the whole model is one graph
 (`engine.single_graph`) that C++, Node.js or any ONNX Runtime execution provider runs as it is.
 
-Per pixel, like the contract (no tiles), in the three stages of the other backends:
+The NumPy backend's algorithm, op for op, in its three stages:
 
-- `project` (float64, rounded once to float32 as NumPy's record): hygiene, Sigma2, conic, radius,
-  the cells each gaussian's pairs may reach (NumPy's `ranges`: the square clipped by the bounding box
-  of the alpha >= ALPHA_MIN ellipse, one cell of slack), and the compositing order (TopK on height,
-  whose ties go to the lower index by the ONNX spec: stable, as the contract wants).
-- `bin` (pairs, not tiles): every listed gaussian's cell rectangle becomes (gaussian, pixel) pairs by
-  a repeat-interleave (CumSum of the counts, ScatterElements of the starts, CumSum again); the exact
-  float32 tests keep the pairs that composite; a sort on the unique key pixel * L + rank groups them
-  by pixel in compositing order (independent of how a provider breaks ties).
-- `composite`: transmittance as a per-pixel exclusive CumSum of log(1 - alpha) in float64 (a float32
-  sum over 10^5 pairs loses the digits), the T_MIN stop as the mask T_incl >= T_MIN (the contract's
-  equivalent form), and features accumulated by ScatterND(reduction="add") in chunks of `CHUNK_PAIRS`
-  pairs inside a Loop, so the (pairs, C) products never exist at once.
+- `project` (float64, rounded once to float32 as NumPy's record): hygiene, Sigma2, conic, radius and
+  the cells each gaussian may reach (the square clipped by the bounding box of its alpha >= ALPHA_MIN
+  ellipse, one cell of slack); the compositing order by TopK on height, whose ties go to the lower
+  index by the ONNX spec (stable, as the contract wants).
+- `bin_tiles`: a (tiles, L) coverage matrix of the L listed gaussians; NonZero lists its true entries
+  in row-major order, i.e. by tile and within a tile in compositing order (a counting sort: no sort
+  of pairs), scattered into (tiles, K_max) lists padded with a gaussian that never composites.
+- `composite`: a Loop over chunks of CHUNK_TILES tiles, longest lists first, each padded to its own
+  longest list K: alphas of all (pixel, candidate) pairs by broadcasting with the exact float32 tests
+  of the other backends (same operation order), transmittance along each list as exp of an exclusive
+  CumSum of log(1 - alpha) (float32: at most K terms, T to ~1e-6, finer than the other backends'
+  running float32 product; the T_MIN stop as the mask T_incl >= T_MIN, the contract's equivalent
+  form), features by one batched MatMul; the chunks come out as the Loop's scan output (no canvas
+  carried and copied per iteration) and are scattered into the map once.
 
-Memory is bounded by the pairs, never by M x (2 R_max + 1)^2: a gaussian contributes its clipped
-rectangle only (at most the grid), and the per-pair feature products live one chunk at a time.
+Memory is bounded by the lists, not by M x (2 R_max + 1)^2: a chunk holds CHUNK_TILES x K x TILE^2
+alphas (K its longest list, at most L), the coverage matrix tiles x L booleans.
 
 Outputs: `bev` (1, C, H, W) float32 and `splat_stats` (5,) int64: n_input, n_dropped_nonfinite,
-n_dropped_degenerate, n_culled_outside, pairs_composited (`contract.SplatStats`, same counts).
+n_dropped_degenerate, n_culled_outside, pairs_composited (`contract.SplatStats`, the same counts).
 Building the graph needs the `onnx` package (`gaussianbev[graph]`); running it needs only onnxruntime.
 """
 
