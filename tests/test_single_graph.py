@@ -268,6 +268,8 @@ NODE_DIR = ROOT / "examples" / "node"
 
 
 def _node_skip_reason() -> str | None:
+    if os.environ.get("CI") == "true":
+        return None  # .ci/run installs onnxruntime-node: in CI this test runs or fails, never skips
     if shutil.which("node") is None:
         return "node is not installed"
     if not (NODE_DIR / "node_modules" / "onnxruntime-node").is_dir():
