@@ -22,8 +22,9 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-RECORDS = REPO / "docs" / "rigs.json"
-DOC = REPO / "docs" / "rigs.md"
+# RIGS_RECORDS / RIGS_DOC point a trial run elsewhere, so that it cannot touch the measured records
+RECORDS = Path(os.environ.get("RIGS_RECORDS", REPO / "docs" / "rigs.json"))
+DOC = Path(os.environ.get("RIGS_DOC", REPO / "docs" / "rigs.md"))
 CLASSES = ("vehicle", "pedestrian", "drivable_area", "lane_boundary")
 SHORT = {"vehicle": "vehicle", "pedestrian": "pedestrian", "drivable_area": "drivable", "lane_boundary": "lane"}
 BASELINE = "nuscenes6"

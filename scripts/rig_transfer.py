@@ -6,11 +6,16 @@ on each with all objects (threshold 0.5). Records go to docs/rigs.json ("transfe
 docs/rigs.md. Splits and evaluations are kept under build/rigs/ and reused on a rerun.
 
     python scripts/rig_transfer.py [--model runtime/default_model] [--frames 24] [--work build/rigs]
+
+scripts/rig_ablation.sh records its training variants the same way (a checkpoint, evaluated with torch):
+
+    python scripts/rig_transfer.py --model RUN/last.pt --label VARIANT --section ablation --extra '{"steps": N}'
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 from pathlib import Path
 
@@ -25,7 +30,10 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("build/rigs"))
     ap.add_argument("--workers", type=int, default=1, help="gbev synth worker processes")
     ap.add_argument("--label", default=None, help="the model's name in the table (default: --model)")
+    ap.add_argument("--section", default="transfer", choices=("transfer", "ablation"), help="docs/rigs.json section")
+    ap.add_argument("--extra", default="{}", help="JSON object added to every record (e.g. the training recipe)")
     args = ap.parse_args()
+    extra = json.loads(args.extra)
     os.chdir(rc.REPO)  # every path below is relative to the checkout, as the recorded commands are
     target = Path(args.model)
     label = args.label or str(target)
@@ -34,12 +42,13 @@ def main() -> None:
         data = args.work / "val" / f"{rig}-seed{args.seed}-{args.frames}"
         synth = rc.render_split(data, flags, args.frames, args.seed, args.workers)
         res, cmd = rc.evaluate(target, data, args.work / "eval" / label.replace("/", "_") / f"{rig}.json")
-        rc.save_record("transfer", {"model": label, "rig": rig},
+        key = "model" if args.section == "transfer" else "variant"
+        rc.save_record(args.section, {key: label, "rig": rig},
                        {"cameras": rc.cameras_of(data), "frames": res["frames"], "seed": args.seed,
                         "iou": res["iou"], "machine": host, "synth": rc.sh(synth),
-                        "eval": rc.sh(cmd)})
+                        "eval": rc.sh(cmd), **extra})
         print(f"{rig}: " + ", ".join(f"{rc.SHORT[c]} {res['iou'][c]:.1f}" for c in rc.CLASSES), flush=True)
-    print(rc.section_table("transfer"))
+    print(rc.section_table(args.section))
     if rc.DOC.is_file():
         rc.write_doc()
 
