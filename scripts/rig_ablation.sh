@@ -21,8 +21,11 @@ STOP_AFTER="${STOP_AFTER:-}"
 VARIANTS="${VARIANTS:-control all dropout extrinsic intrinsic}"
 INIT=runtime/default_model/model.pt
 export OMP_NUM_THREADS="$THREADS" MKL_NUM_THREADS="$THREADS"
-EXTRINSIC=(--rig-turn 4,4,2 --rig-shift 0.1)      # yaw, pitch, roll degrees; x, y, z metres (pose only)
-INTRINSIC=(--rig-focal 0.15 --rig-principal 0.05)
+# Ranges from the transfer table (docs/rigs.md): turns past the jittered rig's +-3 deg and high6's +4-5 deg of
+# extra pitch; shifts of the jitter's 10 cm (pose only: high6's +0.5 m cannot be shown to the images); focal
+# +-20 %; principal point +-15 % of the input (+-17 rows), lowres6's 4:3 crop puts the horizon 22 rows higher.
+EXTRINSIC=(--rig-turn 5,5,3 --rig-shift 0.1)      # yaw, pitch, roll degrees; x, y, z metres (pose only)
+INTRINSIC=(--rig-focal 0.2 --rig-principal 0.15)
 DROPOUT=(--camera-dropout 4)                      # 4-6 of the 6 cameras
 flags() {
   case "$1" in

@@ -34,10 +34,15 @@ JITTER_SEEDS = (0, 1, 2)
 PRESETS = ("nuscenes6", "front5", "high6", "wide4", "lowres6")
 
 
-def eval_rigs() -> list[tuple[str, list[str]]]:
-    """(row name, `gbev synth` rig flags) of every rig a model is measured on."""
+PROBES = REPO / "docs" / "rigs"  # rig files that take one preset's change apart (docs/rigs.md)
+
+
+def eval_rigs(probes: bool = False) -> list[tuple[str, list[str]]]:
+    """(row name, `gbev synth` rig flags) of every rig a model is measured on (and the probe rigs)."""
     rows = [(name, ["--rig", name]) for name in PRESETS]
     rows += [(f"nuscenes6+jitter{s}", ["--rig", "nuscenes6", "--rig-jitter", str(s)]) for s in JITTER_SEEDS]
+    if probes:
+        rows += [(p.stem, ["--rig", str(p.relative_to(REPO))]) for p in sorted(PROBES.glob("*.json"))]
     return rows
 
 

@@ -5,7 +5,7 @@ same held-out world (seed 1000, the model card's validation seed; 24 frames), an
 on each with all objects (threshold 0.5). Records go to docs/rigs.json ("transfer"), the table into
 docs/rigs.md. Splits and evaluations are kept under build/rigs/ and reused on a rerun.
 
-    python scripts/rig_transfer.py [--model runtime/default_model] [--frames 24] [--work build/rigs]
+    python scripts/rig_transfer.py [--model runtime/default_model] [--frames 24] [--work build/rigs] [--probes]
 
 scripts/rig_ablation.sh records its training variants the same way (a checkpoint, evaluated with torch):
 
@@ -31,6 +31,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=1, help="gbev synth worker processes")
     ap.add_argument("--label", default=None, help="the model's name in the table (default: --model)")
     ap.add_argument("--section", default="transfer", choices=("transfer", "ablation"), help="docs/rigs.json section")
+    ap.add_argument("--probes", action="store_true", help="also the probe rigs of docs/rigs/*.json")
     ap.add_argument("--extra", default="{}", help="JSON object added to every record (e.g. the training recipe)")
     args = ap.parse_args()
     extra = json.loads(args.extra)
@@ -38,7 +39,7 @@ def main() -> None:
     target = Path(args.model)
     label = args.label or str(target)
     host = rc.machine()
-    for rig, flags in rc.eval_rigs():
+    for rig, flags in rc.eval_rigs(args.probes):
         data = args.work / "val" / f"{rig}-seed{args.seed}-{args.frames}"
         synth = rc.render_split(data, flags, args.frames, args.seed, args.workers)
         res, cmd = rc.evaluate(target, data, args.work / "eval" / label.replace("/", "_") / f"{rig}.json")

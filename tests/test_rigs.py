@@ -174,3 +174,10 @@ def test_shipped_model_runs_end_to_end_on_a_five_camera_scene(tmp_path, run_cli)
     res = json.loads((tmp_path / "r.json").read_text())
     assert res["frames"] == 1
     assert res["iou"]["drivable_area"] > 50  # a model that sees the road, not a graph that merely ran
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "docs" / "rigs").glob("*.json")), ids=lambda p: p.name)
+def test_the_rig_files_of_the_docs_read_and_see_the_grid(path):
+    rig = read_rig(path)
+    rig.check(BevGrid())
+    assert rig.name == path.stem and len(rig.cameras) == 6
