@@ -29,8 +29,9 @@ def test_shared_options_have_one_help_and_one_bound():
         helps, bounds = {}, set()
         for name, cmd in cmds.items():
             p = _option(cmd, flag)
-            if p is None or name == "train" or name == "quantize" and flag == "--model":
-                continue  # train: torch's threads and training precision; quantize: the float model it starts from
+            if p is None or name == "train" or name in ("quantize", "export") and flag == "--model":
+                continue  # train: torch's threads and training precision; quantize: the float model it starts
+                # from; export: the model dir it adds model.onnx to (no shipped-model default)
             helps.setdefault(p.help, []).append(name)
             bounds.add(p.min)
         assert len(helps) == 1, (flag, helps)

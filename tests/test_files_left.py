@@ -81,7 +81,7 @@ def test_exported_model_dir_has_umask_modes(tmp_path, tiny_config, random_model)
         report = export_model(random_model(cfg), cfg, tmp_path / "model")
     modes = _modes(report.out_dir)
     assert modes.pop(".") == 0o750
-    assert sorted(modes) == ["generator.onnx", "head.onnx", "manifest.json"]
+    assert sorted(modes) == ["generator.onnx", "head.onnx", "manifest.json", "model.onnx"]
     assert set(modes.values()) == {0o640}, modes
     assert sorted(os.listdir(tmp_path)) == ["model"]
 

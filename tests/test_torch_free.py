@@ -63,3 +63,37 @@ def test_export_without_torch_says_what_to_install(tmp_path, run_blocked):
     )
     assert proc.returncode == 2
     assert proc.stderr.strip() == "error: gbev export needs torch: " + install_hint("train")
+
+
+def test_listed_model_onnx_runs_without_onnx_and_composing_says_what_to_install(tmp_path, exported, write_scene,
+                                                                                run_blocked, monkeypatch):
+    """A dir that lists model.onnx runs --splat graph with onnxruntime alone; composing one (the shipped
+    models) needs the onnx package and says so in one line."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))  # nothing composed yet
+    scene = tmp_path / "scene"
+    write_scene(scene, 1)
+    proc = run_blocked(
+        """
+        import sys
+        from gaussianbev.cli.main import main
+
+        scene, out, model, out2 = sys.argv[1:5]
+
+        def gbev(*args):
+            sys.argv = ["gbev", *args]
+            try:
+                main()
+            except SystemExit as e:
+                return e.code
+            return 0
+
+        ok = gbev("infer", "--scene-dir", scene, "--out", out, "--model", model, "--splat", "graph")
+        hint = gbev("infer", "--scene-dir", scene, "--out", out2, "--splat", "graph")
+        loaded = sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "onnx", "onnxscript"))
+        print("CODES", ok, hint, "LOADED", loaded)
+        """,
+        str(scene), str(tmp_path / "out"), str(exported.model_dir), str(tmp_path / "out2"),
+    )
+    assert "CODES 0 2 LOADED []" in proc.stdout, proc.stdout + proc.stderr
+    assert ("building the single-graph model needs the onnx package: " + install_hint("graph")) in proc.stderr
+    assert (tmp_path / "out" / "000000.png").is_file() and not (tmp_path / "out2").exists()
