@@ -1,4 +1,5 @@
-"""`gbev infer`: run an exported model over a scene dir (or a root of many), torch-free, and write BeV PNGs (and npz).
+"""`gbev infer`: run an exported model over a scene dir (or a root of many) or a ROS 2 bag, torch-free, and write
+BeV PNGs (and npz), a results bag (.mcap) and / or a Rerun recording.
 
 A thin shell over `runtime.outputs.batch.BatchRun` (where each frame goes, skip-done, the local stream or Ray
 Data, the summary): this module parses the flags, draws the progress bar and prints the summary line.
@@ -17,11 +18,28 @@ from .options import Model, Precision, Provider, Splat, Threads
 
 
 def infer(
-    scene_dir: Annotated[Path, typer.Option("--scene-dir", help="Scene dir with calib.json and one folder per camera, "
-                                            "or a root holding scene dirs at any depth (outputs go to "
-                                            "OUT/<scene path below the root>/<frame>.png).")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Output .png (one frame) or directory (one PNG per "
-                                      "frame).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output .png (one frame), directory (one PNG per "
+                                      "frame), or .mcap (a ROS 2 bag of results for Foxglove: BeV grid, picture, "
+                                      "TF; the ros extra).")],
+    scene_dir: Annotated[Path | None, typer.Option("--scene-dir", help="Scene dir with calib.json and one folder per "
+                                                   "camera, or a root holding scene dirs at any depth (outputs go to "
+                                                   "OUT/<scene path below the root>/<frame>.png).")] = None,
+    bag: Annotated[Path | None, typer.Option("--bag", help="A ROS 2 bag (.mcap, or a rosbag2 dir holding one) "
+                                             "instead of --scene-dir: its synchronised camera sets are the frames "
+                                             "(the ros extra; docs/robotics.md).")] = None,
+    cameras: Annotated[str | None, typer.Option("--cameras", help="With --bag: image topics, comma-separated, "
+                                                "globs allowed ('/cam*/image_raw/compressed'); default: the image "
+                                                "topic beside each CameraInfo topic.")] = None,
+    sync_tolerance: Annotated[float, typer.Option("--sync-tolerance", metavar="MS", help="With --bag: the most a "
+                                                  "camera set may spread in time; sets missing a camera within it "
+                                                  "are skipped (and counted).")] = 50.0,
+    ego_frame: Annotated[str, typer.Option("--ego-frame", help="With --bag: the TF frame of the ego vehicle (x "
+                                           "forward, y left, z up, on the ground).")] = "base_link",
+    ignore_distortion: Annotated[bool, typer.Option("--ignore-distortion", metavar="", help="With --bag: run "
+                                                    "cameras whose CameraInfo has lens distortion as pinholes "
+                                                    "(gbev does not undistort).")] = False,
+    rerun: Annotated[Path | None, typer.Option("--rerun", help="Also write a Rerun recording (.rrd): cameras, BeV "
+                                               "map, lifted gaussians, stage timings (the rerun extra).")] = None,
     model: Model = None,
     precision: Precision = DEFAULTS["precision"],
     frames: Annotated[str | None, typer.Option("--frame-range", help="Frames A:B by index in sorted frame-id order; "
@@ -68,10 +86,11 @@ def infer(
             raise UserError(f"{given[0]} needs --ray")
     elif threads is not None:
         raise UserError("--threads sets the local run's threads; with --ray give --threads-per-worker")
-    run = BatchRun(scene_dir, out, model, precision=precision, frame_range=frames, save_npz=save_npz, overwrite=overwrite,
+    source = _source(scene_dir, bag, cameras, sync_tolerance, ego_frame, ignore_distortion)
+    run = BatchRun(source, out, model, precision=precision, frame_range=frames, save_npz=save_npz, overwrite=overwrite,
                    provider=provider, threads=threads, splat=splat, threshold=threshold, mosaic=mosaic,
                    decode_workers=decode_workers,
-                   ray=RayOptions(ray_address, workers, threads_per_worker or 1) if ray else None)
+                   ray=RayOptions(ray_address, workers, threads_per_worker or 1) if ray else None, rerun=rerun)
     with run:  # holds the output's lock; planned: run.todo is what is left to compute
         with progress_bar(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                           console=Console(stderr=True), disable=len(run.todo) <= 1) as progress:
@@ -84,6 +103,25 @@ def infer(
         typer.echo(run.summary.line(redo="--overwrite to redo"))
     if run.summary.failed or run.summary.bad_sources:
         raise typer.Exit(1)
+
+
+def _source(scene_dir, bag, cameras, sync_tolerance, ego_frame, ignore_distortion):
+    """--scene-dir as it is, or the bag's frame source; exactly one of the two."""
+    from gaussianbev.runtime.errors import UserError
+
+    if (scene_dir is None) == (bag is None):
+        raise UserError("give --scene-dir (a scene dir or a root of them) or --bag (a ROS 2 bag), one of the two")
+    if bag is None:
+        given = [f for f, v in (("--cameras", cameras), ("--ignore-distortion", ignore_distortion or None),
+                                ("--sync-tolerance", None if sync_tolerance == 50.0 else sync_tolerance),
+                                ("--ego-frame", None if ego_frame == "base_link" else ego_frame)) if v is not None]
+        if given:
+            raise UserError(f"{given[0]} needs --bag")
+        return scene_dir
+    from gaussianbev.runtime.scene.bag import BagFrames
+
+    return BagFrames(bag, cameras=cameras, sync_tolerance=sync_tolerance, ego_frame=ego_frame,
+                     ignore_distortion=ignore_distortion)
 
 
 def register(app: typer.Typer) -> None:

@@ -13,6 +13,7 @@ from gaussianbev import __version__
 from gaussianbev.runtime.errors import GbevWarning, ParameterError, UserError, WriteError
 
 from . import (
+    bag_cmd,
     bench_cmd,
     demo_cmd,
     eval_cmd,
@@ -76,7 +77,8 @@ def _root(
     """GaussianBeV: multi-camera bird's-eye-view segmentation."""
 
 
-for _module in (synth_cmd, train_cmd, eval_cmd, export_cmd, infer_cmd, bench_cmd, demo_cmd, quantize_cmd, nuscenes_cmd):
+for _module in (synth_cmd, train_cmd, eval_cmd, export_cmd, infer_cmd, bench_cmd, demo_cmd, quantize_cmd, nuscenes_cmd,
+                bag_cmd):
     _module.register(app)
 for _info in app.registered_commands:
     _info.cls = _Command if _info.cls in (None, TyperCommand) else _info.cls

@@ -18,12 +18,24 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 from ..engine.options import DEFAULTS, check_choice, resolve_model_dir
 from ..engine.result import FrameResult
 from ..errors import ParameterError
 from ..scene import frames as _frames
-from .files import OutputPlan, RunSummary, plan_frames, planned_record, run_record, write_results
+from ..scene.bag_write import DEFAULT_START_NS  # frames without a clock (scene dirs): 10 Hz from here
+from ..scene.frames import FrameSource
+from .files import (
+    RESULTS_BAG_SUFFIX,
+    OutputPlan,
+    RunSummary,
+    plan_frames,
+    planned_record,
+    run_record,
+    write_results,
+)
+from .mcap_results import frame_stamps
 
 __all__ = ["BatchRun", "RayOptions", "run_batch"]
 
@@ -59,11 +71,12 @@ class BatchRun:
     into `run.summary`.
     """
 
-    def __init__(self, scene_dir: str | os.PathLike, out: str | os.PathLike, model: str | os.PathLike | None = None,
+    def __init__(self, scene_dir: str | os.PathLike | FrameSource, out: str | os.PathLike,
+                 model: str | os.PathLike | None = None,
                  *, precision: str = DEFAULTS["precision"], frame_range: str | None = None, save_npz: bool = False,
                  overwrite: bool = False, provider: str = DEFAULTS["provider"], threads: int | None = None,
                  splat: str = DEFAULTS["splat"], threshold: float = DEFAULTS["threshold"], mosaic: bool = True,
-                 decode_workers: int = 2, ray: RayOptions | None = None):
+                 decode_workers: int = 2, ray: RayOptions | None = None, rerun: str | os.PathLike | None = None):
         if ray is not None and threads is not None:
             raise ParameterError("threads", "{name} sets the local run's threads; with ray give "
                                             "RayOptions(threads_per_worker=...)")
@@ -74,10 +87,15 @@ class BatchRun:
         if ray is not None:
             from . import ray_infer
 
+            if not isinstance(scene_dir, (str, os.PathLike)) or rerun is not None or \
+                    Path(out).suffix.lower() == RESULTS_BAG_SUFFIX:
+                raise ParameterError("ray", "{name} runs scene dirs into PNG outputs; a bag, a results .mcap and "
+                                            "a Rerun recording run in this process (leave out ray)")
             ray_infer.import_ray()  # the install hint before any work
-        self.source, self.selected = _frames.open_scene_or_root(scene_dir, frame_range)
+        self.source, self.selected = _open_source(scene_dir, frame_range)
         self.frame_ids = [self.source.frame_ids[i] for i in self.selected]
         self.plan = OutputPlan(out, self.frame_ids, save_npz)
+        _check_extras(self.plan, rerun)  # the install hints before the model opens
         self.overwrite, self.provider, self.splat, self.threshold = overwrite, provider, splat, threshold
         self.mosaic, self.save_npz, self.decode_workers, self.ray = mosaic, save_npz, decode_workers, ray
         if ray is not None:
@@ -89,10 +107,27 @@ class BatchRun:
             self.pipeline = Pipeline.open(self.model_dir, provider=provider, threads=threads, splat=splat,
                                           threshold=threshold)
             self.record = run_record(self.pipeline, mosaic)
+        self.sinks = self._sinks(rerun)
         self.todo: list[int] | None = None  # source indices to compute, once planned (`with run:`)
         self.summary: RunSummary | None = None
         self._lock = None
         self._running: Iterator[FrameResult] | None = None
+
+    def _sinks(self, rerun) -> list:
+        """The results files holding every frame: a results .mcap (`--out x.mcap`), a Rerun recording."""
+        src = self.source
+        stamps = frame_stamps(src, DEFAULT_START_NS)
+        sinks = []
+        if self.plan.kind == "mcap":
+            from .mcap_results import McapResults
+
+            sinks.append(McapResults(self.plan.out, stamps, ego_frame=getattr(src, "ego_frame", "base_link"),
+                                     run_json=self.record.to_json()))
+        if rerun is not None:
+            from .rerun_out import RerunRecording
+
+            sinks.append(RerunRecording(rerun, stamps, src.calib))
+        return sinks
 
     def __enter__(self) -> BatchRun:
         self._lock = self.plan.lock()  # a second run into the same output is refused until this one ends
@@ -116,10 +151,18 @@ class BatchRun:
         src, selected = self.source, self.selected
         todo_pos, skipped = plan_frames(self.plan, self.frame_ids, self.record, self.overwrite,
                                         inputs=lambda k: _frames.input_of(src, selected[k]))
+        recordings = [s.path for s in self.sinks if s.path != self.plan.out]
+        if recordings:  # a recording holds every selected frame: none is skipped (other settings still refused)
+            if recordings[0].exists() and not self.overwrite:
+                raise ParameterError("overwrite", f"{recordings[0]}: exists (a recording is written whole by each "
+                                                  "run); pass {name} to replace it, or write elsewhere",
+                                     python="overwrite=True")
+            todo_pos, skipped = list(range(len(self.frame_ids))), 0
         self.todo = [selected[i] for i in todo_pos]
         if self.todo:
             self.plan.preflight(len(self.todo))
-        self.summary = RunSummary(skipped=skipped, bad_sources=[str(p) for p, _ in getattr(src, "bad", [])])
+        self.summary = RunSummary(skipped=skipped, bad_sources=[str(p) for p, _ in getattr(src, "bad", [])],
+                                  notes=list(getattr(src, "notes", ())))
 
     def __iter__(self) -> Iterator[FrameResult]:
         self._running = self._frames()
@@ -142,9 +185,12 @@ class BatchRun:
 
     def _results(self) -> tuple[Iterator[FrameResult], Callable[[], None] | None]:
         if self.ray is None:
+            recording = any(not s.needs_picture for s in self.sinks)  # the Rerun one: images and gaussians
             stream = self.pipeline.stream(self.source, frames=self.todo, workers=self.decode_workers,
-                                          keep_images=self.mosaic)
-            return write_results(stream, self.plan, mosaic=self.mosaic, record=self.record), None
+                                          keep_images=self.mosaic or recording)
+            if recording and self.pipeline.splat_backend != "graph":
+                stream = _with_gaussians(stream, self.pipeline, self.sinks)
+            return write_results(stream, self.plan, mosaic=self.mosaic, record=self.record, sinks=self.sinks), None
         if not self.todo:  # nothing to compute: no Ray to start
             return iter(()), None
         from . import ray_infer
@@ -153,6 +199,44 @@ class BatchRun:
         return ray_infer.results(self.source, self.todo, self.model_dir, self.plan, self.record, self.provider,
                                  self.splat, self.threshold, self.mosaic, self.save_npz, self.decode_workers,
                                  r.address, r.workers, r.threads_per_worker)
+
+
+def _check_extras(plan: OutputPlan, rerun) -> None:
+    if plan.kind == "mcap":
+        from ..scene.ros2 import require_ros
+
+        require_ros()
+    if rerun is not None:
+        from .rerun_out import require_rerun
+
+        require_rerun()
+
+
+def _open_source(source, frame_range: str | None) -> tuple[FrameSource, list[int]]:
+    """(frame source, selected indices): a path as `gbev infer --scene-dir` opens it, or a FrameSource (a
+    bag's `scene.bag.BagFrames`) as it is, `frame_range` selecting over its frames."""
+    if isinstance(source, (str, os.PathLike)):
+        return _frames.open_scene_or_root(source, frame_range)
+    if not isinstance(source, FrameSource):
+        raise ParameterError("scene_dir", f"{{name}} must be a path or a FrameSource, got {type(source).__name__}")
+    selected = list(_frames.select_frames(frame_range, len(source), "frame_range"))
+    if not selected:
+        raise ParameterError("frame_range", f"{{name}} {frame_range}: selects no frame of the {len(source)} in "
+                                            f"{getattr(source, 'root', 'the source')}")
+    return source, selected
+
+
+def _with_gaussians(stream: Iterator[FrameResult], pipe, sinks) -> Iterator[FrameResult]:
+    """The stream, handing each good frame's gaussians to the Rerun recording (`rerun_out.GaussianTap`)."""
+    from .rerun_out import GaussianTap, RerunRecording
+
+    rec = next(s for s in sinks if isinstance(s, RerunRecording))
+    with GaussianTap(pipe).attached() as tap:
+        for fr in stream:
+            g = tap.take()
+            if fr.ok and g is not None:
+                rec.gaussians[fr.index] = g
+            yield fr
 
 
 def run_batch(scene_dir: str | os.PathLike, out: str | os.PathLike, model: str | os.PathLike | None = None,

@@ -26,6 +26,7 @@ from pathlib import Path
 from ..engine.provenance import RunRecord, existing_output
 from ..engine.result import FrameResult, Timings
 from ..errors import ParameterError, UserError, WriteError
+from ..fileio import atomic_write_bytes
 from ..geometry.bev_grid import check_threshold
 from ..text import plural
 from ..version import runtime_version
@@ -38,6 +39,7 @@ except ImportError:  # Windows: no flock, no output lock
 PER_FRAME_BYTES = 2 << 20  # a generous bound of one frame's PNG + npz, for the free-space preflight
 LOCK_NAME = ".gbev-infer.lock"
 # names that say "a file", never a directory of PNGs (`--out x.jpg` would otherwise make a folder x.jpg/)
+RESULTS_BAG_SUFFIX = ".mcap"  # `--out results.mcap`: a ROS 2 bag of results (outputs.mcap_results)
 FILE_SUFFIXES = (".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".gif", ".npz", ".npy", ".json", ".txt")
 
 
@@ -48,7 +50,17 @@ class OutputPlan:
     def __init__(self, out: str | os.PathLike, frame_ids: list[str], save_npz: bool = False):
         self.out = Path(out)
         self.save_npz = save_npz
-        if self.out.suffix.lower() == ".png":
+        self.kind = "dir"
+        if self.out.suffix.lower() == RESULTS_BAG_SUFFIX:  # one results bag for every frame (mcap_results)
+            if save_npz:
+                raise ParameterError("save_npz", f"{self.out}: {{name}} writes .npz files beside PNGs; a results "
+                                                 ".mcap holds the probabilities itself (foxglove Grid)")
+            if self.out.is_dir():
+                raise UserError(f"{self.out}: is an existing directory, not a results .mcap file")
+            self.kind = "mcap"
+            self._files = {f: [] for f in frame_ids}
+        elif self.out.suffix.lower() == ".png":
+            self.kind = "png"
             if len(frame_ids) != 1:
                 raise ParameterError("out", f"{self.out}: {{name}} is a .png file but {len(frame_ids)} frames are "
                                             "selected; give a directory")
@@ -57,6 +69,9 @@ class OutputPlan:
                                 "or the directory without the .png name)")
             self._files = {frame_ids[0]: [self.out] + ([self.out.with_suffix(".npz")] if save_npz else [])}
         else:
+            if self.out.suffix.lower() == ".rrd" and not self.out.is_dir():
+                raise UserError(f"{self.out}: is a Rerun recording's name: give it to --rerun (rerun= in Python); "
+                                "the output is a directory, a .png or a results .mcap")
             if self.out.suffix.lower() in FILE_SUFFIXES and not self.out.is_dir():
                 raise UserError(f"{self.out}: gbev infer writes PNG files (and .npz beside them): give a .png "
                                 "path for one frame, or a directory")
@@ -69,8 +84,14 @@ class OutputPlan:
         return self._files[frame_id]
 
     def is_done(self, frame_id: str) -> bool:
-        """Whether every output file exists (see `state` for whether they are valid and by whom)."""
-        return all(p.exists() for p in self._files[frame_id])
+        """Whether every output file exists (see `state` for whether they are valid and by whom); never for a
+        results bag, which is written whole by each run."""
+        return self.kind != "mcap" and all(p.exists() for p in self._files[frame_id])
+
+    @property
+    def single_file(self) -> bool:
+        """One file (a .png of one frame, a results .mcap) rather than a directory of frames."""
+        return self.kind != "dir"
 
     def state(self, frame_id: str, record: RunRecord) -> tuple[str, str]:
         """("done" | "todo" | "differs", why) of a frame's existing outputs against this run's record.
@@ -78,6 +99,8 @@ class OutputPlan:
         done: every file exists, decodes and carries `record`; todo: a file is missing or does not
         decode (it is recomputed); differs: a valid file made by other settings (the reason says which).
         """
+        if self.kind == "mcap":
+            return "todo", ""
         for path in self._files[frame_id]:
             status, made_by = existing_output(path)
             if status == "missing":
@@ -93,8 +116,8 @@ class OutputPlan:
 
     @property
     def lock_path(self) -> Path:
-        """The lock file of this output: `OUT/.gbev-infer.lock`, or `.NAME.gbev-infer.lock` beside a .png."""
-        if self.out.suffix.lower() == ".png":
+        """The lock file of this output: `OUT/.gbev-infer.lock`, or `.NAME.gbev-infer.lock` beside a .png or .mcap."""
+        if self.single_file:
             return self.out.parent / f".{self.out.name}{LOCK_NAME}"
         return self.out / LOCK_NAME
 
@@ -148,7 +171,7 @@ class OutputPlan:
     def preflight(self, n_frames: int) -> None:
         """UserError before any frame is computed when the outputs cannot be written: the directory cannot
         be created or written, or the disk holds less than a generous estimate of what the run writes."""
-        folder = self.out.parent if self.out.suffix.lower() == ".png" else self.out
+        folder = self.out.parent if self.single_file else self.out
         try:
             folder.mkdir(parents=True, exist_ok=True)
             fd, probe = tempfile.mkstemp(prefix=".gbev-write-probe.", dir=folder)
@@ -195,6 +218,11 @@ def plan_frames(plan: OutputPlan, frame_ids: list[str], record: RunRecord, overw
     record of a done frame must name the same scene dir, frame and digest)."""
     if overwrite:
         return list(range(len(frame_ids))), 0
+    if plan.kind == "mcap":
+        if plan.out.exists():
+            raise ParameterError("overwrite", f"{plan.out}: exists (a results bag is written whole by each run); "
+                                              "pass {name} to replace it, or write elsewhere", python="overwrite=True")
+        return list(range(len(frame_ids))), 0
 
     def state(k: int) -> tuple[str, str]:
         return plan.state(frame_ids[k], record.for_input(inputs(k)) if inputs is not None else record)
@@ -221,13 +249,26 @@ def plan_frames(plan: OutputPlan, frame_ids: list[str], record: RunRecord, overw
     return todo, skipped
 
 
-def _write(plan: OutputPlan, fr: FrameResult, mosaic: bool, record: RunRecord | None) -> FrameResult:
+def _write(plan: OutputPlan, fr: FrameResult, mosaic: bool, record: RunRecord | None, sinks=()) -> FrameResult:
     paths = plan.files(fr.frame_id)
     record = record.for_input(fr.source) if record is not None else None  # what this frame was made from
-    fr.result.save_png(paths[0], fr.images if mosaic else None, title=f"frame {fr.frame_id}", record=record)
-    if plan.save_npz:
-        fr.result.save_npz(paths[1], record=record)
+    png = None
+    if paths or any(s.needs_picture for s in sinks):
+        png = fr.result.png_bytes(fr.images if mosaic else None, title=f"frame {fr.frame_id}", record=record)
+    if paths:
+        _save(paths[0], png)
+        if plan.save_npz:
+            fr.result.save_npz(paths[1], record=record)
+    for sink in sinks:  # one results file each (results.mcap, out.rrd), written frame by frame in order
+        sink.write(fr, png)
     return fr
+
+
+def _save(path: Path, blob: bytes) -> None:
+    try:
+        atomic_write_bytes(path, blob)
+    except OSError as e:
+        raise WriteError.of(path, e) from None
 
 
 def _done(fr: FrameResult) -> Future:
@@ -237,11 +278,32 @@ def _done(fr: FrameResult) -> Future:
 
 
 def write_results(results: Iterable[FrameResult], plan: OutputPlan, mosaic: bool = True,
-                  ahead: int = 2, record: RunRecord | None = None) -> Iterator[FrameResult]:
+                  ahead: int = 2, record: RunRecord | None = None, sinks=()) -> Iterator[FrameResult]:
     """Write each good frame's outputs (with `record` inside, for the input each was made from) on a
     writer thread; yield every frame, in order, once its files are written (a write that fails turns the
     frame into a failed one, with the reason). A write that fails for lack of room or on a read-only
-    filesystem ends the run there (a WriteError naming the file): no later frame is computed in vain."""
+    filesystem ends the run there (a WriteError naming the file): no later frame is computed in vain.
+
+    `sinks`: results files that hold every frame (`mcap_results.McapResults`, `rerun_out.RerunRecording`):
+    opened first, handed each good frame in order (with its PNG picture when `needs_picture`), renamed
+    into place when the run ends, removed when it ends otherwise (an error, an interrupt, a consumer that
+    stops early): never a half-written results file."""
+    opened = []
+    try:
+        for sink in sinks:
+            sink.open()
+            opened.append(sink)
+        yield from _write_all(results, plan, mosaic, ahead, record, tuple(sinks))
+    except BaseException:
+        for sink in opened:
+            sink.abort()
+        raise
+    for sink in opened:
+        sink.finish()
+
+
+def _write_all(results: Iterable[FrameResult], plan: OutputPlan, mosaic: bool, ahead: int,
+               record: RunRecord | None, sinks: tuple) -> Iterator[FrameResult]:
     written = 0
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="gbev-write") as writer:
         pending: deque[tuple[FrameResult, Future]] = deque()
@@ -269,7 +331,7 @@ def write_results(results: Iterable[FrameResult], plan: OutputPlan, mosaic: bool
                 yield done
 
         for fr in results:
-            pending.append((fr, writer.submit(_write, plan, fr, mosaic, record) if fr.ok else _done(fr)))
+            pending.append((fr, writer.submit(_write, plan, fr, mosaic, record, sinks) if fr.ok else _done(fr)))
             yield from finished(ahead)
         yield from finished(0)
 
@@ -282,6 +344,7 @@ class RunSummary:
     done: int = 0
     failed: list[str] = field(default_factory=list)
     bad_sources: list[str] = field(default_factory=list)  # scene dirs that could not be opened (skipped)
+    notes: list[str] = field(default_factory=list)  # what the frame source says of its input (a bag's skipped sets)
     totals: Timings = field(default_factory=Timings)
     started: float = field(default_factory=time.perf_counter)
 
@@ -310,4 +373,6 @@ class RunSummary:
             text += f"; {len(self.failed)} failed: {', '.join(self.failed)}"
         if self.bad_sources:
             text += f"; {len(self.bad_sources)} scene dir(s) unusable: {', '.join(self.bad_sources)}"
+        for note in self.notes:
+            text += f"; {note}"
         return text
