@@ -53,6 +53,8 @@ from gaussianbev.runtime.engine.single_graph import add_to_dir as add_single_gra
 from gaussianbev.runtime.errors import ParameterError, UserError
 from gaussianbev.runtime.outputs.staging import preflight, staging_dir
 
+from .training_rig import training_rig
+
 DEFAULT_OPSET = 18
 MIN_OPSET = 18  # the torch.export-based exporter emits opset >= 18 only
 MAX_OPSET = 23
@@ -179,7 +181,7 @@ def _versions() -> dict:
 
 def export_model(model, cfg: ModelConfig, out_dir: str | os.PathLike, opset: int = DEFAULT_OPSET,
                  force: bool = False, source: dict | None = None, log=lambda msg: None,
-                 single_graph: bool = True) -> ExportReport:
+                 single_graph: bool = True, training_rig: dict | None = None) -> ExportReport:
     """Export a GaussianBeV module into `out_dir` (written in a staging dir, renamed into place when verified)."""
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -262,6 +264,8 @@ def export_model(model, cfg: ModelConfig, out_dir: str | os.PathLike, opset: int
         )
         if source:
             manifest.versions["source"] = source
+        if training_rig:  # the rigs training saw: the runtime warns beyond them (runtime/engine/rig_envelope.py)
+            manifest.model_card = {**manifest.model_card, "training_rig": training_rig}
         write_manifest(tmp, manifest)
         if single_graph:
             log("composing model.onnx")
@@ -293,5 +297,6 @@ def export_checkpoint(ckpt: str | os.PathLike, out_dir: str | os.PathLike | None
     source = {"checkpoint": ckpt.name}
     if "step" in rest and isinstance(rest["step"], int):
         source["step"] = rest["step"]
+    rig = training_rig(rest.get("train_options"), (cfg.input_h, cfg.input_w), log)
     return export_model(model, cfg, out_dir, opset=opset, force=force, source=source, log=log,
-                        single_graph=single_graph)
+                        single_graph=single_graph, training_rig=rig)

@@ -124,6 +124,7 @@ def main() -> None:
 
     from gaussianbev.evaluate import evaluate_checkpoint
     from gaussianbev.export.onnx_export import export_checkpoint
+    from gaussianbev.export.training_rig import training_rig
     from gaussianbev.runtime.engine.manifest import read_manifest, write_manifest
     from gaussianbev.runtime.engine.pipeline import Pipeline
     from gaussianbev.runtime.evaluation.evaluator import evaluate_pipeline
@@ -131,7 +132,8 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="gbev-ship-"))
     ckpt = tmp / "model.pt"
     info = slim_checkpoint(args.run[-1], ckpt)
-    report = export_checkpoint(ckpt, out_dir=tmp / "export")
+    # the shipped dirs carry no model.onnx: it is composed into the user cache on first use (docs/deployment.md)
+    report = export_checkpoint(ckpt, out_dir=tmp / "export", single_graph=False)
     model_dir = report.out_dir
 
     results = {}
@@ -173,6 +175,9 @@ def main() -> None:
         "weights": "float16-rounded in model.pt; ONNX exported from those weights",
         "reproduce": args.command,
     }
+    rig = training_rig({**opts, "data": str(args.train_data)}, (shipped_cfg["input_h"], shipped_cfg["input_w"]))
+    if rig:  # what `gbev infer` warns beyond (runtime/engine/rig_envelope.py)
+        card["training_rig"] = rig
 
     DEST.mkdir(parents=True, exist_ok=True)
     for old in DEST.iterdir():

@@ -22,13 +22,13 @@ from pathlib import Path
 import numpy as np
 
 from .. import cpu_features
-from ..errors import ParameterError, UserError
+from ..errors import ParameterError, UserError, warn
 from ..geometry.bev_grid import check_threshold
 from ..scene.frames import FrameSource, input_of, open_source, select_frames
 from ..scene.scene_format import Calib, SceneDir
 from ..splat import SplatStats, select_splatter, set_splat_threads
 from ..splat.onnx_graph import STAT_FIELDS
-from . import single_graph
+from . import rig_envelope, single_graph
 from .manifest import (
     GENERATOR_FILE,
     GENERATOR_OUTPUTS,
@@ -181,7 +181,23 @@ class Pipeline:
         """The per-calibration input plan, built once and reused while frames keep the same `Calib`."""
         if self._rig is None or self._rig[0] is not calib:
             self._rig = (calib, RigInput.build(calib, self.input_hw))
+            self._check_rig(calib)
         return self._rig[1]
+
+    def _check_rig(self, calib: Calib) -> None:
+        """One warning line when the rig leaves the model's training rig envelope (`rig_envelope`), the
+        first time this process meets that rig; nothing for a model whose manifest records no envelope."""
+        env = self.manifest.model_card.get("training_rig")
+        if not isinstance(env, dict) or env.get("format") != rig_envelope.FORMAT:
+            return
+        try:
+            diffs = rig_envelope.outside(calib, self.input_hw, env)
+        except (KeyError, TypeError, ValueError, IndexError):
+            log.debug("%s: unreadable model_card.training_rig", self.model_dir / MANIFEST_NAME)
+            return
+        if diffs:
+            warn(f"{self.model_label} was not trained for this rig: " + "; ".join(diffs)
+                 + "; expect lower IoU (docs/rigs.md)")
 
     def preprocess(self, images: list[np.ndarray], calib: Calib) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Network input (N,3,H,W) float32, adjusted K (N,3,3) and cam2ego (N,4,4) float32 of one rig frame."""

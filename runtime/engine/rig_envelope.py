@@ -1,0 +1,140 @@
+"""The training rig envelope: which camera geometries a model saw in training, and how far a rig is outside it.
+
+Why: the graphs take the calibration as an input, so any rig runs, but the masks lose IoU where the
+geometry leaves what training saw (docs/rigs.md: a van's mount -3.2 vehicle IoU, five cameras -8.1,
+120-degree lenses -14.4, 4:3 sensors -16.7). A user who moves a camera should hear it once, not
+find out from the masks.
+
+Each camera is summarised as the network sees it, after the resize / crop: mount height, yaw, pitch
+and roll of its optical axis, focal length and principal-point row in network-input pixels. The
+envelope (`model_card.training_rig` of a manifest, written at export from the training data's
+calib.json files and the training augmentation) keeps their ranges, widened by what the augmentation
+showed the model (random image scale and crop placement, the BeV rotation and flip, rig turns,
+shifts, focal and principal-point jitter, camera dropout). The tolerance beyond that is the re-mount
+docs/rigs.md measured as harmless (every camera moved up to +-10 cm and turned up to +-3 deg: -0.5 to
+-1.7 vehicle IoU); everything past it was measured to cost 3 points or more, or was not measured.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..geometry.preprocess import plan_resize_crop
+from ..scene.scene_format import Calib
+
+FORMAT = "gaussianbev-training-rig/1"
+HEIGHT_TOL_M = 0.10  # the re-mount measured harmless (docs/rigs.md, "nuscenes6+jitter")
+ANGLE_TOL_DEG = 3.0
+FOCAL_TOL = 0.02  # the resize's rounding only: no focal change was measured harmless
+
+
+def camera_summaries(calib: Calib, input_hw: tuple[int, int], scale: float = 1.0, crop_y: float = 1.0) -> list[dict]:
+    """Per camera, what the network sees of its geometry (degrees, metres, network-input pixels) under the
+    resize / crop of `plan_resize_crop(scale, crop_y)` (the runtime's rule: 1, 1)."""
+    out = []
+    for cam in calib.cameras:
+        k = plan_resize_crop((cam.width, cam.height), input_hw, scale=scale, crop_y=crop_y).adjust_k(cam.K)
+        r = np.asarray(cam.rotation_matrix, dtype=np.float64)
+        x_axis, axis = r[:, 0], r[:, 2]  # the image's right and the optical axis, in the ego frame (z up)
+        out.append({
+            "name": cam.name, "height_m": float(cam.translation[2]),
+            "yaw_deg": math.degrees(math.atan2(axis[1], axis[0])),  # left positive
+            "pitch_deg": math.degrees(math.asin(max(-1.0, min(1.0, -axis[2])))),  # down positive
+            "roll_deg": math.degrees(math.asin(max(-1.0, min(1.0, -x_axis[2])))),  # right side down positive
+            "focal_px": float(k[0, 0]), "cy_px": float(k[1, 2]),
+        })
+    return out
+
+
+def envelope(calibs: list[Calib], input_hw: tuple[int, int], augment: dict | None = None, source: str = "") -> dict:
+    """The envelope of training rigs `calibs` under the training augmentation `augment` (its ranges:
+    scale, crop_y, yaw_deg (BeV rotation), flip_prob, turn_deg (yaw, pitch, roll), shift_m (x, y, z),
+    focal, principal, min_cameras; absent = not used)."""
+    aug = dict(augment or {})
+    scales = tuple(aug.get("scale") or (1.0, 1.0))
+    crops = tuple(aug.get("crop_y") or (1.0, 1.0))
+    turn = list(aug.get("turn_deg") or (0.0, 0.0, 0.0))
+    shift = list(aug.get("shift_m") or (0.0, 0.0, 0.0))
+    flip = float(aug.get("flip_prob") or 0.0) > 0
+    cams = [c for calib in calibs for c in camera_summaries(calib, input_hw)]
+    if not cams:
+        raise ValueError("no training cameras")
+    seen = [c for calib in calibs for s in scales for cy in crops for c in camera_summaries(calib, input_hw, s, cy)]
+    counts = sorted({len(c.cameras) for c in calibs})
+    yaws = {round(c["yaw_deg"], 2) for c in cams} | ({round(-c["yaw_deg"], 2) for c in cams} if flip else set())
+    rolls = [c["roll_deg"] for c in cams] + ([-c["roll_deg"] for c in cams] if flip else [])
+
+    def span(values):
+        return [float(min(values)), float(max(values))]
+
+    return {
+        "format": FORMAT, "source": source, "input_hw": list(input_hw),
+        "cameras": [int(aug.get("min_cameras") or counts[0]), counts[-1]],
+        "yaws_deg": sorted(((y + 180.0) % 360.0) - 180.0 for y in yaws),
+        "height_m": span([c["height_m"] for c in cams]), "pitch_deg": span([c["pitch_deg"] for c in cams]),
+        "roll_deg": span(rolls), "focal_px": span([c["focal_px"] for c in seen]),
+        "cy_px": span([c["cy_px"] for c in seen]),
+        "tolerance": {"height_m": HEIGHT_TOL_M + abs(shift[2]),
+                      "yaw_deg": ANGLE_TOL_DEG + float(aug.get("yaw_deg") or 0.0) + abs(turn[0]),
+                      "pitch_deg": ANGLE_TOL_DEG + abs(turn[1]), "roll_deg": ANGLE_TOL_DEG + abs(turn[2]),
+                      "focal_rel": FOCAL_TOL + float(aug.get("focal") or 0.0),
+                      "principal_rel": float(aug.get("principal") or 0.0)},
+        "augment": aug,
+    }
+
+
+def _yaw_gap(yaw: float, yaws: list[float]) -> float:
+    return min(abs((yaw - y + 180.0) % 360.0 - 180.0) for y in yaws)
+
+
+def outside(calib: Calib, input_hw: tuple[int, int], env: dict) -> list[str]:
+    """How `calib` (under the runtime's resize / crop) leaves the envelope `env`: one phrase per kind of
+    difference, naming the cameras (empty: inside)."""
+    tol = env["tolerance"]
+    cams = camera_summaries(calib, input_hw)
+    n = len(cams)
+    out = []
+    lo, hi = env["cameras"]
+    if not lo <= n <= hi:
+        out.append(f"{n} cameras (trained on {lo if lo == hi else f'{lo}-{hi}'})")
+
+    def names(hits: list[dict]) -> str:
+        if len(hits) == n and n > 1:
+            return f"all {n} cameras"
+        shown = ", ".join(c["name"] for c in hits[:3])
+        return shown + (f" +{len(hits) - 3} more" if len(hits) > 3 else "")
+
+    def values(hits, key, digits, unit):
+        vals = sorted({round(c[key], digits) for c in hits})
+        text = f"{vals[0]:.{digits}f}" if len(vals) == 1 else f"{vals[0]:.{digits}f} to {vals[-1]:.{digits}f}"
+        return text + unit
+
+    def ranged(what: str, key: str, slack, unit: str, digits: int) -> None:
+        """Cameras whose `key` lies outside [a - slack_lo, b + slack_hi], slack(c) = (slack_lo, slack_hi)."""
+        a, b = env[key]
+        hits = [c for c in cams if not a - slack(c)[0] <= c[key] <= b + slack(c)[1]]
+        if hits:
+            out.append(f"{what} {values(hits, key, digits, unit)} on {names(hits)} "
+                       f"(trained {a:.{digits}f} to {b:.{digits}f}{unit})")
+
+    def both(x: float):
+        return lambda c: (x, x)
+
+    ranged("mount height", "height_m", both(tol["height_m"]), " m", 2)
+    far = [c for c in cams if _yaw_gap(c["yaw_deg"], env["yaws_deg"]) > tol["yaw_deg"]]
+    if far:
+        gap = max(_yaw_gap(c["yaw_deg"], env["yaws_deg"]) for c in far)
+        out.append(f"yaw {values(far, 'yaw_deg', 0, ' deg')} on {names(far)}, up to {gap:.0f} deg from every "
+                   f"training camera")
+    ranged("pitch", "pitch_deg", both(tol["pitch_deg"]), " deg", 1)
+    ranged("roll", "roll_deg", both(tol["roll_deg"]), " deg", 1)
+    fa, fb = env["focal_px"]
+    ranged("focal length in the network input", "focal_px",
+           lambda c: (fa * tol["focal_rel"], fb * tol["focal_rel"]), " px", 0)
+    # the horizon's row moves by f tan(pitch): the pitch tolerance in pixels, plus the principal-point jitter
+    ranged("principal-point row in the network input", "cy_px",
+           lambda c: (c["focal_px"] * math.tan(math.radians(tol["pitch_deg"])) + tol["principal_rel"] * input_hw[0],) * 2,
+           " px", 0)
+    return out

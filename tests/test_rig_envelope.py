@@ -1,0 +1,81 @@
+"""The training rig envelope (issue 40, part 5): what the shipped model saw, the rigs outside it, one warning."""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import pytest
+
+from gaussianbev.runtime.engine.pipeline import Pipeline
+from gaussianbev.runtime.engine.rig_envelope import envelope, outside
+from gaussianbev.runtime.errors import GbevWarning
+from gaussianbev.runtime.scene.scene_format import Calib
+
+presets = pytest.importorskip("gaussianbev.synth.rig_presets")
+HW = (112, 240)
+
+
+def calib_of(name: str, jitter: int | None = None) -> Calib:
+    rig = presets.preset_rig(name)
+    return Calib(cameras=list((rig.jittered(jitter) if jitter is not None else rig).cameras))
+
+
+@pytest.fixture(scope="module")
+def env():
+    from gaussianbev.data import Augmentation
+
+    return envelope([calib_of("nuscenes6")], HW, dataclasses.asdict(Augmentation()))
+
+
+def test_remounts_measured_harmless_stay_inside(env):
+    assert outside(calib_of("nuscenes6"), HW, env) == []
+    for seed in range(8):  # +-10 cm, +-3 deg: -0.5 to -1.7 vehicle IoU in docs/rigs.md
+        assert outside(calib_of("nuscenes6", seed), HW, env) == [], seed
+
+
+@pytest.mark.parametrize("name, expected", [
+    ("front5", ["5 cameras (trained on 6)", "yaw "]),
+    ("high6", ["mount height 2.00 to 2.07 m on all 6 cameras", "pitch 6.0 deg"]),
+    ("wide4", ["4 cameras", "focal length in the network input 69 px"]),
+    ("lowres6", ["principal-point row in the network input 22 px on all 6 cameras"]),
+])
+def test_rigs_that_lost_iou_are_outside_with_the_reason(env, name, expected):
+    text = "; ".join(outside(calib_of(name), HW, env))
+    for phrase in expected:
+        assert phrase in text, text
+
+
+def test_augmentation_widens_the_envelope():
+    from gaussianbev.data import Augmentation
+
+    aug = dataclasses.asdict(dataclasses.replace(Augmentation(), shift_m=(0.0, 0.0, 0.6), turn_deg=(0.0, 6.0, 0.0),
+                                                 min_cameras=4))
+    wide = envelope([calib_of("nuscenes6")], HW, aug)
+    assert outside(calib_of("high6"), HW, wide) == []
+    assert "cameras" not in "; ".join(outside(calib_of("front5"), HW, wide))
+
+
+def test_the_shipped_model_warns_once_on_a_rig_it_never_saw():
+    pipe = Pipeline.open(None, splat="numpy", threads=1)
+    assert pipe.manifest.model_card["training_rig"]["cameras"] == [6, 6]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("default")
+        pipe.rig(calib_of("nuscenes6", 0))
+        pipe.rig(calib_of("front5"))
+        pipe.rig(calib_of("front5"))  # another Calib object of the same rig: the same line, shown once
+    lines = [str(w.message) for w in caught if issubclass(w.category, GbevWarning)]
+    assert len(lines) == 1 and lines[0].startswith("default_model (float32) was not trained for this rig: 5 cameras")
+    assert "\n" not in lines[0]
+
+
+def test_export_records_the_rig_of_the_training_data(tmp_path, write_scene):
+    pytest.importorskip("torch", reason="the export side needs the train extra")
+    from gaussianbev.export.training_rig import training_rig
+
+    write_scene(tmp_path / "data" / "a", 1)
+    rig = training_rig({"data": str(tmp_path / "data"), "augment": False}, HW)
+    assert rig["cameras"] == [6, 6] and "1 calib.json" in rig["source"]
+    assert outside(calib_of("nuscenes6"), HW, rig) == []  # the same poses at another image size, 16:9
+    assert training_rig({"data": str(tmp_path / "missing")}, HW) is None
+    assert training_rig({"data": "nuscenes:/data"}, HW) is None and training_rig(None, HW) is None
