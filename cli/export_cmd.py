@@ -19,7 +19,8 @@ def export(
     model: Annotated[Path | None, typer.Option("--model", "-m", help="An existing model dir to add model.onnx to "
                                                "(with --single-graph; torch-free, needs the graph extra).")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o",
-        help="Model directory to write (default: <ckpt stem>_onnx/ next to the checkpoint); with --model: a new "
+        help="Model directory to write (default: <ckpt stem>_onnx/ next to the checkpoint, or in the current "
+             "directory for a checkpoint inside an installed package or the shipped model); with --model: a new "
              "model dir holding a copy plus model.onnx, or a file name ending in .onnx for the graph alone "
              "(default: into the --model dir).")] = None,
     opset: Annotated[int, typer.Option("--opset",
@@ -52,7 +53,7 @@ def export(
 
     console = Console(stderr=True)
     with console.status("exporting") as status:
-        report = export_checkpoint(ckpt, out, opset=opset, force=force, single_graph=single_graph,
+        report = export_checkpoint(ckpt, out if out is not None else default_out(ckpt), opset=opset, force=force, single_graph=single_graph,
                                    log=lambda msg: status.update(msg))
     gen = report.parity["generator"]
     worst_gen = max(d["max_abs_diff"] for per_n in gen.values() for d in per_n.values())
@@ -64,6 +65,24 @@ def export(
         + (f"; model.onnx vs the three pieces: {_worst(report.parity['single_graph']):.2e}"
            if "single_graph" in report.parity else "")
     )
+
+
+def inside_package(path: Path) -> bool:
+    """Whether `path` lies inside an installed package or this project's own package folders (the shipped
+    model's runtime/default_model/ among them): places `gbev export` never writes to unasked."""
+    import gaussianbev
+    import gaussianbev.runtime
+
+    real = path.resolve()
+    roots = {Path(m.__file__).resolve().parent for m in (gaussianbev, gaussianbev.runtime)}
+    return any(real.is_relative_to(r) for r in roots) or any(p in ("site-packages", "dist-packages") for p in real.parts)
+
+
+def default_out(ckpt: Path) -> Path:
+    """`<ckpt stem>_onnx/` beside the checkpoint (`runs/tiny/best.pt` -> `runs/tiny/best_onnx/`), or in the
+    current directory where the checkpoint is inside a package (`runtime/default_model/model.pt` -> `model_onnx/`)."""
+    name = f"{ckpt.stem}_onnx"
+    return Path(name) if inside_package(ckpt.parent) else ckpt.with_name(name)
 
 
 def _worst(parity: dict) -> float:

@@ -27,6 +27,7 @@ from typing import Annotated
 import typer
 
 from gaussianbev.runtime.engine.options import CHOICES, DEFAULTS
+from gaussianbev.runtime.errors import UserError
 
 # verb -> {old flag: new flag}; rewritten before parsing (main._Command), not shown in --help.
 ALIASES: dict[str, dict[str, str]] = {
@@ -53,10 +54,17 @@ def flag_for(verb: str | None, param: str) -> str:
 
 
 def rewrite_aliases(verb: str, args: list[str], note) -> list[str]:
-    """`args` with `verb`'s deprecated flags replaced by their new names; `note(old, new)` once per old flag."""
+    """`args` with `verb`'s deprecated flags replaced by their new names; `note(old, new)` once per old flag.
+
+    An old and a new spelling of one flag given together (`--frames 0 --frame-range 2`) is refused: the last
+    one would win silently."""
     table = ALIASES.get(verb)
     if not table:
         return args
+    names = [str(a).partition("=")[0] for a in args[: args.index("--") if "--" in args else len(args)]]
+    for old, new in table.items():
+        if old in names and new in names:
+            raise UserError(f"{old} is the old spelling of {new}: give {new} alone")
     out, noted = [], set()
     for i, a in enumerate(args):
         if a == "--":
@@ -76,8 +84,16 @@ Model = Annotated[Path | None, typer.Option("--model", "-m", help="Exported mode
                                             "`gbev quantize`); default: the shipped model of --precision.")]
 Precision = Annotated[str, typer.Option("--precision", help="Which shipped default model runs without --model: "
                                         f"{', '.join(CHOICES['precision'])}.")]
-Threads = Annotated[int | None, typer.Option("--threads", min=1, help="Threads for ONNX Runtime and the compiled "
-                                             "splatter (default: the physical cores).")]
+def _check_threads(value: int | None) -> int | None:
+    """--threads checked by the runtime's own rule, so a bad count is its one line (`--threads must be >= 1,
+    got 0`), not typer's box, and the same in every verb (the cap above the logical cores included)."""
+    from gaussianbev.runtime.engine.ort_session import check_threads
+
+    return check_threads(value)
+
+
+Threads = Annotated[int | None, typer.Option("--threads", callback=_check_threads, help="Threads for ONNX Runtime "
+                                             "and the compiled splatter (default: the physical cores).")]
 Splat = Annotated[str, typer.Option("--splat", help=f"BeV splatter: {', '.join(CHOICES['splat'])} "
                                     "(auto = numba when installed; graph = the single-graph model.onnx, splat "
                                     "inside, in ONNX Runtime).")]

@@ -9,6 +9,7 @@ import typer
 
 from gaussianbev.cli.main import app
 from gaussianbev.cli.options import ALIASES, rewrite_aliases
+from gaussianbev.runtime.errors import ParameterError, UserError
 
 SHARED = ("--threads", "--splat", "--provider", "--engine", "--precision", "--model")
 DEFAULT_MODEL_VERBS = ("infer", "eval", "bench", "demo")
@@ -98,3 +99,42 @@ def test_synth_and_infer_output_starts_with_its_line(tmp_path, exported, run_cli
                               "--splat", "numpy"])
     assert code == 0, err
     assert out.startswith("1 frame in ") and err == ""
+
+
+@pytest.mark.parametrize("verb, args", [("infer", ["--frames", "0", "--frame-range", "2"]),
+                                        ("infer", ["--frame-range=2", "--frames=0"]),
+                                        ("eval", ["--version", "v1.0-mini", "--nuscenes-version", "v1.0-mini"]),
+                                        ("export", ["--force", "--overwrite"])])
+def test_old_and_new_spelling_of_one_flag_together_are_refused(verb, args, run_cli):
+    """Issue 42, item 17: the last of the two won silently."""
+    old = next(a.partition("=")[0] for a in args if a.partition("=")[0] in ALIASES[verb])
+    new = ALIASES[verb][old]
+    with pytest.raises(UserError, match=f"^{old} is the old spelling of {new}: give {new} alone$"):
+        rewrite_aliases(verb, args, lambda *a: None)
+    code, out, err = run_cli([verb, *args])
+    assert code == 2 and err.strip().splitlines() == [f"error: {old} is the old spelling of {new}: give {new} alone"]
+    assert rewrite_aliases(verb, ["--", *args], lambda *a: None) == ["--", *args]  # after `--`: not flags
+
+
+@pytest.mark.parametrize("verb", ["infer", "eval", "bench", "demo", "quantize"])
+def test_threads_zero_is_the_runtimes_one_line(verb, run_cli, tmp_path):
+    """Issue 42, item 8: docs/api.md promises `--threads must be >= 1, got 0`, not typer's box; nothing runs."""
+    code, out, err = run_cli([verb, "--threads", "0", *(["--splat-only"] if verb == "bench" else [])])
+    assert code == 2 and err == "error: --threads must be >= 1, got 0\n", err
+    assert not list(tmp_path.iterdir())
+
+
+def test_threads_above_the_logical_cores_warn_and_far_above_are_refused(run_cli, monkeypatch):
+    """Issue 42, item 15: `--threads 4096` on 2 cores took 30 s a frame, silently."""
+    from gaussianbev.runtime.engine import ort_session
+
+    monkeypatch.setattr(ort_session, "logical_cores", lambda: 2)
+    monkeypatch.setattr(ort_session, "_warned_threads", set())
+    code, _, err = run_cli(["bench", "--splat-only", "--threads", "4096"])
+    assert code == 2 and err.startswith("error: --threads 4096 is over 4x the 2 logical cores here (at most 8;"), err
+    assert len(err.strip().splitlines()) == 1
+    assert ort_session.check_threads(8) == 8
+    with pytest.raises(ParameterError, match="^threads 9 is over 4x"):
+        ort_session.SessionConfig(threads=9)
+    assert ort_session._warned_threads == {8}
+    assert ort_session.check_threads(2) == 2 and ort_session._warned_threads == {8}  # at the cores: no warning

@@ -199,3 +199,28 @@ def test_parity_matches_outputs_by_name_and_graph_names_are_checked():
                                           r"the runtime expects \['seg', 'center', 'offset'\]$"):
         onnx_export._check_graph_names("head.onnx", Sess(["bev"], ["seg", "offset", "center"]), ("bev",),
                                        ("seg", "center", "offset"))
+
+
+def test_export_default_out_is_beside_the_checkpoint_unless_that_is_inside_a_package(tmp_path, monkeypatch, exported,
+                                                                                     run_cli):
+    """Issue 42, item 2: `gbev export --ckpt runtime/default_model/model.pt` wrote into the shipped model's folder
+    (site-packages in an install); it goes to the current directory, a run's checkpoint still gets its dir beside."""
+    import shutil
+
+    import gaussianbev.runtime
+    from gaussianbev.cli.export_cmd import default_out
+
+    shipped = Path(gaussianbev.runtime.__file__).parent / "default_model" / "model.pt"
+    assert default_out(shipped) == Path("model_onnx")
+    assert default_out(tmp_path / "site-packages" / "x" / "m.pt") == Path("m_onnx")
+    assert default_out(tmp_path / "runs" / "tiny" / "best.pt") == tmp_path / "runs" / "tiny" / "best_onnx"
+    pkg = tmp_path / "venv" / "lib" / "site-packages" / "gaussianbev" / "runtime" / "default_model"
+    pkg.mkdir(parents=True)
+    shutil.copy(exported.ckpt, pkg / "model.pt")
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    code, out, err = run_cli(["export", "--ckpt", pkg / "model.pt", "--no-single-graph"])
+    assert code == 0, err
+    assert out.startswith("wrote model_onnx ")
+    assert read_manifest(work / "model_onnx").files and [p.name for p in pkg.iterdir()] == ["model.pt"]

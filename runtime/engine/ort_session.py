@@ -31,6 +31,7 @@ import functools
 import hashlib
 import json
 import logging
+import operator
 import os
 import platform
 import tempfile
@@ -41,7 +42,7 @@ from pathlib import Path
 import onnxruntime as ort
 from onnxruntime.capi import onnxruntime_pybind11_state as _ort_state
 
-from ..errors import ParameterError, UserError
+from ..errors import ParameterError, UserError, warn
 
 log = logging.getLogger(__name__)
 _warned: set[tuple[str, str]] = set()
@@ -106,6 +107,43 @@ def physical_cores() -> int:
     return max(1, len(cores))
 
 
+def logical_cores() -> int:
+    """Logical CPUs this process may run on (its affinity; os.cpu_count() elsewhere)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:
+        return max(1, os.cpu_count() or 1)
+
+
+THREADS_CAP = 4  # `threads` above this many times the logical cores is refused (4096 on 2 cores: 30 s a frame)
+_warned_threads: set[int] = set()
+
+
+def check_threads(threads, param: str = "threads") -> int | None:
+    """`threads` as an int (None stays None: the physical cores), checked where a value enters (the CLI's
+    --threads, `SessionConfig`): a ParameterError for a non-integer, a count under 1 or over THREADS_CAP x
+    the logical cores; one warning per count above the logical cores (the threads then contend)."""
+    if threads is None:
+        return None
+    try:
+        if isinstance(threads, bool):
+            raise TypeError
+        count = operator.index(threads)  # int, numpy integers; not 1.5, not "2"
+    except TypeError:
+        raise ParameterError(param, f"{{name}} must be a whole number >= 1, got {threads!r}") from None
+    if count < 1:
+        raise ParameterError(param, f"{{name}} must be >= 1, got {count}")
+    cores = logical_cores()
+    if count > THREADS_CAP * cores:
+        raise ParameterError(param, f"{{name}} {count} is over {THREADS_CAP}x the {cores} logical cores here (at "
+                                    f"most {THREADS_CAP * cores}; the default is the {physical_cores()} physical cores)")
+    if count > cores and count not in _warned_threads:
+        _warned_threads.add(count)
+        warn(f"{count} threads on {cores} logical cores: the threads contend and each frame runs slower (the "
+             f"default is the {physical_cores()} physical cores)")
+    return count
+
+
 def resolve_providers(provider: str = "cpu") -> list[str]:
     """ORT provider list for a `--provider` choice, best first, with CPU as the fallback."""
     available = ort.get_available_providers()
@@ -138,14 +176,15 @@ class SessionConfig:
     cache_dir: str | None = None  # TensorRT engine cache (engines are slow to build)
     save_optimized: bool = True  # CPU: reuse the saved optimized graph (see the module docstring)
 
+    def __post_init__(self):
+        object.__setattr__(self, "threads", check_threads(self.threads))
+
     @property
     def intra_op_threads(self) -> int:
         return self.threads if self.threads else physical_cores()
 
 
 def session_options(cfg: SessionConfig) -> ort.SessionOptions:
-    if cfg.threads is not None and cfg.threads < 1:
-        raise ParameterError("threads", f"{{name}} must be >= 1, got {cfg.threads}")
     so = ort.SessionOptions()
     so.intra_op_num_threads = cfg.intra_op_threads
     so.inter_op_num_threads = 1

@@ -195,11 +195,18 @@ class SceneFrames:
 
 def open_source(source: str | os.PathLike | SceneDir | FrameSource, require_gt: bool = False,
                 strict: bool = False) -> FrameSource:
-    """A FrameSource for a path (scene dir or folder of them), a `SceneDir`, or a FrameSource as is."""
-    if isinstance(source, SceneDir):
-        return SceneFrames.of_scene(source, require_gt)
-    if isinstance(source, (str, os.PathLike)):
-        return SceneFrames(source, require_gt=require_gt, strict=strict, skip_bad=True)
+    """A FrameSource for a path (scene dir or folder of them), a `SceneDir`, or a FrameSource as is.
+
+    `require_gt` (`Pipeline.stream(with_gt=True)`) on scene dirs whose frames have no ground truth at all
+    is a ParameterError naming `with_gt`, not a stream of 0 frames."""
+    if isinstance(source, (SceneDir, str, os.PathLike)):
+        src = (SceneFrames.of_scene(source, require_gt) if isinstance(source, SceneDir) else
+               SceneFrames(source, require_gt=require_gt, strict=strict, skip_bad=True))
+        if require_gt and not src.refs and any(s.frame_ids for s in src.scenes):
+            where = src.scenes[0].root if len(src.scenes) == 1 else f"any of the {len(src.scenes)} scene dirs of {src.root}"
+            raise ParameterError("with_gt", f"{{name}}: no frame of {where} has ground truth (gt/<frame>.npz)",
+                                 python="with_gt=True")
+        return src
     if isinstance(source, FrameSource):
         return source
     raise ParameterError("source", f"{{name}} must be a scene dir path, a SceneDir or a FrameSource, got {type(source).__name__}")
@@ -231,10 +238,14 @@ def select_frames(frames: str | slice | Sequence[int] | None, n: int, param: str
         frames = parse_frames(frames, n, param)
     if isinstance(frames, slice):
         return range(n)[frames]
-    out = [int(i) for i in frames]
+    out = []
+    for i in frames:
+        if isinstance(i, bool) or not isinstance(i, (int, np.integer)):  # 0.7 ran frame 0
+            raise ParameterError(param, f"{{name}}: frame index {repr(i)[:40]} is not a whole number")
+        out.append(int(i))
     bad = [i for i in out if not 0 <= i < n]
     if bad:
-        raise UserError(f"frame index {bad[0]} is out of range for {n} frames")
+        raise ParameterError(param, f"{{name}}: frame index {bad[0]} is out of range for {n} frames")
     return out
 
 
