@@ -103,9 +103,20 @@ def _log_warnings_as_lines() -> None:
     """The runtime's logged warnings (e.g. a regenerated cache file) as the same `warning:` lines."""
     import logging
 
+    class _Stderr(logging.StreamHandler):
+        """Writes to sys.stderr as it is when a line is logged (redirected, captured), not as it was at set-up."""
+
+        @property
+        def stream(self):
+            return sys.stderr
+
+        @stream.setter
+        def stream(self, value):
+            pass
+
     logger = logging.getLogger("gaussianbev")
     if not logger.handlers:
-        handler = logging.StreamHandler()
+        handler = _Stderr()
         handler.setFormatter(logging.Formatter("warning: %(message)s"))
         handler.setLevel(logging.WARNING)
         logger.addHandler(handler)

@@ -28,7 +28,7 @@ _F0, _F1, _HALF = np.float32(0.0), np.float32(1.0), np.float32(0.5)
 _AMAX, _AMIN = np.float32(ALPHA_MAX), np.float32(ALPHA_MIN)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=numba_backend.CACHE, inline="always")
 def _alpha(dx, dy, rad, a, b, c, opac):
     """(alpha, e, raw) of one candidate at one cell; alpha 0 where the contract skips it."""
     if abs(dx) > rad or abs(dy) > rad:  # the per-cell square rule
@@ -44,7 +44,7 @@ def _alpha(dx, dy, rad, a, b, c, opac):
     return alpha, e, raw
 
 
-@njit(cache=True, inline="always")
+@njit(cache=numba_backend.CACHE, inline="always")
 def _walk(y, x, t, idx, counts, rad, u, v, ca, cb, cc, opac, ks, al, tx):
     """One cell's front-to-back walk of tile t's list: the composited candidates (positions in the
     list) in ks, their alphas in al and the transmittance in front of each in tx; returns how many."""
@@ -64,7 +64,7 @@ def _walk(y, x, t, idx, counts, rad, u, v, ca, cb, cc, opac, ks, al, tx):
     return n
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=numba_backend.CACHE, parallel=True)
 def _forward(rows, cols, idx, counts, rad, u, v, ca, cb, cc, opac, feats, out):
     nb, tr = rows.shape
     tc = cols.shape[1]
@@ -85,7 +85,7 @@ def _forward(rows, cols, idx, counts, rad, u, v, ca, cb, cc, opac, feats, out):
                         out[t, p, ch] += w * feats[g, ch]
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=numba_backend.CACHE, parallel=True)
 def _backward_tiles(rows, cols, idx, counts, rad, u, v, ca, cb, cc, opac, feats, grad, d_par, d_feats):
     """Per-(tile, candidate) gradients: d_par (B, K, 6) = u, v, A, B, C, opacity; d_feats (B, K, C)."""
     nb, tr = rows.shape
@@ -127,7 +127,7 @@ def _backward_tiles(rows, cols, idx, counts, rad, u, v, ca, cb, cc, opac, feats,
                     d_par[t, k, 5] += d_alpha * e
 
 
-@njit(cache=True)
+@njit(cache=numba_backend.CACHE)
 def _scatter(idx, counts, d_par, d_feats, g_par, g_feats):
     """Per-gaussian sums of the per-tile gradients, serially in tile order (deterministic)."""
     for t in range(idx.shape[0]):

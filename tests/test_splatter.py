@@ -6,6 +6,7 @@ import importlib.util
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -188,6 +189,39 @@ def test_numba_cache_dir_is_a_user_cache_even_if_numba_was_imported_first(tmp_pa
     cache = tmp_path / "gaussianbev" / "numba"
     assert out.stdout.strip() == str(cache)
     assert any(cache.rglob("numba_backend._tile-*.nbi"))
+
+
+@needs_numba
+@pytest.mark.parametrize("temp", ["usable", "unusable"])
+def test_a_cache_that_cannot_be_written_never_puts_numba_files_in_the_package(tmp_path, temp):
+    """Issue 42, item 14: with the user cache read-only numba fell back to runtime/splat/__pycache__ (18 files,
+    and a 12 s recompile each run). It goes to a private temp dir, or runs uncached where there is none."""
+    from gaussianbev.runtime.splat import numba_backend
+
+    (tmp_path / "cache").write_text("a file where the cache dir would be: no user (root included) writes there")
+    (tmp_path / "tmp").mkdir()
+    pycache = Path(numba_backend.__file__).parent / "__pycache__"
+
+    def numba_files() -> set[str]:
+        return {p.name for p in pycache.glob("*.nb[ic]")} if pycache.is_dir() else set()
+
+    before = numba_files()
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path / "cache"), TMPDIR=str(tmp_path / "tmp"))
+    env.pop("NUMBA_CACHE_DIR", None)
+    code = ("import tempfile\n"
+            + (f"tempfile.tempdir = {str(tmp_path / 'cache')!r}\n" if temp == "unusable" else "")
+            + "from gaussianbev.runtime.splat import numba_backend as nb\n"
+            "assert nb._clip(1.0) == 1.0\n"
+            "print(nb.CACHE_DIR, nb.CACHE)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    private = tmp_path / "tmp" / f"gaussianbev-numba-{os.getuid()}"
+    if temp == "usable":
+        assert out.stdout.split() == [str(private), "True"]
+        assert any(private.rglob("numba_backend._clip-*.nbi")) and private.stat().st_mode & 0o777 == 0o700
+    else:
+        assert out.stdout.split() == ["None", "False"]
+        assert not any((tmp_path / "tmp").iterdir())
+    assert numba_files() == before
 
 
 def test_workload_and_bound():

@@ -70,3 +70,53 @@ def test_package_data_names_the_model_files_and_no_cache():
             assert any(fnmatch(f"{d}/{name}", pat) for pat in patterns), f"{d}/{name} would not be packaged"
         for stray in ("generator.ort-opt.onnx", "head.ort-opt.json", "notes.txt"):
             assert not any(fnmatch(f"{d}/{stray}", pat) for pat in patterns), f"{d}/{stray} would be packaged"
+
+
+@pytest.mark.parametrize("where", ["graph", "temp_file", "key_file"])
+def test_a_cache_write_without_room_warns_once_and_runs_without_the_cache(where, tmp_path, monkeypatch, write_scene,
+                                                                          run_cli):
+    """Issue 42, item 11: on a full cache disk ORT's failed write of the optimized graph came back as
+    `generator.onnx: ONNX Runtime cannot load this model (... INVALID_PROTOBUF ...)`, exit 2. The disk is full
+    here through /dev/full (ORT's own write fails as on a full disk) or an ENOSPC from the temp file calls."""
+    import errno
+    import tempfile
+
+    from gaussianbev.runtime.engine import ort_session
+    from gaussianbev.runtime.engine.options import default_model_dir
+
+    if default_model_dir() is None:
+        pytest.skip("runs the shipped default model")
+    if where == "graph" and not Path("/dev/full").exists():
+        pytest.skip("no /dev/full here")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    monkeypatch.setattr(ort_session, "_cache_unwritable", False)
+    monkeypatch.setattr(ort_session, "_warned", set())
+    real = tempfile.mkstemp
+
+    def full_disk(*args, prefix="", **kwargs):
+        if not str(kwargs.get("dir", "")).startswith(str(tmp_path / "cache")):
+            return real(*args, prefix=prefix, **kwargs)  # only the cache disk is full
+        graph = prefix.endswith(".ort-opt.onnx.")
+        if (where == "temp_file" and graph) or (where == "key_file" and not graph):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        fd, path = real(*args, prefix=prefix, **kwargs)
+        if where == "graph" and graph:  # what ORT writes goes to a device that is always full
+            os.close(fd)
+            os.unlink(path)
+            os.symlink("/dev/full", path)
+            fd = os.open(path, os.O_WRONLY)
+        return fd, path
+
+    monkeypatch.setattr(ort_session.tempfile, "mkstemp", full_disk)
+    write_scene(tmp_path / "scene", 1)
+    code, out, err = run_cli(["infer", "--scene-dir", tmp_path / "scene", "--out", tmp_path / "bev", "--splat",
+                              "numpy", "--threads", "1"])
+    assert code == 0, err
+    assert (tmp_path / "bev" / "000000.png").is_file()
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("warning: ") and "cannot load" not in err, err
+    assert lines[0].endswith("cannot save optimized graphs in the user cache (No space left on device); running "
+                             "without the cache (set XDG_CACHE_HOME to a writable place with room to use one)"), err
+    left = [p.name for p in (tmp_path / "cache").rglob("*") if p.is_file() or p.is_symlink()]
+    assert left == [], left  # no temp file, no graph without its key file
+    assert ort_session._cache_unwritable

@@ -34,15 +34,30 @@ import logging
 import operator
 import os
 import platform
+import sys
 import tempfile
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 
-import onnxruntime as ort
-from onnxruntime.capi import onnxruntime_pybind11_state as _ort_state
 
-from ..errors import ParameterError, UserError, warn
+def _user_cache_writable() -> bool:
+    """Whether the user cache dir (or the nearest folder that exists on its path) takes writes."""
+    p = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    while not p.exists() and p.parent != p:
+        p = p.parent
+    return p.is_dir() and os.access(p, os.W_OK)
+
+
+# ORT keeps a telemetry device id in the user cache dir; where it cannot (read-only, a file in the way) its
+# import prints a coloured `Failed to persist telemetry device ID` line of its own: it is told not to try.
+if "onnxruntime" not in sys.modules and not _user_cache_writable():
+    os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
+
+import onnxruntime as ort  # noqa: E402
+from onnxruntime.capi import onnxruntime_pybind11_state as _ort_state  # noqa: E402
+
+from ..errors import ParameterError, UserError, warn  # noqa: E402
 
 log = logging.getLogger(__name__)
 _warned: set[tuple[str, str]] = set()
@@ -440,20 +455,29 @@ def create_session(path: str | os.PathLike, cfg: SessionConfig = SessionConfig()
         except _LOAD_ERRORS:
             target = None  # verified bytes ORT cannot load: run the source graph, leave the entry for a later fix
     tmp = None
-    if target is not None:
+    if target is not None and not _cache_unwritable:
         try:
             fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
             os.close(fd)
             so.optimized_model_filepath = tmp
-        except OSError:
+        except OSError as e:
+            _cache_write_failed(target, e.strerror or str(e))
             tmp = None
     try:
         session = _new_session(str(path), so, providers, options)
     except _LOAD_ERRORS as e:
-        if tmp is not None:
-            Path(tmp).unlink(missing_ok=True)
-        first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-        raise UserError(f"{path}: ONNX Runtime cannot load this model ({first})") from None
+        if tmp is None:
+            raise _cannot_load(path, e) from None
+        # ORT could not write the optimized graph into the cache (a full disk comes back as INVALID_PROTOBUF,
+        # "Protobuf serialization failed"): the cache is at fault, not the model, unless it fails without it
+        why = _write_probe(Path(tmp), path) or _first_line(e)
+        Path(tmp).unlink(missing_ok=True)
+        try:
+            session = _new_session(str(path), session_options(cfg), providers, options)
+        except _LOAD_ERRORS as e2:
+            raise _cannot_load(path, e2) from None
+        _cache_write_failed(target, why)
+        tmp = None
     if tmp is not None:
         _commit_optimized(Path(tmp), target, key)
     if trt_cache is not None:
@@ -461,8 +485,43 @@ def create_session(path: str | os.PathLike, cfg: SessionConfig = SessionConfig()
     return session
 
 
+def _first_line(e: BaseException) -> str:
+    return str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+
+
+def _cannot_load(path: Path, e: BaseException) -> UserError:
+    return UserError(f"{path}: ONNX Runtime cannot load this model ({_first_line(e)})")
+
+
+_cache_unwritable = False  # set by the first failed cache write: the process runs without the cache from then
+
+
+def _cache_write_failed(target: Path, why: str) -> None:
+    """One warning per process for a user cache that takes no write (full disk, quota, I/O error); later
+    sessions no longer try it. The model runs from its source graph, as without a cache."""
+    global _cache_unwritable
+    _cache_unwritable = True
+    _warn_once(target.parent.parent, f"cannot save optimized graphs in the user cache ({why})",
+               "running without the cache (set XDG_CACHE_HOME to a writable place with room to use one)")
+
+
+def _write_probe(tmp: Path, source: Path) -> str | None:
+    """Why the cache dir takes no write of a graph's size (`No space left on device`), or None if it does."""
+    try:
+        size = min(source.stat().st_size, 64 << 20)
+        with open(tmp, "wb") as f:
+            for _ in range(0, size, 1 << 20):
+                f.write(bytes(1 << 20))
+            f.flush()
+            os.fsync(f.fileno())
+        return None
+    except OSError as e:
+        return e.strerror or str(e)
+
+
 def _commit_optimized(tmp: Path, target: Path, key: str) -> None:
-    """Hash the graph ORT just wrote, rename it into place, then its key file (the commit marker); best effort."""
+    """Hash the graph ORT just wrote, rename it into place, then its key file (the commit marker); a write that
+    fails (no room, quota, I/O error) is one warning and the next sessions run without the cache."""
     try:
         data = tmp.read_bytes()
         if data:
@@ -474,7 +533,12 @@ def _commit_optimized(tmp: Path, target: Path, key: str) -> None:
             with os.fdopen(fd, "w") as f:
                 f.write(meta + "\n")
             os.replace(tmp_meta, target.with_suffix(".json"))
-    except OSError:
-        pass
+    except OSError as e:
+        if not target.with_suffix(".json").exists():  # without its key file (the commit marker) a copy is unused
+            try:
+                target.unlink(missing_ok=True)
+            except OSError:
+                pass
+        _cache_write_failed(target, e.strerror or str(e))
     finally:
         tmp.unlink(missing_ok=True)

@@ -111,6 +111,32 @@ def png_record(data: bytes) -> RunRecord | None:
     return None
 
 
+def png_intact(data: bytes) -> bool:
+    """Whether PNG bytes are whole (signature, IHDR first, every chunk's CRC, a complete IDAT zlib stream, IEND):
+    checked before OpenCV decodes an output, whose libpng prints `libpng error: IDAT: CRC error` on stderr."""
+    if not data.startswith(PNG_SIGNATURE):
+        return False
+    pos, idat = 8, zlib.decompressobj()
+    while pos + 12 <= len(data):
+        n = struct.unpack(">I", data[pos:pos + 4])[0]
+        kind, end = data[pos + 4:pos + 8], pos + 12 + n
+        body = data[pos + 8:pos + 8 + n]
+        if end > len(data) or (pos == 8 and kind != b"IHDR") \
+                or struct.unpack(">I", data[end - 4:end])[0] != zlib.crc32(kind + body) & 0xFFFFFFFF:
+            return False
+        if kind == b"IDAT":
+            try:
+                while body:  # decompressed in bounded pieces, thrown away: only the stream's integrity counts
+                    idat.decompress(body, 1 << 20)
+                    body = idat.unconsumed_tail
+            except zlib.error:
+                return False
+        elif kind == b"IEND":
+            return idat.eof
+        pos = end
+    return False
+
+
 def record_array(record: RunRecord) -> np.ndarray:
     """The record as an npz entry (a 0-d unicode array: loadable without pickle)."""
     return np.array(record.to_json())
@@ -127,7 +153,7 @@ def existing_output(path: Path) -> tuple[str, RunRecord | None]:
     except OSError:
         return "missing", None
     if path.suffix.lower() == ".png":
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if png_intact(data) else None
         return ("corrupt", None) if img is None else ("ok", png_record(data))
     try:
         import io

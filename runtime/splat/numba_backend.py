@@ -18,13 +18,18 @@ GAUSSIANBEV_SPLAT_PLAIN=1 asks for the plain one.
 
 numba's compile cache goes to a user cache dir
 (~/.cache/gaussianbev/numba or $XDG_CACHE_HOME/gaussianbev/numba), not the install dir, unless
-NUMBA_CACHE_DIR is already set; OMP_WAIT_POLICY defaults to PASSIVE (see below).
+NUMBA_CACHE_DIR is already set. Where that dir cannot be written (a read-only or full cache, a file in
+its place) it goes to a private temp dir (`$TMPDIR/gaussianbev-numba-<uid>`, mode 0700, ours), and
+where none can be written the functions run uncached: never into the package's __pycache__, which numba
+itself falls back to (`CACHE_DIR`, `CACHE`). OMP_WAIT_POLICY defaults to PASSIVE (see below).
 """
 
 from __future__ import annotations
 
 import math
 import os
+import stat
+import tempfile
 
 
 def _default_cache_dir() -> str:
@@ -32,7 +37,41 @@ def _default_cache_dir() -> str:
     return os.path.join(base, "gaussianbev", "numba")
 
 
-os.environ.setdefault("NUMBA_CACHE_DIR", _default_cache_dir())
+def _writable_dir(path: str) -> bool:
+    """numba's own test of a cache dir (make it, write a temp file in it)."""
+    try:
+        os.makedirs(path, exist_ok=True)
+        tempfile.TemporaryFile(dir=path).close()
+        return True
+    except OSError:
+        return False
+
+
+def _private_temp_dir() -> str | None:
+    """A temp dir only this user owns and can write (numba's cache files are pickles: no other user's dir)."""
+    uid = os.getuid() if hasattr(os, "getuid") else 0
+    path = os.path.join(tempfile.gettempdir(), f"gaussianbev-numba-{uid}")
+    try:
+        os.makedirs(path, mode=0o700, exist_ok=True)
+        st = os.lstat(path)
+    except OSError:
+        return None
+    if not stat.S_ISDIR(st.st_mode) or (hasattr(os, "getuid") and st.st_uid != uid) or st.st_mode & 0o022:
+        return None
+    return path if _writable_dir(path) else None
+
+
+def _cache_dir() -> str | None:
+    """Where the compiled splatter is cached: NUMBA_CACHE_DIR or the user cache, else a private temp dir,
+    else None (uncached)."""
+    first = os.environ.get("NUMBA_CACHE_DIR") or _default_cache_dir()
+    return first if _writable_dir(first) else _private_temp_dir()
+
+
+CACHE_DIR = _cache_dir()
+CACHE = CACHE_DIR is not None  # the `cache=` of every njit below
+if CACHE:
+    os.environ["NUMBA_CACHE_DIR"] = CACHE_DIR
 # numba's OpenMP workers (libgomp) otherwise spin after each parallel region and steal the cores
 # from whatever runs next (the head's ONNX Runtime threads, BLAS); sleeping costs ~us per region.
 # Takes effect only if this process has not started an OpenMP runtime yet; a user setting wins.
@@ -42,8 +81,8 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-if not numba.config.CACHE_DIR:  # numba was imported before this module, without NUMBA_CACHE_DIR:
-    numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]  # it reads the setting lazily, per function
+if CACHE and numba.config.CACHE_DIR != CACHE_DIR:  # numba was imported before this module (or with an unusable
+    numba.config.CACHE_DIR = CACHE_DIR  # NUMBA_CACHE_DIR): it reads the setting per function, at decoration
 
 from ..errors import warn
 from ..geometry.bev_grid import BevGrid, ego_to_pixel
@@ -81,13 +120,13 @@ _TAU_SLACK = 1e-3  # the exact float32 tests decide (float32 power errors are ~1
 _ego_to_pixel = njit(inline="always")(ego_to_pixel)
 
 
-@njit(cache=True)
+@njit(cache=CACHE)
 def _clip(x):
     """Keeps a float pixel bound castable to int (huge footprints are clipped to the grid anyway)."""
     return min(max(x, -_COORD_CLAMP), _COORD_CLAMP)
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=CACHE)
 def project(pos, sca, rot, opa, fea, u0, v0, res, h, w):
     """numba twin of `numpy_backend.project`: per gaussian (input order) its status, its record (float64
     math as NumPy's), its inclusive tile-list cell range and the rows its alpha can reach.
@@ -165,7 +204,7 @@ def project(pos, sca, rot, opa, fea, u0, v0, res, h, w):
     return status, geo, rng, rows
 
 
-@njit(cache=True)
+@njit(cache=CACHE)
 def bin_tiles(order, rng, tile, ntx, nty):
     """numba twin of `numpy_backend.bin_tiles`: a stable counting sort of the gaussians (given in
     compositing order) into per-tile lists, all tiles in raster order (CSR `starts`, `lists`)."""
@@ -201,7 +240,7 @@ _AMAX, _AMIN, _TMIN = np.float32(ALPHA_MAX), np.float32(ALPHA_MIN), np.float32(T
 
 # ---- the plain build: ordinary numba code ----
 
-@njit(cache=True, inline="always")
+@njit(cache=CACHE, inline="always")
 def _visit(colc, trans, wgt, k, u, dy, py, ca, cb, rad, op, x_lo):
     """One gaussian on one tile row, lane by lane: the NumPy splatter's float32 alpha with its exact
     tests (square rule, power <= 0, alpha >= ALPHA_MIN; same operation order, no fused or reassociated
@@ -238,7 +277,7 @@ def _visit(colc, trans, wgt, k, u, dy, py, ca, cb, rad, op, x_lo):
     return pairs, live
 
 
-@njit(cache=True, fastmath={"contract"})
+@njit(cache=CACHE, fastmath={"contract"})
 def _accumulate(wgt, fea, gid, n, acc):
     """acc (C, LANES) = sum over k < n of fea[gid[k], :, None] * wgt[k, None, :], C a multiple of LANES.
 
@@ -258,7 +297,7 @@ def _accumulate(wgt, fea, gid, n, acc):
                     acc[c0 + j, lj] = f * wgt[k, lj] + acc[c0 + j, lj]
 
 
-@njit(cache=True)
+@njit(cache=CACHE)
 def _row_out(acc, out, i, j0, tw):
     """acc (C', TILE) into out[:, i, j0:j0 + tw]; padded channels (see splat_bev_numba) dropped."""
     for ch in range(out.shape[0]):
@@ -266,7 +305,7 @@ def _row_out(acc, out, i, j0, tw):
             out[ch, i, j0 + lj] = acc[ch, lj]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=CACHE, inline="always")
 def _row_lists(t, starts, lists, row_rng, i0, th):
     """Tile t's list binned into per-row lists (the rows `project` bounded), depth order kept."""
     s0, s1 = starts[t], starts[t + 1]
@@ -282,7 +321,7 @@ def _row_lists(t, starts, lists, row_rng, i0, th):
     return rows, rcnt
 
 
-@njit(cache=True)
+@njit(cache=CACHE)
 def _tile(t, out, starts, lists, geo, row_rng, fea, ntx, h, w):
     """Composite tile t row by row, each row front to back, into out; returns its pairs.
 
@@ -334,7 +373,7 @@ def _tile(t, out, starts, lists, geo, row_rng, fea, ntx, h, w):
     return n_pairs
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=CACHE)
 def composite(starts, lists, geo, row_rng, fea, order, ntx, h, w, out):
     """numba twin of `numpy_backend.composite`: fills out (C, H, W), tile by tile (`_tile`); pairs per
     tile. Tiles go in `order` to whichever thread is free (the caller sets a parallel chunk size of one
@@ -528,7 +567,7 @@ except Exception as e:  # noqa: BLE001 (any failure means: no IR build here)
     _IR_ERROR = e
 
 
-@njit(cache=True)
+@njit(cache=CACHE)
 def _tile_ir(t, out, starts, lists, geo, row_rng, fea, ntx, h, w):
     """`_tile` with the IR kernels: `_visit_ir` on all TILE cells at once, `_accumulate_ir` with the
     row's accumulators in registers, `_prefetch_row` requesting the row's output lines first."""
@@ -579,7 +618,7 @@ def _tile_ir(t, out, starts, lists, geo, row_rng, fea, ntx, h, w):
     return n_pairs
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=CACHE)
 def composite_ir(starts, lists, geo, row_rng, fea, order, ntx, h, w, out):
     """`composite` with `_tile_ir`."""
     n_tiles = order.shape[0]
