@@ -126,7 +126,7 @@ def test_user_errors(case, scene, model_dir, tmp_path, run_cli, monkeypatch):
         expect = "execution provider 'cuda' (CUDAExecutionProvider) is not available in this onnxruntime"
     else:
         args["--splat"] = "gpu"
-        expect = "--splat 'gpu': choose from numpy, numba, auto"
+        expect = "--splat 'gpu': choose from numpy, numba, graph, auto"
     code, _, err = run_cli(["infer", *[x for kv in args.items() for x in kv]])
     assert code == 2
     assert err.startswith("error: ") and expect in err, err

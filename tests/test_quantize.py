@@ -64,8 +64,9 @@ def quantized(tmp_path_factory, exported, frames):
     out = tmp_path_factory.mktemp("q") / "tiny_int8"
     rep = qz.quantize_model(exported.model_dir, frames / "calib", out, frames=3, val_data=frames / "val",
                             threads=2, splat="numpy")
-    # the dir as written holds the model only: no optimized-graph caches of this machine (issue 28)
-    assert sorted(p.name for p in out.iterdir()) == ["generator.onnx", "head.onnx", "manifest.json"]
+    # the dir as written holds the model only: no optimized-graph caches of this machine (issue 28); the
+    # source dir lists a model.onnx, so the quantized one gets its own, composed from the INT8 graphs
+    assert sorted(p.name for p in out.iterdir()) == ["generator.onnx", "head.onnx", "manifest.json", "model.onnx"]
     return rep
 
 
@@ -303,3 +304,16 @@ def test_shipped_int8_default_model_fits_and_records_its_validation():
     for cls in ("vehicle", "drivable_area", "lane_boundary"):
         assert v["iou_drop"][cls] <= 1.0, v
     assert m.quantization["reduce_range"] is True  # exact INT8 on CPUs without VNNI too
+
+
+def test_quantized_dir_gets_its_own_model_onnx(quantized):
+    pytest.importorskip("onnx")
+    import onnx
+
+    m = read_manifest(quantized.out_dir)
+    model = onnx.load(str(quantized.out_dir / "model.onnx"))
+    meta = {p.key: p.value for p in model.metadata_props}
+    assert meta["gaussianbev.generator_sha256"] == m.files["generator.onnx"]  # the INT8 graph, not the float one
+    assert "QuantizeLinear" in {n.op_type for n in model.graph.node}
+    pipe = Pipeline.open(quantized.out_dir, splat="graph", threads=1)
+    assert pipe.model_file == quantized.out_dir / "model.onnx"
