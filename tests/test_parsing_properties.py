@@ -184,10 +184,14 @@ def _check_valid_calib(calib: Calib, path: Path) -> None:
         assert np.isfinite(values).all() and all(type(getattr(grid, k)) is float for k in grid.to_dict())
         assert grid.height >= 1 and grid.width >= 1
     assert isinstance(calib.meta, dict)
-    # What the runtime computes once per calibration (K may be out of float32 range: not an exception).
-    with warnings.catch_warnings(), np.errstate(all="ignore"):
-        warnings.simplefilter("ignore")
-        RigInput.build(calib, (112, 240))
+    # What the runtime computes once per calibration, in float32 without a warning: K and the translations
+    # are bounded to what the geometry can mean (issue 42, item 13).
+    assert np.abs(calib.intrinsics()).max() <= scene_format.MAX_PIXELS
+    assert np.abs(np.stack([c.translation for c in calib.cameras])).max() <= scene_format.MAX_TRANSLATION_M
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rig = RigInput.build(calib, (112, 240))
+    assert np.isfinite(rig.k).all() and np.isfinite(rig.cam2ego).all()
     # The parsed calibration round trips (meta aside: it is free-form and may nest deeply).
     again = parse_calib(json.loads(json.dumps({**calib.to_dict(), "meta": {}})), path)
     assert again.names == calib.names and again.bev_grid == calib.bev_grid
@@ -356,6 +360,14 @@ def _expect_scene_error(tmp_path, data, pattern: str) -> None:
     # was accepted (and later an OverflowError in RigInput.build for widths beyond the float range)
     ("width", 10**400, r"camera CAM width/height must be integers in 1\.\.1048576, got 1000.*\.\.\.x3"),
     ("height", MAX_IMAGE_SIDE + 1, r"width/height must be integers in 1\.\.1048576, got 4x1048577"),
+    # were accepted, then overflowed the float32 cast (a numpy RuntimeWarning, the camera contributed nothing;
+    # issue 42, item 13)
+    ("K", [[1e300, 0, 0], [0, 1e300, 0], [0, 0, 1]],
+     r"camera CAM K has an entry of 1e\+300 px; focal lengths and principal points are under 1e\+06 px$"),
+    ("K", [[500, 0, 2e6], [0, 500, 1], [0, 0, 1]], r"camera CAM K has an entry of 2e\+06 px"),
+    ("translation", [0, 0, 1e308], r"camera CAM translation \[0, 0, 1e\+308\] m is more than 1000 m from the ego "
+                                   r"origin \(a camera on the vehicle\)$"),
+    ("translation", [-1500, 0, 1.5], r"camera CAM translation \[-1500, 0, 1\.5\] m is more than 1000 m"),
 ])
 def test_camera_field_regressions(tmp_path, field, value, pattern):
     _expect_scene_error(tmp_path, _one_camera(**{field: value}), pattern)
@@ -406,7 +418,7 @@ def test_json_reader_regressions(tmp_path, text, pattern):
 
 def test_huge_entries_give_no_numpy_warning(tmp_path):
     # np.linalg.det of this K and np.linalg.norm of this quaternion overflowed with a RuntimeWarning
-    doc = _one_camera(K=[[1e300, 0, 0], [0, 1e300, 0], [0, 0, 1]], rotation=[1e300, 1e300, 0, 0])
+    doc = _one_camera(rotation=[1e300, 1e300, 0, 0])
     path = tmp_path / "calib.json"
     path.write_bytes(_dump(doc))
     with warnings.catch_warnings():

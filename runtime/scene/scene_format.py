@@ -28,6 +28,9 @@ EGO_FRAME = "x forward, y left, z up; origin on the ground plane under the rear 
 PIXEL_CONVENTION = "pixel (i, j) spans [j, j+1) x [i, i+1); K maps onto these continuous coordinates"
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
 QUAT_TOLERANCE = 1e-3
+# What a camera's numbers can mean (finite float64 values beyond these overflowed the runtime's float32 cast):
+MAX_PIXELS = 1e6  # |K| entries: focal lengths and principal points, in pixels
+MAX_TRANSLATION_M = 1000.0  # |translation| per axis: a camera mounted on the vehicle, in metres
 MAX_IMAGE_SIDE = 1 << 20  # OpenCV's default limit on a decodable image's width and height
 _TOP_KEYS = {"format", "ego_frame", "pixel_convention", "bev_grid", "cameras", "meta"}
 _CAM_KEYS = {"name", "width", "height", "K", "translation", "rotation"}
@@ -183,6 +186,10 @@ def parse_camera(d: dict, path: Path, index: int) -> Camera:
             f"{path}: {where} width/height must be integers in 1..{MAX_IMAGE_SIDE}, got {_show(w)}x{_show(h)}"
         )
     k = _matrix(d["K"], (3, 3), f"{where} K", path)
+    big = np.abs(k[:2]).max()
+    if big > MAX_PIXELS:  # 1e300 passed here, then overflowed the float32 cast: the camera saw nothing
+        raise SceneFormatError(f"{path}: {where} K has an entry of {big:.3g} px; focal lengths and principal "
+                               f"points are under {MAX_PIXELS:.0e} px")
     with np.errstate(all="ignore"):  # entries near the float64 limit overflow the determinant: not a warning
         det = np.linalg.det(k)
     if not abs(det) >= 1e-9 or k[0, 0] <= 0 or k[1, 1] <= 0:  # `not >=`: a NaN determinant is refused too
@@ -190,6 +197,9 @@ def parse_camera(d: dict, path: Path, index: int) -> Camera:
     if not np.allclose(k[2], [0.0, 0.0, 1.0]):
         raise SceneFormatError(f"{path}: {where} K last row must be [0, 0, 1], got {k[2].tolist()}")
     t = _matrix(d["translation"], (3,), f"{where} translation", path)
+    if np.abs(t).max() > MAX_TRANSLATION_M:
+        raise SceneFormatError(f"{path}: {where} translation {_show(d['translation'])} m is more than "
+                               f"{MAX_TRANSLATION_M:g} m from the ego origin (a camera on the vehicle)")
     q = _matrix(d["rotation"], (4,), f"{where} rotation", path)
     with np.errstate(all="ignore"):
         norm = float(np.linalg.norm(q))
