@@ -47,6 +47,7 @@ from gaussianbev.runtime.engine.manifest import (
     Manifest,
     rasterizer_constants,
     read_manifest,
+    sha256_file,
     write_manifest,
 )
 from gaussianbev.runtime.engine.single_graph import add_to_dir as add_single_graph
@@ -294,7 +295,7 @@ def export_checkpoint(ckpt: str | os.PathLike, out_dir: str | os.PathLike | None
     if out_dir.exists() and not force:  # refuse before spending time on the export
         raise OutputExistsError("force", f"{out_dir}: already exists (pass {{name}} to replace it)", python="force=True")
     preflight(out_dir, 0, "the model dir")  # the room is checked once the model's size is known
-    source = {"checkpoint": ckpt.name}
+    source = {"checkpoint": ckpt.name, "sha256": sha256_file(ckpt)}  # `gbev bench --compare-torch` loads only it
     if "step" in rest and isinstance(rest["step"], int):
         source["step"] = rest["step"]
     rig = training_rig(rest.get("train_options"), (cfg.input_h, cfg.input_w), log)

@@ -140,6 +140,41 @@ def test_compare_torch_needs_the_checkpoint(scene, tmp_path, exported, run_cli):
     assert code == 2 and "--ckpt" in err
 
 
+def test_compare_torch_loads_only_a_checkpoint_a_manifest_sha256_covers(scene, tmp_path, exported, run_cli):
+    """Issue 42, item 19: with 40 bytes of model.pt flipped, --compare-torch loaded it silently and timed torch
+    on it (loading a checkpoint unpickles it). Its sha256 is recorded at export (`versions.source.sha256`)."""
+    from gaussianbev.runtime.engine.manifest import read_manifest, sha256_file
+    from gaussianbev.runtime.errors import ParameterError
+
+    model, ckpt = tmp_path / exported.model_dir.name, tmp_path / exported.ckpt.name
+    shutil.copytree(exported.model_dir, model, ignore=shutil.ignore_patterns("*.ort-opt.*"))
+    shutil.copy(exported.ckpt, ckpt)
+    m = read_manifest(model)
+    assert m.versions["source"]["sha256"] == sha256_file(ckpt)
+    assert rb.source_checkpoint(model, m) == ckpt
+    data = bytearray(ckpt.read_bytes())
+    data[len(data) // 2: len(data) // 2 + 40] = bytes(40)
+    ckpt.write_bytes(bytes(data))
+    with pytest.raises(ParameterError, match=r"sha256 does not match the one in .*manifest.json \(modified or "
+                                             r"corrupt\); not loaded; pass ckpt to time torch") as e:
+        rb.source_checkpoint(model, m)
+    assert e.value.param == "ckpt"
+    code, _, err = run_cli(["bench", "--model", model, "--scene-dir", scene, "--compare-torch", "--iters", 1,
+                            "--warmup", 0])
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert f"error: {ckpt}: sha256 does not match" in err and "pass --ckpt to time torch" in err
+    old = dict(m.versions["source"])
+    m.versions["source"].pop("sha256")  # a dir exported before checkpoints were recorded
+    with pytest.raises(ParameterError, match="holds no sha256 of it"):
+        rb.source_checkpoint(model, m)
+    shutil.copy(exported.ckpt, model / ckpt.name)  # inside the dir (as the shipped model.pt): `files` covers it
+    ckpt.unlink()
+    m.files[ckpt.name] = sha256_file(model / ckpt.name)
+    assert rb.source_checkpoint(model, m) == model / ckpt.name
+    m.versions["source"] = old
+    assert rb.source_checkpoint(model, m) == model / ckpt.name
+
+
 def test_optimized_graphs_saved_and_reused(tmp_path, monkeypatch, exported, rig):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     model = tmp_path / "model"

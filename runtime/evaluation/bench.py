@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from ..cpu_features import cpu_model
-from ..engine.ort_session import physical_cores
+from ..engine.manifest import sha256_file
+from ..engine.ort_session import check_threads, physical_cores
 from ..engine.pipeline import Pipeline
 from ..engine.result import STAGES
 from ..errors import ParameterError, UserError
@@ -293,7 +294,7 @@ def pipeline_bench_report(pipe: Pipeline, scene: SceneDir, loop: Loop, command: 
 def splat_bench_report(backends: list[str], loop: Loop, command: list[str], seed: int = 0,
                        threads: int | None = None) -> dict:
     """The `gaussianbev-bench/1` splat-only report: `splat_bench` of each backend plus settings and RSS."""
-    n_threads = threads or physical_cores()
+    n_threads = check_threads(threads) or physical_cores()
     splat_threads = set_splat_threads("numba", n_threads) if "numba" in backends else None
     rep = {**base_report(command), "kind": "splat-only",
            "settings": {"warmup": loop.warmup, "iters": loop.iters, "duration": loop.duration, "splat_threads": splat_threads},
@@ -305,11 +306,27 @@ def splat_bench_report(backends: list[str], loop: Loop, command: list[str], seed
 def source_checkpoint(model_dir: Path, manifest) -> Path | None:
     """The checkpoint a model dir was exported from, as its manifest names it (`versions.source.checkpoint`):
     relative to the dir's parent (a `gbev export` beside its checkpoint, a `gbev quantize` output) or inside
-    the dir (the shipped default model keeps its model.pt there); None when neither is a file."""
-    name = (manifest.versions.get("source") or {}).get("checkpoint")
+    the dir (the shipped default model keeps its model.pt there); None when neither is a file.
+
+    Loading a checkpoint unpickles it, so it is used only when a sha256 of the manifest covers it
+    (`versions.source.sha256`, which `gbev export` records and `gbev quantize` carries over, or its entry in
+    `files`) and its bytes match: otherwise a ParameterError naming `ckpt` (the caller's explicit choice)."""
+    source = manifest.versions.get("source") or {}
+    name = source.get("checkpoint")
     if not name:
         return None
-    return next((p for p in (model_dir.parent / name, model_dir / name) if p.is_file()), None)
+    path = next((p for p in (model_dir.parent / name, model_dir / name) if p.is_file()), None)
+    if path is None:
+        return None
+    digest = source.get("sha256") or (manifest.files.get(name) if path == model_dir / name else None)
+    where = model_dir / "manifest.json"
+    if not isinstance(digest, str):
+        raise ParameterError("ckpt", f"{path}: {where} holds no sha256 of it (exported before checkpoints were "
+                                     "recorded), so it is not loaded unasked; pass {name} to time torch on it")
+    if sha256_file(path) != digest:
+        raise ParameterError("ckpt", f"{path}: sha256 does not match the one in {where} (modified or corrupt); "
+                                     "not loaded; pass {name} to time torch on a checkpoint of your choice")
+    return path
 
 
 def torch_meta(threads: int, checkpoint) -> dict:
