@@ -13,6 +13,7 @@ import typer
 from .options import SPLAT_DEFAULT, Splat, Threads
 
 _DEFAULTS_NOTE = "(default: the configuration measured best on the shipped model, docs/performance.md)"
+DEFAULT_METHOD = "minmax"  # mirrors export.quantize.DEFAULT_METHOD (not imported: that module loads onnx)
 
 
 # Keyword-only, so that the required --calib-data and --out can follow --model in the help.
@@ -29,8 +30,11 @@ def quantize(
                                         "--calib-data.")] = 16,
     graphs: Annotated[str, typer.Option("--graphs", help="Graphs to quantize: generator, head or "
                                         "generator,head.")] = "generator,head",
-    method: Annotated[str, typer.Option("--method", help="Calibration: minmax, entropy or percentile "
-                                        f"{_DEFAULTS_NOTE}.")] = "minmax",
+    method: Annotated[str, typer.Option("--method", help="Calibration: minmax (the default: 0.1 IoU points below "
+                                        "percentile, 2.3x quicker, memory bounded by the model), entropy, or "
+                                        "percentile (the most accurate measured, what the shipped INT8 model uses; "
+                                        "holds every activation of every calibration frame), docs/performance.md.")
+                                        ] = DEFAULT_METHOD,
     keep_float: Annotated[str | None, typer.Option("--keep-float", help="Comma-separated node groups left float, "
                                                    "e.g. generator.out,generator.decode,head.out "
                                                    f"{_DEFAULTS_NOTE}; 'none' for none.")] = None,

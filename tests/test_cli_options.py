@@ -138,3 +138,28 @@ def test_threads_above_the_logical_cores_warn_and_far_above_are_refused(run_cli,
         ort_session.SessionConfig(threads=9)
     assert ort_session._warned_threads == {8}
     assert ort_session.check_threads(2) == 2 and ort_session._warned_threads == {8}  # at the cores: no warning
+
+
+def test_quantize_method_help_default_and_performance_doc_agree(run_cli, monkeypatch):
+    """Issue 42, item 5: the help said "default: the configuration measured best" of a default (minmax) that
+    docs/performance.md measures 0.1 points below percentile, the method the shipped INT8 model uses."""
+    import re
+    from pathlib import Path
+
+    pytest.importorskip("onnx")
+    from gaussianbev.cli.quantize_cmd import DEFAULT_METHOD
+    from gaussianbev.export.quantize import DEFAULT_METHOD as LIBRARY_DEFAULT
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "performance.md").read_text()
+    table = doc[doc.index("### Calibration method"):doc.index("### Weight range")]
+    rows = {m.group(1).strip("* "): m.group(0) for m in re.finditer(r"^\| ([^|]+?) \|.*$", table, re.M)}
+    default = [name for name in rows if "(the CLI default)" in name]
+    best = [name for name, row in rows.items() if row.startswith("| **")]
+    assert default == [f"{LIBRARY_DEFAULT} (the CLI default)"] and DEFAULT_METHOD == LIBRARY_DEFAULT
+    assert len(best) == 1 and best[0].startswith("percentile") and "the shipped model" in best[0]
+    monkeypatch.setenv("COLUMNS", "400")
+    code, out, _ = run_cli(["quantize", "--help"])
+    line = " ".join(next(ln for ln in out.splitlines() if "--method" in ln).split())
+    assert code == 0 and f"{DEFAULT_METHOD} (the default:" in line and f"[default: {DEFAULT_METHOD}]" in out
+    assert "percentile (the most accurate measured, what the shipped INT8 model uses" in line
+    assert "measured best" not in line
