@@ -39,7 +39,7 @@ from ..errors import UserError, install_hint
 from ..geometry.bev_grid import BevGrid
 from .contract import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN, SplatStats, as_inputs
 
-OPSET = 18  # ScatterND / ScatterElements reduction="add" need 16; 18 is what `gbev export` writes
+OPSET = 18  # Split(num_outputs) and ReduceMax's axes input need 18, which `gbev export` writes by default
 IR_VERSION = 10  # as the torch exporter writes (onnx.compose merges graphs of one IR version)
 GRAPH_VERSION = "1"  # bump when the graph's arithmetic changes: it keys the composed-model cache
 INPUTS = ("positions", "scales", "rotations", "opacities", "features")
@@ -100,13 +100,14 @@ class _Builder:
 def _finite_rows(b: _Builder, x: str, f32) -> str:
     """(M,) bool: every entry of the row is finite (no NaN, no inf)."""
     bad = b.op("Or", b.op("IsNaN", x), b.op("IsInf", x))
-    return b.op("Not", b.op("Greater", b.op("ReduceMax", b.op("Cast", bad, to=1), b.const([1], np.int64),
+    return b.op("Not", b.op("Greater", b.op("ReduceMax", b.op("Cast", bad, to=b.onnx.TensorProto.FLOAT),
+                                               b.const([1], np.int64),
                                                keepdims=0), f32(0.0)))
 
 
 def _count(b: _Builder, mask: str) -> str:
     """() int64: how many entries of a bool vector are true."""
-    return b.op("ReduceSum", b.op("Cast", mask, to=7), keepdims=0)
+    return b.op("ReduceSum", b.op("Cast", mask, to=b.onnx.TensorProto.INT64), keepdims=0)
 
 
 def build_splat_model(grid: BevGrid, channels: int, tile: int = TILE, chunk_tiles: int = CHUNK_TILES,
