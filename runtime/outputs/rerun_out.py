@@ -6,8 +6,9 @@ Entity paths (timelines `frame`, the position in the run, and `stamp`, the input
   and size, RDF axes) and the frame's image (`EncodedImage`, JPEG), so the 3D view shows each camera's
   frustum with its picture;
 - `ego/gaussians`: the lifted gaussians (`Points3D`: centres in the ego frame, radius the geometric mean
-  of the three scales, colour the class of the BeV cell each lands on in the PNGs' colours (grey where no
-  class is predicted), alpha its opacity); not under `--splat graph`, whose one call hides them;
+  of the three scales (clipped to 3-30 cm), colour the class of the BeV cell each lands on in the PNGs'
+  colours (grey where no class is predicted); those with opacity < 0.05 left out); not under
+  `--splat graph`, whose one call hides them;
 - `bev/map`: the predicted BeV map in the PNGs' colours (`Image`, row 0 forward);
 - `timings/<stage>`: each stage's milliseconds (`Scalars`).
 
@@ -32,6 +33,20 @@ from ..geometry.bev_grid import CLASSES
 
 ENTITIES = ("ego", "ego/cameras/<CAM>", "ego/gaussians", "bev/map", "timings/<stage>")
 NO_CLASS_RGB = (150, 150, 150)
+RADIUS_RANGE = (0.03, 0.3)  # metres: a far camera's footprints reach metres, which would hide the scene
+MIN_OPACITY = 0.05  # gaussians fainter than this add nothing to the BeV map: not drawn
+
+
+def blueprint(rr, cameras: list[str]):
+    """The recording's default layout: the 3D ego view and the BeV map side by side, the cameras and the
+    timings underneath."""
+    rrb = rr.blueprint
+    return rrb.Blueprint(rrb.Vertical(
+        rrb.Horizontal(rrb.Spatial3DView(name="ego (gaussians, cameras)", origin="ego"),
+                       rrb.Spatial2DView(name="BeV map", origin="bev/map"), column_shares=[3, 2]),
+        rrb.Horizontal(rrb.Grid(*[rrb.Spatial2DView(name=c, origin=f"ego/cameras/{c}") for c in cameras]),
+                       rrb.TimeSeriesView(name="stage timings (ms)", origin="timings"), column_shares=[3, 2]),
+        row_shares=[3, 2]), collapse_panels=True)
 
 
 def require_rerun():
@@ -70,11 +85,14 @@ class GaussianTap:
         return out
 
 
-def gaussian_points(g: dict, probs: np.ndarray, grid, threshold: float):
-    """(positions (M, 3), radii (M,), colours (M, 4) RGBA uint8) of a frame's gaussians (see the module)."""
-    pos = np.asarray(g["positions"], np.float32)
-    scales = np.abs(np.asarray(g["scales"], np.float32))
-    radii = np.clip(np.cbrt(np.prod(np.maximum(scales, 1e-6), axis=1)), 0.02, 1.0)
+def gaussian_points(g: dict, probs: np.ndarray, grid, threshold: float, min_opacity: float = 0.0):
+    """(positions (M, 3), radii (M,), colours (M, 4) RGBA uint8) of a frame's gaussians (see the module),
+    those with an opacity below `min_opacity` left out."""
+    opacity = np.asarray(g["opacities"], np.float32).reshape(-1)
+    keep = opacity >= min_opacity
+    pos = np.asarray(g["positions"], np.float32)[keep]
+    scales = np.abs(np.asarray(g["scales"], np.float32))[keep]
+    radii = np.clip(np.cbrt(np.prod(np.maximum(scales, 1e-6), axis=1)), RADIUS_RANGE[0], RADIUS_RANGE[1])
     colors = np.empty((len(pos), 4), np.uint8)
     colors[:, :3] = NO_CLASS_RGB
     rows = np.floor((grid.x_max - pos[:, 0]) / grid.resolution).astype(np.int64)
@@ -84,7 +102,7 @@ def gaussian_points(g: dict, probs: np.ndarray, grid, threshold: float):
     for name in DRAW_ORDER:  # later classes draw over earlier ones, as in the PNGs
         on = probs[CLASSES.index(name)][rows[idx], cols[idx]] >= threshold
         colors[idx[on], :3] = CLASS_COLORS[name][::-1]
-    colors[:, 3] = np.clip(np.asarray(g["opacities"], np.float32).reshape(-1) * 255, 0, 255).astype(np.uint8)
+    colors[:, 3] = np.clip(opacity[keep] * 255, 0, 255).astype(np.uint8)
     return pos, radii, colors
 
 
@@ -113,7 +131,7 @@ class RerunRecording:
         except OSError as e:
             raise WriteError.of(self.path, e) from None
         self._rec = rr.RecordingStream("gaussianbev", recording_id=self.path.name)
-        self._rec.save(self._tmp)
+        self._rec.save(self._tmp, default_blueprint=blueprint(rr, [c.name for c in self.calib_of(0).cameras]))
         self._rec.log("ego", rr.ViewCoordinates.FLU, static=True)
 
     def write(self, fr: FrameResult, png: bytes | None) -> None:
@@ -136,7 +154,8 @@ class RerunRecording:
                 rec.log(f"ego/cameras/{cam.name}", rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))
         g = self.gaussians.pop(fr.index, None)
         if g is not None:
-            pos, radii, colors = gaussian_points(g, r.probs, r.grid, r.threshold)
+            pos, radii, colors = gaussian_points(g, r.probs, r.grid, r.threshold, MIN_OPACITY)
+            colors[:, 3] = 255  # drawn opaque (the viewer darkens translucent points); the fainter ones are left out
             rec.log("ego/gaussians", rr.Points3D(pos, radii=radii, colors=colors))
         bev = colorize_bev(r.probs, r.grid, threshold=r.threshold, scale=1, legend=False, grid_step=0)
         rec.log("bev/map", rr.Image(bev, color_model="BGR"))
