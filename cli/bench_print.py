@@ -63,33 +63,45 @@ def print_pipeline(console, rep: dict) -> None:
         console.print(f"[bold]{k:>13}[/bold]  {v}", highlight=False)
 
 
-def print_splat(console, rep: dict) -> None:
-    from rich.table import Table
+SPLAT_WIDTH = 78  # the splat-only report fits an 80-column terminal, as trtexec's and onnxruntime_perf_test's do
 
-    w = rep["workload"]
-    table = Table(title=f"gbev bench --splat-only: M = {w['gaussians']:,}, C = {w['channels']}, "
-                        f"{w['bev_hw'][0]}x{w['bev_hw'][1]} BeV at {w['resolution_m']} m, seed {w['seed']}, "
-                        f"{rep['threads']} thread(s)",
-                  title_justify="left")
-    for col in ("backend", "min ms", "p50 ms", "p90 ms", "p99 ms", "mean ms", "pairs P", "bound ms", "p50 / bound", "target"):
-        table.add_column(col, justify="left" if col == "backend" else "right")
+
+def splat_report_lines(rep: dict) -> list[str]:
+    """The splat-only report as lines of at most SPLAT_WIDTH characters: one row per backend (times in ms, p50
+    against the bound and CPU time against the 1-thread bound), the workload and the bound above, the rate R and
+    the machine below. Targets (and whether they were met) are in the JSON, not here: a ratio above a target
+    is a measurement, not a failure."""
+    import textwrap
+
+    w, t = rep["workload"], rep["threads"]
+    pairs = {b["pairs"] for b in rep["backends"].values()}
+    bound = {round(b["bound_ms"], 2) for b in rep["backends"].values()}
+    lines = [f"gbev bench --splat-only: M = {w['gaussians']:,}, C = {w['channels']}, BeV "
+             f"{w['bev_hw'][0]}x{w['bev_hw'][1]} at {w['resolution_m']} m, seed {w['seed']}",
+             f"{t} thread(s); P = {', '.join(f'{p:,}' for p in sorted(pairs))} pairs composited; bound 2 P C / R = "
+             f"{', '.join(f'{b:.2f}' for b in sorted(bound))} ms",
+             "",
+             f"{'backend':<8}{'min':>8}{'p50':>8}{'p90':>8}{'p99':>8}{'mean':>8}{'p50/bound':>11}{'CPU/bound':>11}",
+             f"{'':<8}{'ms':>8}{'ms':>8}{'ms':>8}{'ms':>8}{'ms':>8}{'':>11}{'(1 thread)':>11}"]
     for name, b in rep["backends"].items():
-        target = f"<= {b['target_ratio']:g} {'met' if b['met'] else 'MISSED'}" if b["target_ratio"] else "-"
-        table.add_row(name, *_fmt_stats(b["time"]), f"{b['pairs']:,}", f"{b['bound_ms']:.2f}", f"{b['ratio_p50']:.1f}", target)
-    console.print(table)
+        st = b["time"]
+        lines.append(f"{name:<8}" + "".join(f"{st[k]:>8.1f}" for k in ("min", "p50", "p90", "p99", "mean"))
+                     + f"{b['ratio_p50']:>10.1f}x{b['cpu_ratio_p50']:>10.1f}x")
     mach = rep["machine"]
-    console.print(f"bound = 2 P C / R for {rep['threads']} thread(s), R = {rep['matmul_gflops']:.1f} GFLOP/s "
-                  f"({rep['matmul_gflops_per_core']:.1f} per thread) = max(NumPy float32 matmul on {rep['matmul_threads']} "
-                  f"BLAS thread(s), as many as the splatter: {rep['matmul_gflops_measured']:.1f}; {rep['threads']} x the "
-                  f"1-thread rate {rep['matmul_gflops_1_thread']:.1f}), measured now; "
-                  f"{mach['cpu']}, {mach['physical_cores']} physical cores, load avg {mach['load_avg_1_5_15']}",
-                  highlight=False)
-    cpu = "; ".join(f"{n} {b['cpu']['p50']:.1f} ms = {b['cpu_ratio_p50']:.1f}x" for n, b in rep["backends"].items())
-    console.print(f"CPU time p50 against the 1-thread bound: {cpu}", highlight=False)
+    prose = (f"R = {rep['matmul_gflops']:.1f} GFLOP/s for {t} thread(s) ({rep['matmul_gflops_per_core']:.1f} per "
+             f"thread), measured now: the larger of NumPy float32 matmul on {rep['matmul_threads']} BLAS thread(s) "
+             f"({rep['matmul_gflops_measured']:.1f}) and {t} x the 1-thread rate ({rep['matmul_gflops_1_thread']:.1f}). "
+             f"{mach['cpu']}, {mach['physical_cores']} physical cores, load avg {mach['load_avg_1_5_15']}.")
     if rep["matmul_contended"]:
-        console.print(f"[yellow]note:[/yellow] multi-threaded BLAS ran under half the 1-thread rate per thread (busy "
-                      f"cores), so R is {rep['threads']} x the 1-thread rate; on busy cores the splat's wall time "
-                      f"suffers too: --threads 1 gives the cleanest figure", highlight=False)
+        prose += (f" Note: multi-threaded BLAS ran under half the 1-thread rate per thread (busy cores), so R is {t} x "
+                  "the 1-thread rate; on busy cores the splat's wall time suffers too: --threads 1 gives the "
+                  "cleanest figure.")
+    return [*lines, "", *textwrap.wrap(prose, SPLAT_WIDTH, break_on_hyphens=False)]
+
+
+def print_splat(console, rep: dict) -> None:
+    for line in splat_report_lines(rep):
+        console.print(line, highlight=False, markup=False, soft_wrap=True)
 
 
 def precision_text(model: dict) -> str:
@@ -117,6 +129,6 @@ def pipeline_line(rep: dict) -> str:
 
 
 def splat_line(rep: dict) -> str:
-    """The one-line summary of a splat-only report."""
-    summary = "; ".join(f"{n} {b['time']['p50']:.1f} ms = {b['ratio_p50']:.1f}x the bound" for n, b in rep["backends"].items())
-    return f"splat-only, {rep['threads']} thread(s): {summary}"
+    """The one-line summary of a splat-only report (p50 per backend: the table above has the rest)."""
+    summary = ", ".join(f"{n} {b['time']['p50']:.1f} ms" for n, b in rep["backends"].items())
+    return f"splat-only, {rep['threads']} thread(s), p50: {summary}"

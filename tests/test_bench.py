@@ -121,6 +121,33 @@ def test_splat_only_bound(tmp_path, run_cli):
     assert b["met"] == (b["ratio_p50"] <= 10.0) and "bound" in text
 
 
+def test_splat_only_fits_80_columns_and_prints_no_missed_target(tmp_path, run_cli, monkeypatch):
+    """Issue 42, item 3: at 80 columns the 10-column table was cut to `back…`, `1,29…`, `MISS…`; a ratio above
+    its target read like a failure. Now rows of numbers that fit, the targets in the JSON only."""
+    import re
+
+    from gaussianbev.cli.bench_print import splat_report_lines
+
+    monkeypatch.setenv("COLUMNS", "80")
+    out = tmp_path / "s.json"
+    code, text, err = run_cli(["bench", "--splat-only", "--splat", "numpy", "--iters", 1, "--warmup", 0, "--json", out])
+    assert code == 0, err
+    lines = text.splitlines()
+    assert max(map(len, lines)) <= 80 and "…" not in text and "MISS" not in text and "met" not in text.split()
+    assert lines[0].startswith("gbev bench --splat-only: M = 10,080, C = 128, BeV 200x200 at 0.5 m, seed 0")
+    header = next(ln for ln in lines if ln.startswith("backend"))
+    assert header.split() == ["backend", "min", "p50", "p90", "p99", "mean", "p50/bound", "CPU/bound"]
+    rep = json.loads(out.read_text())
+    b = rep["backends"]["numpy"]
+    row = re.fullmatch(r"numpy" + r"\s+([\d.]+)" * 5 + r"\s+([\d.]+)x\s+([\d.]+)x", next(ln for ln in lines
+                                                                                      if ln.startswith("numpy")))
+    assert row and float(row.group(2)) == round(b["time"]["p50"], 1) and float(row.group(6)) == round(b["ratio_p50"], 1)
+    assert f"P = {b['pairs']:,} pairs composited" in text and "target_ratio" in b and "met" in b  # still recorded
+    assert lines[-1].startswith("splat-only, ") and "numpy" in lines[-1]
+    many = {**rep, "matmul_contended": True, "backends": {n: b for n in ("numpy", "numba", "graph")}}
+    assert max(map(len, splat_report_lines(many))) <= 78
+
+
 @pytest.mark.parametrize("args,message", [
     (["--model", "x", "--preset", "tiny"], "not both"),
     (["--iters", "3", "--duration", "2", "--model", "x"], "not both"),
