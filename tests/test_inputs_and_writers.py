@@ -295,6 +295,24 @@ def test_synth_on_a_read_only_or_full_disk_or_a_file(tmp_path, run_cli, read_onl
     assert not (tmp_path / "s").exists() and hidden(tmp_path) == []
 
 
+def test_synth_refuses_a_disk_too_small_before_any_frame(tmp_path, run_cli, monkeypatch):
+    """Issue 42, item 18: onto a disk too small synth did all the work and failed at the end (10 s lost)."""
+    from gaussianbev.runtime.outputs import staging
+    from gaussianbev.synth import generate
+
+    made = []
+    monkeypatch.setattr(generate, "_write_one", lambda job: made.append(job[2]) or job[2])
+    monkeypatch.setattr(staging.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(1 << 30, 1 << 30, 1 << 20))
+    code, _, err = run_cli(["synth", "--out", tmp_path / "s", "--frames", "24"])  # 6 cameras 400x225, 200x200 gt
+    need = generate.estimate_bytes(generate.SynthParams(), 24)
+    one_line_error(code, err, f"1 MiB free, but the scene dir needs up to {need / 2**20:.0f} MiB")
+    assert made == [] and not (tmp_path / "s").exists() and hidden(tmp_path) == []
+    measured = 523_472 / 3  # bytes per frame of `gbev synth --frames 3 --seed 1` at the default size
+    assert 2 * measured * 24 < need < 5 * measured * 24  # generous, not absurd
+    code, _, err = run_cli(["synth", "--out", tmp_path / "s", *SYNTH])  # what fits in 1 MiB still runs
+    assert code == 0 and made == [0], err
+
+
 def test_demo_on_a_read_only_or_full_disk_or_a_file(tmp_path, run_cli, read_only, monkeypatch):
     ro = read_only(tmp_path / "ro")
     code, _, err = run_cli(["demo", "--out", ro / "d", "--frames", "1", "--splat", "numpy"])

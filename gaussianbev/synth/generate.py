@@ -109,6 +109,15 @@ def _write_one(args) -> int:
     return index
 
 
+def estimate_bytes(params: SynthParams, frames: int) -> int:
+    """A generous bound of what `frames` frames take on disk, for the preflight: per camera the JPEG (~7 % of
+    the raw BGR bytes at quality 92 on the synthetic world; 15 % counted) and its float16 depth in the gt npz
+    (10 % counted), per BeV cell the ground-truth arrays (21 bytes raw, a quarter counted); 3x the measured."""
+    pixels = sum(c.width * c.height for c in params.cameras())
+    cells = params.grid.height * params.grid.width
+    return int(frames * (pixels * (3 * 0.15 + 2 * 0.10) + cells * 21 * 0.25 + 4096)) + (64 << 10)
+
+
 def _prepare_out(out: Path, overwrite: bool) -> None:
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: exists and is not a directory")
@@ -138,7 +147,8 @@ def generate_scene_dir(
     if params.rig is not None:
         params.rig.check(params.grid)  # a camera that sees none of the grid, before anything is written
     _prepare_out(out, overwrite)
-    preflight(out, 0, "the scene dir")  # a read-only filesystem or a file in the way, before any frame
+    # a read-only filesystem, a file in the way or too little room, before any frame
+    preflight(out, estimate_bytes(params, frames), "the scene dir")
     t0 = time.perf_counter()
     with staging_dir(out) as tmp:  # umask modes; removed on error or SIGTERM / SIGINT, renamed onto `out` at the end
         write_calib(tmp / "calib.json", calib_for(params, seed, frames))
