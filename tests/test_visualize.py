@@ -148,3 +148,52 @@ def test_result_picture_titles_and_names_the_model(monkeypatch):
     assert seen["titles"][0] == "prediction" and seen["titles"][1].startswith("truth")
     assert captions == ["frame scene/000000   model: default_model_int8 (int8)"]
     assert pic.shape[1] == real([colorize_bev(probs, GRID, scale=visualize.bev_scale(GRID))] * 2).shape[1]
+
+
+# -- issue 42, item 9: preview labels that ran together, IoU without `%`, faint grid lines -------------------
+def _label_boxes(grid, scale):
+    import cv2
+
+    from gaussianbev.runtime.engine.visualize import FONT, LABEL_SCALE, grid_label_positions
+
+    h, w = grid.height * scale, grid.width * scale
+    out = []
+    for text, (x, y) in grid_label_positions(grid, scale, 10.0, (h, w)):
+        (tw, th), _ = cv2.getTextSize(text, FONT, LABEL_SCALE, 1)
+        out.append((text, x, y - th, x + tw, y))
+    return out
+
+
+@pytest.mark.parametrize("grid, scale", [(BevGrid(-50.0, 50.0, -50.0, 50.0, 0.5), 2),  # gbev synth --preview
+                                         (SHIPPED, None), (BevGrid(-50.0, 50.0, -50.0, 50.0, 0.25), 1)])
+def test_metre_labels_never_overlap(grid, scale):
+    from gaussianbev.runtime.engine.visualize import bev_scale
+
+    boxes = _label_boxes(grid, scale or bev_scale(grid))
+    lateral = sorted((b for b in boxes if b[0] == "0" or b[0].endswith((" L", " R"))), key=lambda b: b[1])
+    assert len(lateral) >= 3 and [b[0] for b in lateral] == [b[0].replace("R", "L") if b[0].endswith("R") else
+                                                             b[0].replace("L", "R") for b in lateral[::-1]]
+    for a, b in zip(lateral, lateral[1:]):
+        assert b[1] - a[3] >= 4, (a, b)  # 4 px between neighbours at least: no `50 m L40 m L`
+    forward = sorted((b for b in boxes if b not in lateral), key=lambda b: b[2])
+    for a, b in zip(forward, forward[1:]):
+        assert b[2] - a[4] >= 2, (a, b)
+
+
+def test_frame_iou_caption_is_in_percent():
+    from gaussianbev.runtime.engine.visualize import frame_iou_text
+
+    pred, gt = np.zeros((4, 4, 4), bool), np.zeros((4, 4, 4), np.uint8)
+    pred[0, :2], gt[0, :1] = True, 1
+    pred[2], gt[2] = True, 1
+    pred[3, 0, 0] = True
+    assert frame_iou_text(pred, gt) == "veh 50% ped - drv 100% lane 0%"
+
+
+def test_grid_lines_stand_out_on_the_background_and_on_roads():
+    m = np.zeros((4, 40, 40), np.uint8)
+    m[CLASSES.index("drivable_area"), :, 20:] = 1  # road on the right half
+    img = colorize_bev(m, GRID, scale=4, legend=False, ego=False).astype(int)
+    line, off = 20 * 4, 20 * 4 + 8  # the x = 0 m row, and a row between lines
+    assert (img[line, 10] - img[off, 10]).min() >= 60  # on the background (was 21 levels)
+    assert (img[line, 150] - img[off, 150]).min() >= 30  # on the road (was ~0)

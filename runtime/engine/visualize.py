@@ -15,7 +15,8 @@ import numpy as np
 from ..geometry.bev_grid import CLASSES, BevGrid
 
 BACKGROUND = (28, 28, 28)
-GRID_LINE = (70, 70, 70)
+GRID_LINE = (150, 150, 150)  # blended GRID_ALPHA over the map: ~100 on the background, ~130 on a road
+GRID_ALPHA = 0.6
 # BGR colour of each class, drawn in this order: drivable area underneath, lanes, then objects on top.
 CLASS_COLORS = {
     "drivable_area": (96, 96, 96),
@@ -107,15 +108,33 @@ def grid_label_positions(grid: BevGrid, scale: int, step: float, shape: tuple[in
     out = []
     (_, top_h), _ = cv2.getTextSize("0", FONT, LABEL_SCALE, 1)
     top_row = top_h + 4  # the lateral labels' band: the forward labels keep below it
-    for x in np.arange(math.ceil(grid.x_min / step) * step, grid.x_max + 1e-9, step):
+    gap = step / grid.resolution * scale  # pixels between two grid lines
+    xs = np.arange(math.ceil(grid.x_min / step) * step, grid.x_max + 1e-9, step)
+    ys = np.arange(math.ceil(grid.y_min / step) * step, grid.y_max + 1e-9, step)
+
+    def forward(x):
+        return f"{x:+.0f} m" if round(x) else "0 m"
+
+    def lateral(y):
+        return f"{abs(y):.0f} m {'L' if y > 0 else 'R'}" if round(y) else "0"
+
+    widest = max(cv2.getTextSize(lateral(y), FONT, LABEL_SCALE, 1)[0][0] for y in ys) if len(ys) else 0
+    # every k-th line labelled (0 m included, symmetric) so labels never run together (`--preview` at +-50 m)
+    k_lateral = max(1, math.ceil((widest + 8) / gap))
+    k_forward = max(1, math.ceil((top_h + 6) / gap))
+    for x in xs:
+        if round(x / step) % k_forward:
+            continue
         r = int(round(grid.to_pixels((x, 0.0))[1] * scale))
-        text = f"{x:+.0f} m" if round(x) else "0 m"
+        text = forward(x)
         (tw, th), _ = cv2.getTextSize(text, FONT, LABEL_SCALE, 1)
         if r - 3 - th >= top_row + 2 and r < h - 2:
             out.append((text, (w - tw - 4, r - 3)))
-    for y in np.arange(math.ceil(grid.y_min / step) * step, grid.y_max + 1e-9, step):
+    for y in ys:
+        if round(y / step) % k_lateral:
+            continue
         c = int(round(grid.to_pixels((0.0, y))[0] * scale))
-        text = f"{abs(y):.0f} m {'L' if y > 0 else 'R'}" if round(y) else "0"
+        text = lateral(y)
         (tw, th), _ = cv2.getTextSize(text, FONT, LABEL_SCALE, 1)
         x0 = c - tw // 2
         if x0 >= 2 and x0 + tw <= w - 2:
@@ -157,11 +176,11 @@ def _grid_lines(img: np.ndarray, grid: BevGrid, scale: int, step: float) -> None
     for x in np.arange(math.ceil(grid.x_min / step) * step, grid.x_max + 1e-9, step):
         r = int(round(grid.to_pixels((x, 0.0))[1] * scale))
         if 0 <= r < img.shape[0]:
-            img[r] = img[r] * 0.5 + np.asarray(GRID_LINE, np.float32) * 0.5
+            img[r] = img[r] * (1 - GRID_ALPHA) + np.asarray(GRID_LINE, np.float32) * GRID_ALPHA
     for y in np.arange(math.ceil(grid.y_min / step) * step, grid.y_max + 1e-9, step):
         c = int(round(grid.to_pixels((0.0, y))[0] * scale))
         if 0 <= c < img.shape[1]:
-            img[:, c] = img[:, c] * 0.5 + np.asarray(GRID_LINE, np.float32) * 0.5
+            img[:, c] = img[:, c] * (1 - GRID_ALPHA) + np.asarray(GRID_LINE, np.float32) * GRID_ALPHA
 
 
 def draw_ego(img: np.ndarray, grid: BevGrid, scale: int) -> None:
@@ -267,12 +286,12 @@ SHORT_NAMES = {"vehicle": "veh", "pedestrian": "ped", "drivable_area": "drv", "l
 
 
 def frame_iou_text(pred: np.ndarray, gt: np.ndarray, classes: tuple[str, ...] = CLASSES) -> str:
-    """This frame's IoU per class in percent (`-` where neither shows the class), e.g. `veh 45 ped - drv 88 lane 30`."""
+    """This frame's IoU per class in percent (`-` where neither shows the class), e.g. `veh 45% ped - drv 88% lane 30%`."""
     parts = []
     for i, name in enumerate(classes):
         p, g = pred[i].astype(bool), gt[i] > 0
         union = int((p | g).sum())
-        parts.append(f"{SHORT_NAMES.get(name, name)} {100.0 * (p & g).sum() / union:.0f}" if union else
+        parts.append(f"{SHORT_NAMES.get(name, name)} {100.0 * (p & g).sum() / union:.0f}%" if union else
                      f"{SHORT_NAMES.get(name, name)} -")
     return " ".join(parts)
 
