@@ -58,7 +58,7 @@ class BagError(SceneFormatError):
     """A bag that cannot be used as given; the message names the file and, where one is at fault, the topic."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class _Loc:
     """Where one message lies: its chunk (index into the summary's chunk indexes) and its offset in the
     chunk's records, with its log time and data size."""
@@ -132,6 +132,8 @@ class BagFrames:
                                      for c in self.cameras], meta={"bag": str(self.path)})
         self._frames, self.notes = self._sync(stamps)
         self.frame_ids = [ros2.stamp_text(f[0][0]) for f in self._frames]
+        with self._lock:
+            self._cache.clear()  # the index pass's chunks: the loads fill it with their own
 
     def _type(self, channel_id: int) -> str:
         ch = self._channels[channel_id]
