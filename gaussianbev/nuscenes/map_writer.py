@@ -89,13 +89,19 @@ class MapExpansionBuilder:
         return path
 
 
-def cut_dividers(roads) -> list[tuple[str, np.ndarray]]:
-    """(layer, polyline) of every divider of `roads` (ego frame), minus the other roads' drivable area."""
+def require_shapely() -> None:
+    """The one thing the map writer needs beyond the base install (the nuscenes extra brings it)."""
     try:
-        from shapely.geometry import LineString, Polygon
-        from shapely.ops import unary_union
+        import shapely  # noqa: F401
     except ImportError:
         raise UserError("writing a nuScenes map expansion needs shapely; " + install_hint("nuscenes")) from None
+
+
+def cut_dividers(roads) -> list[tuple[str, np.ndarray]]:
+    """(layer, polyline) of every divider of `roads` (ego frame), minus the other roads' drivable area."""
+    require_shapely()
+    from shapely.geometry import LineString, Polygon
+    from shapely.ops import unary_union
 
     polys = [Polygon(r.polygon()) for r in roads]
     out = []

@@ -17,20 +17,20 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.errors import ParameterError, UserError
 from gaussianbev.runtime.fileio import atomic_write_bytes, encode_image
 from gaussianbev.runtime.geometry.transforms import invert_pose, pose_matrix, transform_points, yaw_matrix
+from gaussianbev.runtime.outputs.staging import staging_dir
 from gaussianbev.runtime.scene.scene_format import Camera
 from gaussianbev.synth.ground_truth import visibility_token
 
-from .map_writer import MapExpansionBuilder, cut_dividers
+from .map_writer import MapExpansionBuilder, cut_dividers, require_shapely
 from .tables import CAMERA_CHANNELS, LIDAR_CHANNEL, VISIBILITY, make_token, pose_fields, write_table
 
 # LIDAR_TOP mount of nuScenes' calibration (rounded): 0.94 m ahead of the rear axle, 1.84 m up,
@@ -101,14 +101,12 @@ def lidar_points(frame, cameras: list[Camera], ego_to_lidar: np.ndarray, stride:
     return pts.astype(np.float32)
 
 
-def _prepare_out(out: Path, overwrite: bool) -> None:
+def _check_out(out: Path, overwrite: bool) -> None:
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()):
-        if not overwrite:
-            raise UserError(f"{out}: directory exists and is not empty (pass overwrite to replace it)")
-        shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise ParameterError("overwrite", f"{out}: directory exists and is not empty (pass {{name}} to replace it)",
+                             python="overwrite=True")
 
 
 def write_nuscenes(out: str | os.PathLike, frames: list, cameras: list[Camera], scenes: list[SceneSpec],
@@ -124,7 +122,14 @@ def write_nuscenes(out: str | os.PathLike, frames: list, cameras: list[Camera], 
         raise ValueError(f"scenes hold {sum(s.frames for s in scenes)} frames, {len(frames)} given")
     if [c.name for c in cameras] != list(CAMERA_CHANNELS):
         raise ValueError(f"cameras must be the rig {CAMERA_CHANNELS}")
-    _prepare_out(out, overwrite)
+    require_shapely()  # before anything is written
+    _check_out(out, overwrite)
+    with staging_dir(out) as tmp:  # renamed onto `out` when whole; on any error nothing is left there
+        return _write_dataset(tmp, frames, cameras, scenes, version, splits, lidar_stride, jpeg_quality)
+
+
+def _write_dataset(out: Path, frames: list, cameras: list[Camera], scenes: list[SceneSpec], version: str,
+                   splits: dict[str, list[str]] | None, lidar_stride: int, jpeg_quality: int) -> dict:
     vdir = out / version
     t = {name: [] for name in ("category", "attribute", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
                                "scene", "sample", "sample_data", "sample_annotation", "map")}
@@ -267,9 +272,41 @@ def write_synthetic_nuscenes(out: str | os.PathLike, frames: int = 4, seed: int 
     from gaussianbev.synth import SynthParams, make_frame
     from gaussianbev.synth.rig import make_rig
 
+    if frames < 1:
+        raise ParameterError("frames", f"{{name}} must be at least 1, got {frames}")
+    require_shapely()  # before the frames are rendered
+    _check_out(Path(out), overwrite)
     params = SynthParams(width=width, height=height)
     made = [make_frame(seed, i, params)[:2] for i in range(frames)]
     sizes = [min(frames_per_scene, frames - s) for s in range(0, frames, frames_per_scene)]
     locs = ("boston-seaport", "singapore-onenorth")
     specs = [SceneSpec(n, locs[j % 2]) for j, n in enumerate(sizes)]
     return write_nuscenes(out, made, make_rig(width, height), specs, overwrite=overwrite)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m gaussianbev.nuscenes.writer OUT [--frames N]`: the demo dataset; a mistake is one line."""
+    import argparse
+    import sys
+
+    from gaussianbev.runtime.text import plural
+
+    ap = argparse.ArgumentParser(prog="python -m gaussianbev.nuscenes.writer",
+                                 description="Write synthetic-world frames as a small nuScenes-format dataset.")
+    ap.add_argument("out", help="dataset root to write (must not exist or be empty)")
+    ap.add_argument("--frames", type=int, default=4, help="frames, two per scene (default 4)")
+    ap.add_argument("--seed", type=int, default=0, help="synthetic world seed (default 0)")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing dataset at OUT")
+    args = ap.parse_args(argv)
+    try:
+        info = write_synthetic_nuscenes(args.out, args.frames, args.seed, overwrite=args.overwrite)
+    except UserError as e:
+        print(f"error: {e.message_for('--' + e.param) if isinstance(e, ParameterError) else e}", file=sys.stderr)
+        return 2
+    print(f"wrote {plural(len(info['samples']), 'sample')} in {plural(len(info['scenes']), 'scene')} to {args.out} "
+          "(nuScenes v1.0-mini)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
