@@ -59,8 +59,12 @@ class RayOptions:
 
 
 class BatchRun:
-    """One batch inference run over `scene_dir` (a scene dir, or a root of scene dirs at any depth)
-    into `out` (a `.png` for one frame, else a directory), with `gbev infer`'s options.
+    """One batch inference run over `scene_dir` (a scene dir, or a root of scene dirs at any depth, or any
+    `FrameSource` such as a ROS 2 bag's `scene.bag.BagFrames`) into `out` (a `.png` for one frame, a
+    `.mcap` results bag for Foxglove (`mcap_results`), else a directory), with `gbev infer`'s options;
+    `rerun` (a `.rrd` path) also records the run for Rerun (`rerun_out`). A results bag and a recording
+    hold every selected frame: with either, no frame is skipped as done (outputs made by other settings
+    are still refused), and each is written whole and renamed into place when the run ends.
 
     Opening checks the options, verifies the model and reads the frame list (`frame_range` `A:B`
     selects within each scene dir, as `--frame-range`); nothing is written.
