@@ -375,3 +375,34 @@ def test_help_of_the_bag_verb_and_flags(run_cli, monkeypatch):
     for flag in ("--bag", "--cameras", "--sync-tolerance", "--ego-frame", "--ignore-distortion", "--rerun"):
         assert flag in out
     assert issubclass(BagError, UserError)
+
+
+def test_raw_image_encodings_and_row_padding():
+    from types import SimpleNamespace
+
+    from gaussianbev.runtime.scene.bag import _raw_image
+
+    rng = np.random.default_rng(1)
+    bgr = rng.integers(0, 256, (5, 7, 3), dtype=np.uint8)
+
+    def msg(enc, pixels, pad=0):
+        h, w = pixels.shape[:2]
+        rows = pixels.reshape(h, -1)
+        step = rows.shape[1] + pad
+        data = np.zeros((h, step), np.uint8)
+        data[:, :rows.shape[1]] = rows
+        return SimpleNamespace(encoding=enc, height=h, width=w, step=step, data=data.tobytes())
+
+    assert np.array_equal(_raw_image(msg("bgr8", bgr, pad=3), "w"), bgr)
+    assert np.array_equal(_raw_image(msg("rgb8", bgr[..., ::-1].copy()), "w"), bgr)
+    bgra = np.concatenate([bgr, np.full((5, 7, 1), 255, np.uint8)], axis=2)
+    assert np.array_equal(_raw_image(msg("bgra8", bgra), "w"), bgr)
+    assert np.array_equal(_raw_image(msg("rgba8", bgra[..., [2, 1, 0, 3]].copy(), pad=4), "w"), bgr)
+    gray = bgr[..., 0].copy()
+    assert np.array_equal(_raw_image(msg("mono8", gray, pad=1), "w"), np.repeat(gray[..., None], 3, axis=2))
+    with pytest.raises(BagError, match=r"w: encoding 'mono16' is not supported"):
+        _raw_image(msg("mono16", gray), "w")
+    short = msg("bgr8", bgr)
+    short.data = short.data[:-1]
+    with pytest.raises(BagError, match=r"w: 104 bytes of data for a 7x5 bgr8 image \(step 21\)"):
+        _raw_image(short, "w")
