@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-VERBS = ["", "synth", "train", "eval", "export", "infer", "bench", "demo", "quantize", "nuscenes-to-scene-dir"]
+VERBS = ["", "synth", "train", "eval", "export", "infer", "bench", "demo", "quantize", "nuscenes-to-scene-dir",
+         "scene-to-bag"]
 
 
 @pytest.mark.parametrize("verb", VERBS)
