@@ -112,7 +112,8 @@ def test_export_cli_refuses_existing_dir_then_force_replaces(model_and_dir, run_
     assert "max abs diff" in stdout
     assert not (out / "stale.txt").exists()
     m = read_manifest(out)
-    assert m.opset == 20 and m.versions["source"] == {"checkpoint": "tiny.pt", "step": 7}
+    assert m.opset == 20 and m.versions["source"] == {"checkpoint": "tiny.pt", "step": 7,
+                                                      "sha256": sha256_file(ex.ckpt)}  # what --compare-torch loads
     assert onnx.load(str(out / "head.onnx")).opset_import[0].version == 20
     assert sorted(p.name for p in tmp_path.iterdir()) == ["forced"]
 
