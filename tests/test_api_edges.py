@@ -56,8 +56,6 @@ def test_with_gt_on_a_scene_without_ground_truth(pipe, scene, tmp_path, write_sc
     assert len(open_source(scene)) == 2  # without with_gt: every frame
 
 
-@pytest.mark.xfail(strict=True, reason="the calibration enters in runtime/engine/pipeline.py Pipeline.run / rig() "
-                                       "(owned elsewhere; issue 42 item 21: the change is described in its report)")
 def test_run_without_a_calibration(pipe, scene):
     from gaussianbev.runtime import SceneDir
 
@@ -66,8 +64,6 @@ def test_run_without_a_calibration(pipe, scene):
         pipe.run(s.load_images(s.frame_ids[0]), None)
 
 
-@pytest.mark.xfail(strict=True, reason="decode_workers enters in runtime/outputs/batch.py BatchRun (owned elsewhere; "
-                                       "issue 42 item 21: the change is described in its report)")
 def test_decode_workers_is_named_as_such(scene, tmp_path):
     from gaussianbev.runtime import BatchRun
 

@@ -42,12 +42,7 @@ CHAIN = ("docs/synthetic-world.md", "docs/training.md", "docs/deployment.md", "d
 SHELL_TAGS = {"bash", "sh", "shell", "console"}
 REASON = re.compile(r"#\s*not run by the docs test:\s*(\S.*)$")
 # Pages owned by other work when this test was extended: the reason each line needs beside it there.
-PENDING_REASONS = {
-    ("docs/rigs.md", "python scripts/rig_transfer.py --probes"):
-        "every rig's scene dirs and evaluations, minutes each (the lines after it run one rig)",
-    ("docs/rigs.md", "nohup bash scripts/rig_ablation.sh > build/rig_ablation.log 2>&1 &"):
-        "hours of fine-tunes in the background",
-}
+PENDING_REASONS: dict[tuple[str, str], str] = {}
 PATHS = {"docs/scale-out.md": {"/data/fleet": "data", "/data/bev": "bev-fleet"}}  # example roots -> the chain's
 PY_SHORTEN = {"docs/rasterizer.md": [("range(7)", "range(1)")]}
 EXTRA_MODULES = {"openvino": "openvino", "nuscenes": "shapely", "ray": "ray", "ros": "mcap", "rerun": "rerun"}

@@ -445,7 +445,10 @@ def test_writing_stops_at_the_first_write_without_room(exported, tmp_path, run_c
     def full(path, data):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
 
+    from gaussianbev.runtime.outputs import files
+
     monkeypatch.setattr(result, "atomic_write_bytes", full)
+    monkeypatch.setattr(files, "atomic_write_bytes", full)  # the writers that write there themselves
     code, stdout, err = run_cli(infer_args(scene, tmp_path / "out", exported.model_dir))
     one_line_error(code, err, "000000.png: cannot write (No space left on device); stopped after 0 frame(s) written")
     assert len(runs) <= 4, len(runs)  # not the 8 frames: at most the ones already in flight

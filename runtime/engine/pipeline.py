@@ -239,6 +239,9 @@ class Pipeline:
     # -- whole frames -------------------------------------------------------------------------------
     def run(self, images: list[np.ndarray], calib: Calib, timings: Timings | None = None) -> BevResult:
         """One rig frame: BGR uint8 images in calib camera order -> BevResult."""
+        if not isinstance(calib, Calib):
+            raise ParameterError("calib", f"{{name}} must be a Calib (SceneDir.calib or read_calib), got "
+                                          f"{type(calib).__name__}")
         t = timings if timings is not None else Timings()
         with t.stage("preprocess"):
             rig = self.rig(calib)

@@ -87,6 +87,8 @@ class BatchRun:
         check_choice("provider", provider)
         check_choice("splat", splat)
         check_choice("precision", precision)
+        if isinstance(decode_workers, bool) or not isinstance(decode_workers, int) or decode_workers < 0:
+            raise ParameterError("decode_workers", f"{{name}} must be >= 0, got {decode_workers!r}")
         self.model_dir = resolve_model_dir(model, precision)
         if ray is not None:
             from . import ray_infer
