@@ -92,10 +92,21 @@ def find_scene_dirs_recursive(path: str | os.PathLike) -> list[Path]:
             found.append(folder)
             return
         try:
-            subs = sorted(e.name for e in os.scandir(folder) if e.is_dir() and not e.name.startswith("."))
-        except OSError:
+            entries = list(os.scandir(folder))
+        except OSError as e:
+            if folder != root:
+                warn(f"{folder}: skipped while looking for scene dirs ({e.strerror or e})")
             return  # unreadable folder: nothing found there
-        for name in subs:
+        subs = []
+        for entry in entries:
+            if entry.name.startswith("."):
+                continue
+            try:
+                if entry.is_dir():
+                    subs.append(entry.name)
+            except OSError as e:  # a symlink loop (ELOOP), a dangling or unreadable entry: that entry alone
+                warn(f"{folder / entry.name}: skipped while looking for scene dirs ({e.strerror or e})")
+        for name in sorted(subs):
             walk(folder / name)
 
     walk(root)  # depth-first over sorted names = sorted by relative path parts
