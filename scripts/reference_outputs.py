@@ -36,6 +36,8 @@ def run(frames: int, seed: int, threads: int, work: Path) -> dict[str, dict[str,
     scene = work / "scene"
     subprocess.run(["gbev", "synth", "--out", str(scene), "--frames", str(frames), "--seed", str(seed),
                     "--workers", "1"], check=True, stdout=subprocess.DEVNULL)
+    # without gt/: pictures of scenes with ground truth gain a truth panel, a change of its own
+    shutil.rmtree(scene / "gt", ignore_errors=True)
     for f in scene.rglob("*"):  # the outputs' input digest is by size and mtime: fix the mtimes
         os.utime(f, (FIXED_MTIME, FIXED_MTIME))
     for precision in PRECISIONS:
