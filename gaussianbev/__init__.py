@@ -3,4 +3,4 @@
 Kept import-light on purpose: torch is loaded only by the modules that train or export.
 """
 
-__version__ = "0.1.0"
+from gaussianbev.runtime.version import __version__  # noqa: F401 - the one source: runtime/version.py

@@ -1,16 +1,16 @@
-"""The installed package's version, read from its distribution metadata (pyproject's `version`).
+"""The package's version, written once: here.
 
-The runtime records it in every output and names it in install hints without importing the torch
-side's package (`gaussianbev/__init__.py`): the runtime imports nothing of ours outside itself.
+pyproject.toml reads it (`dynamic = ["version"]`, setuptools' `attr:`, parsed without importing), so the
+wheel's metadata, `gbev --version`, the manifests and the outputs' records all carry this string; the
+torch side's `gaussianbev.__version__` imports it. It lives in the runtime because the runtime imports
+nothing of ours outside itself.
 """
 
 from __future__ import annotations
 
+__version__ = "0.1.0"
+
 
 def runtime_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("gaussianbev")
-    except Exception:  # noqa: BLE001 - not installed as a distribution (a source tree on sys.path)
-        return "unknown"
+    """The version the outputs record (the same in a checkout and in an installed wheel)."""
+    return __version__

@@ -345,6 +345,8 @@ def test_a_signal_while_the_staging_dir_is_created_still_removes_it(tmp_path, mo
 
 
 def test_install_hint_works_from_a_checkout_and_a_wheel():
+    from importlib.metadata import version as metadata_version
+
     from gaussianbev import __version__
     from gaussianbev.export.random_export import INSTALL_HINT
     from gaussianbev.nuscenes.devkit import INSTALL_HINT as NUSCENES_HINT
@@ -357,7 +359,9 @@ def test_install_hint_works_from_a_checkout_and_a_wheel():
     assert INSTALL_HINT == install_hint("train")
     assert NUSCENES_HINT.startswith(install_hint("nuscenes"))
     pyproject = (REPO / "pyproject.toml").read_text()
-    assert re.search(rf'^version = "{re.escape(__version__)}"$', pyproject, re.M)  # the wheel's file name
+    # the wheel's file name: pyproject reads the version from runtime/version.py, its one source
+    assert 'version = { attr = "gaussianbev.runtime.version.__version__" }' in pyproject
+    assert metadata_version("gaussianbev") == __version__
 
 
 def test_no_source_names_the_unresolvable_install_command():
