@@ -2,7 +2,8 @@
 BeV PNGs (and npz), a results bag (.mcap) and / or a Rerun recording.
 
 A thin shell over `runtime.outputs.batch.BatchRun` (where each frame goes, skip-done, the local stream or Ray
-Data, the summary): this module parses the flags, draws the progress bar and prints the summary line.
+Data, the summary): this module parses the flags into one `InferSettings`, draws the progress bar and prints
+the summary line.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from .options import Model, Precision, Provider, Splat, Threads
 
 
 def infer(
+    ctx: typer.Context,
     out: Annotated[Path, typer.Option("--out", "-o", help="Output .png (one frame), directory (one PNG per "
                                       "frame), or .mcap (a ROS 2 bag of results for Foxglove: BeV grid, picture, "
                                       "TF; the ros extra).")],
@@ -50,6 +52,10 @@ def infer(
                                             "Without it, frames whose files exist, decode and were made by the same "
                                             "model and settings are skipped, and outputs made by other settings are "
                                             "refused (nothing is computed).")] = False,
+    verify_inputs: Annotated[bool, typer.Option("--verify-inputs", metavar="", help="Skip a done frame only when "
+                                                "its images and calib.json hash to the bytes it was made from "
+                                                "(default: when they have the same size and mtime; this reads "
+                                                "every input: docs/reliability.md).")] = False,
     provider: Provider = DEFAULTS["provider"],
     threads: Threads = None,
     splat: Splat = DEFAULTS["splat"],
@@ -74,6 +80,7 @@ def infer(
     from rich.markup import escape
     from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
 
+    from gaussianbev.runtime.engine.settings import InferSettings
     from gaussianbev.runtime.errors import UserError
     from gaussianbev.runtime.outputs.batch import BatchRun, RayOptions
 
@@ -86,11 +93,14 @@ def infer(
             raise UserError(f"{given[0]} needs --ray")
     elif threads is not None:
         raise UserError("--threads sets the local run's threads; with --ray give --threads-per-worker")
+    settings = InferSettings(provider=provider, threads=threads, splat=splat, threshold=threshold, mosaic=mosaic,
+                             save_npz=save_npz, decode_workers=decode_workers, verify_inputs=verify_inputs)
     source = _source(scene_dir, bag, cameras, sync_tolerance, ego_frame, ignore_distortion)
-    run = BatchRun(source, out, model, precision=precision, frame_range=frames, save_npz=save_npz, overwrite=overwrite,
-                   provider=provider, threads=threads, splat=splat, threshold=threshold, mosaic=mosaic,
-                   decode_workers=decode_workers,
-                   ray=RayOptions(ray_address, workers, threads_per_worker or 1) if ray else None, rerun=rerun)
+    # given on the command line (not typer's default): then it is a claim about --model, checked against it
+    given = getattr(ctx.get_parameter_source("precision"), "name", "DEFAULT") != "DEFAULT"
+    run = BatchRun(source, out, model, settings, precision=precision if given else None, frame_range=frames,
+                   overwrite=overwrite, ray=RayOptions(ray_address, workers, threads_per_worker or 1) if ray else None,
+                   rerun=rerun)
     with run:  # holds the output's lock; planned: run.todo is what is left to compute
         with progress_bar(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                           console=Console(stderr=True), disable=len(run.todo) <= 1) as progress:
@@ -100,7 +110,8 @@ def infer(
                     progress.console.print(f"[red]frame {fr.frame_id}: {escape(fr.error)}[/red]", highlight=False,
                                            soft_wrap=True)
                 progress.update(task, advance=1, description=f"frame {fr.frame_id}")
-        typer.echo(run.summary.line(redo="--overwrite to redo"))
+        how = "their bytes" if verify_inputs else "size and mtime, --verify-inputs to match their bytes"
+        typer.echo(run.summary.line(redo=f"inputs matched by {how}; --overwrite to redo"))
     if run.summary.failed or run.summary.bad_sources:
         raise typer.Exit(1)
 

@@ -87,9 +87,9 @@ def test_ray_branch_hands_the_planned_frames_over_and_reports_failures_in_frame_
     write_scene(tmp_path / "s", 3)
     calls, stopped = [], []
 
-    def results(src, todo, model_dir, plan, record, provider, splat, threshold, mosaic, save_npz, decode_workers,
-                address, workers, threads):
-        calls.append((list(todo), address, workers, threads, record.splat, save_npz))
+    def results(src, todo, model_dir, plan, record, settings, where):
+        calls.append((list(todo), where.address, where.workers, where.threads_per_worker, record.splat,
+                      settings.save_npz))
         rows = [FrameResult(k, src.frame_ids[i], error="bad" if k != 1 else None, timings=Timings())
                 for k, i in enumerate(todo)]
         return iter(rows[::-1]), lambda: stopped.append(True)  # completion order, not frame order

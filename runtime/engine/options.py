@@ -39,10 +39,12 @@ def default_model_dir(precision: str = "float32") -> Path | None:
     return d if (d / "manifest.json").is_file() else None
 
 
-def resolve_model_dir(model, precision: str = "float32") -> Path:
-    """`model` as a Path, or the shipped default model of `precision` for None; ParameterError when there is none."""
+def resolve_model_dir(model, precision: str | None = "float32") -> Path:
+    """`model` as a Path, or the shipped default model of `precision` (None: float32) for None; ParameterError
+    when there is none."""
     if model is not None:
         return Path(model)
+    precision = precision or "float32"
     d = default_model_dir() if precision == "float32" else default_model_dir(precision)
     if d is None:
         if precision != "float32":
@@ -51,3 +53,20 @@ def resolve_model_dir(model, precision: str = "float32") -> Path:
         raise ParameterError("model", "{name} is required: no default model is shipped with this installation "
                                       "(see `gbev export`)")
     return d
+
+
+def check_model_precision(model_dir: Path, precision: str) -> None:
+    """A ParameterError when a `precision` given with a model dir disagrees with its graphs: int8 asks for a
+    quantized model (some graph INT8, as `gbev quantize` writes), float32 for one whose graphs are all float32.
+    Given alone, `precision` picks the shipped model; given with a model, it is a claim about it, checked."""
+    from .manifest import MANIFEST_NAME, read_manifest
+
+    check_choice("precision", precision)
+    graphs = read_manifest(model_dir).precisions
+    kinds = set(graphs.values())
+    if ("int8" in kinds) == (precision == "int8"):
+        return
+    has = kinds.pop() if len(kinds) == 1 else ", ".join(f"{g} {p}" for g, p in graphs.items())
+    raise ParameterError("precision", f"{{name}} {precision} disagrees with the model {model_dir}, whose graphs are "
+                                      f"{has} ({model_dir / MANIFEST_NAME}); leave out {{name}} (a model dir runs as "
+                                      f"it is), or give a {precision} model")

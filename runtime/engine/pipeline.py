@@ -6,9 +6,10 @@ torch rasterizer) -> head.onnx -> sigmoid / threshold. With `splat="graph"` the 
 ONNX Runtime call of the dir's single-graph model.onnx (`single_graph`), timed as the `graph` stage.
 Every stage is timed into `BevResult.timings`.
 
-`Pipeline.open(...)` is the one way in; `run` does one frame from memory, `stream` owns the frame
-loop over a scene dir or any `FrameSource` (decode prefetch, per-frame errors as values), in the
-shape of ultralytics' `BasePredictor.stream_inference`: every `gbev` verb that runs a model drains it.
+`Pipeline.open(model, settings)` is the one way in (an `InferSettings`, or its fields as keyword
+arguments); `run` does one frame from memory, `stream` owns the frame loop over a scene dir or any
+`FrameSource` (decode prefetch, per-frame errors as values), in the shape of ultralytics'
+`BasePredictor.stream_inference`: every `gbev` verb that runs a model drains it.
 """
 
 from __future__ import annotations
@@ -23,8 +24,7 @@ import numpy as np
 
 from .. import cpu_features
 from ..errors import ParameterError, UserError, warn
-from ..geometry.bev_grid import check_threshold
-from ..scene.frames import FrameSource, input_of, open_source, select_frames
+from ..scene.frames import FrameSource, check_input_hashes, input_of, open_source, select_frames
 from ..scene.scene_format import Calib, SceneDir
 from ..splat import SplatStats, select_splatter, set_splat_threads
 from ..splat.onnx_graph import STAT_FIELDS
@@ -41,11 +41,12 @@ from .manifest import (
     check_graphs,
     read_manifest,
 )
-from .options import DEFAULTS, check_choice, resolve_model_dir
+from .options import resolve_model_dir
 from .ort_session import SessionConfig, create_session
 from .prefetch import prefetch
 from .result import STAGES, BevResult, FrameResult, Timings
 from .rig import RigInput
+from .settings import InferSettings, settings_from
 
 __all__ = ["STAGES", "BevResult", "FrameResult", "Pipeline", "Timings"]
 
@@ -99,51 +100,36 @@ class Pipeline:
     """A loaded model directory: two ONNX Runtime sessions and a splatter, or one session of model.onnx."""
 
     @classmethod
-    def open(cls, model: str | os.PathLike | None = None, provider: str = DEFAULTS["provider"],
-             threads: int | None = None, splat: str = DEFAULTS["splat"], threshold: float = DEFAULTS["threshold"],
-             engine: str = DEFAULTS["engine"], **session) -> Pipeline:
-        """Open a model dir (None = the model shipped with this install), verified against its manifest.
+    def open(cls, model: str | os.PathLike | None = None, settings: InferSettings | None = None,
+             **options) -> Pipeline:
+        """Open a model dir (None = the model shipped with this install), verified against its manifest, to
+        run with `settings` (`InferSettings`), or with its fields given as keyword arguments:
 
         provider: cpu, cuda, tensorrt or auto; threads: ONNX Runtime and numba splatter threads (set
         once per thread that runs frames), None = the physical cores; splat: numpy, numba, auto, or graph
         (the dir's single-graph model.onnx, composed into the user cache on first use where the dir has
-        none: `single_graph`); threshold: probability at which a cell is the class. `allow_spinning` / `save_optimized` tune the ONNX Runtime sessions (`ort_session`).
-        engine: onnxruntime, or openvino (bfloat16 on AMX CPUs; `ov_session`, the openvino extra).
+        none: `single_graph`); threshold: probability at which a cell is the class; engine: onnxruntime,
+        or openvino (bfloat16 on AMX CPUs; `ov_session`, the openvino extra); `allow_spinning` /
+        `save_optimized` tune the ONNX Runtime sessions (`ort_session`); `verify_inputs`: `stream`
+        records a hash of each frame's input bytes in `FrameResult.source`.
         """
-        return cls(resolve_model_dir(model), provider=provider, threads=threads, splat=splat, threshold=threshold,
-                   engine=engine, **session)
+        return cls(resolve_model_dir(model), settings, **options)
 
-    def __init__(
-        self,
-        model_dir: str | os.PathLike,
-        provider: str = DEFAULTS["provider"],
-        threads: int | None = None,
-        splat: str = DEFAULTS["splat"],
-        threshold: float = DEFAULTS["threshold"],
-        allow_spinning: bool = False,
-        save_optimized: bool = True,
-        engine: str = DEFAULTS["engine"],
-    ):
-        check_choice("provider", provider)
-        check_choice("engine", engine)
-        check_choice("splat", splat)
-        check_threshold(threshold)
+    def __init__(self, model_dir: str | os.PathLike, settings: InferSettings | None = None, **options):
+        self.settings = s = settings_from(settings, **options)
         self.model_dir = Path(model_dir)
         self.manifest: Manifest = read_manifest(self.model_dir)
         self.grid = self.manifest.bev_grid
         self.input_hw = (self.manifest.input.height, self.manifest.input.width)
-        self.threshold = float(threshold)
-        cfg = SessionConfig(provider=provider, threads=threads, allow_spinning=allow_spinning,
-                            cache_dir=str(tensorrt_cache_dir(self.manifest)), save_optimized=save_optimized)
+        self.threshold = s.threshold
+        cfg = SessionConfig(provider=s.provider, threads=s.threads, allow_spinning=s.allow_spinning,
+                            cache_dir=str(tensorrt_cache_dir(self.manifest)), save_optimized=s.save_optimized)
         self.session_config = cfg
         # the verified sha256s let the sessions reuse a saved optimized graph (ort_session)
-        self.engine = engine
+        self.engine = engine = s.engine
         self.single = None  # model.onnx's session when splat == "graph"
         self.generator = self.head = None
-        if splat == "graph":
-            if engine != "onnxruntime":
-                raise ParameterError("engine", f"{{name}} {engine}: splat 'graph' runs model.onnx in ONNX Runtime "
-                                               "(engine onnxruntime)")
+        if s.splat == "graph":
             path, digest = single_graph.locate(self.model_dir, self.manifest, log.info)
             self.single = create_session(path, cfg, digest)
             single_graph.check_session(path, self.manifest, self.single)  # its sources, grid and interface
@@ -162,7 +148,7 @@ class Pipeline:
                 self.head = create_session(self.model_dir / HEAD_FILE, cfg, self.manifest.files[HEAD_FILE])
             check_graphs(self.model_dir, self.manifest, self.generator, self.head)  # sizes the sha256s do not cover
             self.providers = self.generator.get_providers()
-            self.splat_backend, self.splatter = select_splatter(splat)
+            self.splat_backend, self.splatter = select_splatter(s.splat)
         if engine == "onnxruntime":
             warn_int8_saturation(self.model_dir, self.manifest, self.providers)
         self.model_label = model_label(self.model_dir.name, self.manifest)  # named in every rendered picture
@@ -305,11 +291,15 @@ class Pipeline:
         frames while the current one runs (0 = decode inline, timed as the `decode` stage).
         with_gt: only frames with ground truth, and `FrameResult.gt` holds it; keep_images: keep the
         decoded images on the result (for `render`). A frame whose images, ground truth or
-        calibration are bad comes back with `error` set; the stream goes on.
+        calibration are bad comes back with `error` set; the stream goes on. `FrameResult.source` says
+        what each frame was made from (with a hash of its bytes under the `verify_inputs` setting).
         """
         if workers < 0:
             raise ParameterError("workers", f"{{name}} must be >= 0, got {workers}")
         src = open_source(source, require_gt=with_gt)
+        verify = self.settings.verify_inputs
+        if verify:
+            check_input_hashes(src)
         if isinstance(frames, (str, slice, Sequence)) or frames is None:
             indices: Iterable[int] = select_frames(frames, len(src))
         else:
@@ -320,7 +310,7 @@ class Pipeline:
         def load(i: int):
             if not 0 <= i < n:
                 return None  # reported in order below
-            made_from = input_of(src, i)  # before the decode: see SceneDir.input_digest
+            made_from = input_of(src, i, verify)  # before the decode: see SceneDir.input_digest
             return src.load_images(i), (src.load_gt(i) if with_gt else None), made_from
 
         for item in prefetch(load, indices, workers=workers, ahead=ahead):

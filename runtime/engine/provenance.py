@@ -14,8 +14,13 @@ import struct
 import zlib
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .manifest import Manifest
+    from .settings import InferSettings
 
 RECORD_FORMAT = "gaussianbev-output/2"  # /2: the input is recorded
 PNG_KEY = b"gaussianbev-run"
@@ -38,7 +43,8 @@ class RunRecord:
     runtime: str = ""
     format: str = RECORD_FORMAT
     # what the output was made from: {"scene": absolute scene dir, "frame": id, "digest": calib.json sha256 +
-    # image names, sizes, mtimes (`SceneDir.input_digest`)}; None for a run-level record or an unknown source
+    # image names, sizes, mtimes (`SceneDir.input_digest`), and with verify_inputs "bytes": calib.json and image
+    # sha256s (`SceneDir.input_bytes_digest`)}; None for a run-level record or an unknown source
     input: dict | None = None
 
     def for_input(self, source: dict | None) -> RunRecord:
@@ -57,13 +63,25 @@ class RunRecord:
             return None
 
     def differing(self, other: RunRecord) -> list[tuple[str, object, object]]:
-        """(field, other's value, this record's value) for every field where the two differ."""
-        return [(k, getattr(other, k), getattr(self, k)) for k in FIELDS if getattr(other, k) != getattr(self, k)]
+        """(field, other's value, this record's value) for every field where the two differ (the input as
+        `same_input` compares it)."""
+        return [(k, getattr(other, k), getattr(self, k)) for k in FIELDS
+                if not (same_input(other.input, self.input) if k == "input" else getattr(other, k) == getattr(self, k))]
 
     def differences(self, other: RunRecord) -> list[str]:
         """`field old (now new)` for every field where `other` (what made a file) differs from this run."""
         return [_input_difference(a, b) if k == "input" else "a different model" if k == "model" else f"{k} {a} (now {b})"
                 for k, a, b in self.differing(other)]
+
+
+def same_input(old: dict | None, new: dict | None) -> bool:
+    """Whether an output made from `old` was made from this run's input `new`. A run that verifies inputs
+    (`new` holds "bytes") compares their bytes and not the size-and-mtime "digest" (a file touched, its
+    bytes the same, is still done); one that does not ignores the "bytes" an output may hold."""
+    if old is None or new is None:
+        return old == new
+    skip = "digest" if "bytes" in new else "bytes"
+    return {k: v for k, v in old.items() if k != skip} == {k: v for k, v in new.items() if k != skip}
 
 
 def _input_difference(old: dict | None, new: dict | None) -> str:
@@ -74,7 +92,25 @@ def _input_difference(old: dict | None, new: dict | None) -> str:
         return f"scene dir {old.get('scene')} (now {new.get('scene')})"
     if old.get("frame") != new.get("frame"):
         return f"frame {old.get('frame')} (now {new.get('frame')})"
-    return f"other contents of frame {old.get('frame')}'s images or calib.json (changed since)"
+    if "bytes" in new and "bytes" not in old:
+        return "no hash of its input's bytes (made without --verify-inputs)"
+    how = "bytes" if "bytes" in new else "size or mtime"
+    return f"other contents of frame {old.get('frame')}'s images or calib.json (their {how} changed since)"
+
+
+def run_record(manifest: Manifest, settings: InferSettings) -> RunRecord:
+    """The record of a run of `settings` on the verified `manifest`: its graphs' sha256s and precision, the
+    threshold, the splat backend that runs (`auto` resolved here as `Pipeline` resolves it), the picture
+    layout. Needs no sessions: a driver that only plans (`gbev infer --ray`) gets the record its workers
+    give, and each worker checks its own against it."""
+    from ..splat import resolve_splat
+    from ..version import runtime_version
+
+    precision = getattr(manifest, "precision", None) or "float32"
+    return RunRecord(model=dict(manifest.files), threshold=float(settings.threshold),
+                     splat=resolve_splat(settings.splat) if settings.splat == "auto" else settings.splat,
+                     precision=precision if isinstance(precision, str) else json.dumps(precision, sort_keys=True),
+                     picture="bev+cameras" if settings.mosaic else "bev", runtime=runtime_version())
 
 
 def _chunk(kind: bytes, data: bytes) -> bytes:

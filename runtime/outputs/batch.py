@@ -9,8 +9,10 @@ then computes them: locally through `Pipeline.stream` and `outputs.write_results
 actors (`ray_infer`, given `RayOptions`) that write the same files. Iterating the run yields one
 `FrameResult` per computed frame and counts it into `run.summary` (`outputs.RunSummary`).
 
+The run's settings are one `InferSettings` (or its fields as keyword arguments), checked once and
+handed whole to the pipeline, the run record and the Ray workers.
 Progress display is the caller's: the run yields frames, `gbev infer` draws its bar around them.
-May import: the runtime's frames, options, outputs, pipeline and (lazily) ray_infer; never the CLI.
+May import: the runtime's frames, options, settings, outputs, pipeline and (lazily) ray_infer; never the CLI.
 """
 
 from __future__ import annotations
@@ -20,8 +22,10 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..engine.options import DEFAULTS, check_choice, resolve_model_dir
+from ..engine.options import check_model_precision, resolve_model_dir
+from ..engine.provenance import run_record
 from ..engine.result import FrameResult
+from ..engine.settings import InferSettings, settings_from
 from ..errors import ParameterError
 from ..scene import frames as _frames
 from ..scene.bag_write import DEFAULT_START_NS  # frames without a clock (scene dirs): 10 Hz from here
@@ -31,8 +35,6 @@ from .files import (
     OutputPlan,
     RunSummary,
     plan_frames,
-    planned_record,
-    run_record,
     write_results,
 )
 from .mcap_results import frame_stamps
@@ -61,8 +63,10 @@ class RayOptions:
 class BatchRun:
     """One batch inference run over `scene_dir` (a scene dir, or a root of scene dirs at any depth, or any
     `FrameSource` such as a ROS 2 bag's `scene.bag.BagFrames`) into `out` (a `.png` for one frame, a
-    `.mcap` results bag for Foxglove (`mcap_results`), else a directory), with `gbev infer`'s options;
-    `rerun` (a `.rrd` path) also records the run for Rerun (`rerun_out`). A results bag and a recording
+    `.mcap` results bag for Foxglove (`mcap_results`), else a directory), with `settings` (an
+    `InferSettings`, or its fields as keyword arguments: `gbev infer`'s options); `model` a model dir, or
+    None for the shipped one of `precision` (float32 when None; given with a model dir, it must agree with
+    its graphs); `rerun` (a `.rrd` path) also records the run for Rerun (`rerun_out`). A results bag and a recording
     hold every selected frame: with either, no frame is skipped as done (outputs made by other settings
     are still refused), and each is written whole and renamed into place when the run ends.
 
@@ -76,20 +80,16 @@ class BatchRun:
     """
 
     def __init__(self, scene_dir: str | os.PathLike | FrameSource, out: str | os.PathLike,
-                 model: str | os.PathLike | None = None,
-                 *, precision: str = DEFAULTS["precision"], frame_range: str | None = None, save_npz: bool = False,
-                 overwrite: bool = False, provider: str = DEFAULTS["provider"], threads: int | None = None,
-                 splat: str = DEFAULTS["splat"], threshold: float = DEFAULTS["threshold"], mosaic: bool = True,
-                 decode_workers: int = 2, ray: RayOptions | None = None, rerun: str | os.PathLike | None = None):
-        if ray is not None and threads is not None:
+                 model: str | os.PathLike | None = None, settings: InferSettings | None = None,
+                 *, precision: str | None = None, frame_range: str | None = None, overwrite: bool = False,
+                 ray: RayOptions | None = None, rerun: str | os.PathLike | None = None, **options):
+        self.settings = s = settings_from(settings, **options)
+        if ray is not None and s.threads is not None:
             raise ParameterError("threads", "{name} sets the local run's threads; with ray give "
                                             "RayOptions(threads_per_worker=...)")
-        check_choice("provider", provider)
-        check_choice("splat", splat)
-        check_choice("precision", precision)
-        if isinstance(decode_workers, bool) or not isinstance(decode_workers, int) or decode_workers < 0:
-            raise ParameterError("decode_workers", f"{{name}} must be >= 0, got {decode_workers!r}")
         self.model_dir = resolve_model_dir(model, precision)
+        if model is not None and precision is not None:
+            check_model_precision(self.model_dir, precision)
         if ray is not None:
             from . import ray_infer
 
@@ -99,20 +99,22 @@ class BatchRun:
                                             "a Rerun recording run in this process (leave out ray)")
             ray_infer.import_ray()  # the install hint before any work
         self.source, self.selected = _open_source(scene_dir, frame_range)
+        if s.verify_inputs:
+            _frames.check_input_hashes(self.source)
         self.frame_ids = [self.source.frame_ids[i] for i in self.selected]
-        self.plan = OutputPlan(out, self.frame_ids, save_npz)
+        self.plan = OutputPlan(out, self.frame_ids, s.save_npz)
         _check_extras(self.plan, rerun)  # the install hints before the model opens
-        self.overwrite, self.provider, self.splat, self.threshold = overwrite, provider, splat, threshold
-        self.mosaic, self.save_npz, self.decode_workers, self.ray = mosaic, save_npz, decode_workers, ray
-        if ray is not None:
-            self.record = planned_record(self.model_dir, splat, threshold, mosaic)
+        self.overwrite, self.ray = overwrite, ray
+        if ray is not None:  # the driver only plans: no sessions (it may lack the workers' provider)
+            from ..engine.manifest import read_manifest
+
+            self.record = run_record(read_manifest(self.model_dir), s)
             self.pipeline = None
         else:
             from ..engine.pipeline import Pipeline
 
-            self.pipeline = Pipeline.open(self.model_dir, provider=provider, threads=threads, splat=splat,
-                                          threshold=threshold)
-            self.record = run_record(self.pipeline, mosaic)
+            self.pipeline = Pipeline.open(self.model_dir, s)
+            self.record = run_record(self.pipeline.manifest, s)
         self.sinks = self._sinks(rerun)
         self.todo: list[int] | None = None  # source indices to compute, once planned (`with run:`)
         self.summary: RunSummary | None = None
@@ -155,8 +157,9 @@ class BatchRun:
 
     def _plan(self) -> None:
         src, selected = self.source, self.selected
+        verify = self.settings.verify_inputs
         todo_pos, skipped = plan_frames(self.plan, self.frame_ids, self.record, self.overwrite,
-                                        inputs=lambda k: _frames.input_of(src, selected[k]))
+                                        inputs=lambda k: _frames.input_of(src, selected[k], verify))
         recordings = [s.path for s in self.sinks if s.path != self.plan.out]
         if recordings:  # a recording holds every selected frame: none is skipped (other settings still refused)
             if recordings[0].exists() and not self.overwrite:
@@ -192,19 +195,18 @@ class BatchRun:
     def _results(self) -> tuple[Iterator[FrameResult], Callable[[], None] | None]:
         if self.ray is None:
             recording = any(not s.needs_picture for s in self.sinks)  # the Rerun one: images and gaussians
-            stream = self.pipeline.stream(self.source, frames=self.todo, workers=self.decode_workers,
-                                          keep_images=self.mosaic or recording)
+            mosaic = self.settings.mosaic
+            stream = self.pipeline.stream(self.source, frames=self.todo, workers=self.settings.decode_workers,
+                                          keep_images=mosaic or recording)
             if recording and self.pipeline.splat_backend != "graph":
                 stream = _with_gaussians(stream, self.pipeline, self.sinks)
-            return write_results(stream, self.plan, mosaic=self.mosaic, record=self.record, sinks=self.sinks), None
+            return write_results(stream, self.plan, mosaic=mosaic, record=self.record, sinks=self.sinks), None
         if not self.todo:  # nothing to compute: no Ray to start
             return iter(()), None
         from . import ray_infer
 
-        r = self.ray
-        return ray_infer.results(self.source, self.todo, self.model_dir, self.plan, self.record, self.provider,
-                                 self.splat, self.threshold, self.mosaic, self.save_npz, self.decode_workers,
-                                 r.address, r.workers, r.threads_per_worker)
+        return ray_infer.results(self.source, self.todo, self.model_dir, self.plan, self.record, self.settings,
+                                 self.ray)
 
 
 def _check_extras(plan: OutputPlan, rerun) -> None:
@@ -246,10 +248,11 @@ def _with_gaussians(stream: Iterator[FrameResult], pipe, sinks) -> Iterator[Fram
 
 
 def run_batch(scene_dir: str | os.PathLike, out: str | os.PathLike, model: str | os.PathLike | None = None,
-              on_frame: Callable[[FrameResult], None] | None = None, **options) -> RunSummary:
-    """`BatchRun(scene_dir, out, model, **options)` run to the end; `on_frame(fr)` for each computed
+              settings: InferSettings | None = None, on_frame: Callable[[FrameResult], None] | None = None,
+              **options) -> RunSummary:
+    """`BatchRun(scene_dir, out, model, settings, **options)` run to the end; `on_frame(fr)` for each computed
     frame (progress, logging); returns the summary (done, skipped, failed frame ids, frames/s)."""
-    with BatchRun(scene_dir, out, model, **options) as run:
+    with BatchRun(scene_dir, out, model, settings, **options) as run:
         for fr in run:
             if on_frame is not None:
                 on_frame(fr)

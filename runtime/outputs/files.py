@@ -10,7 +10,6 @@ the same settings.
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import socket
@@ -27,9 +26,7 @@ from ..engine.provenance import RunRecord, existing_output
 from ..engine.result import FrameResult, Timings
 from ..errors import ParameterError, UserError, WriteError
 from ..fileio import atomic_write_bytes
-from ..geometry.bev_grid import check_threshold
 from ..text import plural
-from ..version import runtime_version
 
 try:
     import fcntl
@@ -184,30 +181,6 @@ class OutputPlan:
         if free < need:
             raise UserError(f"{folder}: {free / 2**20:.0f} MiB free, but {n_frames} frames need up to "
                             f"{need / 2**20:.0f} MiB")
-
-
-def run_record(pipe, mosaic: bool) -> RunRecord:
-    """This run's record: the verified model files, threshold, splat backend, precision, picture layout."""
-    return record_for(pipe.manifest, pipe.threshold, pipe.splat_backend, mosaic)
-
-
-def record_for(manifest, threshold: float, splat_backend: str, mosaic: bool) -> RunRecord:
-    """The record a Pipeline on `manifest` with these settings gives (`run_record`), without opening
-    its sessions: what a driver that only plans (`gbev infer --ray`) checks existing outputs against."""
-    precision = getattr(manifest, "precision", None) or "float32"
-    return RunRecord(model=dict(manifest.files), threshold=float(threshold), splat=splat_backend,
-                     precision=precision if isinstance(precision, str) else json.dumps(precision, sort_keys=True),
-                     picture="bev+cameras" if mosaic else "bev", runtime=runtime_version())
-
-
-def planned_record(model_dir, splat: str, threshold: float, mosaic: bool) -> RunRecord:
-    """The record a run with these settings would give, from the verified manifest alone (no sessions:
-    a driver that only plans, as `gbev infer --ray`, may lack the workers' execution provider)."""
-    from ..engine.manifest import read_manifest
-    from ..splat import resolve_splat
-
-    check_threshold(threshold)
-    return record_for(read_manifest(model_dir), threshold, resolve_splat(splat), mosaic)
 
 
 def plan_frames(plan: OutputPlan, frame_ids: list[str], record: RunRecord, overwrite: bool,

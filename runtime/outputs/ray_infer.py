@@ -30,13 +30,18 @@ import tempfile
 import threading
 import weakref
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..engine.manifest import MANIFEST_NAME, read_manifest
 from ..engine.provenance import RunRecord
 from ..engine.result import FrameResult, Timings
+from ..engine.settings import InferSettings
 from ..errors import ParameterError, UserError, WriteError, install_hint
+
+if TYPE_CHECKING:
+    from .batch import RayOptions
 
 MAX_BATCH = 16  # frames per map_batches call: small enough for a live progress bar, large enough
 # to spread Ray's per-call cost (and a killed job loses at most one batch per worker, uncommitted)
@@ -55,18 +60,12 @@ class FrameTask:
 
 
 @dataclass(frozen=True)
-class WorkerOptions:
-    """What each actor needs to do exactly what the local run would."""
+class WorkerJob:
+    """What each actor needs beside the run's `InferSettings` to do exactly what the local run would."""
 
-    out: str
-    save_npz: bool
-    mosaic: bool
+    out: str  # the output dir, as every node mounts it
     record: str  # the driver's RunRecord as JSON: each actor checks its own against it
-    provider: str
-    threads: int
-    splat: str
-    threshold: float
-    decode_workers: int
+    threads: int = 1  # `RayOptions.threads_per_worker`: checked against each node's own cores there
     model_name: str = ""  # the model dir's name on the driver (the actor opens a temporary copy)
 
 
@@ -165,11 +164,13 @@ class _BatchFrames:
         scene, frame, _ = self.tasks[i]
         return str(self._scenes(scene).gt_path(frame))
 
-    def input_of(self, i: int) -> dict:
+    hashes_inputs = True  # scene dirs: `frame_input(..., verify=True)` hashes their bytes
+
+    def input_of(self, i: int, verify: bool = False) -> dict:
         from ..scene.frames import frame_input
 
         scene, frame, _ = self.tasks[i]
-        return frame_input(self._scenes(scene), frame)
+        return frame_input(self._scenes(scene), frame, verify)
 
 
 class InferWorker:
@@ -181,12 +182,12 @@ class InferWorker:
     `fatal`, which the driver turns into one error line.
     """
 
-    def __init__(self, model, options: WorkerOptions):
+    def __init__(self, model, settings: InferSettings, job: WorkerJob):
         import ray
 
-        from .files import run_record
+        from ..engine.provenance import run_record
 
-        self.options = options
+        self.job = job
         self.host = socket.gethostname()
         self.fatal = ""
         self._scene_cache: dict[str, object] = {}
@@ -199,14 +200,14 @@ class InferWorker:
                 (Path(tmp) / name).write_bytes(data)
             from ..engine.pipeline import Pipeline
 
-            self.pipe = Pipeline.open(tmp, provider=options.provider, threads=options.threads, splat=options.splat,
-                                      threshold=options.threshold)
-            if options.model_name:
+            self.settings = replace(settings, threads=job.threads)  # checked here, against this node's cores
+            self.pipe = Pipeline.open(tmp, self.settings)
+            if job.model_name:
                 from ..engine.pipeline import model_label
 
-                self.pipe.model_label = model_label(options.model_name, self.pipe.manifest)
-            self.record = run_record(self.pipe, options.mosaic)
-            planned = RunRecord.from_json(options.record)
+                self.pipe.model_label = model_label(job.model_name, self.pipe.manifest)
+            self.record = run_record(self.pipe.manifest, self.settings)
+            planned = RunRecord.from_json(job.record)
             diff = _record_mismatch(self.record, planned) if planned is not None else ["no record from the driver"]
             if diff:
                 self.fatal = (f"Ray worker on {self.host} would write other outputs than the driver planned "
@@ -243,19 +244,19 @@ class InferWorker:
                     "fatal": [True] * n, "timings": ["{}"] * n, "worker": [worker] * n}
         tasks = [(str(s), str(f), n) for s, f, n in zip(batch["scene"], batch["frame"], names)]
         src = _BatchFrames(tasks, self._scene)
-        o = self.options
+        s = self.settings
         ok, reason, timings = {}, {}, {}
         try:
-            plan = OutputPlan(o.out, names, o.save_npz)
+            plan = OutputPlan(self.job.out, names, s.save_npz)
         except UserError as e:  # the output path is not a directory on this worker
             plan, err = None, str(e)
         if plan is None:
             for name in names:
                 ok[name], reason[name], timings[name] = False, err, {}
         else:
-            stream = self.pipe.stream(src, workers=o.decode_workers, keep_images=o.mosaic)
+            stream = self.pipe.stream(src, workers=s.decode_workers, keep_images=s.mosaic)
             try:
-                for fr in write_results(stream, plan, mosaic=o.mosaic, record=self.record):
+                for fr in write_results(stream, plan, mosaic=s.mosaic, record=self.record):
                     ok[fr.frame_id], reason[fr.frame_id], timings[fr.frame_id] = fr.ok, fr.error or "", dict(fr.timings)
             except WriteError as e:  # no room or a read-only output: the batch's other frames are not computed
                 for name in names:
@@ -352,16 +353,16 @@ def batch_size_for(n_frames: int, workers: int) -> int:
     return max(1, min(MAX_BATCH, math.ceil(n_frames / (4 * max(1, workers)))))
 
 
-def run_frames(ray, tasks: list[FrameTask], model_dir: str | os.PathLike, options: WorkerOptions,
+def run_frames(ray, tasks: list[FrameTask], model_dir: str | os.PathLike, settings: InferSettings, job: WorkerJob,
                workers: int | None, started_here: bool) -> Iterator[FrameResult]:
-    """Run `tasks` on `workers` actors of `options.threads` CPUs each; yield one FrameResult per frame
+    """Run `tasks` on `workers` actors of `job.threads` CPUs each; yield one FrameResult per frame
     (no BevResult: the outputs are already written), in completion order. A fatal worker problem raises
     UserError (once, one line)."""
     import ray.data
 
     if not tasks:
         return
-    threads = options.threads
+    threads = job.threads
     cpus = cluster_cpus(ray)
     if workers is None:
         workers = max(1, int(cpus // threads))
@@ -377,7 +378,7 @@ def run_frames(ray, tasks: list[FrameTask], model_dir: str | os.PathLike, option
     ds = ray.data.from_items(items, override_num_blocks=blocks)
     ds = ds.map_batches(
         InferWorker,
-        fn_constructor_kwargs={"model": [model], "options": options},  # in a list: ray.get'ed by the actor
+        fn_constructor_kwargs={"model": [model], "settings": settings, "job": job},  # model: ray.get'ed by the actor
         batch_size=batch,
         batch_format="numpy",
         compute=ray.data.ActorPoolStrategy(size=workers),
@@ -391,17 +392,14 @@ def run_frames(ray, tasks: list[FrameTask], model_dir: str | os.PathLike, option
                           timings=Timings(**t))
 
 
-def results(src, todo: list[int], model_dir, plan, record: RunRecord, provider: str, splat: str, threshold: float,
-            mosaic: bool, save_npz: bool, decode_workers: int, address: str | None, workers: int | None,
-            threads: int):
-    """(FrameResults of the `todo` frames of `src`, run and written by Ray workers; a function that stops
-    the Ray instance this call started, or None)."""
-    ray, started = connect(address)
+def results(src, todo: list[int], model_dir, plan, record: RunRecord, settings: InferSettings, where: RayOptions):
+    """(FrameResults of the `todo` frames of `src`, run with `settings` and written by Ray workers, on the
+    cluster and actors `where` names; a function that stops the Ray instance this call started, or None)."""
+    ray, started = connect(where.address)
     tasks = [FrameTask(str(src.refs[i].scene.root.resolve()), src.refs[i].frame_id, src.frame_ids[i], k)
              for k, i in enumerate(todo)]
-    options = WorkerOptions(out=str(plan.out.resolve()), save_npz=save_npz, mosaic=mosaic, record=record.to_json(),
-                            provider=provider, threads=threads, splat=splat, threshold=threshold,
-                            decode_workers=decode_workers, model_name=Path(model_dir).name)
+    job = WorkerJob(out=str(plan.out.resolve()), record=record.to_json(), threads=where.threads_per_worker,
+                    model_name=Path(model_dir).name)
     quiet = NativeStderrFilter()
 
     def stop() -> None:
@@ -409,4 +407,4 @@ def results(src, todo: list[int], model_dir, plan, record: RunRecord, provider: 
             ray.shutdown()
         quiet.stop()
 
-    return run_frames(ray, tasks, model_dir, options, workers, started), stop
+    return run_frames(ray, tasks, model_dir, settings, job, where.workers, started), stop

@@ -58,16 +58,31 @@ class FrameRef:
         return f"{self.scene.root.name if rel == '.' else rel}/{self.frame_id}"
 
 
-def frame_input(scene: SceneDir, frame_id: str) -> dict:
+def frame_input(scene: SceneDir, frame_id: str, verify: bool = False) -> dict:
     """{"scene": absolute scene dir path, "frame": frame id, "digest": `SceneDir.input_digest`}: what an
-    output of the frame records it was made from, and what a rerun compares before skipping it."""
-    return {"scene": str(scene.root.resolve()), "frame": frame_id, "digest": scene.input_digest(frame_id)}
+    output of the frame records it was made from, and what a rerun compares before skipping it; with
+    `verify`, "bytes" too (`SceneDir.input_bytes_digest`: a read of every image, `--verify-inputs`)."""
+    made_from = {"scene": str(scene.root.resolve()), "frame": frame_id, "digest": scene.input_digest(frame_id)}
+    if verify:
+        made_from["bytes"] = scene.input_bytes_digest(frame_id)
+    return made_from
 
 
-def input_of(source, i: int) -> dict | None:
-    """`source.input_of(i)` for a frame source that knows its files (scene dirs), else None."""
+def input_of(source, i: int, verify: bool = False) -> dict | None:
+    """`source.input_of(i)` for a frame source that knows its files (scene dirs), else None; `verify`: with
+    a hash of the input's bytes (`check_input_hashes` says first whether the source can)."""
     fn = getattr(source, "input_of", None)
-    return fn(i) if callable(fn) else None
+    if not callable(fn):
+        return None
+    return fn(i, verify=True) if verify else fn(i)
+
+
+def check_input_hashes(source) -> None:
+    """A ParameterError naming `verify_inputs` for a frame source whose inputs cannot be hashed by their
+    bytes (only scene dirs' files are: `hashes_inputs`)."""
+    if not getattr(source, "hashes_inputs", False):
+        raise ParameterError("verify_inputs", f"{{name}} hashes the image files of scene dirs, which the frames "
+                                              f"of a {type(source).__name__} are not (leave out {{name}})")
 
 
 def find_scene_dirs_recursive(path: str | os.PathLike) -> list[Path]:
@@ -191,10 +206,12 @@ class SceneFrames:
         r = self.refs[i]
         return str(r.scene.gt_path(r.frame_id))
 
-    def input_of(self, i: int) -> dict:
+    hashes_inputs = True  # its frames are files: `input_of(i, verify=True)` hashes their bytes
+
+    def input_of(self, i: int, verify: bool = False) -> dict:
         """What frame i is made from, as outputs record it (`frame_input`)."""
         r = self.refs[i]
-        return frame_input(r.scene, r.frame_id)
+        return frame_input(r.scene, r.frame_id, verify)
 
     def calib_groups(self) -> list[int]:
         """The first frame index of each scene dir that has frames (calibration is per scene dir)."""

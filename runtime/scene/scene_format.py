@@ -378,6 +378,20 @@ class SceneDir:
             parts.append(f"{cam}:{path.name if path else '-'}:{st.st_size if st else -1}:{st.st_mtime_ns if st else -1}")
         return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:32]
 
+    def input_bytes_digest(self, frame_id: str) -> str:
+        """What `input_digest` cannot see: calib.json's sha256 and each camera image's name and sha256 of its
+        bytes, in camera order (a read of every image, `--verify-inputs`), so a file rewritten with the same
+        size and mtime is noticed. Taken before the decode, as `input_digest`."""
+        parts = [self.calib_sha256]
+        for cam in self.calib.names:
+            path = self._files.get(frame_id, {}).get(cam)
+            try:
+                digest = hashlib.sha256(path.read_bytes()).hexdigest() if path is not None else "-"
+            except OSError:
+                digest = "unreadable"  # the decode names the problem
+            parts.append(f"{cam}:{path.name if path else '-'}:{digest}")
+        return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:32]
+
     def load_images(self, frame_id: str) -> list[np.ndarray]:
         """BGR uint8 images of one frame, in calib.json camera order."""
         return [self.load_image(frame_id, cam) for cam in self.calib.cameras]
