@@ -321,14 +321,21 @@ def _row_lists(t, starts, lists, row_rng, i0, th):
     return rows, rcnt
 
 
-@njit(cache=CACHE)
-def _tile(t, out, starts, lists, geo, row_rng, fea, ntx, h, w):
-    """Composite tile t row by row, each row front to back, into out; returns its pairs.
+@njit(inline="always")
+def _no_prefetch(out, i, j0, tw):
+    """The plain build's `_prefetch_row`: requests nothing (prefetching needs the IR)."""
 
-    Per row, `_visit` takes each listed gaussian on all TILE cells (alphas, exact tests,
-    transmittance, weights), the gaussians that composited anything are kept with their weight
-    vectors, `_accumulate` composites their features and `_row_out` writes the row. `_tile_ir` is
-    the same walk with the IR kernels.
+
+@njit(inline="always")
+def _walk_tile(visit, accumulate, prefetch_row, t, out, starts, lists, geo, row_rng, fea, ntx, h, w):
+    """Composite tile t row by row, each row front to back, into out; returns its pairs. The body of
+    both builds: `_tile` and `_tile_ir` pass their kernels, and numba inlines this walk into each, so
+    every call below is to a known function, as if written there.
+
+    Per row, `prefetch_row` requests the row's output lines, `visit` takes each listed gaussian on all
+    TILE cells (alphas, exact tests, transmittance, weights), the gaussians that composited anything
+    are kept with their weight vectors, `accumulate` composites their features and `_row_out` writes
+    the row.
     """
     half, one, pt5, zero = np.float32(-0.5), np.float32(1.0), np.float32(0.5), np.float32(0.0)
     ty, tx = t // ntx, t % ntx
@@ -337,7 +344,7 @@ def _tile(t, out, starts, lists, geo, row_rng, fea, ntx, h, w):
     rows, rcnt = _row_lists(t, starts, lists, row_rng, i0, th)
     n_list = starts[t + 1] - starts[t]
     wgt = np.empty((max(1, n_list), TILE), np.float32)  # the row's kept weight vectors
-    gid = np.zeros(max(1, n_list), np.int32)
+    gid = np.zeros(max(1, n_list) + PREFETCH_AHEAD, np.int32)  # padded: `_accumulate_ir` reads ahead
     acc = np.empty((fea.shape[1], TILE), np.float32)
     trans = np.empty(TILE, np.float32)
     colc = np.empty(TILE, np.float32)
@@ -345,6 +352,7 @@ def _tile(t, out, starts, lists, geo, row_rng, fea, ntx, h, w):
         colc[lj] = np.float32(j0 + lj) + pt5
     n_pairs = 0
     for li in range(th):
+        prefetch_row(out, i0 + li, j0, tw)
         for lj in range(TILE):
             trans[lj] = one if lj < tw else zero  # columns past the grid never composite
         cy = np.float32(i0 + li) + pt5
@@ -362,15 +370,24 @@ def _tile(t, out, starts, lists, geo, row_rng, fea, ntx, h, w):
             op = np.float32(geo[g, COL_OPACITY])
             x_lo = np.float32(geo[g, COL_POWER_FLOOR])
             py = half * cc * dy * dy
-            cnt, live = _visit(colc, trans, wgt, n_kept, u, dy, py, ca, cb, rad, op, x_lo)
-            gid[n_kept] = g  # kept iff cnt > 0, without a branch (see `_tile_ir`)
+            cnt, live = visit(colc, trans, wgt, n_kept, u, dy, py, ca, cb, rad, op, x_lo)
+            # kept iff cnt > 0, without a branch: cnt resolves at the end of the visit's long dependency
+            # chain, and a mispredicted branch on it (~30 % of visits keep nothing) would throw away
+            # the overlapped work of the following visits
+            gid[n_kept] = g
             n_kept += min(cnt, 1)
             n_pairs += cnt
             if live == 0:  # every pixel of the row has stopped
                 break
-        _accumulate(wgt, fea, gid, n_kept, acc)
+        accumulate(wgt, fea, gid, n_kept, acc)
         _row_out(acc, out, i0 + li, j0, tw)
     return n_pairs
+
+
+@njit(cache=CACHE)
+def _tile(t, out, starts, lists, geo, row_rng, fea, ntx, h, w):
+    """`_walk_tile` with the plain kernels (`_visit`, `_accumulate`, no prefetch)."""
+    return _walk_tile(_visit, _accumulate, _no_prefetch, t, out, starts, lists, geo, row_rng, fea, ntx, h, w)
 
 
 @njit(parallel=True, cache=CACHE)
@@ -569,53 +586,10 @@ except Exception as e:  # noqa: BLE001 (any failure means: no IR build here)
 
 @njit(cache=CACHE)
 def _tile_ir(t, out, starts, lists, geo, row_rng, fea, ntx, h, w):
-    """`_tile` with the IR kernels: `_visit_ir` on all TILE cells at once, `_accumulate_ir` with the
-    row's accumulators in registers, `_prefetch_row` requesting the row's output lines first."""
-    half, one, pt5, zero = np.float32(-0.5), np.float32(1.0), np.float32(0.5), np.float32(0.0)
-    ty, tx = t // ntx, t % ntx
-    i0, j0 = ty * TILE, tx * TILE
-    th, tw = min(TILE, h - i0), min(TILE, w - j0)
-    rows, rcnt = _row_lists(t, starts, lists, row_rng, i0, th)
-    n_list = starts[t + 1] - starts[t]
-    wgt = np.empty((max(1, n_list), TILE), np.float32)  # the row's kept weight vectors
-    gid = np.zeros(max(1, n_list) + PREFETCH_AHEAD, np.int32)  # padded: prefetched ahead
-    acc = np.empty((fea.shape[1], TILE), np.float32)
-    trans = np.empty(TILE, np.float32)
-    colc = np.empty(TILE, np.float32)
-    for lj in range(TILE):
-        colc[lj] = np.float32(j0 + lj) + pt5
-    n_pairs = 0
-    for li in range(th):
-        _prefetch_row(out, i0 + li, j0, tw)
-        for lj in range(TILE):
-            trans[lj] = one if lj < tw else zero  # columns past the grid never composite
-        cy = np.float32(i0 + li) + pt5
-        n_kept = 0
-        for r in range(rcnt[li]):
-            g = rows[li, r]
-            v = np.float32(geo[g, COL_V])
-            rad = np.float32(geo[g, COL_RADIUS])
-            dy = cy - v
-            if abs(dy) > rad:
-                continue
-            u = np.float32(geo[g, COL_U])
-            ca, cb = np.float32(geo[g, COL_CON_A]), np.float32(geo[g, COL_CON_B])
-            cc = np.float32(geo[g, COL_CON_C])
-            op = np.float32(geo[g, COL_OPACITY])
-            x_lo = np.float32(geo[g, COL_POWER_FLOOR])
-            py = half * cc * dy * dy
-            cnt, live = _visit_ir(colc, trans, wgt, n_kept, u, dy, py, ca, cb, rad, op, x_lo)
-            # kept iff cnt > 0, without a branch: cnt resolves at the end of _visit's long dependency
-            # chain, and a mispredicted branch on it (~30 % of visits keep nothing) would throw away
-            # the overlapped work of the following visits
-            gid[n_kept] = g
-            n_kept += min(cnt, 1)
-            n_pairs += cnt
-            if live == 0:  # every pixel of the row has stopped
-                break
-        _accumulate_ir(wgt, fea, gid, n_kept, acc)
-        _row_out(acc, out, i0 + li, j0, tw)
-    return n_pairs
+    """`_walk_tile` with the IR kernels: `_visit_ir` on all TILE cells at once, `_accumulate_ir` with
+    the row's accumulators in registers, `_prefetch_row` requesting the row's output lines first."""
+    return _walk_tile(_visit_ir, _accumulate_ir, _prefetch_row, t, out, starts, lists, geo, row_rng, fea, ntx,
+                      h, w)
 
 
 @njit(parallel=True, cache=CACHE)
