@@ -191,97 +191,135 @@ class Manifest:
 
     @classmethod
     def from_dict(cls, d: dict, path: Path) -> Manifest:
-        if not isinstance(d, dict):
-            raise ModelDirError(f"{path}: top level must be a JSON object")
-        if d.get("format") != MANIFEST_FORMAT:
-            raise ModelDirError(
-                f"{path}: unknown model format {d.get('format')!r} (this runtime reads {MANIFEST_FORMAT!r}; "
-                "re-export the checkpoint with this version's `gbev export`)"
-            )
-        missing = [k for k in _REQUIRED if k not in d]
-        if missing:
-            raise ModelDirError(f"{path}: manifest lacks key '{missing[0]}'")
-        for key in ("input", "bev_grid", "rasterizer", "versions", "files", "config", "graphs"):
-            if not isinstance(d[key], dict):
-                raise ModelDirError(f"{path}: {key} must be an object, got {type(d[key]).__name__}")
-        for key in ("parity", "model_card", "precision", "quantization"):
-            if not isinstance(d.get(key, {}), dict):
-                raise ModelDirError(f"{path}: {key} must be an object, got {type(d[key]).__name__}")
-        try:
-            m = cls(
-                input=InputSpec.from_dict(d["input"]),
-                bev_grid=BevGrid.from_dict(d["bev_grid"]),
-                embed_dim=int(d["embed_dim"]),
-                feature_hw=(int(d["feature_hw"][0]), int(d["feature_hw"][1])),
-                rasterizer={str(k): float(v) for k, v in d["rasterizer"].items()},
-                opset=int(d["opset"]),
-                versions=dict(d["versions"]),
-                files={str(k): str(v) for k, v in d["files"].items()},
-                config=dict(d["config"]),
-                classes=tuple(str(c) for c in d["classes"]),
-                graphs=dict(d["graphs"]),
-                parity=dict(d.get("parity", {})),
-                model_card=dict(d.get("model_card", {})),
-                precision={str(k): str(v) for k, v in dict(d.get("precision", {})).items()},
-                quantization=dict(d.get("quantization", {})),
-                gaussians_per_pixel=int(d.get("gaussians_per_pixel", 1)),
-            )
-        except (KeyError, TypeError, ValueError, IndexError, OverflowError, AttributeError) as e:
-            text = (str(e).splitlines() or [""])[0][:200]
-            raise ModelDirError(f"{path}: malformed manifest ({type(e).__name__}: {text})") from None
-        bad = m.unusable()
-        if bad:
-            raise ModelDirError(f"{path}: {bad}")
-        if m.num_gaussians_per_camera != d["num_gaussians_per_camera"]:
-            raise ModelDirError(f"{path}: num_gaussians_per_camera does not match feature_hw {list(m.feature_hw)}"
-                                + (f" x gaussians_per_pixel {m.gaussians_per_pixel}" if m.gaussians_per_pixel != 1 else ""))
-        if m.classes != CLASSES:
-            raise ModelDirError(f"{path}: classes {list(m.classes)} differ from this runtime's {list(CLASSES)}")
-        ours = rasterizer_constants()
-        if set(m.rasterizer) != set(ours) or any(abs(m.rasterizer[k] - ours[k]) > 1e-12 for k in ours):
-            raise ModelDirError(
-                f"{path}: rasterizer constants {m.rasterizer} differ from this runtime's splatter {ours}; "
-                "the model was trained for another splatting contract"
-            )
-        for graph, prec in m.precision.items():
-            if graph not in ("generator", "head") or prec not in PRECISIONS:
-                raise ModelDirError(f"{path}: precision {graph!r}: {prec!r} is not one of {list(PRECISIONS)} "
-                                    "for graph generator or head")
-        if "bev" in m.config:  # the grid the model was trained on; bev_grid is what the runtime splats into
-            try:
-                trained = BevGrid.from_dict(m.config["bev"])
-            except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as e:
-                raise ModelDirError(f"{path}: config.bev is not a BeV grid ({type(e).__name__}: {e})") from None
-            if trained.as_array().tolist() != m.bev_grid.as_array().tolist():
-                raise ModelDirError(f"{path}: bev_grid {m.bev_grid.to_dict()} disagrees with config.bev "
-                                    f"{trained.to_dict()}, the grid the model was trained on (restore it, or "
-                                    "re-export the checkpoint)")
+        """Parse a manifest's JSON and check it field by field; a one-line ModelDirError names the first
+        field that is missing, malformed or not what this runtime runs."""
+        _check_layout(d, path)
+        m = _parse(cls, d, path)
+        _check_values(m, d, path)
+        _check_trained_grid(m, path)
         why = m.input.runtime_mismatch()
         if why:
             raise ModelDirError(f"{path}: unsupported {why}")
-        expected = {
-            "generator": (GENERATOR_FILE, GENERATOR_INPUTS, GENERATOR_OUTPUTS),
-            "head": (HEAD_FILE, HEAD_INPUTS, HEAD_OUTPUTS),
-        }
-        for name in m.files:
-            if Path(name).name != name or name in (".", "..", MANIFEST_NAME) or not name.isprintable():
-                raise ModelDirError(f"{path}: 'files' entry {name!r} is not a plain file name of the model directory")
-        for name, (file, inputs, outputs) in expected.items():
-            g = m.graphs.get(name)
-            if not isinstance(g, dict) or g.get("file") != file or not isinstance(g.get("inputs"), list) \
-                    or not isinstance(g.get("outputs"), list) or tuple(g["inputs"]) != inputs \
-                    or tuple(g["outputs"]) != outputs:
-                raise ModelDirError(f"{path}: graph '{name}' interface differs from {file} {list(inputs)} -> {list(outputs)}")
-            if file not in m.files:
-                raise ModelDirError(f"{path}: 'files' has no sha256 for {file}")
-        single = m.graphs.get("model")
-        if single is not None or MODEL_FILE in m.files:
-            if not isinstance(single, dict) or single.get("file") != MODEL_FILE or MODEL_FILE not in m.files \
-                    or tuple(single.get("inputs") or ()) != GENERATOR_INPUTS \
-                    or tuple(single.get("outputs") or ()) != MODEL_OUTPUTS:
-                raise ModelDirError(f"{path}: graph 'model' must list {MODEL_FILE} {list(GENERATOR_INPUTS)} -> "
-                                    f"{list(MODEL_OUTPUTS)} in 'graphs' and its sha256 in 'files'")
+        _check_file_names(m, path)
+        _check_graph_entries(m, path)
         return m
+
+
+# ---- Manifest.from_dict's checks, in the order it runs them ----
+
+def _check_layout(d, path: Path) -> None:
+    """The JSON's shape: an object of this format, every required key, objects where objects belong."""
+    if not isinstance(d, dict):
+        raise ModelDirError(f"{path}: top level must be a JSON object")
+    if d.get("format") != MANIFEST_FORMAT:
+        raise ModelDirError(
+            f"{path}: unknown model format {d.get('format')!r} (this runtime reads {MANIFEST_FORMAT!r}; "
+            "re-export the checkpoint with this version's `gbev export`)"
+        )
+    missing = [k for k in _REQUIRED if k not in d]
+    if missing:
+        raise ModelDirError(f"{path}: manifest lacks key '{missing[0]}'")
+    for key in ("input", "bev_grid", "rasterizer", "versions", "files", "config", "graphs"):
+        if not isinstance(d[key], dict):
+            raise ModelDirError(f"{path}: {key} must be an object, got {type(d[key]).__name__}")
+    for key in ("parity", "model_card", "precision", "quantization"):
+        if not isinstance(d.get(key, {}), dict):
+            raise ModelDirError(f"{path}: {key} must be an object, got {type(d[key]).__name__}")
+
+
+def _parse(cls, d: dict, path: Path) -> Manifest:
+    """The fields as their types; a value of the wrong type or shape is one 'malformed manifest' line."""
+    try:
+        return cls(
+            input=InputSpec.from_dict(d["input"]),
+            bev_grid=BevGrid.from_dict(d["bev_grid"]),
+            embed_dim=int(d["embed_dim"]),
+            feature_hw=(int(d["feature_hw"][0]), int(d["feature_hw"][1])),
+            rasterizer={str(k): float(v) for k, v in d["rasterizer"].items()},
+            opset=int(d["opset"]),
+            versions=dict(d["versions"]),
+            files={str(k): str(v) for k, v in d["files"].items()},
+            config=dict(d["config"]),
+            classes=tuple(str(c) for c in d["classes"]),
+            graphs=dict(d["graphs"]),
+            parity=dict(d.get("parity", {})),
+            model_card=dict(d.get("model_card", {})),
+            precision={str(k): str(v) for k, v in dict(d.get("precision", {})).items()},
+            quantization=dict(d.get("quantization", {})),
+            gaussians_per_pixel=int(d.get("gaussians_per_pixel", 1)),
+        )
+    except (KeyError, TypeError, ValueError, IndexError, OverflowError, AttributeError) as e:
+        text = (str(e).splitlines() or [""])[0][:200]
+        raise ModelDirError(f"{path}: malformed manifest ({type(e).__name__}: {text})") from None
+
+
+def _check_values(m: Manifest, d: dict, path: Path) -> None:
+    """Values this runtime can run: usable sizes, the gaussian count, its classes, its splatting
+    contract and known precision labels."""
+    bad = m.unusable()
+    if bad:
+        raise ModelDirError(f"{path}: {bad}")
+    if m.num_gaussians_per_camera != d["num_gaussians_per_camera"]:
+        raise ModelDirError(f"{path}: num_gaussians_per_camera does not match feature_hw {list(m.feature_hw)}"
+                            + (f" x gaussians_per_pixel {m.gaussians_per_pixel}" if m.gaussians_per_pixel != 1 else ""))
+    if m.classes != CLASSES:
+        raise ModelDirError(f"{path}: classes {list(m.classes)} differ from this runtime's {list(CLASSES)}")
+    ours = rasterizer_constants()
+    if set(m.rasterizer) != set(ours) or any(abs(m.rasterizer[k] - ours[k]) > 1e-12 for k in ours):
+        raise ModelDirError(
+            f"{path}: rasterizer constants {m.rasterizer} differ from this runtime's splatter {ours}; "
+            "the model was trained for another splatting contract"
+        )
+    for graph, prec in m.precision.items():
+        if graph not in ("generator", "head") or prec not in PRECISIONS:
+            raise ModelDirError(f"{path}: precision {graph!r}: {prec!r} is not one of {list(PRECISIONS)} "
+                                "for graph generator or head")
+
+
+def _check_trained_grid(m: Manifest, path: Path) -> None:
+    """config.bev, the grid the model was trained on, where recorded, is bev_grid, the one the runtime
+    splats into."""
+    if "bev" not in m.config:
+        return
+    try:
+        trained = BevGrid.from_dict(m.config["bev"])
+    except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as e:
+        raise ModelDirError(f"{path}: config.bev is not a BeV grid ({type(e).__name__}: {e})") from None
+    if trained.as_array().tolist() != m.bev_grid.as_array().tolist():
+        raise ModelDirError(f"{path}: bev_grid {m.bev_grid.to_dict()} disagrees with config.bev "
+                            f"{trained.to_dict()}, the grid the model was trained on (restore it, or "
+                            "re-export the checkpoint)")
+
+
+def _check_file_names(m: Manifest, path: Path) -> None:
+    """Every 'files' entry names a file inside the model directory (no path, no manifest, printable)."""
+    for name in m.files:
+        if Path(name).name != name or name in (".", "..", MANIFEST_NAME) or not name.isprintable():
+            raise ModelDirError(f"{path}: 'files' entry {name!r} is not a plain file name of the model directory")
+
+
+def _check_graph_entries(m: Manifest, path: Path) -> None:
+    """'graphs' lists the generator and head with the format's interfaces and their sha256s, and the
+    optional single-graph model.onnx, where either side names it, completely."""
+    expected = {
+        "generator": (GENERATOR_FILE, GENERATOR_INPUTS, GENERATOR_OUTPUTS),
+        "head": (HEAD_FILE, HEAD_INPUTS, HEAD_OUTPUTS),
+    }
+    for name, (file, inputs, outputs) in expected.items():
+        g = m.graphs.get(name)
+        if not isinstance(g, dict) or g.get("file") != file or not isinstance(g.get("inputs"), list) \
+                or not isinstance(g.get("outputs"), list) or tuple(g["inputs"]) != inputs \
+                or tuple(g["outputs"]) != outputs:
+            raise ModelDirError(f"{path}: graph '{name}' interface differs from {file} {list(inputs)} -> {list(outputs)}")
+        if file not in m.files:
+            raise ModelDirError(f"{path}: 'files' has no sha256 for {file}")
+    single = m.graphs.get("model")
+    if single is not None or MODEL_FILE in m.files:
+        if not isinstance(single, dict) or single.get("file") != MODEL_FILE or MODEL_FILE not in m.files \
+                or tuple(single.get("inputs") or ()) != GENERATOR_INPUTS \
+                or tuple(single.get("outputs") or ()) != MODEL_OUTPUTS:
+            raise ModelDirError(f"{path}: graph 'model' must list {MODEL_FILE} {list(GENERATOR_INPUTS)} -> "
+                                f"{list(MODEL_OUTPUTS)} in 'graphs' and its sha256 in 'files'")
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
@@ -384,59 +422,82 @@ def check_graphs(model_dir: str | os.PathLike, m: Manifest, generator, head) -> 
     `generator` / `head` are sessions (anything with ORT's `get_inputs()` / `get_outputs()`).
     """
     path = Path(model_dir) / MANIFEST_NAME
-
-    def fail(text: str):
-        raise ModelDirError(f"{path}: {text}")
-
-    def hw(dims) -> str:
-        return "x".join(str(d) if _static(d) is not None else "?" for d in dims)
-
-    args = {}
+    shapes = {}
     for name, session, file in (("generator", generator, GENERATOR_FILE), ("head", head, HEAD_FILE)):
-        ins, outs = list(session.get_inputs()), list(session.get_outputs())
-        want_in, want_out = m.graphs[name]["inputs"], m.graphs[name]["outputs"]
-        if sorted(a.name for a in ins) != sorted(want_in):
-            fail(f"graphs.{name}.inputs are {list(want_in)} but {file} takes {[a.name for a in ins]}")
-        missing = [o for o in want_out if o not in {a.name for a in outs}]
-        if missing:
-            fail(f"graphs.{name}.outputs lists {missing[0]!r} but {file} outputs {[a.name for a in outs]}")
-        for kind, a in [("input", a) for a in ins] + [("output", a) for a in outs]:
-            if a.name not in _GRAPH_SHAPES[name]:
-                continue
-            want = _GRAPH_SHAPES[name][a.name]
-            if a.type != "tensor(float)":
-                fail(f"{file} {kind} {a.name!r} is {a.type} but the runtime {'feeds' if kind == 'input' else 'reads'} "
-                     f"float32 (input.dtype {m.input.dtype})")
-            if a.shape is None:
-                args[a.name] = [None] * len(want)  # rank unknown: nothing declared to compare
-                continue
-            shape = list(a.shape)
-            if len(shape) != len(want) or any(isinstance(w, int) and _static(d) not in (None, w)
-                                              for d, w in zip(shape, want)):
-                fail(f"{file} {kind} {a.name!r} has shape {shape}, the runtime uses "
-                     f"({', '.join(str(w) if w is not None else '?' for w in want)})")
-            args[a.name] = shape
+        shapes.update(_declared_shapes(path, m, name, session, file))
+    _check_generator_sizes(path, m, shapes)
+    _check_head_sizes(path, m, shapes)
 
-    images, bev = args["images"], args["bev"]
-    gh, gw = m.bev_grid.shape
+
+def _hw(dims) -> str:
+    """Dims as `gbev` names sizes ("200x200"), "?" for a symbolic one."""
+    return "x".join(str(d) if _static(d) is not None else "?" for d in dims)
+
+
+def _declared_shapes(path: Path, m: Manifest, name: str, session, file: str) -> dict[str, list]:
+    """{tensor: declared shape} of one graph, after checking its names against graphs.<name>, its
+    dtypes (float32) and its ranks and fixed dims against the layouts the runtime uses."""
+    ins, outs = list(session.get_inputs()), list(session.get_outputs())
+    want_in, want_out = m.graphs[name]["inputs"], m.graphs[name]["outputs"]
+    if sorted(a.name for a in ins) != sorted(want_in):
+        raise ModelDirError(f"{path}: graphs.{name}.inputs are {list(want_in)} but {file} takes {[a.name for a in ins]}")
+    missing = [o for o in want_out if o not in {a.name for a in outs}]
+    if missing:
+        raise ModelDirError(f"{path}: graphs.{name}.outputs lists {missing[0]!r} but {file} outputs "
+                            f"{[a.name for a in outs]}")
+    shapes = {}
+    for kind, a in [("input", a) for a in ins] + [("output", a) for a in outs]:
+        if a.name not in _GRAPH_SHAPES[name]:
+            continue
+        want = _GRAPH_SHAPES[name][a.name]
+        if a.type != "tensor(float)":
+            raise ModelDirError(f"{path}: {file} {kind} {a.name!r} is {a.type} but the runtime "
+                                f"{'feeds' if kind == 'input' else 'reads'} float32 (input.dtype {m.input.dtype})")
+        if a.shape is None:
+            shapes[a.name] = [None] * len(want)  # rank unknown: nothing declared to compare
+            continue
+        shape = list(a.shape)
+        if len(shape) != len(want) or any(isinstance(w, int) and _static(d) not in (None, w)
+                                          for d, w in zip(shape, want)):
+            raise ModelDirError(f"{path}: {file} {kind} {a.name!r} has shape {shape}, the runtime uses "
+                                f"({', '.join(str(w) if w is not None else '?' for w in want)})")
+        shapes[a.name] = shape
+    return shapes
+
+
+def _check_generator_sizes(path: Path, m: Manifest, shapes: dict[str, list]) -> None:
+    """input.height x input.width, embed_dim and feature_hw against generator.onnx's static dims."""
+    images = shapes["images"]
     if any(_static(d) not in (None, want) for d, want in zip(images[2:], (m.input.height, m.input.width))):
-        fail(f"input.height x input.width gives {m.input.height}x{m.input.width} images but {GENERATOR_FILE} "
-             f"takes {hw(images[2:])} (input 'images')")
-    c = args["features"][1]
+        raise ModelDirError(f"{path}: input.height x input.width gives {m.input.height}x{m.input.width} images "
+                            f"but {GENERATOR_FILE} takes {_hw(images[2:])} (input 'images')")
+    c = shapes["features"][1]
     if _static(c) not in (None, m.embed_dim):
-        fail(f"embed_dim gives {m.embed_dim} channels but {GENERATOR_FILE} outputs {c} (output 'features')")
+        raise ModelDirError(f"{path}: embed_dim gives {m.embed_dim} channels but {GENERATOR_FILE} outputs {c} "
+                            "(output 'features')")
     for out in GENERATOR_OUTPUTS:
-        k = _per_camera(args[out][0], images[0])
+        k = _per_camera(shapes[out][0], images[0])
         if k is not None and k != m.num_gaussians_per_camera:
             fh, fw = m.feature_hw
-            fail(f"feature_hw {fh}x{fw} gives {m.num_gaussians_per_camera} gaussians per camera but "
-                 f"{GENERATOR_FILE} outputs {k if k >= 0 else args[out][0]} per camera (output {out!r})")
+            raise ModelDirError(f"{path}: feature_hw {fh}x{fw} gives {m.num_gaussians_per_camera} gaussians per "
+                                f"camera but {GENERATOR_FILE} outputs {k if k >= 0 else shapes[out][0]} per camera "
+                                f"(output {out!r})")
+
+
+def _check_head_sizes(path: Path, m: Manifest, shapes: dict[str, list]) -> None:
+    """embed_dim, bev_grid and classes against head.onnx's static dims."""
+    bev = shapes["bev"]
+    gh, gw = m.bev_grid.shape
     if _static(bev[1]) not in (None, m.embed_dim):
-        fail(f"embed_dim gives {m.embed_dim} channels but {HEAD_FILE} takes {bev[1]} (input 'bev')")
+        raise ModelDirError(f"{path}: embed_dim gives {m.embed_dim} channels but {HEAD_FILE} takes {bev[1]} "
+                            "(input 'bev')")
     if any(_static(d) not in (None, want) for d, want in zip(bev[2:], (gh, gw))):
-        fail(f"bev_grid gives a {gh}x{gw} BeV but {HEAD_FILE} takes {hw(bev[2:])} (input 'bev')")
-    if _static(args["seg"][1]) not in (None, len(m.classes)):
-        fail(f"classes lists {len(m.classes)} classes but {HEAD_FILE} outputs {args['seg'][1]} (output 'seg')")
+        raise ModelDirError(f"{path}: bev_grid gives a {gh}x{gw} BeV but {HEAD_FILE} takes {_hw(bev[2:])} "
+                            "(input 'bev')")
+    if _static(shapes["seg"][1]) not in (None, len(m.classes)):
+        raise ModelDirError(f"{path}: classes lists {len(m.classes)} classes but {HEAD_FILE} outputs "
+                            f"{shapes['seg'][1]} (output 'seg')")
     for out in HEAD_OUTPUTS:
-        if any(_static(d) not in (None, want) for d, want in zip(args[out][2:], (gh, gw))):
-            fail(f"bev_grid gives a {gh}x{gw} BeV but {HEAD_FILE} outputs {hw(args[out][2:])} (output {out!r})")
+        if any(_static(d) not in (None, want) for d, want in zip(shapes[out][2:], (gh, gw))):
+            raise ModelDirError(f"{path}: bev_grid gives a {gh}x{gw} BeV but {HEAD_FILE} outputs "
+                                f"{_hw(shapes[out][2:])} (output {out!r})")
