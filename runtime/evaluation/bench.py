@@ -60,8 +60,18 @@ def summarize(seconds) -> dict:
     return out
 
 
-def peak_rss_mib() -> float:
-    """Peak resident set size of this process so far, MiB (ru_maxrss is KiB on Linux, bytes on macOS)."""
+def peak_rss_mib(status: str = "/proc/self/status") -> float:
+    """Peak resident set size of this process so far, MiB: the kernel's VmHWM, this process's own
+    high-water mark. Not ru_maxrss, which Linux carries over from the parent through fork and exec (a
+    `gbev bench` started from a big process would report that process's peak); ru_maxrss (KiB on
+    Linux, bytes on macOS) only where there is no /proc."""
+    try:
+        with open(status) as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0  # kB
+    except (OSError, ValueError, IndexError):
+        pass
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return rss / (1024.0 * 1024.0) if platform.system() == "Darwin" else rss / 1024.0
 
