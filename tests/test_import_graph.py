@@ -10,7 +10,7 @@ import pytest
 
 RUNTIME = Path(__file__).resolve().parent.parent / "runtime"
 PKG = "gaussianbev.runtime"
-BASE = {"errors", "text", "version", "fileio", "cpu_features", "__init__"}  # any part may import these
+BASE = {"errors", "text", "version", "fileio", "user_cache", "cpu_features", "__init__"}  # any part may import these
 # folder -> the other folders it may import (besides itself and the base modules)
 MAY_IMPORT = {
     "base": set(),

@@ -40,10 +40,12 @@ from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 
+from ..user_cache import cache_home, user_cache_dir
+
 
 def _user_cache_writable() -> bool:
     """Whether the user cache dir (or the nearest folder that exists on its path) takes writes."""
-    p = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    p = cache_home()
     while not p.exists() and p.parent != p:
         p = p.parent
     return p.is_dir() and os.access(p, os.W_OK)
@@ -374,8 +376,7 @@ def optimized_key(source_sha256: str) -> str:
 
 
 def optimized_user_cache(key: str) -> Path:
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return base / "gaussianbev" / "ort-optimized" / key[:24]
+    return user_cache_dir("ort-optimized", key[:24])
 
 
 def _read_saved(opt: Path, key: str) -> tuple[str, bytes | None]:

@@ -28,6 +28,7 @@ from ..scene.frames import FrameSource, check_input_hashes, input_of, open_sourc
 from ..scene.scene_format import Calib, SceneDir
 from ..splat import SplatStats, select_splatter, set_splat_threads
 from ..splat.onnx_graph import STAT_FIELDS
+from ..user_cache import user_cache_dir
 from . import rig_envelope, single_graph
 from .manifest import (
     GENERATOR_FILE,
@@ -72,8 +73,7 @@ def warn_int8_saturation(model_dir: Path, manifest: Manifest, providers: Sequenc
 
 def tensorrt_cache_dir(manifest: Manifest) -> Path:
     """Per-model TensorRT engine cache in the user's cache dir (a model dir may be read-only)."""
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return base / "gaussianbev" / "tensorrt" / manifest.files[GENERATOR_FILE][:16]
+    return user_cache_dir("tensorrt", manifest.files[GENERATOR_FILE][:16])
 
 
 def model_label(name: str, manifest: Manifest) -> str:

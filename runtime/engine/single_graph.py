@@ -30,6 +30,7 @@ import numpy as np
 from ..errors import UserError
 from ..fileio import atomic_write_bytes
 from ..splat import onnx_graph
+from ..user_cache import user_cache_dir
 from .manifest import (
     GENERATOR_FILE,
     GENERATOR_INPUTS,
@@ -205,8 +206,7 @@ def cache_key(manifest: Manifest) -> str:
 
 
 def cache_dir(manifest: Manifest) -> Path:
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return base / "gaussianbev" / "single-graph" / cache_key(manifest)[:24]
+    return user_cache_dir("single-graph", cache_key(manifest)[:24])
 
 
 def _cached(path: Path, key: str) -> str | None:

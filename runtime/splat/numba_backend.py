@@ -31,10 +31,11 @@ import os
 import stat
 import tempfile
 
+from ..user_cache import user_cache_dir
+
 
 def _default_cache_dir() -> str:
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "gaussianbev", "numba")
+    return str(user_cache_dir("numba"))
 
 
 def _writable_dir(path: str) -> bool:
