@@ -33,7 +33,7 @@ def _export_random(preset: str, root: Path, console) -> tuple[Path, Path]:
 
 def _synthetic_frame(path: Path) -> str:
     """One synthetic frame to time when no --scene-dir is given; its label in the report."""
-    from gaussianbev.synth import generate_scene_dir
+    from gaussianbev.data.synth import generate_scene_dir
 
     generate_scene_dir(path, frames=1, seed=0)
     return "synthetic (gaussianbev.synth, 1 frame, seed 0)"

@@ -49,13 +49,13 @@ def demo(
     from rich.console import Console
     from rich.table import Table
 
+    from gaussianbev.data.synth import SynthParams, generate_scene_dir
     from gaussianbev.runtime.engine.options import check_choice, resolve_model_dir
     from gaussianbev.runtime.engine.pipeline import Pipeline
     from gaussianbev.runtime.errors import UserError
     from gaussianbev.runtime.evaluation.evaluator import Evaluator, frames_with_gt
     from gaussianbev.runtime.outputs.staging import preflight
     from gaussianbev.runtime.text import plural
-    from gaussianbev.synth import SynthParams, generate_scene_dir
 
     from .options import progress_bar
 

@@ -94,8 +94,8 @@ def eval_(
         raise UserError(f"--batch-size must be at least 1, got {batch_size}")
     from contextlib import contextmanager
 
-    from gaussianbev.evaluate import evaluate_checkpoint
     from gaussianbev.runtime.fileio import atomic_write_bytes
+    from gaussianbev.training.evaluate import evaluate_checkpoint
 
     from .options import progress_bar
 

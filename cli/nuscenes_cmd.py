@@ -39,8 +39,8 @@ def nuscenes_to_scene_dir(
     """Convert nuScenes keyframe samples into scene dirs, so `gbev infer`, `train` and `eval` can read them."""
     from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
 
-    from gaussianbev.nuscenes.adapter import NuScenesFrames
-    from gaussianbev.nuscenes.convert import convert_to_scene_dirs
+    from gaussianbev.data.nuscenes.adapter import NuScenesFrames
+    from gaussianbev.data.nuscenes.convert import convert_to_scene_dirs
     from gaussianbev.runtime.errors import UserError
     from gaussianbev.runtime.geometry.bev_grid import BevGrid
     from gaussianbev.runtime.text import plural

@@ -42,13 +42,13 @@ def synth(
     """Generate synthetic multi-camera driving frames with BeV ground truth."""
     from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
 
+    from gaussianbev.data.synth import SynthParams, generate_scene_dir
+    from gaussianbev.data.synth.preview import write_preview
+    from gaussianbev.data.synth.rig import DEFAULT_HEIGHT, DEFAULT_WIDTH, default_rig
+    from gaussianbev.data.synth.rig_presets import describe_rigs, resolve_rig
     from gaussianbev.runtime.errors import UserError
     from gaussianbev.runtime.geometry.bev_grid import BevGrid
     from gaussianbev.runtime.text import plural
-    from gaussianbev.synth import SynthParams, generate_scene_dir
-    from gaussianbev.synth.preview import write_preview
-    from gaussianbev.synth.rig import DEFAULT_HEIGHT, DEFAULT_WIDTH, default_rig
-    from gaussianbev.synth.rig_presets import describe_rigs, resolve_rig
 
     from .options import progress_bar
 

@@ -135,13 +135,13 @@ def train(
         import torch  # noqa: F401
     except ImportError:
         raise UserError(TORCH_MISSING) from None
-    from gaussianbev.engine import ProgressBar
-    from gaussianbev.train import open_run
+    from gaussianbev.training.run import open_run
+    from gaussianbev.training.step import ProgressBar
 
     from .train_options import train_options
 
     opts = train_options(params)
-    with open_run(opts) as run:  # drain the engine: one record per step (gaussianbev/train.py)
+    with open_run(opts) as run:  # drain the engine: one record per step (gaussianbev/training/run.py)
         with ProgressBar(opts.progress and run.info.is_main, run.total, run.step) as bar:
             for record in run.steps():
                 bar.update(record)

@@ -1,4 +1,4 @@
-"""`gbev train`'s flags -> `gaussianbev.train.TrainOptions`: the checks that name a flag, and the
+"""`gbev train`'s flags -> `gaussianbev.training.recipe.TrainOptions`: the checks that name a flag, and the
 overrides of the preset's model config that the flags make.
 
 CLI-only (every message names a flag); `cli/train_cmd.py` declares the flags and drains the run.
@@ -116,7 +116,7 @@ def config_overrides(p: dict, base) -> dict:
 def train_options(p: dict):
     """`TrainOptions` of `gbev train`'s parameters `p` (by name), every flag checked (UserError naming it)."""
     from gaussianbev.config import get_preset
-    from gaussianbev.train import TrainOptions
+    from gaussianbev.training.recipe import TrainOptions
 
     try:
         base = get_preset(p["preset"])

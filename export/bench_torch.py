@@ -21,11 +21,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gaussianbev.checkpoint import load_checkpoint, load_model, save_checkpoint
 from gaussianbev.config import get_preset
-from gaussianbev.model import build_model
-from gaussianbev.rasterizer import rasterize_bev
+from gaussianbev.nn.model import build_model
+from gaussianbev.nn.rasterizer import rasterize_bev
 from gaussianbev.runtime.errors import UserError
+from gaussianbev.training.checkpoint import load_checkpoint, load_model, save_checkpoint
 
 from .onnx_export import export_model
 

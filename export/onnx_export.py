@@ -32,9 +32,8 @@ import torch
 from torch import nn
 
 from gaussianbev import __version__
-from gaussianbev.checkpoint import load_model
 from gaussianbev.config import ModelConfig
-from gaussianbev.generator import GeneratorExport
+from gaussianbev.nn.generator import GeneratorExport
 from gaussianbev.runtime.engine.manifest import (
     GENERATOR_FILE,
     GENERATOR_INPUTS,
@@ -53,6 +52,7 @@ from gaussianbev.runtime.engine.manifest import (
 from gaussianbev.runtime.engine.single_graph import add_to_dir as add_single_graph
 from gaussianbev.runtime.errors import ParameterError, UserError
 from gaussianbev.runtime.outputs.staging import preflight, staging_dir
+from gaussianbev.training.checkpoint import load_model
 
 from .training_rig import training_rig
 
@@ -89,7 +89,7 @@ def default_out_dir(ckpt: Path) -> Path:
 
 def sample_inputs(cfg: ModelConfig, n_cameras: int, seed: int = 0):
     """A deterministic sample frame: smooth random images on the synthetic nuScenes-like rig at input size."""
-    from gaussianbev.synth.rig import RIG, make_rig
+    from gaussianbev.data.synth.rig import RIG, make_rig
 
     specs = [RIG[i % len(RIG)] for i in range(n_cameras)]
     cams = make_rig(cfg.input_w, cfg.input_h, specs)

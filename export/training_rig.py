@@ -21,7 +21,7 @@ MAX_CALIBS = 256  # distinct rigs read (nuScenes-sized data has one calib.json p
 
 def augmentation_ranges(train_options: dict) -> dict:
     """The `data.Augmentation` a run with these options trained under, as plain ranges."""
-    from gaussianbev.data import Augmentation
+    from gaussianbev.data.dataset import Augmentation
 
     base = Augmentation() if train_options.get("augment", True) else Augmentation.none()
     rig = dict(train_options.get("rig_augment") or {})

@@ -55,8 +55,8 @@ def run_summary(run: Path, val: Path) -> dict:
     summary = _read_cache(run, key)
     if summary is not None:
         return summary
-    from gaussianbev.checkpoint import load_model
-    from gaussianbev.evaluate import evaluate_checkpoint
+    from gaussianbev.training.checkpoint import load_model
+    from gaussianbev.training.evaluate import evaluate_checkpoint
 
     steps = [r for r in _log(run) if "sec_per_step" in r]
     model, cfg, rest = load_model(run / "last.pt")

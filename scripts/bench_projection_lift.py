@@ -15,10 +15,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from gaussianbev import projection_lift as pl
 from gaussianbev.config import get_preset
-from gaussianbev.model import build_model
-from gaussianbev.synth.rig import make_rig
+from gaussianbev.data.synth.rig import make_rig
+from gaussianbev.nn import projection_lift as pl
+from gaussianbev.nn.model import build_model
 
 
 def grid_sample_volume(self, feats, k, cam2ego, image_hw):

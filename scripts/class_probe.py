@@ -29,10 +29,10 @@ import cv2
 import numpy as np
 import torch
 
-from gaussianbev.checkpoint import load_model
-from gaussianbev.data import Augmentation, SceneDataset, collate
+from gaussianbev.data.dataset import Augmentation, SceneDataset, collate
 from gaussianbev.runtime.evaluation.metrics import IoUAccumulator
 from gaussianbev.runtime.geometry.bev_grid import CLASSES, OBJECT_CLASSES
+from gaussianbev.training.checkpoint import load_model
 
 THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
 

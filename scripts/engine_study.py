@@ -60,7 +60,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         scene_dir = args.scene_dir
         if scene_dir is None:
-            from gaussianbev.synth import generate_scene_dir
+            from gaussianbev.data.synth import generate_scene_dir
 
             scene_dir = Path(tmp) / "scene"
             generate_scene_dir(scene_dir, frames=1, seed=0)

@@ -18,19 +18,19 @@ import numpy as np
 import torch
 
 from gaussianbev.config import get_preset
-from gaussianbev.data import Augmentation, SceneDataset, collate
-from gaussianbev.rasterizer import rasterize_bev
+from gaussianbev.data.dataset import Augmentation, SceneDataset, collate
+from gaussianbev.nn.rasterizer import rasterize_bev
 
 RINGS = ((0, 10), (10, 15), (15, 20), (20, 25), (25, 1e9))  # metres; the last ring is the grid's corners
 
 
 def _model(args):
     if args.ckpt:
-        from gaussianbev.checkpoint import load_model
+        from gaussianbev.training.checkpoint import load_model
 
         model, cfg, _ = load_model(args.ckpt)
         return model.eval(), cfg
-    from gaussianbev.model import build_model
+    from gaussianbev.nn.model import build_model
 
     torch.manual_seed(args.seed)
     over = {k: v for k, v in (("depth_init", args.depth_init), ("scale_mode", args.scale_mode),
@@ -41,7 +41,7 @@ def _model(args):
 
 def _footprint_axes(scales: torch.Tensor, rotations: torch.Tensor) -> torch.Tensor:
     """(M, 2) major and minor 1-sigma semi-axes (metres) of the x-y block of R S S^T R^T."""
-    from gaussianbev.quaternion import quat_to_matrix
+    from gaussianbev.nn.quaternion import quat_to_matrix
 
     r = quat_to_matrix(rotations / rotations.norm(dim=-1, keepdim=True))[:, :2, :]  # (M, 2, 3)
     cov = torch.einsum("mij,mj,mkj->mik", r, scales * scales, r)

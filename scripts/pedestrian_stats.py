@@ -10,8 +10,8 @@ import argparse
 
 import numpy as np
 
-from gaussianbev.synth import SYNTH_VERSION, frame_rng
-from gaussianbev.synth.world import random_world
+from gaussianbev.data.synth import SYNTH_VERSION, frame_rng
+from gaussianbev.data.synth.world import random_world
 
 
 def main() -> None:

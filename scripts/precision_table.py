@@ -47,7 +47,7 @@ def main() -> None:
         pipes["OpenVINO bf16"] = Pipeline(args.float_dir, threads=args.threads, engine="openvino")
     base = pipes["ORT float32"]
     with tempfile.TemporaryDirectory() as tmp:
-        from gaussianbev.synth import generate_scene_dir
+        from gaussianbev.data.synth import generate_scene_dir
 
         generate_scene_dir(Path(tmp) / "s", frames=1, seed=0)
         scene = SceneDir(Path(tmp) / "s")

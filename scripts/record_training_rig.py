@@ -24,10 +24,10 @@ def main() -> None:
     ap.add_argument("--dir", type=Path, action="append",
                     default=None, help="model dirs to update (default: both shipped ones)")
     args = ap.parse_args()
+    from gaussianbev.data.synth import generate_scene_dir
     from gaussianbev.export.training_rig import training_rig
     from gaussianbev.runtime.engine.manifest import read_manifest, write_manifest
     from gaussianbev.runtime.engine.options import DEFAULT_MODEL_DIRS
-    from gaussianbev.synth import generate_scene_dir
 
     dirs = args.dir or list(DEFAULT_MODEL_DIRS.values())
     with tempfile.TemporaryDirectory() as tmp:

@@ -43,7 +43,7 @@ def slim_checkpoint(run: Path, out: Path) -> dict:
     """The run's last.pt with weights only, floating tensors rounded to float16."""
     import torch
 
-    from gaussianbev.checkpoint import load_checkpoint, save_checkpoint
+    from gaussianbev.training.checkpoint import load_checkpoint, save_checkpoint
 
     cfg, state, rest = load_checkpoint(run / "last.pt")
     half = {k: (v.half() if v.is_floating_point() else v) for k, v in state.items()}
@@ -54,7 +54,7 @@ def slim_checkpoint(run: Path, out: Path) -> dict:
 
 def load_into_fp32(ckpt: Path):
     """What `gbev export` does with the float16 checkpoint: weights cast into the float32 model."""
-    from gaussianbev.checkpoint import load_model
+    from gaussianbev.training.checkpoint import load_model
 
     return load_model(ckpt).model.eval()
 
@@ -66,8 +66,8 @@ def _meta(scene: Path) -> dict:
 def _stages(runs: list[Path]) -> tuple[list[dict], list[dict], float]:
     """Each stage's options, steps and segments (machine, precision, wall time of each start or resume),
     the validation history on one step axis, the summed wall time."""
-    from gaussianbev.checkpoint import load_checkpoint
-    from gaussianbev.run_log import UNRECORDED, read_run_log
+    from gaussianbev.training.checkpoint import load_checkpoint
+    from gaussianbev.training.run_log import UNRECORDED, read_run_log
 
     stages, history, offset, wall = [], [], 0, 0.0
     for i, run in enumerate(runs):
@@ -122,12 +122,12 @@ def main() -> None:
     ap.add_argument("--command", default="bash scripts/build_default_model.sh")
     args = ap.parse_args()
 
-    from gaussianbev.evaluate import evaluate_checkpoint
     from gaussianbev.export.onnx_export import export_checkpoint
     from gaussianbev.export.training_rig import training_rig
     from gaussianbev.runtime.engine.manifest import read_manifest, write_manifest
     from gaussianbev.runtime.engine.pipeline import Pipeline
     from gaussianbev.runtime.evaluation.evaluator import evaluate_pipeline
+    from gaussianbev.training.evaluate import evaluate_checkpoint
 
     tmp = Path(tempfile.mkdtemp(prefix="gbev-ship-"))
     ckpt = tmp / "model.pt"

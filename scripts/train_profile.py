@@ -27,8 +27,9 @@ from pathlib import Path
 
 import torch
 
-from gaussianbev.distributed import DistInfo
-from gaussianbev.train import Run, TrainOptions
+from gaussianbev.training.distributed import DistInfo
+from gaussianbev.training.recipe import TrainOptions
+from gaussianbev.training.run import Run
 
 
 class Clock:

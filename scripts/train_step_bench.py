@@ -1,5 +1,5 @@
 """Seconds per training step of set-ups interleaved step by step in one process (the machine is shared:
-only same-run ratios mean anything). Each set-up is a `gbev train` run (`gaussianbev.train.Run`)
+only same-run ratios mean anything). Each set-up is a `gbev train` run (`gaussianbev.training.run.Run`)
 whose `steps()` this script drains, so data loading, the step and the optimizer are timed exactly as
 training runs them. Needs the training extras.
 
@@ -25,8 +25,9 @@ from pathlib import Path
 
 import torch
 
-from gaussianbev.distributed import DistInfo
-from gaussianbev.train import ADAMW_IMPLS, LAYOUTS, Run, TrainOptions
+from gaussianbev.training.distributed import DistInfo
+from gaussianbev.training.recipe import ADAMW_IMPLS, LAYOUTS, TrainOptions
+from gaussianbev.training.run import Run
 
 GROUPS = {"precision": ("fp32", "bf16", "fp16"), "layout": LAYOUTS,
           "rasterizer": ("auto", "torch", "numba"), "adamw": ADAMW_IMPLS, "cache": ("cache",),

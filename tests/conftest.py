@@ -66,7 +66,7 @@ def _tiny_config():
 def _random_model(cfg):
     import torch
 
-    from gaussianbev.model import build_model
+    from gaussianbev.nn.model import build_model
 
     torch.manual_seed(SEED)
     model = build_model(cfg)
@@ -80,7 +80,7 @@ def _random_model(cfg):
 
 
 def _rig(width: int = CAMERA_WH[0], height: int = CAMERA_WH[1], n: int = 6):
-    from gaussianbev.synth.rig import RIG, make_rig
+    from gaussianbev.data.synth.rig import RIG, make_rig
 
     return make_rig(width, height, RIG[:n])
 
@@ -155,8 +155,8 @@ def exported(tmp_path_factory) -> Exported:
     """The tiny random model saved as `tiny.pt` (step 7) and exported beside it, once per test process."""
     for mod in ("torch", "onnx", "onnxscript"):
         pytest.importorskip(mod, reason="making the test model needs the train extra (torch, onnx, onnxscript)")
-    from gaussianbev.checkpoint import save_checkpoint
     from gaussianbev.export.onnx_export import export_checkpoint
+    from gaussianbev.training.checkpoint import save_checkpoint
 
     root = tmp_path_factory.mktemp("gbev-export-test-")
     cfg = _tiny_config()

@@ -40,8 +40,8 @@ def test_api_examples_run_without_torch(tmp_path, run_blocked):
 
 def test_library_errors_name_the_python_parameter(tmp_path, run_cli):
     """A library user reads `overwrite=True`, the CLI user `--overwrite` (issue 27, item 4)."""
+    from gaussianbev.data.synth import generate_scene_dir
     from gaussianbev.runtime.errors import ParameterError
-    from gaussianbev.synth import generate_scene_dir
 
     (tmp_path / "frames").mkdir()
     (tmp_path / "frames" / "x.txt").write_text("mine")

@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 
 torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
-from gaussianbev.backbones import BACKBONES, build_backbone, load_backbone_weights
-from gaussianbev.efficientnet import StochasticDepth
-from gaussianbev.neck import SimpleBevNeck
+from gaussianbev.nn.backbones import BACKBONES, build_backbone, load_backbone_weights
+from gaussianbev.nn.efficientnet import StochasticDepth
+from gaussianbev.nn.neck import SimpleBevNeck
 from gaussianbev.runtime.errors import UserError
 
 # torchvision's published parameter counts (the `num_params` of each ImageNet weights entry).

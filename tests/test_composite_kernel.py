@@ -14,7 +14,7 @@ torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 pytest.importorskip("numba", reason="needs numba (the fast extra)")
 from test_rasterizer import random_scene, reference_splat  # noqa: E402
 
-from gaussianbev.rasterizer import rasterize_bev  # noqa: E402
+from gaussianbev.nn.rasterizer import rasterize_bev  # noqa: E402
 from gaussianbev.runtime.geometry.bev_grid import BevGrid  # noqa: E402
 
 

@@ -24,7 +24,8 @@ def toy(tmp_path_factory):
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16", "fp16"])
 def test_training_runs_on_cuda_in_every_precision(toy, tmp_path, precision):
-    from gaussianbev.train import TrainOptions, open_run
+    from gaussianbev.training.recipe import TrainOptions
+    from gaussianbev.training.run import open_run
 
     opts = TrainOptions(data=str(toy[0]), val_data=str(toy[1]), out=str(tmp_path / "run"), batch_size=2, steps=4,
                         val_every=4, log_every=1, config_overrides=SMALL, progress=False, device="cuda",
@@ -40,7 +41,7 @@ def test_training_runs_on_cuda_in_every_precision(toy, tmp_path, precision):
 
 
 def test_rasterizer_torch_path_on_cuda_matches_cpu():
-    from gaussianbev.rasterizer import rasterize_bev
+    from gaussianbev.nn.rasterizer import rasterize_bev
 
     g = torch.Generator().manual_seed(0)
     m = 300
@@ -61,8 +62,9 @@ def test_rasterizer_torch_path_on_cuda_matches_cpu():
 
 
 def test_torch_evaluation_on_cuda(toy, tmp_path):
-    from gaussianbev.evaluate import evaluate_checkpoint
-    from gaussianbev.train import TrainOptions, train
+    from gaussianbev.training.evaluate import evaluate_checkpoint
+    from gaussianbev.training.recipe import TrainOptions
+    from gaussianbev.training.run import train
 
     train(TrainOptions(data=str(toy[0]), out=str(tmp_path / "run"), batch_size=2, steps=2, config_overrides=SMALL,
                        progress=False, device="cuda"))
@@ -74,7 +76,7 @@ def test_torch_evaluation_on_cuda(toy, tmp_path):
 
 
 def test_distributed_backend_is_nccl_on_cuda(monkeypatch):
-    from gaussianbev import distributed
+    from gaussianbev.training import distributed
 
     calls = {}
     monkeypatch.setenv("WORLD_SIZE", "2")

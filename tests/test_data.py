@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gaussianbev.data import Augmentation, SceneDataset, depth_objects, draw_augment, sample_depth
+from gaussianbev.data.dataset import Augmentation, SceneDataset, depth_objects, draw_augment, sample_depth
 from gaussianbev.runtime.errors import UserError
 from gaussianbev.runtime.geometry.bev_grid import CLASSES, BevGrid
 from gaussianbev.runtime.geometry.preprocess import IMAGENET_MEAN_RGB, IMAGENET_STD_RGB, plan_resize_crop
@@ -338,7 +338,7 @@ def test_samples_label_depth_pixels_on_the_toy_worlds_objects(toy_scene):
 def test_frame_cache_gives_the_decode_paths_samples_and_decodes_once(toy_scene, tmp_path, monkeypatch):
     """`--frame-cache`: samples (augmented, two epochs) equal the decode path's array for array, the cache
     is filled on first read and then answers without the decoder, read-only, and survives reopening."""
-    from gaussianbev.frame_cache import CachedFrames
+    from gaussianbev.data.frame_cache import CachedFrames
 
     plain = SceneDataset(toy_scene, (48, 96), MODEL_GRID, Augmentation(), seed=5)
     cached = SceneDataset(toy_scene, (48, 96), MODEL_GRID, Augmentation(), seed=5, frame_cache=tmp_path / "cache")

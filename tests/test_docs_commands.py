@@ -298,10 +298,10 @@ def test_shipped_models_find_their_checkpoint_and_match_its_config(name):
     """`gbev bench --compare-torch` without --ckpt: model.pt inside the float dir, the INT8 twin's relative
     path, and configs compared as ModelConfigs (keys added since the export take their defaults)."""
     pytest.importorskip("torch")
-    from gaussianbev.checkpoint import load_checkpoint
     from gaussianbev.export.bench_torch import same_config
     from gaussianbev.runtime.engine.manifest import read_manifest
     from gaussianbev.runtime.evaluation.bench import source_checkpoint
+    from gaussianbev.training.checkpoint import load_checkpoint
 
     d = REPO / "runtime" / name
     if not (d / "manifest.json").is_file():

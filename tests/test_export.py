@@ -13,12 +13,12 @@ import onnxruntime as ort
 
 torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 
-from gaussianbev.checkpoint import CHECKPOINT_FORMAT, save_checkpoint
 from gaussianbev.config import ModelConfig
 from gaussianbev.export import onnx_export
 from gaussianbev.export.onnx_export import ExportError, HeadExport, sample_inputs
-from gaussianbev.generator import GeneratorExport
+from gaussianbev.nn.generator import GeneratorExport
 from gaussianbev.runtime.engine.manifest import MANIFEST_FORMAT, read_manifest, sha256_file
+from gaussianbev.training.checkpoint import CHECKPOINT_FORMAT, save_checkpoint
 
 
 def session(path: Path) -> ort.InferenceSession:
@@ -157,9 +157,9 @@ def test_export_errors(case, tmp_path, run_cli, tiny_config, random_model):
 
 
 def test_weights_that_do_not_fit_give_one_error_through_export_and_eval(tmp_path, tiny_config, random_model):
-    from gaussianbev.checkpoint import CheckpointError, load_model
-    from gaussianbev.evaluate import evaluate_checkpoint
     from gaussianbev.export.onnx_export import export_checkpoint
+    from gaussianbev.training.checkpoint import CheckpointError, load_model
+    from gaussianbev.training.evaluate import evaluate_checkpoint
 
     ckpt = tmp_path / "model.pt"
     state = random_model(tiny_config()).state_dict()

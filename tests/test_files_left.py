@@ -119,8 +119,8 @@ def _fake_staging(parent: Path, name: str, record: dict | None) -> Path:
 
 
 def test_next_run_removes_a_dead_owners_staging_dir_and_keeps_a_live_ones(tmp_path):
+    from gaussianbev.data.synth import SynthParams, generate_scene_dir
     from gaussianbev.runtime.geometry.bev_grid import BevGrid
-    from gaussianbev.synth import SynthParams, generate_scene_dir
 
     target = tmp_path / "scene"
     dead, dead_dir = _holder(target, "die")
@@ -181,9 +181,9 @@ class _FakeNuScenes:
     def __init__(self, on_load=None):
         from types import SimpleNamespace
 
+        from gaussianbev.data.synth import SynthParams, make_frame
+        from gaussianbev.data.synth.generate import calib_for
         from gaussianbev.runtime.geometry.bev_grid import BevGrid
-        from gaussianbev.synth import SynthParams, make_frame
-        from gaussianbev.synth.generate import calib_for
 
         params = SynthParams(width=32, height=18, grid=BevGrid(-4.0, 4.0, -4.0, 4.0, 1.0))
         self._calib = calib_for(params, 0, 2)
@@ -207,7 +207,7 @@ class _FakeNuScenes:
 
 
 def test_nuscenes_conversion_cleans_stale_dirs_and_uses_umask_modes(tmp_path):
-    from gaussianbev.nuscenes.convert import convert_to_scene_dirs
+    from gaussianbev.data.nuscenes.convert import convert_to_scene_dirs
 
     out = tmp_path / "scenes"
     out.mkdir()
@@ -222,7 +222,7 @@ def test_nuscenes_conversion_cleans_stale_dirs_and_uses_umask_modes(tmp_path):
 
 
 def test_sigterm_mid_nuscenes_conversion_leaves_nothing(tmp_path):
-    from gaussianbev.nuscenes.convert import convert_to_scene_dirs
+    from gaussianbev.data.nuscenes.convert import convert_to_scene_dirs
 
     def term(i):
         if i == 1:  # frame 0 is written
@@ -348,8 +348,8 @@ def test_install_hint_works_from_a_checkout_and_a_wheel():
     from importlib.metadata import version as metadata_version
 
     from gaussianbev import __version__
+    from gaussianbev.data.nuscenes.devkit import INSTALL_HINT as NUSCENES_HINT
     from gaussianbev.export.random_export import INSTALL_HINT
-    from gaussianbev.nuscenes.devkit import INSTALL_HINT as NUSCENES_HINT
     from gaussianbev.runtime.errors import install_hint
 
     assert install_hint("train") == (

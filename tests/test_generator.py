@@ -9,7 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 from gaussianbev.config import get_preset
-from gaussianbev.generator import (
+from gaussianbev.nn.generator import (
     GaussianGenerator,
     GeneratorExport,
     decode_gaussians,
@@ -17,7 +17,7 @@ from gaussianbev.generator import (
     inverse_3x3,
     pixel_rays,
 )
-from gaussianbev.quaternion import (
+from gaussianbev.nn.quaternion import (
     matrix_to_quat,
     quat_from_z_to,
     quat_multiply,

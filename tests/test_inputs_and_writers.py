@@ -297,8 +297,8 @@ def test_synth_on_a_read_only_or_full_disk_or_a_file(tmp_path, run_cli, read_onl
 
 def test_synth_refuses_a_disk_too_small_before_any_frame(tmp_path, run_cli, monkeypatch):
     """Issue 42, item 18: onto a disk too small synth did all the work and failed at the end (10 s lost)."""
+    from gaussianbev.data.synth import generate
     from gaussianbev.runtime.outputs import staging
-    from gaussianbev.synth import generate
 
     made = []
     monkeypatch.setattr(generate, "_write_one", lambda job: made.append(job[2]) or job[2])
@@ -474,7 +474,7 @@ def test_out_with_another_file_suffix_makes_no_directory(scene, exported, tmp_pa
 def test_a_checkpoint_with_nan_weights_is_named_as_such(exported, tmp_path, run_cli):
     import torch
 
-    from gaussianbev.checkpoint import load_checkpoint, save_checkpoint
+    from gaussianbev.training.checkpoint import load_checkpoint, save_checkpoint
 
     cfg, state, _ = load_checkpoint(exported.ckpt)
     name = next(k for k, v in state.items() if v.is_floating_point() and v.numel() > 1)

@@ -6,7 +6,7 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 
-from gaussianbev.losses import (
+from gaussianbev.nn.losses import (
     BCE_FACTOR,
     POS_WEIGHT,
     GaussianBeVLoss,

@@ -7,14 +7,14 @@ import math
 import pytest
 
 torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
-from gaussianbev.bev_head import BevEncode, BevHead, zero_started
-from gaussianbev.checkpoint import CheckpointError, load_checkpoint, load_weights, save_checkpoint
 from gaussianbev.config import get_preset
-from gaussianbev.model import GaussianBeV, build_model
-from gaussianbev.rasterizer import rasterize_bev
+from gaussianbev.nn.bev_head import BevEncode, BevHead, zero_started
+from gaussianbev.nn.model import GaussianBeV, build_model
+from gaussianbev.nn.rasterizer import rasterize_bev
 from gaussianbev.runtime.errors import UserError
 from gaussianbev.runtime.geometry import transforms as geo
 from gaussianbev.runtime.geometry.bev_grid import BevGrid
+from gaussianbev.training.checkpoint import CheckpointError, load_checkpoint, load_weights, save_checkpoint
 
 GRID = BevGrid(-8.0, 8.0, -8.0, 8.0, 0.5)  # 32 x 32
 H, W = 32, 64
@@ -142,7 +142,7 @@ def test_checkpoint_round_trip_and_backbone_weights(tmp_path):
     with torch.no_grad():
         torch.testing.assert_close(clone(x, k, t)["seg"], model(x, k, t)["seg"])
 
-    from gaussianbev.backbones import build_backbone
+    from gaussianbev.nn.backbones import build_backbone
 
     weights = tmp_path / "resnet18.pth"
     torch.save(build_backbone("resnet18", full=True).state_dict(), weights)

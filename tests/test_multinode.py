@@ -18,7 +18,7 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 
-from gaussianbev.train import TrainOptions
+from gaussianbev.training.recipe import TrainOptions
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_data import MODEL_GRID, write_toy_scene
@@ -29,7 +29,8 @@ SMALL = dict(input_h=48, input_w=96, bev=MODEL_GRID.to_dict(), embed_dim=16, bev
 # what `gbev train` does under torchrun, with each rank's summary in a file of its own
 SCRIPT = textwrap.dedent("""
     import json, os, sys
-    from gaussianbev.train import TrainOptions, train
+    from gaussianbev.training.recipe import TrainOptions
+    from gaussianbev.training.run import train
     summary = train(TrainOptions(**json.loads(sys.argv[1])))
     with open(os.path.join(sys.argv[2], "summary%s.json" % os.environ["RANK"]), "w") as f:
         json.dump(dict(summary, group_rank=os.environ["GROUP_RANK"], restarts=os.environ["TORCHELASTIC_RESTART_COUNT"]), f)

@@ -21,17 +21,17 @@ import pytest
 pytest.importorskip("nuscenes")
 pytest.importorskip("shapely")
 
-from gaussianbev.nuscenes.adapter import NuScenesFrames
-from gaussianbev.nuscenes.convert import convert_to_scene_dirs
-from gaussianbev.nuscenes.tables import CAMERA_CHANNELS
-from gaussianbev.nuscenes.writer import SceneSpec, write_nuscenes
+from gaussianbev.data.nuscenes.adapter import NuScenesFrames
+from gaussianbev.data.nuscenes.convert import convert_to_scene_dirs
+from gaussianbev.data.nuscenes.tables import CAMERA_CHANNELS
+from gaussianbev.data.nuscenes.writer import SceneSpec, write_nuscenes
+from gaussianbev.data.synth import SynthParams, make_frame
+from gaussianbev.data.synth.rig import make_rig
+from gaussianbev.data.synth.roads import region_cells
 from gaussianbev.runtime.errors import UserError
 from gaussianbev.runtime.geometry.bev_grid import CLASSES, BevGrid
 from gaussianbev.runtime.geometry.transforms import invert_pose, transform_points
 from gaussianbev.runtime.scene.scene_format import SceneDir, decode_image
-from gaussianbev.synth import SynthParams, make_frame
-from gaussianbev.synth.rig import make_rig
-from gaussianbev.synth.roads import region_cells
 
 W, H = 192, 108
 MOTION = (0.8, 0.1, np.radians(1.5))  # ego motion from the exposures to the sweep, scene 2
@@ -229,7 +229,7 @@ def test_map_layers_match_the_devkits_map_geometry(frames, dataset):
     """Drivable area from NuScenesMap.get_map_geom (the devkit's patch frame) rasterised by the cell rule."""
     s = frames.samples[0]
     nmap = frames.map_layers_of(s.location)
-    from gaussianbev.nuscenes.devkit import open_map
+    from gaussianbev.data.nuscenes.devkit import open_map
 
     api = open_map(dataset[0], s.location)
     yaw = np.degrees(np.arctan2(s.ref_pose[1, 0], s.ref_pose[0, 0]))
@@ -340,11 +340,11 @@ def test_training_dataset_and_eval_read_nuscenes(dataset, tmp_path):
     """`--data nuscenes:/root --version --split` feeds the same samples as the converted scene dirs."""
     import torch
 
-    from gaussianbev.checkpoint import save_checkpoint
     from gaussianbev.config import get_preset
-    from gaussianbev.data import SceneDataset
-    from gaussianbev.evaluate import evaluate_checkpoint
-    from gaussianbev.model import build_model
+    from gaussianbev.data.dataset import SceneDataset
+    from gaussianbev.nn.model import build_model
+    from gaussianbev.training.checkpoint import save_checkpoint
+    from gaussianbev.training.evaluate import evaluate_checkpoint
 
     root = dataset[0]
     grid = BevGrid(-20.0, 20.0, -20.0, 20.0, 0.5)

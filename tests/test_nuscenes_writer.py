@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from gaussianbev.nuscenes import map_writer, writer
+from gaussianbev.data.nuscenes import map_writer, writer
 
 
 def _left(folder):
@@ -17,7 +17,7 @@ def _left(folder):
 def test_without_shapely_one_line_and_nothing_written(tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "shapely", None)  # `import shapely` raises ImportError, as without the extra
     rendered = []
-    monkeypatch.setattr("gaussianbev.synth.make_frame", lambda *a: rendered.append(a))
+    monkeypatch.setattr("gaussianbev.data.synth.make_frame", lambda *a: rendered.append(a))
     assert writer.main([str(tmp_path / "nusc")]) == 2
     out, err = capsys.readouterr()
     assert out == "" and err.count("\n") == 1 and err.startswith("error: writing a nuScenes map expansion needs "

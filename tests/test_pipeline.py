@@ -14,7 +14,7 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="the torch model is the reference (gaussianbev[train])")
 
-from gaussianbev.rasterizer import rasterize_bev  # noqa: E402
+from gaussianbev.nn.rasterizer import rasterize_bev  # noqa: E402
 from gaussianbev.runtime.engine.manifest import read_manifest  # noqa: E402
 from gaussianbev.runtime.engine.ort_session import (  # noqa: E402
     ProviderError,
@@ -40,7 +40,7 @@ def setup(request, exported, tiny_config, random_model):
 
 def synthetic_world_frame(seed: int, grid):
     """Frame 0 of the synthetic world for `seed`, rendered at the test rig's size."""
-    from gaussianbev.synth.generate import SynthParams, make_frame
+    from gaussianbev.data.synth.generate import SynthParams, make_frame
 
     _, frame, _ = make_frame(seed, 0, SynthParams(width=96, height=54, grid=grid))
     return frame.images

@@ -13,9 +13,10 @@ import pytest
 torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 import torch.nn.functional as F
 
-from gaussianbev.losses import GaussianBeVLoss, bce_loss
-from gaussianbev.precision import autocast, float32_region
-from gaussianbev.train import TrainOptions, TrainStep, train
+from gaussianbev.nn.losses import GaussianBeVLoss, bce_loss
+from gaussianbev.nn.precision import autocast, float32_region
+from gaussianbev.training.recipe import TrainOptions, TrainStep
+from gaussianbev.training.run import train
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_data import write_toy_scene
@@ -29,21 +30,21 @@ def toy(tmp_path_factory):
 
 
 def _batch(toy, cfg):
-    from gaussianbev.data import Augmentation, SceneDataset, collate
+    from gaussianbev.data.dataset import Augmentation, SceneDataset, collate
 
     ds = SceneDataset(toy[0], (cfg.input_h, cfg.input_w), cfg.bev, Augmentation.none(), 0)
     return collate([ds[0], ds[1]])
 
 
 def _small_cfg():
-    from gaussianbev.train import model_config
+    from gaussianbev.training.recipe import model_config
 
     return model_config(TrainOptions(data="", out="", config_overrides=SMALL))
 
 
 def test_bf16_autocast_keeps_decoding_rasterizer_and_depthwise_convs_float32(toy):
-    from gaussianbev.efficientnet import DepthwiseConv2d
-    from gaussianbev.model import build_model
+    from gaussianbev.nn.efficientnet import DepthwiseConv2d
+    from gaussianbev.nn.model import build_model
 
     torch.manual_seed(0)
     cfg = _small_cfg()
@@ -65,7 +66,7 @@ def test_bf16_step_matches_fp32_loss_and_gradients_as_closely_as_input_noise(toy
     switch): a 0.4 % perturbation of the images (bfloat16's resolution) turns them as far as bfloat16
     does. So the bar is: the loss within 2 %, the early heads' gradients (straight on the float32
     rasterized map) aligned, and bfloat16 no farther from float32 than that input noise."""
-    from gaussianbev.model import build_model
+    from gaussianbev.nn.model import build_model
 
     cfg = _small_cfg()
     b = _batch(toy, cfg)
@@ -121,7 +122,7 @@ def test_tiny_preset_weighs_pedestrians_and_paper_keeps_simple_bev():
 def test_init_starts_from_a_checkpoint(toy, tmp_path):
     first = tmp_path / "first"
     train(_opts(toy, first, steps=2, val_data=None))
-    from gaussianbev.checkpoint import load_checkpoint
+    from gaussianbev.training.checkpoint import load_checkpoint
 
     _, base, _ = load_checkpoint(first / "last.pt")
     for init, close in ((str(first / "last.pt"), True), (None, False)):
@@ -171,7 +172,7 @@ def test_bad_training_flags_are_one_line_errors(toy, tmp_path, run_cli, args, me
 
 
 def test_auto_precision_is_bf16_exactly_where_the_cpu_has_native_bfloat16():
-    from gaussianbev.precision import check_precision
+    from gaussianbev.nn.precision import check_precision
 
     cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
     native = any(f in cpuinfo.split() for f in ("avx512_bf16", "amx_bf16"))

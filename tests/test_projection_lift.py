@@ -15,13 +15,13 @@ from typer.testing import CliRunner
 
 from gaussianbev.cli.main import app
 from gaussianbev.config import ModelConfig, get_preset
-from gaussianbev.losses import GaussianBeVLoss
-from gaussianbev.model import GaussianBeV, ProjectionBeV, build_model
-from gaussianbev.projection_lift import ProjectionLift, height_levels, project_points, voxel_centers
+from gaussianbev.data.synth.rig import CameraSpec, make_camera
+from gaussianbev.nn.losses import GaussianBeVLoss
+from gaussianbev.nn.model import GaussianBeV, ProjectionBeV, build_model
+from gaussianbev.nn.projection_lift import ProjectionLift, height_levels, project_points, voxel_centers
 from gaussianbev.runtime.geometry import transforms as geo
 from gaussianbev.runtime.geometry.bev_grid import BevGrid
 from gaussianbev.runtime.geometry.feature_grid import FEATURE_STRIDE
-from gaussianbev.synth.rig import CameraSpec, make_camera
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_data import write_toy_scene
@@ -206,7 +206,7 @@ def projection_run(tmp_path_factory):
 
 
 def test_gbev_train_lift_projection_writes_a_projection_checkpoint(projection_run):
-    from gaussianbev.checkpoint import load_checkpoint, load_model
+    from gaussianbev.training.checkpoint import load_checkpoint, load_model
 
     cfg, _, rest = load_checkpoint(projection_run / "last.pt")
     assert cfg.lift == "projection" and rest["step"] == 2

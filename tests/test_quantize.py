@@ -50,7 +50,7 @@ BLOCK_TORCH = textwrap.dedent(
 @pytest.fixture(scope="module")
 def frames(tmp_path_factory):
     """Calibration frames (seed 5000) and validation frames with ground truth (seed 6000, never calibrated on)."""
-    from gaussianbev.synth import SynthParams, generate_scene_dir
+    from gaussianbev.data.synth import SynthParams, generate_scene_dir
 
     root = tmp_path_factory.mktemp("qframes")
     params = SynthParams(width=96, height=54, grid=GRID)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
-from gaussianbev.rasterizer import rasterize_bev
+from gaussianbev.nn.rasterizer import rasterize_bev
 from gaussianbev.runtime.geometry.bev_grid import BevGrid, ego_to_pixel
 from gaussianbev.runtime.splat.contract import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
 

@@ -12,7 +12,7 @@ from gaussianbev.runtime.engine.rig_envelope import envelope, outside
 from gaussianbev.runtime.errors import GbevWarning
 from gaussianbev.runtime.scene.scene_format import Calib
 
-presets = pytest.importorskip("gaussianbev.synth.rig_presets")
+presets = pytest.importorskip("gaussianbev.data.synth.rig_presets")
 HW = (112, 240)
 
 
@@ -23,7 +23,7 @@ def calib_of(name: str, jitter: int | None = None) -> Calib:
 
 @pytest.fixture(scope="module")
 def env():
-    from gaussianbev.data import Augmentation
+    from gaussianbev.data.dataset import Augmentation
 
     return envelope([calib_of("nuscenes6")], HW, dataclasses.asdict(Augmentation()))
 
@@ -47,7 +47,7 @@ def test_rigs_that_lost_iou_are_outside_with_the_reason(env, name, expected):
 
 
 def test_augmentation_widens_the_envelope():
-    from gaussianbev.data import Augmentation
+    from gaussianbev.data.dataset import Augmentation
 
     aug = dataclasses.asdict(dataclasses.replace(Augmentation(), shift_m=(0.0, 0.0, 0.6), turn_deg=(0.0, 6.0, 0.0),
                                                  min_cameras=4))

@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gaussianbev.data.synth import SynthParams, generate_scene_dir, make_frame
+from gaussianbev.data.synth.rig import RIG, Rig, default_rig, make_rig
+from gaussianbev.data.synth.rig_file import read_rig
+from gaussianbev.data.synth.rig_presets import FRONT5, PRESETS, preset_rig, resolve_rig
 from gaussianbev.runtime.geometry.bev_grid import BevGrid
 from gaussianbev.runtime.geometry.transforms import quat_to_matrix
 from gaussianbev.runtime.scene.scene_format import SceneDir
-from gaussianbev.synth import SynthParams, generate_scene_dir, make_frame
-from gaussianbev.synth.rig import RIG, Rig, default_rig, make_rig
-from gaussianbev.synth.rig_file import read_rig
-from gaussianbev.synth.rig_presets import FRONT5, PRESETS, preset_rig, resolve_rig
 
 REPO = Path(__file__).resolve().parent.parent
 GRID = BevGrid(-20, 20, -20, 20, 0.5)

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gaussianbev.data import Augmentation, SceneDataset, collate, draw_augment, sample_depth
-from gaussianbev.rig_augment import CameraTurn, drop_cameras, jittered_poses
+from gaussianbev.data.dataset import Augmentation, SceneDataset, collate, draw_augment, sample_depth
+from gaussianbev.data.rig_augment import CameraTurn, drop_cameras, jittered_poses
 from gaussianbev.runtime.geometry.preprocess import plan_resize_crop
 from gaussianbev.runtime.geometry.transforms import invert_pose, project_points
 from gaussianbev.runtime.scene.scene_format import read_gt
@@ -200,7 +200,8 @@ def test_training_with_rig_augmentation_resumes_it_and_the_flags_make_it(toy_sce
     from gaussianbev.cli.train_cmd import train as train_cmd
     from gaussianbev.cli.train_options import train_options
     from gaussianbev.runtime.errors import UserError
-    from gaussianbev.train import TrainOptions, train
+    from gaussianbev.training.recipe import TrainOptions
+    from gaussianbev.training.run import train
 
     rig = {"turn_deg": [3.0, 2.0, 1.0], "shift_m": [0.1, 0.1, 0.05], "focal": 0.1, "principal": 0.05, "min_cameras": 2}
 

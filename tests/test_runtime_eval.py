@@ -17,7 +17,7 @@ runner = CliRunner()
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory, tiny_config):
-    from gaussianbev.synth import SynthParams, generate_scene_dir
+    from gaussianbev.data.synth import SynthParams, generate_scene_dir
 
     out = tmp_path_factory.mktemp("evalscene") / "scene"
     generate_scene_dir(out, frames=3, seed=5, params=SynthParams(width=96, height=54, grid=tiny_config().bev))
@@ -25,9 +25,9 @@ def scene(tmp_path_factory, tiny_config):
 
 
 def test_runtime_iou_counts_match_torch(scene, exported):
-    from gaussianbev.evaluate import evaluate_checkpoint
     from gaussianbev.runtime.engine.pipeline import Pipeline
     from gaussianbev.runtime.evaluation.evaluator import evaluate_pipeline
+    from gaussianbev.training.evaluate import evaluate_checkpoint
 
     ex = exported
     for min_vis in (0, 2):
@@ -97,12 +97,12 @@ def test_a_model_with_the_lift_levers_runs_in_the_runtime_as_in_torch(scene, tmp
     """depth_init=ground, scale_mode=pixel and K gaussians per pixel live in the exported generator (calibration
     is an input): the torch-free runtime gives torch's IoU counts and the manifest records the lift's settings."""
     pytest.importorskip("onnx", reason="exporting needs the train extra")
-    from gaussianbev.checkpoint import save_checkpoint
-    from gaussianbev.evaluate import evaluate_checkpoint
     from gaussianbev.export.onnx_export import export_checkpoint
     from gaussianbev.runtime.engine.manifest import read_manifest
     from gaussianbev.runtime.engine.pipeline import Pipeline
     from gaussianbev.runtime.evaluation.evaluator import evaluate_pipeline
+    from gaussianbev.training.checkpoint import save_checkpoint
+    from gaussianbev.training.evaluate import evaluate_checkpoint
 
     cfg = tiny_config().with_(depth_init="ground", scale_mode="pixel", gaussians_per_pixel=2)
     ckpt = tmp_path / "levers.pt"

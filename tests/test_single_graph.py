@@ -130,8 +130,8 @@ def test_shipped_models_compose_into_a_checked_single_graph(precision):
 
 
 def test_pipeline_graph_matches_numpy_on_the_shipped_model(tmp_path):
+    from gaussianbev.data.synth import generate_scene_dir
     from gaussianbev.runtime.scene.scene_format import SceneDir
-    from gaussianbev.synth import generate_scene_dir
 
     generate_scene_dir(tmp_path / "scene", frames=2, seed=1000)
     sd = SceneDir(tmp_path / "scene")
@@ -201,7 +201,7 @@ def test_tampered_foreign_and_unlisted_model_onnx_are_refused(exported, tmp_path
 
 
 def test_a_dir_whose_graphs_cannot_be_composed_gives_one_line(tmp_path, run_cli):
-    from gaussianbev.synth import generate_scene_dir
+    from gaussianbev.data.synth import generate_scene_dir
 
     generate_scene_dir(tmp_path / "val", frames=1, seed=3)
     d = _copy(DEFAULT_MODEL_DIRS["float32"], tmp_path / "missing")
@@ -241,7 +241,7 @@ def test_infer_splat_graph_records_the_backend(tmp_path, run_cli, write_scene, e
 
 
 def _frame_inputs(tmp_path):
-    from gaussianbev.synth import generate_scene_dir
+    from gaussianbev.data.synth import generate_scene_dir
 
     generate_scene_dir(tmp_path / "scene", frames=1, seed=1000)
     return tmp_path / "scene"

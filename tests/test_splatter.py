@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
-from gaussianbev.rasterizer import rasterize_bev
+from gaussianbev.nn.rasterizer import rasterize_bev
 from gaussianbev.runtime.errors import UserError, install_hint
 from gaussianbev.runtime.geometry.bev_grid import BevGrid
 from gaussianbev.runtime.splat import get_splatter
@@ -60,8 +60,8 @@ def test_matches_torch_on_random_scenes(backend, seed):
 
 def test_matches_torch_on_generator_output():
     from gaussianbev.config import get_preset
-    from gaussianbev.generator import GaussianGenerator
-    from gaussianbev.synth.rig import make_rig
+    from gaussianbev.data.synth.rig import make_rig
+    from gaussianbev.nn.generator import GaussianGenerator
 
     torch.manual_seed(0)
     cfg = get_preset("tiny")

@@ -8,16 +8,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gaussianbev.runtime.geometry.bev_grid import CLASSES, BevGrid
-from gaussianbev.runtime.geometry.transforms import invert_pose, project_points
-from gaussianbev.runtime.scene.scene_format import GT_KEYS, SceneDir, read_calib, write_calib
-from gaussianbev.synth import SynthParams, frame_rng, generate_scene_dir, make_frame, renderer_for, synthesize
-from gaussianbev.synth.generate import calib_for
-from gaussianbev.synth.ground_truth import bev_ground_truth
-from gaussianbev.synth.renderer import GROUND, SKY, Renderer
-from gaussianbev.synth.rig import CAMERA_NAMES, make_rig
-from gaussianbev.synth.roads import Road, convex_cells, line_cells, polygon_cells, straight_points
-from gaussianbev.synth.world import (
+from gaussianbev.data.synth import (
+    SynthParams,
+    frame_rng,
+    generate_scene_dir,
+    make_frame,
+    renderer_for,
+    synthesize,
+)
+from gaussianbev.data.synth.generate import calib_for
+from gaussianbev.data.synth.ground_truth import bev_ground_truth
+from gaussianbev.data.synth.renderer import GROUND, SKY, Renderer
+from gaussianbev.data.synth.rig import CAMERA_NAMES, make_rig
+from gaussianbev.data.synth.roads import Road, convex_cells, line_cells, polygon_cells, straight_points
+from gaussianbev.data.synth.world import (
     Look,
     World,
     box_corners_2d,
@@ -26,6 +30,9 @@ from gaussianbev.synth.world import (
     make_vehicle,
     random_world,
 )
+from gaussianbev.runtime.geometry.bev_grid import CLASSES, BevGrid
+from gaussianbev.runtime.geometry.transforms import invert_pose, project_points
+from gaussianbev.runtime.scene.scene_format import GT_KEYS, SceneDir, read_calib, write_calib
 
 SMALL = SynthParams(width=200, height=113)
 

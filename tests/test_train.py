@@ -16,12 +16,13 @@ import pytest
 torch = pytest.importorskip("torch", reason="needs torch (the train extra)")
 from typer.testing import CliRunner
 
-from gaussianbev.checkpoint import CheckpointError
 from gaussianbev.cli.main import app
-from gaussianbev.run_log import UNRECORDED, read_run_log
 from gaussianbev.runtime.cpu_features import cpu_model
 from gaussianbev.runtime.errors import UserError
-from gaussianbev.train import TrainOptions, train
+from gaussianbev.training.checkpoint import CheckpointError
+from gaussianbev.training.recipe import TrainOptions
+from gaussianbev.training.run import train
+from gaussianbev.training.run_log import UNRECORDED, read_run_log
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_data import MODEL_GRID, write_toy_scene
@@ -151,7 +152,8 @@ def test_torchrun_restart_resumes_instead_of_refusing_or_starting_over(toy, tmp_
 
 DDP_SCRIPT = textwrap.dedent("""
     import json, os, sys
-    from gaussianbev.train import TrainOptions, train
+    from gaussianbev.training.recipe import TrainOptions
+    from gaussianbev.training.run import train
     summary = train(TrainOptions(**json.loads(sys.argv[1])))
     # one file per rank: the two processes' stdout lines can interleave in torchrun's pipe
     with open(os.path.join(sys.argv[2], "summary%s.json" % os.environ["RANK"]), "w") as f:
@@ -178,8 +180,8 @@ def test_ddp_two_processes_keep_replicas_identical(toy, tmp_path):
     assert final["replica_max_abs_diff"] == 0.0
     # each process hashed its own weights: identical replicas, and they moved away from the initialisation
     assert summaries[0]["params_sha256"] == summaries[1]["params_sha256"]
-    from gaussianbev.model import build_model
-    from gaussianbev.train import model_config
+    from gaussianbev.nn.model import build_model
+    from gaussianbev.training.recipe import model_config
 
     torch.manual_seed(7)
     init = build_model(model_config(TrainOptions(**opts))).state_dict()
@@ -218,8 +220,8 @@ def test_tiny_preset_learns_vehicles_on_synthetic_world(tmp_path):
     A fit test on 4 frames (no augmentation): on this CPU the held-out vehicle IoU of the tiny
     preset is still 0 after 700 steps (see docs/training.md), so generalisation is measured, not tested.
     """
-    synth = pytest.importorskip("gaussianbev.synth")
-    from gaussianbev.evaluate import evaluate_checkpoint
+    synth = pytest.importorskip("gaussianbev.data.synth")
+    from gaussianbev.training.evaluate import evaluate_checkpoint
 
     synth.generate_scene_dir(tmp_path / "data", frames=4, seed=5)
     run = tmp_path / "run"
@@ -235,7 +237,7 @@ def test_run_steps_yield_one_record_per_step_and_resume_keeps_the_how(toy, tmp_p
     """The engine's face: `open_run` + `Run.steps()` yields a StepRecord per step (losses, lr, timings,
     validation and checkpoint when due) that a caller may stop draining; the layout and AdamW the run
     resolved are recorded and a resume keeps them, whatever its command line says."""
-    from gaussianbev.train import open_run
+    from gaussianbev.training.run import open_run
 
     run_dir = tmp_path / "run"
     with open_run(_opts(toy, run_dir, steps=4, val_every=2, log_every=2, adamw="foreach", layout="auto",
@@ -297,10 +299,10 @@ def test_true_depth_probe_trains_on_the_known_depth_and_refuses_other_lifts(toy,
 
 def test_depth_teacher_places_gaussians_at_the_true_depth_but_keeps_teaching_the_head(toy, tmp_path):
     from gaussianbev.config import get_preset
-    from gaussianbev.data import SceneDataset, collate
-    from gaussianbev.distributed import DistInfo
-    from gaussianbev.model import build_model
-    from gaussianbev.train import Run
+    from gaussianbev.data.dataset import SceneDataset, collate
+    from gaussianbev.nn.model import build_model
+    from gaussianbev.training.distributed import DistInfo
+    from gaussianbev.training.run import Run
 
     cfg = get_preset("tiny").with_(**{**SMALL, "bev": MODEL_GRID})
     batch = collate([SceneDataset(toy[0], (48, 96), MODEL_GRID)[i] for i in range(2)])

@@ -12,7 +12,7 @@ pytest.importorskip("torch", reason="needs torch (the train extra)")
 sys.path.insert(0, str(Path(__file__).parent))
 from test_train import _opts, toy  # noqa: F401 - the fixture
 
-from gaussianbev.train import train
+from gaussianbev.training.run import train
 
 
 def test_no_best_checkpoint_without_validation_data(toy, tmp_path):  # noqa: F811

@@ -1,6 +1,6 @@
 """IoU of an exported model over scene dirs through the torch-free runtime.
 
-Same protocol as `gaussianbev.evaluate` (threshold on probabilities, intersection and union summed
+Same protocol as `gaussianbev.training.evaluate` (threshold on probabilities, intersection and union summed
 over the split, low-visibility object pixels ignored), with the ground truth handled by the same
 `gt_utils.crop_gt` / `gt_utils.valid_mask`, so the torch and runtime figures are comparable to the
 last pixel. `Evaluator` scores the frames of a `Pipeline.stream(..., with_gt=True)`; `gbev eval` and

@@ -2,7 +2,7 @@
 
 Training, evaluation (torch and runtime), `Pipeline.stream`, `gbev infer` and `gbev demo` all read
 frames through this face, addressed by position, so a scene dir, a folder of scene dirs and the
-nuScenes adapter (`gaussianbev.nuscenes.adapter.NuScenesFrames`) are interchangeable.
+nuScenes adapter (`gaussianbev.data.nuscenes.adapter.NuScenesFrames`) are interchangeable.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Torch-free BeV splatter: the rasterizer contract (`contract`) in vectorized NumPy.
 
-Same result as `gaussianbev.rasterizer.rasterize_bev` (to float32 rounding) on clean input, plus input
+Same result as `gaussianbev.nn.rasterizer.rasterize_bev` (to float32 rounding) on clean input, plus input
 hygiene for the runtime: gaussians with a non-finite parameter, non-positive opacity or a degenerate
 covariance are dropped and counted (never propagated), gaussians whose square covers no cell centre
 are culled, and footprints are clipped to the grid so huge scales cost at most the grid.
@@ -81,7 +81,7 @@ class TileLists:
 
 def project(positions, scales, rotations, opacities, features, grid: BevGrid,
             stats: SplatStats | None = None) -> Footprints:
-    """NumPy twin of `gaussianbev.rasterizer.project`: hygiene (counted in `stats`), footprints in
+    """NumPy twin of `gaussianbev.nn.rasterizer.project`: hygiene (counted in `stats`), footprints in
     float64 rounded once to float32, and the cells each gaussian's tile lists must cover."""
     pos, sca, rot, opa, fea = as_inputs(positions, scales, rotations, opacities, features)
     stats = stats if stats is not None else SplatStats()
@@ -150,7 +150,7 @@ def project(positions, scales, rotations, opacities, features, grid: BevGrid,
 
 
 def bin_tiles(fp: Footprints, tile: int = TILE) -> TileLists:
-    """NumPy twin of `gaussianbev.rasterizer.bin_tiles`: a stable sort of (gaussian, tile) pairs by
+    """NumPy twin of `gaussianbev.nn.rasterizer.bin_tiles`: a stable sort of (gaussian, tile) pairs by
     tile, so each tile's list keeps the compositing order; tiles ordered longest list first."""
     h, w = fp.h, fp.w
     c0, c1, r0, r1 = fp.ranges.T
@@ -241,7 +241,7 @@ def _chunks(bins: TileLists, chunk_elems: int):
 def composite(fp: Footprints, bins: TileLists, grid: BevGrid, stats: SplatStats,
               chunk_elems: int = CHUNK_ELEMS, out: np.ndarray | None = None,
               threads: int | None = None) -> np.ndarray:
-    """NumPy twin of `gaussianbev.rasterizer.composite`: chunks of similar-length tiles into `out`.
+    """NumPy twin of `gaussianbev.nn.rasterizer.composite`: chunks of similar-length tiles into `out`.
 
     Chunks run on `threads` Python threads (NumPy and BLAS release the GIL) with BLAS itself
     single-threaded: its threads only add sync overhead on these small per-tile matmuls, and thrash
@@ -325,7 +325,7 @@ def single_threaded_blas():
 
 def splat_bev(positions, scales, rotations, opacities, features, grid: BevGrid,
               out: np.ndarray | None = None, threads: int | None = None) -> tuple[np.ndarray, SplatStats]:
-    """BeV map (C, H, W) float32 of the gaussians (see `gaussianbev.rasterizer.rasterize_bev`) + stats.
+    """BeV map (C, H, W) float32 of the gaussians (see `gaussianbev.nn.rasterizer.rasterize_bev`) + stats.
 
     `out`, a (C, H, W) float32 buffer, is filled and returned instead of a new array (saves the page
     faults of a fresh 20 MB map per frame). `threads`: chunks in flight (default min(8, cpu count)).

@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from gaussianbev.data.synth.roads import inner_ring, line_cells, region_cells
 from gaussianbev.runtime.geometry.bev_grid import BevGrid
-from gaussianbev.synth.roads import inner_ring, line_cells, region_cells
 
 from .tables import yaw_of
 

@@ -20,8 +20,8 @@ from numba import njit, prange
 
 # Importing the runtime's numba backend points numba's compile cache at the user cache dir (its module
 # docstring says why), whether numba was imported before it or not: this kernel shares that cache.
-from .runtime.splat import numba_backend  # noqa: F401
-from .runtime.splat.contract import ALPHA_MAX, ALPHA_MIN, T_MIN
+from ..runtime.splat import numba_backend  # noqa: F401
+from ..runtime.splat.contract import ALPHA_MAX, ALPHA_MIN, T_MIN
 
 # float32 constants keep the loops in float32, the torch path's arithmetic (numba freezes globals).
 _F0, _F1, _HALF = np.float32(0.0), np.float32(1.0), np.float32(0.5)

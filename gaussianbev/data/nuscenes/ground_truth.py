@@ -13,10 +13,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from gaussianbev.data.synth.ground_truth import bev_ground_truth
+from gaussianbev.data.synth.world import Thing, World
 from gaussianbev.runtime.geometry.bev_grid import CLASSES, BevGrid
 from gaussianbev.runtime.geometry.transforms import quat_to_matrix
-from gaussianbev.synth.ground_truth import bev_ground_truth
-from gaussianbev.synth.world import Thing, World
 
 from .tables import VISIBILITY_MIDPOINT
 

@@ -14,9 +14,9 @@ import os
 import torch
 from torch import nn
 
+from ..config import ModelConfig
 from .backbones import build_backbone, load_backbone_weights
 from .bev_head import BevHead, SimpleBevHeads
-from .config import ModelConfig
 from .generator import GaussianGenerator
 from .neck import SimpleBevNeck
 from .precision import float32_region

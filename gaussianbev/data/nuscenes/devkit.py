@@ -2,7 +2,7 @@
 
 The devkit answers a wrong path, a missing version folder or a missing map file with bare
 assertions or tracebacks deep inside; everything here checks first and names the file. The devkit
-is imported lazily: `gaussianbev.nuscenes` imports without it, and says what to install.
+is imported lazily: `gaussianbev.data.nuscenes` imports without it, and says what to install.
 """
 
 from __future__ import annotations

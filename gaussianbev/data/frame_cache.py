@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .runtime.fileio import atomic_write_bytes
-from .runtime.scene.frames import FrameSource
+from ..runtime.fileio import atomic_write_bytes
+from ..runtime.scene.frames import FrameSource
 
 
 def _shapes(source: FrameSource, i: int) -> list[tuple[int, int, int]]:

@@ -1,17 +1,14 @@
-"""The training loop's moving parts, independent of what is trained: the run directory, the one
-optimizer step (every precision), per-step timings and records, and the metrics log.
+"""One training step and its bookkeeping, independent of what is trained: the one optimizer step
+(every precision), its timings and record, the metrics log and the progress bar.
 
-`gaussianbev/train.py` composes them into the recipe (data, model, optimiser, schedule, loop) and
-its `Run` yields one `StepRecord` per step; `gbev train`, `scripts/train_step_bench.py` and the tests
-drain that generator. The shape follows the runtime's `Pipeline.open` / `Pipeline.stream`.
+`run.Run` yields one `StepRecord` per step; `gbev train`, `scripts/train_step_bench.py` and the tests
+drain that generator.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import os
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,7 +16,6 @@ from pathlib import Path
 import torch
 
 from .distributed import DistInfo, all_reduce_sum
-from .runtime.errors import UserError
 
 
 @dataclass
@@ -150,26 +146,3 @@ class MetricsWindow:
 def check_finite(logs: dict[str, float], step: int) -> None:
     if not math.isfinite(logs["total"]):
         raise RuntimeError(f"loss became {logs['total']} at step {step}")
-
-
-def check_out_dir(out: Path, resume: bool, overwrite: bool) -> None:
-    """Refuse an output path a run cannot use: not a directory, nothing to resume, or a finished
-    run's checkpoint that neither --resume nor --overwrite allows to touch."""
-    last = out / "last.pt"
-    if out.exists() and not out.is_dir():
-        raise UserError(f"{out}: output path exists and is not a directory")
-    if resume:
-        if not last.is_file():
-            raise UserError(f"{last}: no checkpoint to resume from")
-    elif last.exists() and not overwrite:
-        raise UserError(f"{out}: already holds a checkpoint (last.pt); pass --resume to continue or --overwrite")
-
-
-def torchrun_restarted(out: Path, resume: bool) -> bool:
-    """`torchrun --max-restarts N` restarts the workers with the same command line: a restarted worker
-    resumes from the last.pt its run wrote (the one before it with --overwrite is removed at start)."""
-    restarts = int(os.environ.get("TORCHELASTIC_RESTART_COUNT") or 0)
-    if restarts > 0 and not resume and (out / "last.pt").is_file():
-        print(f"torchrun restart {restarts}: resuming from {out / 'last.pt'}", file=sys.stderr, flush=True)
-        return True
-    return False

@@ -23,12 +23,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from gaussianbev.data.synth.ground_truth import visibility_token
 from gaussianbev.runtime.errors import ParameterError, UserError
 from gaussianbev.runtime.fileio import atomic_write_bytes, encode_image
 from gaussianbev.runtime.geometry.transforms import invert_pose, pose_matrix, transform_points, yaw_matrix
 from gaussianbev.runtime.outputs.staging import staging_dir
 from gaussianbev.runtime.scene.scene_format import Camera
-from gaussianbev.synth.ground_truth import visibility_token
 
 from .map_writer import MapExpansionBuilder, cut_dividers, require_shapely
 from .tables import CAMERA_CHANNELS, LIDAR_CHANNEL, VISIBILITY, make_token, pose_fields, write_table
@@ -269,8 +269,8 @@ def _map_records(builder: MapExpansionBuilder, world, ego: np.ndarray) -> None:
 def write_synthetic_nuscenes(out: str | os.PathLike, frames: int = 4, seed: int = 0, frames_per_scene: int = 2,
                              width: int = 400, height: int = 225, overwrite: bool = False) -> dict:
     """Demo: `frames` synthetic frames of `seed` as a v1.0-mini nuScenes dataset (scenes alternate locations)."""
-    from gaussianbev.synth import SynthParams, make_frame
-    from gaussianbev.synth.rig import make_rig
+    from gaussianbev.data.synth import SynthParams, make_frame
+    from gaussianbev.data.synth.rig import make_rig
 
     if frames < 1:
         raise ParameterError("frames", f"{{name}} must be at least 1, got {frames}")
@@ -285,13 +285,13 @@ def write_synthetic_nuscenes(out: str | os.PathLike, frames: int = 4, seed: int 
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m gaussianbev.nuscenes.writer OUT [--frames N]`: the demo dataset; a mistake is one line."""
+    """`python -m gaussianbev.data.nuscenes.writer OUT [--frames N]`: the demo dataset; a mistake is one line."""
     import argparse
     import sys
 
     from gaussianbev.runtime.text import plural
 
-    ap = argparse.ArgumentParser(prog="python -m gaussianbev.nuscenes.writer",
+    ap = argparse.ArgumentParser(prog="python -m gaussianbev.data.nuscenes.writer",
                                  description="Write synthetic-world frames as a small nuScenes-format dataset.")
     ap.add_argument("out", help="dataset root to write (must not exist or be empty)")
     ap.add_argument("--frames", type=int, default=4, help="frames, two per scene (default 4)")

@@ -19,12 +19,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..config import ModelConfig
+from ..runtime.geometry.feature_grid import FEATURE_STRIDE, feature_centres
 from .backbones import build_backbone
-from .config import ModelConfig
 from .neck import SimpleBevNeck
 from .precision import float32_region
 from .quaternion import matrix_to_quat, quat_from_z_to, quat_multiply, quat_normalize
-from .runtime.geometry.feature_grid import FEATURE_STRIDE, feature_centres
 
 
 class Gaussians(NamedTuple):

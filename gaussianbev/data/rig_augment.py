@@ -12,7 +12,7 @@ What each part does to a sample, and how exact it is:
   not new viewpoints; depth targets and the ground truth stay those of the true camera.
 - **focal / principal point**: exact, through the resize / crop plan (`data.draw_augment`): resizing
   scales f, moving the crop window moves (cx, cy), and K follows both.
-- **camera dropout**: each sample draws a camera order and a count in [min, N]; `data.collate` keeps the
+- **camera dropout**: each sample draws a camera order and a count in [min, N]; `dataset.collate` keeps the
   first `count` cameras of every sample's own order, with the count of the batch's first sample (a
   batch is one tensor, so its samples need one camera count). The ground truth is left as it is: the
   BeV behind a dropped camera is still to be predicted, as on a rig without that camera.

@@ -23,9 +23,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..runtime.geometry.bev_grid import BevGrid
+from ..runtime.geometry.feature_grid import feature_coords
 from .precision import float32_region
-from .runtime.geometry.bev_grid import BevGrid
-from .runtime.geometry.feature_grid import feature_coords
 
 MIN_DEPTH = 0.1  # metres along the camera's optical axis: nearer (or behind) a camera does not see a voxel
 

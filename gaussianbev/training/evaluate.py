@@ -11,9 +11,9 @@ from contextlib import nullcontext
 
 import torch
 
-from .data import Augmentation, SceneDataset, collate
+from ..data.dataset import Augmentation, SceneDataset, collate
+from ..runtime.evaluation.metrics import IoUAccumulator
 from .distributed import DistInfo, all_reduce_sum
-from .runtime.evaluation.metrics import IoUAccumulator
 
 
 def _batches(n: int, batch_size: int, rank: int, world: int) -> list[list[int]]:

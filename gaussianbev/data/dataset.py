@@ -21,13 +21,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .rig_augment import CameraTurn, drop_cameras, jittered_poses
-from .runtime.errors import UserError
-from .runtime.geometry.bev_grid import BevGrid
-from .runtime.geometry.feature_grid import FEATURE_STRIDE, feature_cells, feature_centres, feature_size
-from .runtime.geometry.preprocess import ResizeCrop, apply_resize_crop, normalize_bgr, plan_resize_crop
-from .runtime.scene.frames import FrameSource, SceneFrames
-from .runtime.scene.gt_utils import (
+from ..runtime.errors import UserError
+from ..runtime.geometry.bev_grid import BevGrid
+from ..runtime.geometry.feature_grid import FEATURE_STRIDE, feature_cells, feature_centres, feature_size
+from ..runtime.geometry.preprocess import ResizeCrop, apply_resize_crop, normalize_bgr, plan_resize_crop
+from ..runtime.scene.frames import FrameSource, SceneFrames
+from ..runtime.scene.gt_utils import (
     check_grid_compatible,
     ego_motion_2d,
     ego_motion_4x4,
@@ -35,6 +34,7 @@ from .runtime.scene.gt_utils import (
     valid_mask,
     warp_gt,
 )
+from .rig_augment import CameraTurn, drop_cameras, jittered_poses
 
 # Camera-frame mirror of x: with the image flipped horizontally the camera's x axis points left.
 _FLIP_CAM_X = np.diag([-1.0, 1.0, 1.0, 1.0])

@@ -99,7 +99,7 @@ class UncertaintyWeights(nn.Module):
 
 
 class GaussianBeVLoss(nn.Module):
-    """The training objective for a model output dict and a batch from `gaussianbev.data.collate`."""
+    """The training objective for a model output dict and a batch from `gaussianbev.data.dataset.collate`."""
 
     def __init__(self, early_supervision: bool = True, depth_supervision: bool = True, lambda_depth: float = 1.0,
                  object_channels: tuple[int, ...] = (0, 1), pos_weight: float | tuple[float, ...] = POS_WEIGHT,

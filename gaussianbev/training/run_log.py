@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .runtime.cpu_features import cpu_flags, cpu_model, native_bf16
+from ..runtime.cpu_features import cpu_flags, cpu_model, native_bf16
 
 UNRECORDED = "not recorded (a log from before segment records)"
 

@@ -13,11 +13,11 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from ..runtime.errors import UserError
 from .efficientnet import VARIANTS as EFFICIENTNETS
 from .efficientnet import EfficientNet
 from .resnet import VARIANTS as RESNETS
 from .resnet import ResNet
-from .runtime.errors import UserError
 
 BACKBONES = tuple(EFFICIENTNETS) + tuple(RESNETS)
 

@@ -18,8 +18,8 @@ import math
 import torch
 from torch.autograd.function import once_differentiable
 
-from .runtime.geometry.bev_grid import BevGrid, ego_to_pixel
-from .runtime.splat.contract import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
+from ..runtime.geometry.bev_grid import BevGrid, ego_to_pixel
+from ..runtime.splat.contract import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
 
 _COORD_CLAMP = 1e7  # pixel coordinates beyond this are far outside any grid; clamp before int casts
 

@@ -12,12 +12,12 @@ import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
-from .config import ModelConfig
-from .runtime.errors import UserError
-from .runtime.fileio import atomic_write_bytes
+from ..config import ModelConfig
+from ..runtime.errors import UserError
+from ..runtime.fileio import atomic_write_bytes
 
 if TYPE_CHECKING:
-    from .model import GaussianBeV
+    from ..nn.model import GaussianBeV
 
 CHECKPOINT_FORMAT = "gaussianbev-checkpoint/1"
 
@@ -108,7 +108,7 @@ def check_finite(state: dict, path: str | os.PathLike) -> None:
 def load_model(path: str | os.PathLike, map_location: str = "cpu") -> LoadedModel:
     """The model a checkpoint's config describes, with its weights: what export, bench and eval share.
     Weights holding NaN or Inf are refused (CheckpointError naming the tensor)."""
-    from .model import build_model
+    from ..nn.model import build_model
 
     path = Path(path)
     cfg, state, rest = load_checkpoint(path, map_location)

@@ -18,8 +18,8 @@ import contextlib
 
 import torch
 
-from .runtime import cpu_features
-from .runtime.errors import UserError
+from ..runtime import cpu_features
+from ..runtime.errors import UserError
 
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 _DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
