@@ -3,7 +3,7 @@
 | flag | meaning | verbs |
 |---|---|---|
 | `--model`, `-m` | exported model directory (default: the shipped model of `--precision`) | infer, eval, bench, demo, quantize |
-| `--precision` | which shipped default model runs without `--model`: float32 or int8 | infer, eval, bench, demo |
+| `--precision` | which shipped default model runs without `--model`: float32 or int8 (given with `--model`, infer refuses one that disagrees with the model's graphs) | infer, eval, bench, demo |
 | `--out`, `-o` | what the verb writes | synth, train, export, infer, demo, quantize |
 | `--overwrite` | replace / recompute existing outputs (was `--force` in export and quantize) | all that write |
 | `--frames`, `-n` | a number of frames | synth, demo, quantize |

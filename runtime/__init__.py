@@ -15,6 +15,7 @@ _PUBLIC = {
     "FrameSource": ".scene.frames", "SceneFrames": ".scene.frames", "SceneDir": ".scene.scene_format", "Calib": ".scene.scene_format",
     "BevGrid": ".geometry.bev_grid", "UserError": ".errors", "ParameterError": ".errors", "CHOICES": ".engine.options",
     "default_model_dir": ".engine.options", "BatchRun": ".outputs.batch", "RayOptions": ".outputs.batch", "run_batch": ".outputs.batch",
+    "InferSettings": ".engine.settings",
 }
 __all__ = sorted(_PUBLIC)
 

@@ -123,3 +123,18 @@ def test_a_worker_that_cannot_open_the_model_fails_in_one_line(ray_address, root
     lines = [ln for ln in err.splitlines() if ln.startswith("error: ")]
     assert len(lines) == 1 and "Ray worker on " in lines[0]
     assert "execution provider 'cuda' (CUDAExecutionProvider) is not available" in lines[0]
+
+
+def test_ray_workers_hash_the_inputs_as_the_local_run_does(ray_address, model_dir, tmp_path, run_cli, write_scene):
+    """--verify-inputs on Ray: each worker records the hash of its frames' bytes, the same the local run takes
+    (a local rerun finds every frame done by them), and the settings reach the workers whole."""
+    write_scene(tmp_path / "s", 2, ext=".jpg")
+    args = ["infer", "--scene-dir", tmp_path / "s", "--model", model_dir, "--splat", "numpy", "--no-mosaic",
+            "--verify-inputs", "--threshold", "0.4"]
+    code, stdout, err = run_cli(args + ["--out", tmp_path / "ray", "--ray", "--ray-workers", "1"])
+    assert code == 0 and stdout.startswith("2 frames in "), err
+    code, stdout, err = run_cli(args + ["--out", tmp_path / "ray", "--threads", "1"])
+    assert code == 0 and "2 skipped (outputs exist; inputs matched by their bytes" in stdout, err
+    code, _, err = run_cli(args + ["--out", tmp_path / "local", "--threads", "1"])
+    assert code == 0, err
+    assert _files(tmp_path / "ray") == _files(tmp_path / "local")
