@@ -149,8 +149,16 @@ def train(
     if summary.get("is_main", True):
         val = summary.get("val")
         shown = ", ".join(f"{k} {v:.1f}" for k, v in val.items()) if val else "no validation data"
-        typer.echo(f"{out}: {summary['step']}/{summary['total_steps']} steps, "
-                   f"{summary['steps_per_s']:.2f} step/s; IoU {shown}")
+        typer.echo(f"{out}: {summary['step']}/{summary['total_steps']} steps, {timing_text(summary)}; IoU {shown}")
+
+
+def timing_text(summary: dict) -> str:
+    """`1.52 step/s (steps alone; start-up 4.1 s, validation and checkpoints 3.2 s)`: a short run's rate is
+    not dragged down by what happens once."""
+    startup = summary.get("startup_s")
+    rest = f"start-up {startup:.1f} s, " if startup is not None else ""
+    return (f"{summary['steps_per_s']:.2f} step/s (steps alone; {rest}"
+            f"validation and checkpoints {summary.get('validation_s', 0.0):.1f} s)")
 
 
 def register(app: typer.Typer) -> None:

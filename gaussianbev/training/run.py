@@ -47,6 +47,7 @@ from .run_log import segment_record
 from .step import (
     MetricsWindow,
     ProgressBar,
+    RunClock,
     StepRecord,
     Stopwatch,
     append_jsonl,
@@ -65,6 +66,7 @@ class Run:
     """
 
     def __init__(self, opts: TrainOptions, cfg: ModelConfig, info: DistInfo, fresh: bool) -> None:
+        self.clock = RunClock()
         precision = check_precision(opts.precision, info.device)  # "auto"s resolved, recorded as run
         opts = replace(opts, precision=precision, layout=resolve_layout(opts.layout, info.device))
         if info.device.startswith("cuda"):
@@ -80,7 +82,7 @@ class Run:
         self.scaler = scaler_for(grad_scaler(opts.precision, info.device), info.device)
         self.optimizer = build_optimizer(opts, self.module)
         self.scheduler = build_schedule(opts, self.optimizer, self.data.total)
-        self.step, self.best, self.last_val, self.rate = 0, -math.inf, None, float("nan")
+        self.step, self.best, self.last_val = 0, -math.inf, None
         self.metrics_path = self.out / "metrics.jsonl"
 
     @property
@@ -167,7 +169,6 @@ class Run:
     def steps(self) -> Iterator[StepRecord]:
         """Train to `end`, one record per optimizer step; logs, validates and checkpoints when due."""
         window = MetricsWindow(self.metrics_path, self.info)
-        t_start, done = time.perf_counter(), 0
         self.module.train()
         while self.step < self.end:
             epoch, offset = divmod(self.step, self.data.steps_per_epoch)
@@ -178,8 +179,8 @@ class Run:
                 if batch is None:
                     break
                 record = self._train_step(to_device(batch, self.info.device), epoch, watch)
-                done += 1
-                record.steps_per_s = self.rate = done / (time.perf_counter() - t_start)
+                self.clock.step_done(record.timings["step"])
+                record.steps_per_s = self.clock.rate
                 self._bookkeeping(record, window)
                 yield record
 
@@ -207,12 +208,14 @@ class Run:
             window.flush(step, record.epoch, record.lr, record.steps_per_s)
             record.logged = True
         if step % self.opts.val_every == 0 or step == self.end:
+            t0 = time.perf_counter()
             if step == self.total or step % self.opts.val_every == 0:
                 record.val = self.last_val = self.validate()
             if self.info.is_main:
                 self.save(self.out / "last.pt")
             barrier(self.info)
             record.checkpointed = True
+            self.clock.validation_s += time.perf_counter() - t0
 
     def finish(self) -> dict:
         """The final summary (metrics.jsonl's "final" line); best.pt is only written by validations."""
@@ -221,7 +224,7 @@ class Run:
         for p in self.module.parameters():
             digest.update(p.detach().cpu().contiguous().numpy().tobytes())
         best = self.best if math.isfinite(self.best) else None
-        summary = {"step": self.step, "total_steps": self.total, "steps_per_s": self.rate,
+        summary = {"step": self.step, "total_steps": self.total, **self.clock.summary(),
                    "world_size": self.info.world_size, "is_main": self.info.is_main, "replica_max_abs_diff": diff,
                    "params_sha256": digest.hexdigest(), "val": self.last_val["iou"] if self.last_val else None,
                    "best_mean_iou": best}

@@ -29,7 +29,7 @@ class StepRecord:
     lr: float
     losses: dict[str, float]
     timings: dict[str, float]
-    steps_per_s: float  # steps of this process so far / wall time since the loop started
+    steps_per_s: float  # this session's steps / their own time (RunClock: start-up and validation apart)
     logged: bool = False  # a metrics.jsonl line was written at this step
     val: dict | None = None  # IoU result (`IoUAccumulator.result()`) when a validation ran here
     checkpointed: bool = False  # last.pt written at this step
@@ -49,6 +49,40 @@ class Stopwatch:
         now = time.perf_counter()
         self.laps[name] = self.laps.get(name, 0.0) + now - self.t
         self.t = now
+
+
+@dataclass
+class RunClock:
+    """Where a session's wall time goes, so that a short run is not reported slow for what is not steps.
+
+    Start-up runs from building the run to the end of its first step (data index, model, optimizer, a
+    resumed checkpoint, the first batch, the first step's one-off allocations); the steps after it count by
+    their own stopwatches; validations and checkpoint writes count apart. The rate is from the steps alone."""
+
+    t0: float = field(default_factory=time.perf_counter)
+    startup_s: float | None = None
+    first_step_s: float = math.nan
+    steps_s: float = 0.0
+    timed_steps: int = 0
+    validation_s: float = 0.0
+
+    def step_done(self, seconds: float) -> None:
+        """One step ended; `seconds` is its own time (its Stopwatch's laps)."""
+        if self.startup_s is None:
+            self.startup_s, self.first_step_s = time.perf_counter() - self.t0, seconds
+        else:
+            self.steps_s += seconds
+            self.timed_steps += 1
+
+    @property
+    def rate(self) -> float:
+        """Steps per second from the steps after the first (the first alone when there is no other)."""
+        if self.timed_steps:
+            return self.timed_steps / self.steps_s
+        return 1.0 / self.first_step_s if self.first_step_s > 0 else math.nan
+
+    def summary(self) -> dict[str, float | None]:
+        return {"steps_per_s": self.rate, "startup_s": self.startup_s, "validation_s": self.validation_s}
 
 
 class ProgressBar:
