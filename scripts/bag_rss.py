@@ -22,26 +22,19 @@ import time
 from pathlib import Path
 
 
-def rss_mib(field: str = "VmRSS") -> float:
+def rss_mib() -> float:
+    """Resident memory now (VmRSS), MiB; the peak is the bench's `peak_rss_mib` (VmHWM)."""
     for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith(field + ":"):
+        if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
 
 
 def make_bag(work: Path, frames: int) -> Path:
+    """The long bag: a small synthetic scene's frames cycled, through the writer of `gbev scene-to-bag`."""
     from mcap_ros2.writer import Writer
 
-    from gaussianbev.runtime.scene import ros2
-    from gaussianbev.runtime.scene.bag_write import (
-        DEFAULT_PERIOD_NS,
-        DEFAULT_START_NS,
-        _camera_info,
-        _header,
-        image_topic,
-        info_topic,
-        optical_frame,
-    )
+    from gaussianbev.runtime.scene.bag_write import rig_messages, write_messages
     from gaussianbev.runtime.scene.scene_format import SceneDir
 
     base = work / "base"
@@ -52,23 +45,9 @@ def make_bag(work: Path, frames: int) -> Path:
     bag = work / f"long_{frames}.mcap"
     if bag.exists():
         return bag
-    blobs = {(f, c.name): sd.image_path(f, c.name).read_bytes() for f in sd.frame_ids for c in sd.cameras}
     with open(bag, "wb") as f:
         w = Writer(f)
-        s = {n: w.register_msgdef(n, ros2.MSGDEFS[n]) for n in (ros2.TF_MESSAGE, ros2.CAMERA_INFO, ros2.COMPRESSED_IMAGE)}
-        t0 = DEFAULT_START_NS
-        w.write_message("/tf_static", s[ros2.TF_MESSAGE], {"transforms": [
-            {"header": _header(t0, "base_link"), "child_frame_id": optical_frame(c.name),
-             "transform": {"translation": dict(zip("xyz", map(float, c.translation))),
-                           "rotation": ros2.quat_ours_to_ros(c.rotation)}} for c in sd.cameras]}, log_time=t0)
-        for k in range(frames):
-            stamp = t0 + k * DEFAULT_PERIOD_NS
-            for c in sd.cameras:
-                head = _header(stamp, optical_frame(c.name))
-                w.write_message(info_topic(c.name), s[ros2.CAMERA_INFO], _camera_info(c, head), log_time=stamp)
-                w.write_message(image_topic(c.name), s[ros2.COMPRESSED_IMAGE], {
-                    "header": head, "format": "jpeg", "data": blobs[(sd.frame_ids[k % len(sd.frame_ids)], c.name)]},
-                    log_time=stamp)
+        write_messages(w, rig_messages(sd, [sd.frame_ids[k % len(sd.frame_ids)] for k in range(frames)]))
         w.finish()
     return bag
 
@@ -87,6 +66,7 @@ def main() -> None:
 
     from gaussianbev.runtime import BatchRun
     from gaussianbev.runtime.cpu_features import cpu_model
+    from gaussianbev.runtime.evaluation.bench import peak_rss_mib
     from gaussianbev.runtime.scene.bag import BagFrames
 
     rss0 = rss_mib()
@@ -113,7 +93,7 @@ def main() -> None:
             "rrd_mib": round((args.work / "out.rrd").stat().st_size / 2**20, 1)} if args.outputs == "bags" else {}),
         "open_seconds": round(open_s, 2), "frames_per_second": round(len(src) / seconds, 2),
         "rss_before_open_mib": round(rss0, 1), "rss_samples_mib": samples,
-        "rss_at_100_mib": samples[0][1], "rss_at_end_mib": samples[-1][1], "peak_rss_mib": round(rss_mib("VmHWM"), 1),
+        "rss_at_100_mib": samples[0][1], "rss_at_end_mib": samples[-1][1], "peak_rss_mib": round(peak_rss_mib(), 1),
         "summary": run.summary.line(),
     }
     print(json.dumps(report, indent=1))

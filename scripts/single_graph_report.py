@@ -138,16 +138,17 @@ def latency(model_dir: Path, label: str, repeats: int, threads: int) -> dict:
             "gaussians": int(x.shape[0] * three.manifest.num_gaussians_per_camera)}
 
 
-# VmHWM, not ru_maxrss: Linux carries ru_maxrss over from the parent through fork and exec
+# the bench's peak_rss_mib: VmHWM, not ru_maxrss (Linux carries that over from the parent through fork and exec)
 RSS_CHILD = """
 import sys
 from gaussianbev.runtime.engine.pipeline import Pipeline
+from gaussianbev.runtime.evaluation.bench import peak_rss_mib
 from gaussianbev.runtime.scene.scene_format import SceneDir
 pipe = Pipeline.open(sys.argv[1], splat=sys.argv[2], threads=int(sys.argv[3]))
 sd = SceneDir(sys.argv[4])
 for fid in sd.frame_ids[:5]:
     pipe.run(sd.load_images(fid), sd.calib)
-print(next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM")) / 1024)
+print(peak_rss_mib())
 """
 
 

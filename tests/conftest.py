@@ -8,6 +8,8 @@
 - `tiny_config`, `random_model`, `rig`, `smooth_images`, `write_scene`: the pieces that model and its
   test scenes are built from, as factories (call them with arguments).
 - `run_blocked`: a child Python in which `import torch` (or onnx / onnxscript / torchvision) raises.
+- `bag_scene`: a 3-frame JPEG scene dir and its ROS 2 bag (`gbev scene-to-bag`'s writer), once per
+  test process; bags with faults or many frames are made from the same writer's `rig_messages`.
 """
 
 from __future__ import annotations
@@ -142,6 +144,26 @@ def smooth_images():
 def write_scene():
     """`write_scene(root, n_frames, n_cams=6, ext=".png")`: a scene dir on the synthetic rig; returns its Calib."""
     return _write_scene
+
+
+@dataclass(frozen=True)
+class BagScene:
+    scene: Path
+    bag: Path
+    frames: int = 3
+
+
+@pytest.fixture(scope="session")
+def bag_scene(tmp_path_factory) -> BagScene:
+    """`bag_scene.scene` (3 frames, 6 cameras, JPEG) and `bag_scene.bag`, written by `scene_to_bag`; read only."""
+    pytest.importorskip("mcap_ros2", reason="ROS 2 bags need the ros extra (mcap, mcap-ros2-support)")
+    from gaussianbev.runtime.scene.bag_write import scene_to_bag
+
+    root = tmp_path_factory.mktemp("bag-scene")
+    _write_scene(root, BagScene.frames, ext=".jpg")
+    bag = tmp_path_factory.mktemp("bag") / "drive.mcap"
+    scene_to_bag(root, bag)
+    return BagScene(root, bag)
 
 
 @pytest.fixture(scope="session")

@@ -8,6 +8,7 @@ import os
 import random
 import sys
 import textwrap
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -24,64 +25,55 @@ from gaussianbev.runtime.scene.bag import BagError, BagFrames
 from gaussianbev.runtime.scene.bag_write import (
     DEFAULT_PERIOD_NS,
     DEFAULT_START_NS,
-    _camera_info,
     _header,
     image_topic,
     info_topic,
     optical_frame,
-    scene_to_bag,
+    rig_messages,
+    write_messages,
 )
 from gaussianbev.runtime.scene.scene_format import SceneDir
 
-N_FRAMES = 3
+N_FRAMES = 3  # conftest's bag_scene
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory, write_scene):
-    root = tmp_path_factory.mktemp("bag-scene")
-    write_scene(root, N_FRAMES, ext=".jpg")
-    return root
+def scene(bag_scene):
+    return bag_scene.scene
 
 
 @pytest.fixture(scope="module")
-def bag(scene, tmp_path_factory):
-    path = tmp_path_factory.mktemp("bag") / "drive.mcap"
-    scene_to_bag(scene, path)
-    return path
+def bag(bag_scene):
+    return bag_scene.bag
 
 
 def write_bag(path: Path, scene: Path, *, drop_topics=(), drop_tf=(), shuffle=False, corrupt=None, missing=None,
               distortion=False, jitter_ns=None, compression="zstd", **mcap_options) -> Path:
-    """A bag of `scene` as scene_to_bag writes it, with one thing wrong: topics left out, cameras without TF,
-    messages in random order, a corrupt image (frame, camera), a camera image left out (frame, camera),
-    distortion in every CameraInfo, per-camera stamp offsets; `mcap_options` go to the MCAP writer."""
+    """A bag of `scene` as scene_to_bag writes it (its `rig_messages`), with one thing wrong: topics left out,
+    cameras without TF, messages in random order, a corrupt image (frame, camera), a camera image left out
+    (frame, camera), distortion in every CameraInfo, per-camera stamp offsets; `mcap_options` go to the MCAP
+    writer."""
     from mcap.writer import CompressionType
 
     sd = SceneDir(scene)
-    cams = sd.calib.cameras
-    msgs = []  # (log time, topic, schema name, message)
-    t0 = DEFAULT_START_NS
-    tf = {"transforms": [{"header": _header(t0, "base_link"), "child_frame_id": optical_frame(c.name),
-                          "transform": {"translation": dict(zip("xyz", map(float, c.translation))),
-                                        "rotation": ros2.quat_ours_to_ros(c.rotation)}}
-                         for c in cams if c.name not in drop_tf]}
-    msgs.append((t0, "/tf_static", ros2.TF_MESSAGE, tf))
-    for k, fid in enumerate(sd.frame_ids):
-        for j, cam in enumerate(cams):
-            stamp = t0 + k * DEFAULT_PERIOD_NS + (jitter_ns[j] if jitter_ns else 0)
-            head = _header(stamp, optical_frame(cam.name))
-            info = _camera_info(cam, head)
-            if distortion:
-                info["d"] = [0.1, -0.05, 0.0, 0.0, 0.0]
-            msgs.append((stamp, info_topic(cam.name), ros2.CAMERA_INFO, info))
-            if missing == (k, cam.name):
-                continue
-            data = sd.image_path(fid, cam.name).read_bytes()
-            if corrupt == (k, cam.name):
-                data = b"\xff\xd8 not a jpeg"
-            msgs.append((stamp, image_topic(cam.name), ros2.COMPRESSED_IMAGE,
-                         {"header": head, "format": "jpeg", "data": data}))
-    msgs = [m for m in msgs if m[1] not in drop_topics]
+    names = [c.name for c in sd.calib.cameras]
+    no_tf = {optical_frame(c) for c in drop_tf}
+    msgs = []
+    for m in rig_messages(sd, sd.frame_ids):
+        if m.topic == "/tf_static":
+            m = replace(m, msg={"transforms": [t for t in m.msg["transforms"] if t["child_frame_id"] not in no_tf]})
+        elif jitter_ns:
+            t = m.log_time + jitter_ns[names.index(m.camera)]
+            m = replace(m, log_time=t, msg={**m.msg, "header": _header(t, m.msg["header"]["frame_id"])})
+        image = m.topic == image_topic(str(m.camera))
+        if image and missing == (m.frame, m.camera):
+            continue
+        if image and corrupt == (m.frame, m.camera):
+            m = replace(m, msg={**m.msg, "data": b"\xff\xd8 not a jpeg"})
+        if distortion and m.topic == info_topic(str(m.camera)):
+            m = replace(m, msg={**m.msg, "d": [0.1, -0.05, 0.0, 0.0, 0.0]})
+        if m.topic not in drop_topics:
+            msgs.append(m)
     if shuffle:
         random.Random(0).shuffle(msgs)
     kinds = {"zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
@@ -94,10 +86,7 @@ def write_bag(path: Path, scene: Path, *, drop_topics=(), drop_tf=(), shuffle=Fa
             f.seek(0)
             f.truncate()
             w._writer.start(profile="ros2", library="test")
-        schemas = {n: w.register_msgdef(n, ros2.MSGDEFS[n]) for n in (ros2.TF_MESSAGE, ros2.CAMERA_INFO,
-                                                                      ros2.COMPRESSED_IMAGE)}
-        for t, topic, kind, msg in msgs:
-            w.write_message(topic, schemas[kind], msg, log_time=t, publish_time=t)
+        write_messages(w, msgs)
         w.finish()
     return path
 
@@ -307,22 +296,7 @@ def test_reading_a_bag_keeps_memory_flat(tmp_path, write_scene):
     sd = SceneDir(scene)
     with open(path, "wb") as f:
         w = Writer(f, chunk_size=64 << 10)
-        info_s, img_s, tf_s = (w.register_msgdef(n, ros2.MSGDEFS[n]) for n in (ros2.CAMERA_INFO,
-                                                                                ros2.COMPRESSED_IMAGE, ros2.TF_MESSAGE))
-        t0 = DEFAULT_START_NS
-        w.write_message("/tf_static", tf_s, {"transforms": [
-            {"header": _header(t0, "base_link"), "child_frame_id": optical_frame(c.name),
-             "transform": {"translation": dict(zip("xyz", map(float, c.translation))),
-                           "rotation": ros2.quat_ours_to_ros(c.rotation)}} for c in sd.cameras]}, log_time=t0)
-        blobs = {(f, c.name): sd.image_path(f, c.name).read_bytes() for f in sd.frame_ids for c in sd.cameras}
-        for k in range(200):
-            stamp = t0 + k * DEFAULT_PERIOD_NS
-            for c in sd.cameras:
-                head = _header(stamp, optical_frame(c.name))
-                w.write_message(info_topic(c.name), info_s, _camera_info(c, head), log_time=stamp)
-                w.write_message(image_topic(c.name), img_s, {"header": head, "format": "jpeg",
-                                                             "data": blobs[(sd.frame_ids[k % 4], c.name)]},
-                                log_time=stamp)
+        write_messages(w, rig_messages(sd, [sd.frame_ids[k % 4] for k in range(200)]))  # 4 frames cycled
         w.finish()
 
     def rss() -> int:
@@ -406,3 +380,18 @@ def test_raw_image_encodings_and_row_padding():
     short.data = short.data[:-1]
     with pytest.raises(BagError, match=r"w: 104 bytes of data for a 7x5 bgr8 image \(step 21\)"):
         _raw_image(short, "w")
+
+
+def test_rig_messages_cycle_a_short_scene_checking_each_image_once(scene, monkeypatch):
+    sd = SceneDir(scene)
+    checks = []
+    real = sd.load_image
+    monkeypatch.setattr(sd, "load_image", lambda fid, cam: checks.append((fid, cam.name)) or real(fid, cam))
+    ids = [sd.frame_ids[k % N_FRAMES] for k in range(7)]
+    msgs = list(rig_messages(sd, ids))
+    assert [m.topic for m in msgs[:3]] == ["/tf_static", info_topic("CAM_FRONT"), image_topic("CAM_FRONT")]
+    assert len(msgs) == 1 + 7 * 6 * 2 and sorted(checks) == sorted({(f, c) for f, c in checks}) and len(checks) == 18
+    last = msgs[-1]
+    assert (last.frame, last.camera, last.log_time) == (6, sd.calib.cameras[-1].name, DEFAULT_START_NS + 6 * DEFAULT_PERIOD_NS)
+    assert last.msg["header"]["stamp"] == {"sec": 1_700_000_000, "nanosec": 600_000_000}
+    assert last.msg["data"] == sd.image_path(ids[6], last.camera).read_bytes()

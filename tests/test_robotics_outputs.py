@@ -19,24 +19,20 @@ from mcap_ros2.decoder import DecoderFactory
 from gaussianbev.runtime.geometry.bev_grid import CLASSES
 from gaussianbev.runtime.geometry.transforms import quat_to_matrix
 from gaussianbev.runtime.outputs.mcap_results import CELL_BYTES, GRID_FRAME, GRID_TOPIC, IMAGE_TOPIC
-from gaussianbev.runtime.scene.bag_write import DEFAULT_PERIOD_NS, DEFAULT_START_NS, scene_to_bag
+from gaussianbev.runtime.scene.bag_write import DEFAULT_PERIOD_NS, DEFAULT_START_NS
 
-N_FRAMES = 3
+N_FRAMES = 3  # conftest's bag_scene
 COMMON = ["--splat", "numpy", "--threads", "1"]
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory, write_scene):
-    root = tmp_path_factory.mktemp("out-scene")
-    write_scene(root, N_FRAMES, ext=".jpg")
-    return root
+def scene(bag_scene):
+    return bag_scene.scene
 
 
 @pytest.fixture(scope="module")
-def bag(scene, tmp_path_factory):
-    path = tmp_path_factory.mktemp("out-bag") / "drive.mcap"
-    scene_to_bag(scene, path)
-    return path
+def bag(bag_scene):
+    return bag_scene.bag
 
 
 @pytest.fixture(scope="module")

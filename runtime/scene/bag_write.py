@@ -11,7 +11,9 @@ frame (calib.json's camera-to-ego pose). Cameras are registered in calib.json's 
 order `BagFrames` gives them back.
 
 The bag is written whole (temp file beside it, renamed at the end): a failed or interrupted run leaves
-no half-written bag.
+no half-written bag. Its messages come from `rig_messages` and go through `write_messages`, which the
+tests' fault bags and scripts/bag_rss.py's long bag use too (frame ids may repeat: a long bag cycles a
+short scene).
 
 May import: the scene format, `ros2` and the runtime's base modules.
 """
@@ -19,7 +21,7 @@ May import: the scene format, `ros2` and the runtime's base modules.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -64,6 +66,73 @@ def _header(stamp: int, frame: str) -> dict:
     return {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": frame}
 
 
+@dataclass(frozen=True)
+class BagMessage:
+    """One message of a rig bag: log time = publish time = header stamp; `frame` (the index in the bag)
+    and `camera` say what it belongs to (-1 / None for /tf_static)."""
+
+    log_time: int
+    topic: str
+    schema: str
+    msg: dict
+    frame: int = -1
+    camera: str | None = None
+
+
+def tf_static(cams, stamp: int, ego_frame: str = DEFAULT_EGO_FRAME) -> dict:
+    """The /tf_static message: `ego_frame` -> each camera's optical frame (calib.json's camera-to-ego pose)."""
+    return {"transforms": [{"header": _header(stamp, ego_frame), "child_frame_id": optical_frame(c.name),
+                            "transform": {"translation": dict(zip("xyz", map(float, c.translation))),
+                                          "rotation": ros2.quat_ours_to_ros(c.rotation)}} for c in cams]}
+
+
+def rig_messages(scene: SceneDir, frame_ids: Sequence[str], *, raw: bool = False, start_ns: int = DEFAULT_START_NS,
+                 period_ns: int = DEFAULT_PERIOD_NS, ego_frame: str = DEFAULT_EGO_FRAME) -> Iterator[BagMessage]:
+    """A bag's messages in log-time order: /tf_static, then per frame (frame k of `frame_ids` at
+    `start_ns + k * period_ns`) per camera its CameraInfo and its image. Each image is checked as the
+    scene dir's reader checks it (size, decodable) the first time its (frame id, camera) comes."""
+    cams = scene.calib.cameras
+    yield BagMessage(start_ns, "/tf_static", ros2.TF_MESSAGE, tf_static(cams, start_ns, ego_frame))
+    checked: set[tuple[str, str]] = set()
+    for k, fid in enumerate(frame_ids):
+        stamp = start_ns + k * period_ns
+        for cam in cams:
+            head = _header(stamp, optical_frame(cam.name))
+            yield BagMessage(stamp, info_topic(cam.name), ros2.CAMERA_INFO, _camera_info(cam, head), k, cam.name)
+            if raw:
+                img = scene.load_image(fid, cam)
+                msg = {"header": head, "height": img.shape[0], "width": img.shape[1], "encoding": "bgr8",
+                       "is_bigendian": 0, "step": img.shape[1] * 3, "data": img.tobytes()}
+                yield BagMessage(stamp, image_topic(cam.name, raw=True), ros2.IMAGE, msg, k, cam.name)
+                continue
+            path = scene.image_path(fid, cam.name)
+            if (fid, cam.name) not in checked:
+                scene.load_image(fid, cam)
+                checked.add((fid, cam.name))
+            msg = {"header": head, "format": "png" if path.suffix.lower() == ".png" else "jpeg",
+                   "data": path.read_bytes()}
+            yield BagMessage(stamp, image_topic(cam.name), ros2.COMPRESSED_IMAGE, msg, k, cam.name)
+
+
+def write_messages(writer, messages: Iterable[BagMessage], *, schemas: Sequence[str] = (),
+                   on_frame: Callable[[int], None] | None = None) -> None:
+    """Write `messages` with an mcap_ros2 `Writer` (not finished here). `schemas` are registered first, in
+    this order, the others at their first message; sequence numbers are the frame index;
+    `on_frame(k)` is called once frame k's messages are all written."""
+    ids = {name: writer.register_msgdef(name, ros2.MSGDEFS[name]) for name in schemas}
+    frame = -1
+    for m in messages:
+        if m.schema not in ids:
+            ids[m.schema] = writer.register_msgdef(m.schema, ros2.MSGDEFS[m.schema])
+        if on_frame is not None and m.frame != frame and frame >= 0:
+            on_frame(frame)
+        frame = m.frame
+        writer.write_message(m.topic, ids[m.schema], m.msg, log_time=m.log_time, publish_time=m.log_time,
+                             **({"sequence": m.frame} if m.frame >= 0 else {}))
+    if on_frame is not None and frame >= 0:
+        on_frame(frame)
+
+
 def scene_to_bag(scene_dir: str | os.PathLike, out: str | os.PathLike, *, raw: bool = False,
                  frame_range: str | None = None, start_ns: int = DEFAULT_START_NS,
                  period_ns: int = DEFAULT_PERIOD_NS, ego_frame: str = DEFAULT_EGO_FRAME, overwrite: bool = False,
@@ -85,39 +154,14 @@ def scene_to_bag(scene_dir: str | os.PathLike, out: str | os.PathLike, *, raw: b
     kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
     if compression not in kinds:
         raise UserError(f"compression {compression!r}: choose zstd, lz4 or none")
-    cams = scene.calib.cameras
     with ros2.atomic_file(out) as f:
         w = Writer(f, compression=kinds[compression])
-        schemas = {name: w.register_msgdef(name, ros2.MSGDEFS[name])
-                   for name in (ros2.CAMERA_INFO, ros2.IMAGE if raw else ros2.COMPRESSED_IMAGE, ros2.TF_MESSAGE)}
-        tf = {"transforms": [{"header": _header(start_ns, ego_frame), "child_frame_id": optical_frame(c.name),
-                              "transform": {"translation": dict(zip("xyz", map(float, c.translation))),
-                                            "rotation": ros2.quat_ours_to_ros(c.rotation)}} for c in cams]}
-        w.write_message("/tf_static", schemas[ros2.TF_MESSAGE], tf, log_time=start_ns, publish_time=start_ns)
-        for k, fid in enumerate(ids):
-            stamp = start_ns + k * period_ns
-            for cam in cams:
-                head = _header(stamp, optical_frame(cam.name))
-                w.write_message(info_topic(cam.name), schemas[ros2.CAMERA_INFO], _camera_info(cam, head),
-                                log_time=stamp, publish_time=stamp, sequence=k)
-                if raw:
-                    img = scene.load_image(fid, cam)
-                    msg = {"header": head, "height": img.shape[0], "width": img.shape[1], "encoding": "bgr8",
-                           "is_bigendian": 0, "step": img.shape[1] * 3, "data": img.tobytes()}
-                    w.write_message(image_topic(cam.name, raw=True), schemas[ros2.IMAGE], msg, log_time=stamp,
-                                    publish_time=stamp, sequence=k)
-                else:
-                    path = scene.image_path(fid, cam.name)
-                    fmt = "png" if path.suffix.lower() == ".png" else "jpeg"
-                    scene.load_image(fid, cam)  # the checks a scene dir's reader makes (size, decodable)
-                    msg = {"header": head, "format": fmt, "data": path.read_bytes()}
-                    w.write_message(image_topic(cam.name), schemas[ros2.COMPRESSED_IMAGE], msg, log_time=stamp,
-                                    publish_time=stamp, sequence=k)
-            if on_frame is not None:
-                on_frame(k)
+        messages = rig_messages(scene, ids, raw=raw, start_ns=start_ns, period_ns=period_ns, ego_frame=ego_frame)
+        write_messages(w, messages, on_frame=on_frame,
+                       schemas=(ros2.CAMERA_INFO, ros2.IMAGE if raw else ros2.COMPRESSED_IMAGE, ros2.TF_MESSAGE))
         w.add_metadata("gaussianbev", {"source": str(scene.root.resolve()), "frames": ",".join(ids)})
         w.finish()
-    return BagSummary(out, len(ids), len(cams), out.stat().st_size)
+    return BagSummary(out, len(ids), len(scene.calib.cameras), out.stat().st_size)
 
 
 def _camera_info(cam, header: dict) -> dict:
