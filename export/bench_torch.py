@@ -25,7 +25,7 @@ from gaussianbev.config import get_preset
 from gaussianbev.nn.model import build_model
 from gaussianbev.nn.rasterizer import rasterize_bev
 from gaussianbev.runtime.errors import UserError
-from gaussianbev.training.checkpoint import load_checkpoint, load_model, save_checkpoint
+from gaussianbev.training.checkpoint import load_model, save_checkpoint
 
 from .onnx_export import export_model
 
@@ -87,12 +87,6 @@ class TorchEager:
             with self._autocast():
                 seg, _, _ = self.model.bev_head(bev[None])
             return torch.sigmoid(seg[0].float()).numpy()
-
-
-def checkpoint_matches(ckpt: str | os.PathLike, config: dict) -> bool:
-    """Whether a checkpoint's config is the one a model directory's manifest records."""
-    cfg, _, _ = load_checkpoint(ckpt)
-    return cfg.to_dict() == config
 
 
 def same_config(cfg, manifest_config: dict) -> bool:
