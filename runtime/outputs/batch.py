@@ -32,6 +32,7 @@ from ..scene.bag_write import DEFAULT_START_NS  # frames without a clock (scene 
 from ..scene.frames import FrameSource
 from .files import (
     RESULTS_BAG_SUFFIX,
+    FrameTruth,
     OutputPlan,
     RunSummary,
     plan_frames,
@@ -200,7 +201,8 @@ class BatchRun:
                                           keep_images=mosaic or recording)
             if recording and self.pipeline.splat_backend != "graph":
                 stream = _with_gaussians(stream, self.pipeline, self.sinks)
-            return write_results(stream, self.plan, mosaic=mosaic, record=self.record, sinks=self.sinks), None
+            return write_results(stream, self.plan, mosaic=mosaic, record=self.record, sinks=self.sinks,
+                                 truth=FrameTruth(self.source, self.pipeline.grid)), None
         if not self.todo:  # nothing to compute: no Ray to start
             return iter(()), None
         from . import ray_infer

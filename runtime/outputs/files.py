@@ -10,6 +10,7 @@ the same settings.
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 import socket
@@ -24,8 +25,9 @@ from pathlib import Path
 
 from ..engine.provenance import RunRecord, existing_output
 from ..engine.result import FrameResult, Timings
-from ..errors import ParameterError, UserError, WriteError
+from ..errors import ParameterError, UserError, WriteError, warn
 from ..fileio import atomic_write_bytes
+from ..scene.gt_utils import crop_gt
 from ..text import plural
 
 try:
@@ -123,16 +125,13 @@ class OutputPlan:
         """Hold this output's lock (flock) for a run: a second run into the same output while one is
         running is refused in one line instead of both writing and one run's files silently replaced.
 
-        Where no lock file can be made (a read-only dir: nobody writes there) or the filesystem has no
-        locks, the run goes on unlocked; the lock file is removed when the run ends."""
+        A lock that cannot be taken where outputs could be written (the lock path is a directory, a
+        file this user cannot open, a dangling link) refuses the run in one line naming it: two runs
+        would otherwise both go on unlocked. Where the folder cannot be written at all (nobody writes
+        there; the preflight names it if there is work) or the filesystem has no locks, the run goes on
+        unlocked. The lock file is removed when the run ends."""
         path = self.lock_path
-        fd = -1
-        if fcntl is not None:
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
-            except OSError:
-                fd = -1
+        fd = _open_lock(path) if fcntl is not None else -1
         held = False
         try:
             while fd >= 0:
@@ -154,7 +153,8 @@ class OutputPlan:
                     os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}".encode(), 0)
                     break
                 os.close(fd)
-                fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
+                fd = -1
+                fd = _open_lock(path)
             yield
         finally:
             if fd >= 0:
@@ -181,6 +181,37 @@ class OutputPlan:
         if free < need:
             raise UserError(f"{folder}: {free / 2**20:.0f} MiB free, but {n_frames} frames need up to "
                             f"{need / 2**20:.0f} MiB")
+
+
+UNWRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS)
+
+
+def _open_lock(path: Path) -> int:
+    """The lock file's descriptor; -1 where its folder cannot be made or written (no outputs can be
+    written there either); a UserError naming the lock where the folder is writable but the lock is not."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return -1  # the preflight names the folder that cannot be made
+    try:
+        return os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
+    except OSError as e:
+        if e.errno in UNWRITABLE and not _writable(path.parent):
+            return -1
+        why = "it is a directory" if os.path.isdir(path) else f"cannot open it for writing: {e.strerror or e}"
+        raise UserError(f"{path}: cannot take the output's lock ({why}); remove it if no gbev infer is running, "
+                        "or give another --out") from None
+
+
+def _writable(folder: Path) -> bool:
+    """Whether a file can be made in `folder` (tried, not guessed from mode bits: root, ACLs, read-only mounts)."""
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".gbev-write-probe.", dir=folder)
+    except OSError:
+        return False
+    os.close(fd)
+    os.unlink(probe)
+    return True
 
 
 def plan_frames(plan: OutputPlan, frame_ids: list[str], record: RunRecord, overwrite: bool,
@@ -222,12 +253,40 @@ def plan_frames(plan: OutputPlan, frame_ids: list[str], record: RunRecord, overw
     return todo, skipped
 
 
-def _write(plan: OutputPlan, fr: FrameResult, mosaic: bool, record: RunRecord | None, sinks=()) -> FrameResult:
+class FrameTruth:
+    """The ground truth a frame's picture draws as its `truth` panel, as `gbev demo` does: the frame
+    source's gt/<frame>.npz cropped to the model's grid, or None where the source has none.
+
+    Ground truth that cannot be drawn (unreadable, or on a grid the model's is no exact crop of) leaves
+    the panel out with one warning per scene dir: the prediction is still written."""
+
+    def __init__(self, source, grid):
+        self.source, self.grid = source, grid
+        self._warned: set[str] = set()
+
+    def __call__(self, fr: FrameResult):
+        has_gt = getattr(self.source, "has_gt", None)
+        if not callable(has_gt) or not has_gt(fr.index):
+            return None
+        where = self.source.gt_where(fr.index)
+        try:
+            return crop_gt(self.source.load_gt(fr.index), self.grid, where)["masks"]
+        except (UserError, ValueError) as e:
+            scene = str(Path(where).parent.parent)
+            if scene not in self._warned:
+                self._warned.add(scene)
+                warn(f"{e}; the pictures of {scene} are drawn without a truth panel")
+            return None
+
+
+def _write(plan: OutputPlan, fr: FrameResult, mosaic: bool, record: RunRecord | None, sinks=(),
+           truth: Callable[[FrameResult], object] | None = None) -> FrameResult:
     paths = plan.files(fr.frame_id)
     record = record.for_input(fr.source) if record is not None else None  # what this frame was made from
     png = None
     if paths or any(s.needs_picture for s in sinks):
-        png = fr.result.png_bytes(fr.images if mosaic else None, title=f"frame {fr.frame_id}", record=record)
+        png = fr.result.png_bytes(fr.images if mosaic else None, truth(fr) if truth is not None else None,
+                                  title=f"frame {fr.frame_id}", record=record)
     if paths:
         _save(paths[0], png)
         if plan.save_npz:
@@ -251,11 +310,14 @@ def _done(fr: FrameResult) -> Future:
 
 
 def write_results(results: Iterable[FrameResult], plan: OutputPlan, mosaic: bool = True,
-                  ahead: int = 2, record: RunRecord | None = None, sinks=()) -> Iterator[FrameResult]:
+                  ahead: int = 2, record: RunRecord | None = None, sinks=(),
+                  truth: Callable[[FrameResult], object] | None = None) -> Iterator[FrameResult]:
     """Write each good frame's outputs (with `record` inside, for the input each was made from) on a
     writer thread; yield every frame, in order, once its files are written (a write that fails turns the
     frame into a failed one, with the reason). A write that fails for lack of room or on a read-only
     filesystem ends the run there (a WriteError naming the file): no later frame is computed in vain.
+    `truth(fr)`: the (4, H, W) ground-truth masks the frame's picture draws as its truth panel, or None
+    (`FrameTruth`); loaded on the writer thread too.
 
     `sinks`: results files that hold every frame (`mcap_results.McapResults`, `rerun_out.RerunRecording`):
     opened first, handed each good frame in order (with its PNG picture when `needs_picture`), renamed
@@ -266,7 +328,7 @@ def write_results(results: Iterable[FrameResult], plan: OutputPlan, mosaic: bool
         for sink in sinks:
             sink.open()
             opened.append(sink)
-        yield from _write_all(results, plan, mosaic, ahead, record, tuple(sinks))
+        yield from _write_all(results, plan, mosaic, ahead, record, tuple(sinks), truth)
     except BaseException:
         for sink in opened:
             sink.abort()
@@ -276,7 +338,7 @@ def write_results(results: Iterable[FrameResult], plan: OutputPlan, mosaic: bool
 
 
 def _write_all(results: Iterable[FrameResult], plan: OutputPlan, mosaic: bool, ahead: int,
-               record: RunRecord | None, sinks: tuple) -> Iterator[FrameResult]:
+               record: RunRecord | None, sinks: tuple, truth=None) -> Iterator[FrameResult]:
     written = 0
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="gbev-write") as writer:
         pending: deque[tuple[FrameResult, Future]] = deque()
@@ -304,7 +366,7 @@ def _write_all(results: Iterable[FrameResult], plan: OutputPlan, mosaic: bool, a
                 yield done
 
         for fr in results:
-            pending.append((fr, writer.submit(_write, plan, fr, mosaic, record, sinks) if fr.ok else _done(fr)))
+            pending.append((fr, writer.submit(_write, plan, fr, mosaic, record, sinks, truth) if fr.ok else _done(fr)))
             yield from finished(ahead)
         yield from finished(0)
 

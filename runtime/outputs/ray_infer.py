@@ -156,6 +156,10 @@ class _BatchFrames:
         scene, frame, _ = self.tasks[i]
         return self._scenes(scene).load_images(frame)
 
+    def has_gt(self, i: int) -> bool:
+        scene, frame, _ = self.tasks[i]
+        return self._scenes(scene).has_gt(frame)
+
     def load_gt(self, i: int):
         scene, frame, _ = self.tasks[i]
         return self._scenes(scene).load_gt(frame)
@@ -233,7 +237,7 @@ class InferWorker:
         return scene
 
     def __call__(self, batch: dict) -> dict:
-        from .files import OutputPlan, write_results
+        from .files import FrameTruth, OutputPlan, write_results
 
         names = [str(x) for x in batch["name"]]
         orders = [int(x) for x in batch["order"]]
@@ -256,7 +260,8 @@ class InferWorker:
         else:
             stream = self.pipe.stream(src, workers=s.decode_workers, keep_images=s.mosaic)
             try:
-                for fr in write_results(stream, plan, mosaic=s.mosaic, record=self.record):
+                for fr in write_results(stream, plan, mosaic=s.mosaic, record=self.record,
+                                        truth=FrameTruth(src, self.pipe.grid)):
                     ok[fr.frame_id], reason[fr.frame_id], timings[fr.frame_id] = fr.ok, fr.error or "", dict(fr.timings)
             except WriteError as e:  # no room or a read-only output: the batch's other frames are not computed
                 for name in names:

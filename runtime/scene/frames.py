@@ -8,6 +8,7 @@ nuScenes adapter (`gaussianbev.data.nuscenes.adapter.NuScenesFrames`) are interc
 from __future__ import annotations
 
 import os
+import stat
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,10 +62,20 @@ class FrameRef:
 def frame_input(scene: SceneDir, frame_id: str, verify: bool = False) -> dict:
     """{"scene": absolute scene dir path, "frame": frame id, "digest": `SceneDir.input_digest`}: what an
     output of the frame records it was made from, and what a rerun compares before skipping it; with
-    `verify`, "bytes" too (`SceneDir.input_bytes_digest`: a read of every image, `--verify-inputs`)."""
+    `verify`, "bytes" too (`SceneDir.input_bytes_digest`: a read of every image, `--verify-inputs`).
+
+    A frame with ground truth adds "truth" (the gt file's size and mtime): its picture draws a truth
+    panel, so a gt/ file added, changed or removed makes a rerun recompute rather than skip."""
     made_from = {"scene": str(scene.root.resolve()), "frame": frame_id, "digest": scene.input_digest(frame_id)}
     if verify:
         made_from["bytes"] = scene.input_bytes_digest(frame_id)
+    try:
+        st = os.stat(scene.gt_path(frame_id))
+    except OSError:
+        st = None
+    if st is None or not stat.S_ISREG(st.st_mode):
+        return made_from  # no ground truth: the record (and so the output's bytes) as without this key
+    made_from["truth"] = f"gt/{frame_id}.npz:{st.st_size}:{st.st_mtime_ns}"
     return made_from
 
 
@@ -105,6 +116,7 @@ def find_scene_dirs_recursive(path: str | os.PathLike) -> list[Path]:
         seen.add(real)
         if (folder / "calib.json").is_file():
             found.append(folder)
+            warn_inner_scene_dirs(folder)
             return
         try:
             entries = list(os.scandir(folder))
@@ -126,6 +138,35 @@ def find_scene_dirs_recursive(path: str | os.PathLike) -> list[Path]:
 
     walk(root)  # depth-first over sorted names = sorted by relative path parts
     return found
+
+
+def inner_scene_dirs(scene: str | os.PathLike) -> list[Path]:
+    """The scene dirs directly inside scene dir `scene` (subfolders holding calib.json, hidden ones and
+    gt/ aside), sorted: a scene dir's subfolders are its cameras, so these are never run with it."""
+    scene = Path(scene)
+    try:
+        entries = list(os.scandir(scene))
+    except OSError:
+        return []  # SceneDir names an unreadable scene dir
+    real = os.path.realpath(scene)
+    inner = []
+    for entry in entries:
+        if entry.name.startswith(".") or entry.name == "gt":
+            continue
+        sub = scene / entry.name
+        try:
+            if entry.is_dir() and (sub / "calib.json").is_file() and os.path.realpath(sub) != real:
+                inner.append(sub)
+        except OSError:
+            continue  # a loop or an unreadable entry: not a scene dir anyone can run
+    return sorted(inner)
+
+
+def warn_inner_scene_dirs(scene: str | os.PathLike) -> None:
+    """One warning line for each scene dir inside scene dir `scene`, naming it and how to run it."""
+    for inner in inner_scene_dirs(scene):
+        warn(f"{inner}: a scene dir inside scene dir {scene} is not run with it (a scene dir's folders are its "
+             f"cameras and gt/); give it as a scene dir of its own, or move it out of {Path(scene).name}/")
 
 
 class NoSceneDirs(SceneFormatError):
@@ -151,7 +192,11 @@ class SceneFrames:
     def __init__(self, path: str | os.PathLike, require_gt: bool = False, strict: bool = True,
                  qualified: bool | None = None, skip_bad: bool = False):
         self.root = Path(path)
-        dirs = [self.root] if (self.root / "calib.json").is_file() else find_scene_dirs_recursive(self.root)
+        if (self.root / "calib.json").is_file():
+            dirs = [self.root]
+            warn_inner_scene_dirs(self.root)
+        else:
+            dirs = find_scene_dirs_recursive(self.root)
         if not dirs:
             raise NoSceneDirs(f"{self.root}: data directory not found" if not self.root.is_dir() else
                               f"{self.root}: neither a scene dir (no calib.json) nor a folder of scene dirs")
@@ -292,6 +337,7 @@ def open_scene_or_root(scene_dir: str | os.PathLike, frame_range: str | None = N
             pass  # not a root of scene dirs: SceneDir below names what is wrong with it as a scene dir
     if src is None:  # one scene dir (or the one-line error of a path that is none)
         scene = SceneDir(scene_dir, strict=False)
+        warn_inner_scene_dirs(scene_dir)
         if not scene.frame_ids:
             raise UserError(f"{scene_dir}: scene dir has no frames (no images in the camera folders)")
         selected = list(select_frames(frame_range, len(scene.frame_ids), "frame_range"))
