@@ -23,6 +23,8 @@ import re
 import statistics
 from pathlib import Path
 
+from gaussianbev.training.run_log import read_run_log
+
 CACHE = "ablation_eval.json"  # per run: its summary, keyed by the last.pt and validation split it was made from
 
 
@@ -58,7 +60,7 @@ def run_summary(run: Path, val: Path) -> dict:
     from gaussianbev.training.checkpoint import load_model
     from gaussianbev.training.evaluate import evaluate_checkpoint
 
-    steps = [r for r in _log(run) if "sec_per_step" in r]
+    steps = [r for r in read_run_log(run).lines if "sec_per_step" in r]
     model, cfg, rest = load_model(run / "last.pt")
     iou = {vis: evaluate_checkpoint(run / "last.pt", val, min_visibility=vis, device="cpu")["iou"] for vis in (0, 2)}
     summary = {"run": run.name, "step": int(rest["step"]), "lift": cfg.lift,
@@ -89,13 +91,9 @@ def tables(rows: dict[str, list[dict]]) -> str:
     return "\n".join(out)
 
 
-def _log(run: Path) -> list[dict]:
-    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
-
-
 def curves(runs: dict[str, Path], classes: list[str]) -> str:
     """One table per class: the training log's validation IoU of each run at each validation step."""
-    hist = {name: {r["step"]: r["val"] for r in _log(run) if "val" in r and "step" in r} for name, run in runs.items()}
+    hist = {name: {r["step"]: r["val"] for r in read_run_log(run).val_history} for name, run in runs.items()}
     steps = sorted({s for h in hist.values() for s in h})
     out = []
     for c in classes:
@@ -158,7 +156,7 @@ def main() -> None:
     for run in sorted(args.runs.iterdir()):
         m = re.fullmatch(r"(.+)-seed(\d+)", run.name)
         log = run / "metrics.jsonl"
-        if not m or not log.is_file() or '"final"' not in log.read_text():
+        if not m or not log.is_file() or not read_run_log(run).final:
             continue
         if (keep is None or m.group(1) in keep) and (args.seed is None or int(m.group(2)) == args.seed):
             finished[run.name] = (m.group(1), run)

@@ -7,17 +7,20 @@ scripts (ablation.sh, build_default_model.sh) skip finished runs and resume the 
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
+from gaussianbev.training.run_log import read_run_log
+
 
 def finished(run: Path) -> bool:
-    log = run / "metrics.jsonl"
-    if not log.is_file():
+    if not (run / "metrics.jsonl").is_file():
         return False
-    finals = [json.loads(line)["final"] for line in log.read_text().splitlines() if '"final"' in line]
-    return bool(finals) and finals[-1]["step"] >= finals[-1]["total_steps"]
+    try:
+        final = read_run_log(run).final
+    except ValueError:  # a line cut short: the run was killed while writing it, so it has not finished
+        return False
+    return bool(final) and final["step"] >= final["total_steps"]
 
 
 if __name__ == "__main__":

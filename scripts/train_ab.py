@@ -21,6 +21,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from gaussianbev.training.run_log import read_run_log
+
 
 def one(pythonpath: str | None, args, out: Path, extra: list[str]) -> list[float]:
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
@@ -32,8 +34,7 @@ def one(pythonpath: str | None, args, out: Path, extra: list[str]) -> list[float
            str(args.threads), "--workers", str(args.workers), "--log-every", str(args.log_every), "--val-every",
            str(10**6), "--no-progress", "--overwrite", "--preset", args.preset, *extra]
     subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL)
-    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    return [r["sec_per_step"] for r in rows if "sec_per_step" in r][1:]
+    return [r["sec_per_step"] for r in read_run_log(out).lines if "sec_per_step" in r][1:]
 
 
 def main() -> None:
