@@ -27,6 +27,7 @@ from pathlib import Path
 
 import torch
 
+from gaussianbev.runtime.cpu_features import cpu_flags, cpu_model
 from gaussianbev.training.distributed import DistInfo
 from gaussianbev.training.recipe import TrainOptions
 from gaussianbev.training.run import Run
@@ -141,17 +142,10 @@ def step_parts(clock: Clock, timings: dict) -> dict[str, float]:
 
 
 def cpu_info() -> dict:
-    info = {}
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() in ("model name", "flags") and key.strip() not in info:
-                info[key.strip()] = value.strip()
-    except OSError:
-        pass
-    flags = set(info.get("flags", "").split())
+    """The processor and the SIMD flags a training step's speed depends on (runtime/cpu_features.py)."""
+    flags = cpu_flags()
     simd = [f for f in ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "avx512_vnni", "avx_vnni") if f in flags]
-    return {"cpu": info.get("model name", "?"), "simd_flags": simd}
+    return {"cpu": cpu_model(), "simd_flags": simd}
 
 
 def main() -> None:
