@@ -67,7 +67,7 @@ def test_keyword_arguments_build_the_settings_or_name_the_mistake():
 
 @needs_model
 def test_pipeline_and_batch_run_take_the_settings_whole(tmp_path, write_scene):
-    from gaussianbev.runtime import BatchRun, Pipeline
+    from gaussianbev.runtime import BatchRun, Pipeline, run_batch
     from gaussianbev.runtime.engine.provenance import png_record, run_record
 
     s = InferSettings(splat="numpy", threads=1, threshold=0.4, mosaic=False)
@@ -85,6 +85,7 @@ def test_pipeline_and_batch_run_take_the_settings_whole(tmp_path, write_scene):
     rec = png_record((tmp_path / "out" / "000000.png").read_bytes())
     assert dataclasses.replace(rec, input=None) == run_record(pipe.manifest, s)
     assert (rec.threshold, rec.splat, rec.picture) == (0.4, "numpy", "bev")
+    assert run_batch(tmp_path / "scene", tmp_path / "out", settings=s).skipped == 1  # the same settings: done
 
 
 @needs_model

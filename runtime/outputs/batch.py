@@ -250,7 +250,7 @@ def _with_gaussians(stream: Iterator[FrameResult], pipe, sinks) -> Iterator[Fram
 
 
 def run_batch(scene_dir: str | os.PathLike, out: str | os.PathLike, model: str | os.PathLike | None = None,
-              settings: InferSettings | None = None, on_frame: Callable[[FrameResult], None] | None = None,
+              on_frame: Callable[[FrameResult], None] | None = None, *, settings: InferSettings | None = None,
               **options) -> RunSummary:
     """`BatchRun(scene_dir, out, model, settings, **options)` run to the end; `on_frame(fr)` for each computed
     frame (progress, logging); returns the summary (done, skipped, failed frame ids, frames/s)."""
