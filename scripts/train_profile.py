@@ -1,4 +1,4 @@
-"""Where a training step's time goes: one `gbev train` run (the engine, `gaussianbev/train.py`) with
+"""Where a training step's time goes: one `gbev train` run (the engine, `gaussianbev/training/run.py`) with
 timers on the data source and hooks on the model's parts, medians over the steps after a warm-up.
 
     python scripts/train_profile.py --data DIR [--steps 12] [--threads 2] [--batch-size 2] [--preset tiny]

@@ -19,6 +19,7 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from ..runtime.geometry.bev_grid import BevGrid, ego_to_pixel
+from ..runtime.splat import load_compiled
 from ..runtime.splat.contract import ALPHA_MAX, ALPHA_MIN, EIG_FLOOR, LOWPASS, RADIUS_SIGMAS, T_MIN
 
 _COORD_CLAMP = 1e7  # pixel coordinates beyond this are far outside any grid; clamp before int casts
@@ -188,12 +189,12 @@ def _compiled_kernel(backend: str, feats: torch.Tensor):
         raise ValueError(f"the numba rasterizer needs float32 CPU tensors, got {feats.dtype} on {feats.device}")
     if not usable:
         return None
-    try:
-        from .composite_kernel import CompositeTilesKernel
-    except ImportError:  # numba is the `fast` extra
-        if backend == "numba":
-            raise
-        return None
+    return load_compiled(backend, _numba_kernel)  # the runtime splatters' rule: auto is numba when it imports
+
+
+def _numba_kernel():
+    from .composite_kernel import CompositeTilesKernel  # numba is the `fast` extra
+
     return CompositeTilesKernel
 
 

@@ -433,22 +433,42 @@ def write_gt(path: str | os.PathLike, gt: dict[str, np.ndarray]) -> None:
     write_npz(path, gt)
 
 
+def frame_id(index: int) -> str:
+    """The id of a written scene dir's `index`-th frame (000000, 000001, ...): every writer names frames so."""
+    return f"{index:06d}"
+
+
+@dataclass(frozen=True)
+class EncodedImage:
+    """An image file's bytes and its extension (one of IMAGE_EXTS), written as they are: a converter copies
+    its sources byte for byte."""
+
+    data: bytes
+    ext: str
+
+
 def write_frame(
     root: str | os.PathLike,
     calib: Calib,
     frame_id: str,
-    images: list[np.ndarray],
+    images: list[np.ndarray | EncodedImage],
     gt: dict[str, np.ndarray] | None = None,
     ext: str = ".jpg",
     jpeg_quality: int = 92,
 ) -> None:
-    """Write one frame's images (calib camera order) and optional ground truth into a scene dir."""
+    """Write one frame's images (calib camera order; arrays are encoded as `ext`) and optional ground truth
+    into a scene dir."""
     if not _FRAME_ID.match(frame_id):
         raise ValueError(f"invalid frame id {frame_id!r}")
     if len(images) != len(calib.cameras):
         raise ValueError(f"{len(images)} images for {len(calib.cameras)} cameras")
     root = Path(root)
     for cam, img in zip(calib.cameras, images):
+        if isinstance(img, EncodedImage):
+            if img.ext not in IMAGE_EXTS:
+                raise ValueError(f"{cam.name}: image extension {img.ext!r} is not one of {', '.join(IMAGE_EXTS)}")
+            atomic_write_bytes(root / cam.name / f"{frame_id}{img.ext}", img.data)
+            continue
         if img.shape[:2] != (cam.height, cam.width):
             raise ValueError(f"{cam.name}: image {img.shape[:2]} does not match calib {(cam.height, cam.width)}")
         write_image(root / cam.name / f"{frame_id}{ext}", img, jpeg_quality)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import importlib.util
 import sys
 from collections.abc import Callable
+from typing import TypeVar
 
 import numpy as np
 
@@ -25,6 +26,7 @@ SPLAT_BACKENDS = ("numpy", "numba", "graph")
 SPLAT_CHOICES = SPLAT_BACKENDS + ("auto",)  # auto = numba when installed, else numpy (never graph)
 
 Splatter = Callable[..., "tuple[np.ndarray, SplatStats]"]
+T = TypeVar("T")
 
 
 def numba_available() -> bool:
@@ -37,6 +39,20 @@ def numba_available() -> bool:
 def onnx_available() -> bool:
     """Whether the onnx package (which builds the splat graph) is installed, without importing it."""
     return importlib.util.find_spec("onnx") is not None
+
+
+def load_compiled(name: str, load: Callable[[], T]) -> T | None:
+    """The one rule for `auto` and `numba`, of the splatters and of the torch rasterizer's compositing:
+    `numba` returns `load()` (its ImportError raised), `auto` returns it when numba is installed and it
+    imports, else None (the caller's portable backend)."""
+    if name == "auto" and not numba_available():
+        return None
+    try:
+        return load()
+    except ImportError:
+        if name == "numba":
+            raise
+        return None
 
 
 def _check(name: str) -> None:
@@ -56,15 +72,19 @@ def select_splatter(name: str = "auto") -> tuple[str, Splatter]:
 
         require_onnx()
         return "graph", splat_bev_graph
-    if name == "numpy" or (name == "auto" and not numba_available()):
+    if name == "numpy":
         return "numpy", splat_bev
     try:
-        from .numba_backend import splat_bev_numba
+        compiled = load_compiled(name, _numba_splatter)
     except ImportError:
-        if name == "auto":
-            return "numpy", splat_bev
         raise UserError("splatter backend 'numba' needs numba: " + install_hint("fast")) from None
-    return "numba", splat_bev_numba
+    return ("numpy", splat_bev) if compiled is None else ("numba", compiled)
+
+
+def _numba_splatter() -> Splatter:
+    from .numba_backend import splat_bev_numba
+
+    return splat_bev_numba
 
 
 def resolve_splat(name: str) -> str:
@@ -87,5 +107,5 @@ def set_splat_threads(backend: str, threads: int) -> int | None:
     return numba.get_num_threads()
 
 
-__all__ = ["SPLAT_BACKENDS", "SPLAT_CHOICES", "SplatStats", "Splatter", "get_splatter", "numba_available", "onnx_available",
+__all__ = ["SPLAT_BACKENDS", "SPLAT_CHOICES", "SplatStats", "Splatter", "get_splatter", "load_compiled", "numba_available", "onnx_available",
            "resolve_splat", "select_splatter", "set_splat_threads"]

@@ -31,7 +31,7 @@ import numpy as np
 from gaussianbev.runtime.errors import UserError
 from gaussianbev.runtime.geometry.bev_grid import BevGrid
 from gaussianbev.runtime.geometry.preprocess import ResizeCrop, apply_resize_crop
-from gaussianbev.runtime.scene.scene_format import Calib, Camera, decode_image
+from gaussianbev.runtime.scene.scene_format import Calib, Camera, decode_image, frame_id
 
 from .devkit import check_dataroot, check_map_expansion, open_map, open_nuscenes, split_scenes
 from .ground_truth import boxes_to_ego, sample_ground_truth
@@ -114,7 +114,7 @@ class NuScenesFrames:
         if self.map_layers:
             for loc, log in sorted({(s.location, s.scene) for s in self.samples}):
                 check_map_expansion(self.root, loc, f"of scene {log}")
-        self.frame_ids = [f"{s.scene}/{s.index:06d}" for s in self.samples]
+        self.frame_ids = [f"{s.scene}/{frame_id(s.index)}" for s in self.samples]
         self.scene_names = list(dict.fromkeys(s.scene for s in self.samples))
         self._calibs: dict[tuple[str, ...], Calib] = {}
         self._maps: dict[str, MapLayers] = {}

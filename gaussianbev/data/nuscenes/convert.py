@@ -17,9 +17,14 @@ from dataclasses import replace
 from pathlib import Path
 
 from gaussianbev.runtime.errors import ParameterError, UserError
-from gaussianbev.runtime.fileio import atomic_write_bytes
+from gaussianbev.runtime.scene.scene_format import (
+    IMAGE_EXTS,
+    EncodedImage,
+    frame_id,
+    write_calib,
+    write_frame,
+)
 from gaussianbev.runtime.outputs.staging import staging_dir
-from gaussianbev.runtime.scene.scene_format import write_calib, write_frame, write_gt
 
 from .adapter import NuScenesFrames
 
@@ -33,6 +38,18 @@ def _target(out: Path, scene: str, overwrite: bool) -> Path:
         if not (target / "calib.json").is_file():
             raise UserError(f"{target}: not a scene dir (no calib.json); refusing to overwrite it")
     return target
+
+
+def _source_images(frames: NuScenesFrames, i: int) -> list[EncodedImage]:
+    """Sample `i`'s camera files as they are (a source that is not JPEG or PNG is named .jpg, as nuScenes' are)."""
+    out = []
+    for src in frames.image_paths(i):
+        ext = src.suffix.lower() if src.suffix.lower() in IMAGE_EXTS else ".jpg"
+        try:
+            out.append(EncodedImage(src.read_bytes(), ext))
+        except OSError as e:
+            raise UserError(f"{src}: cannot read image ({e.strerror})") from None
+    return out
 
 
 def convert_to_scene_dirs(frames: NuScenesFrames, out: str | os.PathLike, overwrite: bool = False,
@@ -53,22 +70,13 @@ def convert_to_scene_dirs(frames: NuScenesFrames, out: str | os.PathLike, overwr
                 raise UserError(f"{frames.root / frames.version}/sample_data.json: scene {scene} changes calibration "
                                 f"at sample {frames.samples[i].token}; one scene dir needs one calibration")
         calib = frames.calib(idx[0])
-        meta = dict(calib.meta, samples={f"{frames.samples[i].index:06d}": frames.samples[i].token for i in idx})
+        meta = dict(calib.meta, samples={frame_id(frames.samples[i].index): frames.samples[i].token for i in idx})
         with staging_dir(target) as tmp:  # removed on error or SIGTERM / SIGINT, renamed onto `target` at the end
             write_calib(tmp / "calib.json", replace(calib, meta=meta))
             for i in idx:
-                fid = f"{frames.samples[i].index:06d}"
-                if frames.image_scale == 1.0:
-                    for cam, src in zip(calib.cameras, frames.image_paths(i)):
-                        ext = src.suffix.lower() if src.suffix.lower() in (".jpg", ".jpeg", ".png") else ".jpg"
-                        try:
-                            data = src.read_bytes()
-                        except OSError as e:
-                            raise UserError(f"{src}: cannot read image ({e.strerror})") from None
-                        atomic_write_bytes(tmp / cam.name / f"{fid}{ext}", data)
-                    write_gt(tmp / "gt" / f"{fid}.npz", frames.load_gt(i))
-                else:
-                    write_frame(tmp, calib, fid, frames.load_images(i), frames.load_gt(i))
+                # byte for byte at full size; re-encoded when the source scales the images
+                images = _source_images(frames, i) if frames.image_scale == 1.0 else frames.load_images(i)
+                write_frame(tmp, calib, frame_id(frames.samples[i].index), images, frames.load_gt(i))
                 n += 1
                 if on_frame:
                     on_frame(i)

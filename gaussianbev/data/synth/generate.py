@@ -21,8 +21,8 @@ import numpy as np
 
 from gaussianbev.runtime.errors import ParameterError, UserError
 from gaussianbev.runtime.geometry.bev_grid import BevGrid
+from gaussianbev.runtime.scene.scene_format import Calib, frame_id, write_calib, write_frame
 from gaussianbev.runtime.outputs.staging import preflight, staging_dir
-from gaussianbev.runtime.scene.scene_format import Calib, write_calib, write_frame
 
 from .ground_truth import bev_ground_truth
 from .renderer import Frame, Renderer
@@ -57,10 +57,6 @@ class SynthParams:
         if self.rig is not None:  # the cameras are calib.json's; width / height are the default rig's
             d = {"rig": self.rig.name, "grid": d["grid"], "jpeg_quality": self.jpeg_quality}
         return d
-
-
-def frame_id(index: int) -> str:
-    return f"{index:06d}"
 
 
 def frame_rng(seed: int, index: int) -> np.random.Generator:
