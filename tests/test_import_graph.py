@@ -17,7 +17,7 @@ PKG = "gaussianbev.runtime"
 # import name -> source folder (pyproject's package-dir)
 ROOTS = {"gaussianbev.runtime": RUNTIME, "gaussianbev.export": REPO / "export", "gaussianbev.cli": REPO / "cli",
          "gaussianbev": WING}
-BASE = {"errors", "text", "version", "fileio", "user_cache", "cpu_features", "__init__"}  # any part may import these
+BASE = {"errors", "text", "version", "fileio", "staging", "user_cache", "cpu_features", "__init__"}  # any part may import these
 # folder -> the other folders it may import (besides itself and the base modules)
 MAY_IMPORT = {
     "base": set(),
@@ -156,3 +156,13 @@ def test_every_torch_wing_folder_says_what_it_owns_and_may_import():
     for folder in FOLDERS:
         doc = ast.get_docstring(ast.parse((WING / folder / "__init__.py").read_text()))
         assert doc and "may import" in doc.lower(), folder
+
+
+def test_the_synthetic_worlds_documented_path_still_imports():
+    """`from gaussianbev.synth import generate_scene_dir` (docs/api.md before the wing had folders) is the
+    world in gaussianbev.data.synth, not a copy."""
+    import gaussianbev.data.synth as world
+    import gaussianbev.synth as old
+
+    assert set(old.__all__) == set(world.__all__)
+    assert all(getattr(old, name) is getattr(world, name) for name in world.__all__)
