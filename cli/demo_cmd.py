@@ -54,7 +54,7 @@ def demo(
     from gaussianbev.runtime.engine.pipeline import Pipeline
     from gaussianbev.runtime.errors import UserError
     from gaussianbev.runtime.evaluation.evaluator import Evaluator, frames_with_gt
-    from gaussianbev.runtime.outputs.staging import preflight
+    from gaussianbev.runtime.staging import preflight
     from gaussianbev.runtime.text import plural
 
     from .options import progress_bar

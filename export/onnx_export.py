@@ -51,7 +51,7 @@ from gaussianbev.runtime.engine.manifest import (
 )
 from gaussianbev.runtime.engine.single_graph import add_to_dir as add_single_graph
 from gaussianbev.runtime.errors import ParameterError, UserError
-from gaussianbev.runtime.outputs.staging import preflight, staging_dir
+from gaussianbev.runtime.staging import preflight, staging_dir
 from gaussianbev.training.checkpoint import load_model
 
 from .training_rig import training_rig

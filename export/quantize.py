@@ -58,7 +58,7 @@ from gaussianbev.runtime.engine.manifest import (
 )
 from gaussianbev.runtime.engine.single_graph import add_to_dir as add_single_graph
 from gaussianbev.runtime.errors import ParameterError, UserError, install_hint
-from gaussianbev.runtime.outputs.staging import MARKER, preflight, staging_dir
+from gaussianbev.runtime.staging import MARKER, preflight, staging_dir
 
 GRAPHS = {"generator": GENERATOR_FILE, "head": HEAD_FILE}
 METHODS = ("minmax", "entropy", "percentile")
@@ -623,7 +623,7 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
     log(f"calibrating on {calib_data}")
     calib = collect_calibration(pipe, source, frames, need_bev="head" in graphs, log=log)
 
-    # the shared staging dir (runtime/outputs/staging.py): umask modes, removed on error or SIGTERM / SIGINT, a killed
+    # the shared staging dir (runtime/staging.py): umask modes, removed on error or SIGTERM / SIGINT, a killed
     # run's dir removed by the next run into `out`; an existing `out` (--force) replaced only at the end
     with staging_dir(out) as tmp:
         reports = {}

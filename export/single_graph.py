@@ -22,7 +22,7 @@ from gaussianbev.runtime.engine.options import DEFAULT_MODEL_DIRS
 from gaussianbev.runtime.engine.single_graph import add_to_dir, compose
 from gaussianbev.runtime.errors import ParameterError, UserError
 from gaussianbev.runtime.fileio import atomic_write_bytes
-from gaussianbev.runtime.outputs.staging import preflight, staging_dir
+from gaussianbev.runtime.staging import preflight, staging_dir
 
 
 @dataclass

@@ -24,9 +24,9 @@ from pathlib import Path
 
 import pytest
 
+from gaussianbev.runtime import staging
 from gaussianbev.runtime.fileio import atomic_write_bytes, file_mode
-from gaussianbev.runtime.outputs import staging
-from gaussianbev.runtime.outputs.staging import MARKER, Terminated, remove_stale, staging_dir
+from gaussianbev.runtime.staging import MARKER, Terminated, remove_stale, staging_dir
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -91,7 +91,7 @@ def test_exported_model_dir_has_umask_modes(tmp_path, tiny_config, random_model)
 HOLDER = textwrap.dedent(
     """
     import os, signal, sys, time
-    from gaussianbev.runtime.outputs.staging import staging_dir
+    from gaussianbev.runtime.staging import staging_dir
 
     with staging_dir(sys.argv[1]) as d:
         print(d, flush=True)

@@ -298,7 +298,7 @@ def test_synth_on_a_read_only_or_full_disk_or_a_file(tmp_path, run_cli, read_onl
 def test_synth_refuses_a_disk_too_small_before_any_frame(tmp_path, run_cli, monkeypatch):
     """Issue 42, item 18: onto a disk too small synth did all the work and failed at the end (10 s lost)."""
     from gaussianbev.data.synth import generate
-    from gaussianbev.runtime.outputs import staging
+    from gaussianbev.runtime import staging
 
     made = []
     monkeypatch.setattr(generate, "_write_one", lambda job: made.append(job[2]) or job[2])
@@ -320,7 +320,7 @@ def test_demo_on_a_read_only_or_full_disk_or_a_file(tmp_path, run_cli, read_only
     (tmp_path / "f").write_text("x")
     code, _, err = run_cli(["demo", "--out", tmp_path / "f", "--frames", "1"])
     one_line_error(code, err, "exists and is not a directory")
-    from gaussianbev.runtime.outputs import staging
+    from gaussianbev.runtime import staging
 
     monkeypatch.setattr(staging.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(1 << 30, 1 << 30, 1 << 20))
     code, _, err = run_cli(["demo", "--out", tmp_path / "d", "--frames", "2"])
@@ -341,7 +341,7 @@ def test_export_checks_its_output_before_exporting(exported, tmp_path, run_cli, 
     (tmp_path / "f").write_text("x")
     code, _, err = run_cli(["export", "--ckpt", exported.ckpt, "--out", tmp_path / "f", replace_flag(run_cli, "export")])
     one_line_error(code, err, "exists and is not a directory")
-    from gaussianbev.runtime.outputs import staging
+    from gaussianbev.runtime import staging
 
     monkeypatch.setattr(staging.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(1 << 30, 1 << 30, 1 << 20))
     code, _, err = run_cli(["export", "--ckpt", exported.ckpt, "--out", tmp_path / "m"])
@@ -370,7 +370,7 @@ def test_quantize_checks_its_output_before_calibrating(exported, scene, tmp_path
     (tmp_path / "notes" / "a.txt").write_text("mine")
     code, _, err = run_cli(base + ["--out", tmp_path / "notes", force])
     one_line_error(code, err, "not a model directory")
-    from gaussianbev.runtime.outputs import staging
+    from gaussianbev.runtime import staging
 
     monkeypatch.setattr(staging.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(1 << 30, 1 << 30, 1 << 20))
     code, _, err = run_cli(base + ["--out", tmp_path / "q"])

@@ -1,6 +1,6 @@
 """What a batch writes and how: the batch run `gbev infer` drains (`batch`), output plans,
-skip-done, writing and the summary (`files`), crash-safe directory writes (`staging`), the Ray
-Data path (`ray_infer`), and results where robotics users look: a Foxglove-ready results bag
+skip-done, writing and the summary (`files`), the Ray Data path (`ray_infer`),
+and results where robotics users look: a Foxglove-ready results bag
 (`mcap_results`) and a Rerun recording (`rerun_out`).
 
 May import: `engine`, `scene`, `geometry`, `splat` and the runtime's base modules; not evaluation.

@@ -4,7 +4,7 @@ One scene dir per nuScenes scene: calibration is constant within a scene and dif
 scenes, and a scene dir has one calib.json. Frame ids are the keyframe's position in its scene
 (000000, 000001, ...); calib.json's meta maps them back to sample tokens. Images are copied byte for
 byte at full size, re-encoded when the source scales them. Each scene is written to a hidden
-temporary dir and renamed into place (runtime.outputs.staging), so an interrupted run never leaves a
+temporary dir and renamed into place (runtime.staging), so an interrupted run never leaves a
 half-written scene, and a killed one's leftovers go on the next run.
 """
 
@@ -24,7 +24,7 @@ from gaussianbev.runtime.scene.scene_format import (
     write_calib,
     write_frame,
 )
-from gaussianbev.runtime.outputs.staging import staging_dir
+from gaussianbev.runtime.staging import staging_dir
 
 from .adapter import NuScenesFrames
 

@@ -27,8 +27,8 @@ from gaussianbev.data.synth.ground_truth import visibility_token
 from gaussianbev.runtime.errors import ParameterError, UserError
 from gaussianbev.runtime.fileio import atomic_write_bytes, encode_image
 from gaussianbev.runtime.geometry.transforms import invert_pose, pose_matrix, transform_points, yaw_matrix
-from gaussianbev.runtime.outputs.staging import staging_dir
 from gaussianbev.runtime.scene.scene_format import Camera
+from gaussianbev.runtime.staging import staging_dir
 
 from .map_writer import MapExpansionBuilder, cut_dividers, require_shapely
 from .tables import CAMERA_CHANNELS, LIDAR_CHANNEL, VISIBILITY, make_token, pose_fields, write_table

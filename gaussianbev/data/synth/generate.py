@@ -2,7 +2,7 @@
 
 Frame i is a pure function of (seed, i, parameters): its random stream is SeedSequence([seed, i]),
 so output is byte-identical for a seed whatever the number of worker processes. The dir is built
-next to `out` under a temporary name and renamed into place at the end (runtime.outputs.staging): an
+next to `out` under a temporary name and renamed into place at the end (runtime.staging): an
 interrupted run never leaves a half-written scene dir, and a killed one's leftovers go on the next run.
 """
 
@@ -22,7 +22,7 @@ import numpy as np
 from gaussianbev.runtime.errors import ParameterError, UserError
 from gaussianbev.runtime.geometry.bev_grid import BevGrid
 from gaussianbev.runtime.scene.scene_format import Calib, frame_id, write_calib, write_frame
-from gaussianbev.runtime.outputs.staging import preflight, staging_dir
+from gaussianbev.runtime.staging import preflight, staging_dir
 
 from .ground_truth import bev_ground_truth
 from .renderer import Frame, Renderer

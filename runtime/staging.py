@@ -24,6 +24,10 @@ so they share one answer to "what does a crash leave":
 
 Marker-less hidden dirs (left by versions before this module) are not touched: whose they are cannot
 be decided.
+
+A base module of the runtime (standard library and `errors` only) although no runtime part uses it: its
+writers live in three wings (the data writers of gaussianbev/data, export/, cli/), and the runtime is
+the one wing all of them may import.
 """
 
 from __future__ import annotations
@@ -42,7 +46,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from ..errors import WriteError
+from .errors import WriteError
 
 try:
     import fcntl
