@@ -73,3 +73,23 @@ def test_a_lock_file_this_user_cannot_open_refuses(tmp_path, monkeypatch):
     monkeypatch.setattr(files, "_writable", lambda folder: False)  # a read-only output dir
     with plan.lock():
         pass
+
+
+def test_a_filesystem_without_locks_runs_unlocked_with_one_warning(tmp_path, monkeypatch):
+    import warnings
+
+    from gaussianbev.runtime.errors import GbevWarning
+    from gaussianbev.runtime.outputs import files
+
+    def no_locks(fd, op):
+        raise OSError(errno.ENOLCK, os.strerror(errno.ENOLCK))
+
+    monkeypatch.setattr(files.fcntl, "flock", no_locks)
+    plan = OutputPlan(tmp_path / "out", ["000000"])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with plan.lock():
+            pass
+    lines = [str(w.message) for w in caught if issubclass(w.category, GbevWarning)]
+    assert lines == [f"{plan.lock_path}: the filesystem has no file locks (No locks available); this run goes on "
+                     f"unlocked, so start no second run into {tmp_path / 'out'} until it ends"]

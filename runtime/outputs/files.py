@@ -128,8 +128,8 @@ class OutputPlan:
         A lock that cannot be taken where outputs could be written (the lock path is a directory, a
         file this user cannot open, a dangling link) refuses the run in one line naming it: two runs
         would otherwise both go on unlocked. Where the folder cannot be written at all (nobody writes
-        there; the preflight names it if there is work) or the filesystem has no locks, the run goes on
-        unlocked. The lock file is removed when the run ends."""
+        there; the preflight names it if there is work) the run goes on unlocked; on a filesystem without
+        locks too, with one warning. The lock file is removed when the run ends."""
         path = self.lock_path
         fd = _open_lock(path) if fcntl is not None else -1
         held = False
@@ -141,8 +141,10 @@ class OutputPlan:
                     who = os.pread(fd, 200, 0).decode("utf-8", "replace").strip() or "another process"
                     raise UserError(f"{self.out}: another gbev infer is writing there ({who}); wait for it to "
                                     "end or give another --out") from None
-                except OSError:
-                    break  # a filesystem without locks
+                except OSError as e:  # a filesystem without locks (some NFS mounts): said, not refused
+                    warn(f"{path}: the filesystem has no file locks ({e.strerror or e}); this run goes on unlocked, "
+                         f"so start no second run into {self.out} until it ends")
+                    break
                 try:  # a run that just ended may have unlinked the file we locked: lock the one at the path
                     same = os.stat(path).st_ino == os.fstat(fd).st_ino
                 except OSError:
