@@ -34,7 +34,7 @@ ALIASES: dict[str, dict[str, str]] = {
     "export": {"--force": "--overwrite"},
     "quantize": {"--force": "--overwrite"},
     "infer": {"--frames": "--frame-range", "--workers": "--ray-workers"},
-    "train": {"--version": "--nuscenes-version"},
+    "train": {"--version": "--nuscenes-version", "--precision": "--autocast"},
     "eval": {"--version": "--nuscenes-version"},
     "nuscenes-to-scene-dir": {"--version": "--nuscenes-version"},
 }

@@ -118,8 +118,9 @@ def train(
         help="Depth teacher forcing: for the first STEPS steps the ground-truth depth replaces the decoded one "
              "where known, for a share of pixels falling linearly from 1 to 0; validation and the shipped "
              "model use the decoded depth (gaussian lift, one gaussian per pixel). 0 = off.")] = 0,
-    precision: Annotated[str, typer.Option("--precision",
-        help="auto (bf16 where the CPU or GPU has native bfloat16, else fp32), fp32, bf16 (autocast: convs "
+    autocast: Annotated[str, typer.Option("--autocast",
+        help="Mixed precision of the training forward (was --precision, the runtime's word for which exported "
+             "model runs): auto (bf16 where the CPU or GPU has native bfloat16, else fp32), fp32, bf16 (autocast: convs "
              "and matmuls in bfloat16) or fp16 (CUDA, with a gradient scaler). Decoding, rasterizer and "
              "losses stay float32.")] = "auto",
     progress: Annotated[bool, typer.Option("--progress/--no-progress", metavar="",

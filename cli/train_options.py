@@ -130,7 +130,7 @@ def train_options(p: dict):
         raise UserError(f"{backbone_weights}: backbone weights not found")
     same = ("preset", "steps", "epochs", "batch_size", "lr", "weight_decay", "workers", "seed", "resume", "overwrite",
             "val_every", "log_every", "threads", "augment", "min_visibility", "device", "stop_after", "progress",
-            "precision", "split", "true_depth", "depth_teacher")
+            "autocast", "split", "true_depth", "depth_teacher")
     opts = TrainOptions(
         data=str(p["data"]), out=str(p["out"]), val_data=str(val_data) if val_data else None,
         backbone_weights=str(backbone_weights) if backbone_weights else None, init=str(init) if init else None,

@@ -68,7 +68,7 @@ for seed in $SEEDS; do
     # shellcheck disable=SC2046
     $GBEV train --data "$TRAIN" --val-data "$VAL" --preset tiny --out "$out" "$start" \
       --steps "$STEPS" --batch-size 2 --lr 1e-3 --threads "$THREADS" --workers 1 --seed "$seed" \
-      --val-every 500 --log-every 20 --precision "$PRECISION" --no-progress "${stop[@]}" "${cache[@]}" $(flags "$row")
+      --val-every 500 --log-every 20 --autocast "$PRECISION" --no-progress "${stop[@]}" "${cache[@]}" $(flags "$row")
   done
 done
 if [ "$TABLE" = 1 ]; then python scripts/ablation_table.py --runs "$WORK/runs" --val-data "$VAL"; fi

@@ -36,7 +36,7 @@ mkdir -p "$WORK"
 [ -f "$WORK/train/calib.json" ] || gbev synth --out "$WORK/train" --frames 800 --seed 1 --workers 2 --overwrite
 [ -f "$WORK/val/calib.json" ] || gbev synth --out "$WORK/val" --frames 60 --seed 1000 --workers 2 --overwrite
 COMMON=(--data "$WORK/train" --val-data "$WORK/val" --preset tiny --batch-size 2 --threads "$THREADS"
-  --workers 1 --seed 0 --val-every 500 --log-every 20 --precision "$PRECISION" "${LIFT[@]}")
+  --workers 1 --seed 0 --val-every 500 --log-every 20 --autocast "$PRECISION" "${LIFT[@]}")
 finished() { python scripts/run_finished.py "$1"; }  # at the end of its schedule (not a --stop-after stop)
 stage() {  # stage OUT ARGS...: train OUT to the end of its schedule, resuming where it stopped
   local out="$1"; shift

@@ -40,7 +40,7 @@ flags() {
 mkdir -p "$WORK/runs"
 [ -f "$DATA/calib.json" ] || gbev synth --out "$DATA" --frames 800 --seed 1 --workers 1 --overwrite
 COMMON=(--data "$DATA" --preset tiny --batch-size 2 --threads "$THREADS" --workers 0 --seed 0 --steps "$STEPS"
-  --lr "$LR" --val-every 500 --log-every 20 --precision auto --depth-init ground --scale-mode pixel
+  --lr "$LR" --val-every 500 --log-every 20 --autocast auto --depth-init ground --scale-mode pixel
   --pos-weight 2.13,30,2.13,2.13 --init "$INIT" --no-progress)
 finished() { python scripts/run_finished.py "$1"; }
 # the shipped weights through the same (torch) evaluation, the reference row of the table

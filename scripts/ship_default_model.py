@@ -57,10 +57,10 @@ def _meta(scene: Path) -> dict:
 
 
 def _stages(runs: list[Path]) -> tuple[list[dict], list[dict], float]:
-    """Each stage's options, steps and segments (machine, precision, wall time of each start or resume),
+    """Each stage's options, steps and segments (machine, autocast mode, wall time of each start or resume),
     the validation history on one step axis, the summed wall time."""
     from gaussianbev.training.checkpoint import load_checkpoint
-    from gaussianbev.training.run_log import UNRECORDED, read_run_log
+    from gaussianbev.training.run_log import UNRECORDED, autocast_of, read_run_log
 
     stages, history, offset, wall = [], [], 0, 0.0
     for i, run in enumerate(runs):
@@ -79,11 +79,12 @@ def _stages(runs: list[Path]) -> tuple[list[dict], list[dict], float]:
                 s.info = {**s.info, "machine": f"{machine}{threads} (docs/ablation.json and the run's "
                                                "options; its log predates segment records)"}
         segments = [{"steps": [s.first_step, s.last_step], "machine": s.machine, "wall_seconds": round(s.wall_seconds, 1),
-                     **{k: s.info[k] for k in ("device", "precision", "threads", "simd", "native_bf16", "started_utc")
-                        if k in s.info}, "summary": s.describe()} for s in log.segments]
+                     **{k: s.info[k] for k in ("device", "threads", "simd", "native_bf16", "started_utc")
+                        if k in s.info}, "autocast": autocast_of(s.info), "summary": s.describe()}
+                    for s in log.segments]
         stages.append({"run": str(run), "steps": steps, "lr": opts.get("lr"), "batch_size": opts.get("batch_size"),
                        "seed": opts.get("seed"), "threads": opts.get("threads"),
-                       "precision": opts.get("precision", "fp32"), "init": opts.get("init"),
+                       "autocast": _autocast(opts), "init": opts.get("init"),
                        "pos_weight": (cfg.get("model") or cfg).get("pos_weight"),
                        "wall_seconds": round(log.wall_seconds, 1), "segments": segments,
                        "adopted_from": adopted})
@@ -100,6 +101,11 @@ def _adopted(run: Path) -> str | None:
         return None
     src = Path(note.read_text().strip())
     return str(src.relative_to(REPO)) if src.is_relative_to(REPO) else str(src)
+
+
+def _autocast(options: dict) -> str:
+    """A run's or card's autocast mode; those written before it had its own name call it `precision`."""
+    return options.get("autocast", options.get("precision", "fp32"))
 
 
 def _fmt(v: float) -> str:
@@ -155,7 +161,7 @@ def main() -> None:
                  "val": {"seed": vm.get("seed"), "frames": vm.get("frames")}},
         "training": {"steps": sum(st["steps"] for st in stages), "batch_size": opts.get("batch_size"),
                      "lr": opts.get("lr"), "threads": opts.get("threads"), "seed": opts.get("seed"),
-                     "precision": opts.get("precision", "fp32"),
+                     "autocast": _autocast(opts),
                      "pos_weight": json.loads((model_dir / "manifest.json").read_text())["config"].get("pos_weight"),
                      "wall_seconds": round(wall, 1),
                      "machine": ", ".join(sorted({g["machine"].split(" (")[0] for st in stages
@@ -192,7 +198,7 @@ def _stage_line(i: int, st: dict) -> str:
     if st.get("adopted_from"):
         start += f" (adopted, not retrained: the finished run `{st['adopted_from']}`, same recipe)"
     return (f"  - stage {i}: {st['steps']} steps {start}, AdamW one-cycle peak lr {st['lr']}, BCE positive "
-            f"weights {st.get('pos_weight') or 2.13}, precision {st['precision']}, {st['wall_seconds'] / 60:.0f} min"
+            f"weights {st.get('pos_weight') or 2.13}, autocast {_autocast(st)}, {st['wall_seconds'] / 60:.0f} min"
             + "".join(f"\n    - {g['summary']}" for g in st.get("segments", [])) + _segments_note(st.get("segments", [])))
 
 
@@ -258,7 +264,7 @@ reproduces the ONNX files from it). The same card is stored in `manifest.json` u
   {d['train']['seed']} ({d['train']['frames']} frames), validation split seed {d['val']['seed']}
   ({d['val']['frames']} frames, a seed training never saw).
 - Training: {t['steps']} steps, batch {t['batch_size']}, AdamW one-cycle peak lr {lr}, seed
-  {t['seed']}, {threads}, precision {t.get('precision', 'fp32')} (`gbev train --precision`),
+  {t['seed']}, {threads}, autocast {_autocast(t)} (`gbev train --autocast`),
   BCE positive weights {t.get('pos_weight') or 2.13}{' (last stage)' if staged else ''} (vehicle, pedestrian, drivable area, lane boundary),
   {t['wall_seconds'] / 60:.0f} min wall time (summed over the logged windows) on {t['machine']}.{stage_lines}
 - Reproduce from scratch: `{card['reproduce']}`.

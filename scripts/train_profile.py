@@ -2,7 +2,7 @@
 timers on the data source and hooks on the model's parts, medians over the steps after a warm-up.
 
     python scripts/train_profile.py --data DIR [--steps 12] [--threads 2] [--batch-size 2] [--preset tiny]
-                                   [--precision fp32] [--rasterizer auto] [--adamw foreach] [--layout auto]
+                                   [--autocast fp32] [--rasterizer auto] [--adamw foreach] [--layout auto]
                                    [--frame-cache DIR]
 
 Parts: data = JPEG read + decode (`FrameSource.load_images`), the rest of the sample (resize / crop /
@@ -156,7 +156,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=12)
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--precision", default="fp32")
+    ap.add_argument("--autocast", default="fp32")
     ap.add_argument("--rasterizer", default="auto")
     ap.add_argument("--adamw", default="foreach")
     ap.add_argument("--layout", default="auto")
@@ -167,7 +167,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         opts = TrainOptions(data=args.data, out=str(Path(tmp) / "run"), preset=args.preset, batch_size=args.batch_size,
                             steps=args.steps + args.warmup + 1, log_every=10**9, val_every=10**9, progress=False,
-                            precision=args.precision, rasterizer=args.rasterizer, adamw=args.adamw, layout=args.layout,
+                            autocast=args.autocast, rasterizer=args.rasterizer, adamw=args.adamw, layout=args.layout,
                             frame_cache=args.frame_cache)
         run = Run.fresh(opts, DistInfo())
         layout = run.opts.layout
@@ -190,7 +190,7 @@ def main() -> None:
                     rows[k].append(v)
     med = {k: round(1000 * statistics.median(v), 1) for k, v in rows.items()}
     json.dump({**cpu_info(), "threads": args.threads, "batch_size": args.batch_size, "preset": args.preset,
-               "precision": args.precision, "rasterizer": args.rasterizer, "adamw": args.adamw, "layout": layout,
+               "autocast": args.autocast, "rasterizer": args.rasterizer, "adamw": args.adamw, "layout": layout,
                "frame_cache": bool(args.frame_cache), "steps": args.steps, "median_ms": med}, sys.stdout, indent=1)
     print()
 

@@ -7,7 +7,7 @@ training runs them. Needs the training extras.
     python scripts/train_step_bench.py --data DIR --runs bf16:nhwc:torch,bf16:nhwc:numba
 
 A run is colon-separated tokens, each from one group (unset = `gbev train`'s default):
-precision fp32 | bf16 | fp16 (CUDA); layout nhwc (channels-last, the default) | nchw | mixed (image
+autocast fp32 | bf16 | fp16 (CUDA); layout nhwc (channels-last, the default) | nchw | mixed (image
 encoder NHWC, BeV side NCHW); compositing
 auto | torch | numba; AdamW loop (the default) | foreach | fused; `cache` (decoded frames from a
 memory-mapped uint8 cache, `--frame-cache`); `compile` (torch.compile, inductor, of the image encoder
@@ -29,7 +29,7 @@ from gaussianbev.training.distributed import DistInfo
 from gaussianbev.training.recipe import ADAMW_IMPLS, LAYOUTS, TrainOptions
 from gaussianbev.training.run import Run
 
-GROUPS = {"precision": ("fp32", "bf16", "fp16"), "layout": LAYOUTS,
+GROUPS = {"autocast": ("fp32", "bf16", "fp16"), "layout": LAYOUTS,
           "rasterizer": ("auto", "torch", "numba"), "adamw": ADAMW_IMPLS, "cache": ("cache",),
           "compile": ("compile",)}
 

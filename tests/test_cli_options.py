@@ -90,9 +90,9 @@ def test_old_spelling_still_works_with_one_deprecation_line(tmp_path, exported, 
 
 def test_synth_and_infer_output_starts_with_its_line(tmp_path, exported, run_cli):
     """No blank line first (a transient progress bar off a terminal), and "1 frame", not "1 frames"."""
-    scene = tmp_path / "s"
+    scene = tmp_path / "s"  # ground truth on the test model's grid: its picture has a truth panel, no warning
     code, out, err = run_cli(["synth", "--out", scene, "--frames", "1", "--width", "64", "--height", "36",
-                              "--grid-extent", "10"])
+                              "--grid-extent", "10", "--grid-res", "1"])
     assert code == 0, err
     assert out.startswith("wrote 1 frame to ") and not err.strip()
     code, out, err = run_cli(["infer", "--scene-dir", scene, "--out", tmp_path / "o", "--model", exported.model_dir,

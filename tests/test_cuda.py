@@ -29,7 +29,7 @@ def test_training_runs_on_cuda_in_every_precision(toy, tmp_path, precision):
 
     opts = TrainOptions(data=str(toy[0]), val_data=str(toy[1]), out=str(tmp_path / "run"), batch_size=2, steps=4,
                         val_every=4, log_every=1, config_overrides=SMALL, progress=False, device="cuda",
-                        precision=precision)
+                        autocast=precision)
     with open_run(opts) as run:
         assert next(run.module.parameters()).device.type == "cuda"
         records = list(run.steps())
@@ -37,7 +37,7 @@ def test_training_runs_on_cuda_in_every_precision(toy, tmp_path, precision):
     assert summary["step"] == 4 and records[-1].val is not None
     assert all(r.losses["total"] == r.losses["total"] for r in records)  # finite (NaN != NaN)
     payload = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
-    assert payload["train_options"]["precision"] == precision and "cuda_rng" in payload
+    assert payload["train_options"]["autocast"] == precision and "cuda_rng" in payload
 
 
 def test_rasterizer_torch_path_on_cuda_matches_cpu():

@@ -1,4 +1,4 @@
-"""Mixed-precision training (`gbev train --precision`), per-class BCE weights and `--init`: bfloat16
+"""Mixed-precision training (`gbev train --autocast`), per-class BCE weights and `--init`: bfloat16
 where it is safe, float32 where precision.py says it must stay, the same loss as float32 to within
 bfloat16's rounding, and one-line errors for bad flags."""
 
@@ -155,8 +155,8 @@ def test_init_keeps_the_learned_loss_weights_when_the_terms_match(toy, tmp_path)
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--precision", "fp16", "--device", "cpu"], "--precision fp16 needs a CUDA device"),
-    (["--precision", "half"], "--precision must be one of auto, fp32, bf16, fp16"),
+    (["--autocast", "fp16", "--device", "cpu"], "--autocast fp16 needs a CUDA device"),
+    (["--autocast", "half"], "--autocast must be one of auto, fp32, bf16, fp16"),
     (["--pos-weight", "2,x"], "--pos-weight must be numbers"),
     (["--pos-weight", "1,2"], "give one positive weight or 4"),
     (["--pos-weight", "0"], "give one positive weight or 4"),
@@ -172,12 +172,12 @@ def test_bad_training_flags_are_one_line_errors(toy, tmp_path, run_cli, args, me
 
 
 def test_auto_precision_is_bf16_exactly_where_the_cpu_has_native_bfloat16():
-    from gaussianbev.nn.precision import check_precision
+    from gaussianbev.nn.precision import check_autocast
 
     cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
     native = any(f in cpuinfo.split() for f in ("avx512_bf16", "amx_bf16"))
-    assert check_precision("auto", "cpu") == ("bf16" if native else "fp32")
-    assert check_precision("fp32", "cpu") == "fp32"
+    assert check_autocast("auto", "cpu") == ("bf16" if native else "fp32")
+    assert check_autocast("fp32", "cpu") == "fp32"
 
 
 def test_bf16_cli_run_trains_and_records_its_precision(toy, tmp_path, run_cli):
@@ -186,10 +186,34 @@ def test_bf16_cli_run_trains_and_records_its_precision(toy, tmp_path, run_cli):
     out = tmp_path / "bf16"
     over = []
     code, _, err = run_cli(["train", "--data", str(toy[0]), "--out", str(out), "--steps", "2", "--batch-size", "2",
-                            "--threads", "1", "--no-progress", "--precision", "bf16", "--input-size", "48x96", "--bev-range", "8",
+                            "--threads", "1", "--no-progress", "--autocast", "bf16", "--input-size", "48x96", "--bev-range", "8",
                             *over])
     assert code == 0, err
     cfg = json.loads((out / "config.json").read_text())
-    assert cfg["train"]["precision"] == "bf16"
+    assert cfg["train"]["autocast"] == "bf16"
     logs = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert all(np.isfinite(r["total"]) for r in logs if "total" in r)
+
+
+def test_the_old_flag_name_still_works_with_one_deprecation_line(toy, tmp_path, run_cli):
+    """Training's autocast mode was --precision, the word the runtime uses for float32 / int8 models."""
+    import json
+
+    out = tmp_path / "old"
+    code, _, err = run_cli(["train", "--data", str(toy[0]), "--out", str(out), "--steps", "1", "--batch-size", "2",
+                            "--threads", "1", "--no-progress", "--precision", "fp32", "--input-size", "48x96",
+                            "--bev-range", "8"])
+    assert code == 0, err
+    assert [line for line in err.splitlines() if "deprecated" in line] == [
+        "deprecated: --precision is now --autocast (the old spelling goes in a later release)"]
+    assert json.loads((out / "config.json").read_text())["train"]["autocast"] == "fp32"
+
+
+def test_options_saved_under_the_old_name_read_as_autocast():
+    from gaussianbev.training.recipe import TrainOptions, resumed_options
+
+    old = {"data": "d", "out": "o", "precision": "bf16", "steps": 3}
+    assert TrainOptions.from_dict(old).autocast == "bf16"
+    assert resumed_options(TrainOptions(data="d", out="o"), old).autocast == "bf16"
+    # a checkpoint from before the mode was saved at all trained in float32
+    assert resumed_options(TrainOptions(data="d", out="o"), {"steps": 3}).autocast == "fp32"

@@ -110,7 +110,7 @@ def test_resume_continues_exactly_like_an_uninterrupted_run(toy, tmp_path):
     # each start writes where that stretch ran; the wall time is the logged windows', per stretch
     log = read_run_log(split)
     assert [(g.first_step, g.last_step) for g in log.segments] == [(0, 3), (3, 6)]
-    assert all(g.info["precision"] == "fp32" and g.info["threads"] == 1 and g.info["device"] == "cpu"
+    assert all(g.info["autocast"] == "fp32" and g.info["threads"] == 1 and g.info["device"] == "cpu"
                and g.machine == cpu_model() for g in log.segments)
     assert all(g.wall_seconds > 0 for g in log.segments)
     windows = [r for r in _log(split) if "sec_per_step" in r]  # log_every=1: one step per window

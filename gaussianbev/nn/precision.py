@@ -1,6 +1,7 @@
-"""Mixed precision for training: which parts run in bfloat16 / float16 and which must stay float32.
+"""Mixed precision for training (`gbev train --autocast`): which parts run in bfloat16 / float16 and which
+must stay float32. (The runtime's `--precision` is another thing: which exported model runs, float32 or int8.)
 
-Under `autocast(precision, device)` torch runs convolutions and matmuls (the image backbone, neck,
+Under `autocast(mode, device)` torch runs convolutions and matmuls (the image backbone, neck,
 gaussian heads and BeV backbone: nearly all the FLOPs) in the low precision; on this CPU bfloat16
 uses the AMX / AVX-512-BF16 units. Kept in float32, each with `float32_region()`:
 - decoding the gaussians (eqs. 1-6): 1/d - 1 near d = 1 and quaternion products lose metres in
@@ -21,7 +22,7 @@ import torch
 from ..runtime import cpu_features
 from ..runtime.errors import UserError
 
-PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+AUTOCAST_MODES = ("auto", "fp32", "bf16", "fp16")
 _DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 
 
@@ -33,23 +34,23 @@ def native_bf16(device: str) -> bool:
     return cpu_features.native_bf16()
 
 
-def check_precision(precision: str, device: str) -> str:
-    """The precision a run uses: `auto` is bf16 where it is native (quality measured equal to fp32 at
+def check_autocast(mode: str, device: str) -> str:
+    """The autocast mode a run uses: `auto` is bf16 where it is native (quality measured equal to fp32 at
     equal steps, docs/training.md), else fp32."""
-    if precision not in PRECISIONS:
-        raise UserError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
-    if precision == "fp16" and not device.startswith("cuda"):
-        raise UserError("--precision fp16 needs a CUDA device (on CPU use bf16)")
-    if precision == "auto":
+    if mode not in AUTOCAST_MODES:
+        raise UserError(f"--autocast must be one of {', '.join(AUTOCAST_MODES)}, got {mode!r}")
+    if mode == "fp16" and not device.startswith("cuda"):
+        raise UserError("--autocast fp16 needs a CUDA device (on CPU use bf16)")
+    if mode == "auto":
         return "bf16" if native_bf16(device) else "fp32"
-    return precision
+    return mode
 
 
-def autocast(precision: str, device: str):
+def autocast(mode: str, device: str):
     """The autocast context of a training forward (a no-op for fp32)."""
-    if precision == "fp32":
+    if mode == "fp32":
         return contextlib.nullcontext()
-    return torch.autocast(device_type=torch.device(device).type, dtype=_DTYPES[precision])
+    return torch.autocast(device_type=torch.device(device).type, dtype=_DTYPES[mode])
 
 
 def float32_region(*tensors: torch.Tensor):
@@ -60,8 +61,8 @@ def float32_region(*tensors: torch.Tensor):
     return ctx, tuple(t.float() if t is not None and t.is_floating_point() else t for t in tensors)
 
 
-def grad_scaler(precision: str, device: str):
+def grad_scaler(mode: str, device: str):
     """A GradScaler for fp16 on CUDA, else None (bf16 and fp32 need no loss scaling)."""
-    if precision == "fp16":
+    if mode == "fp16":
         return torch.amp.GradScaler(torch.device(device).type)
     return None

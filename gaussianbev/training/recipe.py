@@ -37,11 +37,11 @@ LAYOUTS = ("auto", "nhwc", "nchw", "mixed")  # auto: nhwc where bfloat16 is nati
 
 # Options that define the optimisation trajectory: a resumed run takes them from its checkpoint.
 _TRAJECTORY = ("preset", "config_overrides", "steps", "epochs", "batch_size", "lr", "weight_decay", "seed", "init",
-               "augment", "min_visibility", "grad_clip", "precision", "adamw", "layout", "true_depth",
+               "augment", "min_visibility", "grad_clip", "autocast", "adamw", "layout", "true_depth",
                "depth_teacher", "rig_augment")
 # ... and what a checkpoint from before an option existed trained with (layout and AdamW change the
 # rounding, so a resumed run keeps its own to stay bit for bit)
-_TRAJECTORY_BEFORE = {"precision": "fp32", "adamw": "loop", "layout": "nhwc", "true_depth": False,
+_TRAJECTORY_BEFORE = {"autocast": "fp32", "adamw": "loop", "layout": "nhwc", "true_depth": False,
                       "depth_teacher": 0, "rig_augment": {}}
 
 
@@ -70,7 +70,7 @@ class TrainOptions:
     grad_clip: float = GRAD_CLIP
     device: str | None = None
     stop_after: int | None = None  # leave after this many total steps (checkpointed), resume later
-    precision: str = "auto"  # auto (bf16 where native, else fp32), fp32, bf16 or fp16 (CUDA); precision.py
+    autocast: str = "auto"  # auto (bf16 where native, else fp32), fp32, bf16 or fp16 (CUDA); nn/precision.py
     progress: bool = True
     config_overrides: dict = field(default_factory=dict)  # ModelConfig fields (bev as a dict)
     nuscenes_version: str = "v1.0-trainval"  # only for --data nuscenes:/root
@@ -101,7 +101,7 @@ class TrainOptions:
     @classmethod
     def from_dict(cls, d: dict) -> TrainOptions:
         known = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in known})
+        return cls(**{k: v for k, v in current_names(d).items() if k in known})
 
 
 def model_config(opts: TrainOptions) -> ModelConfig:
@@ -125,12 +125,12 @@ def model_config(opts: TrainOptions) -> ModelConfig:
 class TrainStep(nn.Module):
     """Model + loss as one module, so DDP synchronises the uncertainty weights' gradients too."""
 
-    def __init__(self, model: nn.Module, criterion: GaussianBeVLoss, precision: str = "fp32",
+    def __init__(self, model: nn.Module, criterion: GaussianBeVLoss, autocast_mode: str = "fp32",
                  true_depth: bool = False) -> None:
         super().__init__()
         self.model = model
         self.criterion = criterion
-        self.precision = precision
+        self.autocast_mode = autocast_mode
         self.true_depth = true_depth  # TrainOptions.true_depth: the ground-truth depth probe
         self.teacher_share = 0.0  # TrainOptions.depth_teacher: share of pixels given the true depth this step
 
@@ -141,7 +141,7 @@ class TrainStep(nn.Module):
             depth = batch["depth"]  # 0 = unknown; the pixels not drawn this step keep their decoded depth
             drawn = torch.rand(depth.shape, device=depth.device) < self.teacher_share
             extra = {"true_depth": depth * drawn, "keep_decoded_depth": True}
-        with autocast(self.precision, device):
+        with autocast(self.autocast_mode, device):
             out = self.model(batch["images"], batch["intrinsics"], batch["cam2ego"], **extra)
         # losses and uncertainty weights in float32, outside autocast (precision.py)
         return self.criterion({k: v.float() for k, v in out.items()}, batch)
@@ -242,7 +242,7 @@ def build_module(opts: TrainOptions, cfg: ModelConfig, device: str, fresh: bool)
     criterion = GaussianBeVLoss.from_config(cfg)
     if fresh and opts.init:
         _init_from(model, criterion, opts.init, cfg)
-    return TrainStep(_with_layout(model, resolve_layout(opts.layout, device)), criterion, opts.precision,
+    return TrainStep(_with_layout(model, resolve_layout(opts.layout, device)), criterion, opts.autocast,
                      opts.true_depth).to(device)
 
 
@@ -308,7 +308,16 @@ def build_schedule(opts: TrainOptions, optimizer: torch.optim.Optimizer, total: 
     )
 
 
+def current_names(saved: dict) -> dict:
+    """Saved training options under today's names: checkpoints and config.json files written before the
+    autocast mode had its own name call it `precision` (the runtime's word for float32 / int8 models)."""
+    if "precision" in saved and "autocast" not in saved:
+        saved = {("autocast" if k == "precision" else k): v for k, v in saved.items()}
+    return saved
+
+
 def resumed_options(opts: TrainOptions, saved: dict) -> TrainOptions:
+    saved = current_names(saved)
     d = opts.to_dict()
     d.update(_TRAJECTORY_BEFORE)  # checkpoints from before an option existed trained without it
     d.update({k: saved[k] for k in _TRAJECTORY if k in saved})

@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 from ..config import ModelConfig
-from ..nn.precision import check_precision, grad_scaler
+from ..nn.precision import check_autocast, grad_scaler
 from ..runtime.errors import UserError
 from ..runtime.fileio import atomic_write_bytes
 from .checkpoint import CheckpointError, load_checkpoint, load_weights, save_checkpoint
@@ -67,8 +67,8 @@ class Run:
 
     def __init__(self, opts: TrainOptions, cfg: ModelConfig, info: DistInfo, fresh: bool) -> None:
         self.clock = RunClock()
-        precision = check_precision(opts.precision, info.device)  # "auto"s resolved, recorded as run
-        opts = replace(opts, precision=precision, layout=resolve_layout(opts.layout, info.device))
+        mode = check_autocast(opts.autocast, info.device)  # "auto"s resolved, recorded as run
+        opts = replace(opts, autocast=mode, layout=resolve_layout(opts.layout, info.device))
         if info.device.startswith("cuda"):
             os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # deterministic cuBLAS
         torch.manual_seed(opts.seed)
@@ -79,7 +79,7 @@ class Run:
         self.opts, self.cfg, self.info, self.out = opts, cfg, info, Path(opts.out)
         self.data = build_data(opts, cfg, info)
         self.module = build_module(opts, cfg, info.device, fresh)
-        self.scaler = scaler_for(grad_scaler(opts.precision, info.device), info.device)
+        self.scaler = scaler_for(grad_scaler(opts.autocast, info.device), info.device)
         self.optimizer = build_optimizer(opts, self.module)
         self.scheduler = build_schedule(opts, self.optimizer, self.data.total)
         self.step, self.best, self.last_val = 0, -math.inf, None
@@ -131,7 +131,7 @@ class Run:
                 indent=2) + "\n").encode())
             # where this stretch of the run trains (a run resumed elsewhere gets another line): run_log.py
             append_jsonl(self.metrics_path, {"segment": segment_record(
-                self.step, self.info.device, self.opts.precision, self.info.world_size)})
+                self.step, self.info.device, self.opts.autocast, self.info.world_size)})
         barrier(self.info)
         self.runner: nn.Module = self.module
         if self.info.enabled:

@@ -1,7 +1,7 @@
 """A training run's metrics.jsonl, read back: where each stretch of the run ran and how long it took.
 
 A long run spans sessions and machines (it resumes bit for bit from last.pt), so the machine, device,
-precision and threads are written as a `{"segment": ...}` line each time `gbev train` starts or
+autocast mode and threads are written as a `{"segment": ...}` line each time `gbev train` starts or
 resumes the run (`segment_record`), and the wall time is summed from the logged windows
 (`sec_per_step` x steps of each window, validations included) rather than from file times, which
 would count the hours between sessions. Logs from before segment lines read as one segment whose
@@ -21,7 +21,12 @@ from ..runtime.cpu_features import cpu_flags, cpu_model, native_bf16
 UNRECORDED = "not recorded (a log from before segment records)"
 
 
-def segment_record(step: int, device: str, precision: str, world_size: int) -> dict:
+def autocast_of(segment: dict) -> str | None:
+    """A segment's autocast mode (logs from before the mode had its own name call it `precision`)."""
+    return segment.get("autocast", segment.get("precision"))
+
+
+def segment_record(step: int, device: str, autocast: str, world_size: int) -> dict:
     """What this process trains on from `step`: the line `Run` writes at every start and resume."""
     import torch
 
@@ -29,7 +34,7 @@ def segment_record(step: int, device: str, precision: str, world_size: int) -> d
     flags = cpu_flags()
     simd = "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else platform.machine()
     return {"step": step, "machine": gpu or cpu_model(), "cpu": cpu_model(), "simd": simd,
-            "native_bf16": native_bf16(), "device": device, "precision": precision,
+            "native_bf16": native_bf16(), "device": device, "autocast": autocast,
             "threads": torch.get_num_threads(), "world_size": world_size, "torch": torch.__version__,
             "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
@@ -52,7 +57,7 @@ class Segment:
         where = self.machine
         if "device" in self.info:
             threads = self.info.get("threads")
-            where += f" ({self.info['device']}, {self.info.get('precision')}, {threads} thread{'s' * (threads != 1)})"
+            where += f" ({self.info['device']}, {autocast_of(self.info)}, {threads} thread{'s' * (threads != 1)})"
         return f"steps {self.first_step}-{self.last_step} on {where}, {self.wall_seconds / 60:.0f} min"
 
 
