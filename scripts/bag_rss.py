@@ -93,7 +93,8 @@ def main() -> None:
             "rrd_mib": round((args.work / "out.rrd").stat().st_size / 2**20, 1)} if args.outputs == "bags" else {}),
         "open_seconds": round(open_s, 2), "frames_per_second": round(len(src) / seconds, 2),
         "rss_before_open_mib": round(rss0, 1), "rss_samples_mib": samples,
-        "rss_at_100_mib": samples[0][1], "rss_at_end_mib": samples[-1][1], "peak_rss_mib": round(peak_rss_mib(), 1),
+        "rss_at_100_mib": samples[0][1], "rss_at_end_mib": samples[-1][1],
+        "peak_rss_mib": round(peak_rss_mib(), 1),
         "summary": run.summary.line(),
     }
     print(json.dumps(report, indent=1))

@@ -155,7 +155,8 @@ class BagScene:
 
 @pytest.fixture(scope="session")
 def bag_scene(tmp_path_factory) -> BagScene:
-    """`bag_scene.scene` (3 frames, 6 cameras, JPEG) and `bag_scene.bag`, written by `scene_to_bag`; read only."""
+    """`bag_scene.scene` (3 frames, 6 cameras, JPEG) and `bag_scene.bag`, written by `scene_to_bag`;
+    read only."""
     pytest.importorskip("mcap_ros2", reason="ROS 2 bags need the ros extra (mcap, mcap-ros2-support)")
     from gaussianbev.runtime.scene.bag_write import scene_to_bag
 

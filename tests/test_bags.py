@@ -61,7 +61,8 @@ def write_bag(path: Path, scene: Path, *, drop_topics=(), drop_tf=(), shuffle=Fa
     msgs = []
     for m in rig_messages(sd, sd.frame_ids):
         if m.topic == "/tf_static":
-            m = replace(m, msg={"transforms": [t for t in m.msg["transforms"] if t["child_frame_id"] not in no_tf]})
+            kept = [t for t in m.msg["transforms"] if t["child_frame_id"] not in no_tf]
+            m = replace(m, msg={"transforms": kept})
         elif jitter_ns:
             t = m.log_time + jitter_ns[names.index(m.camera)]
             m = replace(m, log_time=t, msg={**m.msg, "header": _header(t, m.msg["header"]["frame_id"])})
@@ -390,8 +391,10 @@ def test_rig_messages_cycle_a_short_scene_checking_each_image_once(scene, monkey
     ids = [sd.frame_ids[k % N_FRAMES] for k in range(7)]
     msgs = list(rig_messages(sd, ids))
     assert [m.topic for m in msgs[:3]] == ["/tf_static", info_topic("CAM_FRONT"), image_topic("CAM_FRONT")]
-    assert len(msgs) == 1 + 7 * 6 * 2 and sorted(checks) == sorted({(f, c) for f, c in checks}) and len(checks) == 18
+    assert len(msgs) == 1 + 7 * 6 * 2
+    assert len(checks) == len(set(checks)) == N_FRAMES * 6  # each (frame id, camera) decoded once
     last = msgs[-1]
-    assert (last.frame, last.camera, last.log_time) == (6, sd.calib.cameras[-1].name, DEFAULT_START_NS + 6 * DEFAULT_PERIOD_NS)
+    stamp = DEFAULT_START_NS + 6 * DEFAULT_PERIOD_NS
+    assert (last.frame, last.camera, last.log_time) == (6, sd.calib.cameras[-1].name, stamp)
     assert last.msg["header"]["stamp"] == {"sec": 1_700_000_000, "nanosec": 600_000_000}
     assert last.msg["data"] == sd.image_path(ids[6], last.camera).read_bytes()

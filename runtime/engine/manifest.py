@@ -260,8 +260,9 @@ def _check_values(m: Manifest, d: dict, path: Path) -> None:
     if bad:
         raise ModelDirError(f"{path}: {bad}")
     if m.num_gaussians_per_camera != d["num_gaussians_per_camera"]:
+        per_pixel = f" x gaussians_per_pixel {m.gaussians_per_pixel}" if m.gaussians_per_pixel != 1 else ""
         raise ModelDirError(f"{path}: num_gaussians_per_camera does not match feature_hw {list(m.feature_hw)}"
-                            + (f" x gaussians_per_pixel {m.gaussians_per_pixel}" if m.gaussians_per_pixel != 1 else ""))
+                            + per_pixel)
     if m.classes != CLASSES:
         raise ModelDirError(f"{path}: classes {list(m.classes)} differ from this runtime's {list(CLASSES)}")
     ours = rasterizer_constants()
@@ -295,7 +296,8 @@ def _check_file_names(m: Manifest, path: Path) -> None:
     """Every 'files' entry names a file inside the model directory (no path, no manifest, printable)."""
     for name in m.files:
         if Path(name).name != name or name in (".", "..", MANIFEST_NAME) or not name.isprintable():
-            raise ModelDirError(f"{path}: 'files' entry {name!r} is not a plain file name of the model directory")
+            raise ModelDirError(f"{path}: 'files' entry {name!r} is not a plain file name of the model "
+                                "directory")
 
 
 def _check_graph_entries(m: Manifest, path: Path) -> None:
@@ -310,7 +312,8 @@ def _check_graph_entries(m: Manifest, path: Path) -> None:
         if not isinstance(g, dict) or g.get("file") != file or not isinstance(g.get("inputs"), list) \
                 or not isinstance(g.get("outputs"), list) or tuple(g["inputs"]) != inputs \
                 or tuple(g["outputs"]) != outputs:
-            raise ModelDirError(f"{path}: graph '{name}' interface differs from {file} {list(inputs)} -> {list(outputs)}")
+            raise ModelDirError(f"{path}: graph '{name}' interface differs from {file} {list(inputs)} -> "
+                                f"{list(outputs)}")
         if file not in m.files:
             raise ModelDirError(f"{path}: 'files' has no sha256 for {file}")
     single = m.graphs.get("model")
@@ -440,7 +443,8 @@ def _declared_shapes(path: Path, m: Manifest, name: str, session, file: str) -> 
     ins, outs = list(session.get_inputs()), list(session.get_outputs())
     want_in, want_out = m.graphs[name]["inputs"], m.graphs[name]["outputs"]
     if sorted(a.name for a in ins) != sorted(want_in):
-        raise ModelDirError(f"{path}: graphs.{name}.inputs are {list(want_in)} but {file} takes {[a.name for a in ins]}")
+        raise ModelDirError(f"{path}: graphs.{name}.inputs are {list(want_in)} but {file} takes "
+                            f"{[a.name for a in ins]}")
     missing = [o for o in want_out if o not in {a.name for a in outs}]
     if missing:
         raise ModelDirError(f"{path}: graphs.{name}.outputs lists {missing[0]!r} but {file} outputs "
@@ -451,8 +455,9 @@ def _declared_shapes(path: Path, m: Manifest, name: str, session, file: str) -> 
             continue
         want = _GRAPH_SHAPES[name][a.name]
         if a.type != "tensor(float)":
-            raise ModelDirError(f"{path}: {file} {kind} {a.name!r} is {a.type} but the runtime "
-                                f"{'feeds' if kind == 'input' else 'reads'} float32 (input.dtype {m.input.dtype})")
+            verb = "feeds" if kind == "input" else "reads"
+            raise ModelDirError(f"{path}: {file} {kind} {a.name!r} is {a.type} but the runtime {verb} float32 "
+                                f"(input.dtype {m.input.dtype})")
         if a.shape is None:
             shapes[a.name] = [None] * len(want)  # rank unknown: nothing declared to compare
             continue
@@ -469,19 +474,19 @@ def _check_generator_sizes(path: Path, m: Manifest, shapes: dict[str, list]) -> 
     """input.height x input.width, embed_dim and feature_hw against generator.onnx's static dims."""
     images = shapes["images"]
     if any(_static(d) not in (None, want) for d, want in zip(images[2:], (m.input.height, m.input.width))):
-        raise ModelDirError(f"{path}: input.height x input.width gives {m.input.height}x{m.input.width} images "
-                            f"but {GENERATOR_FILE} takes {_hw(images[2:])} (input 'images')")
+        raise ModelDirError(f"{path}: input.height x input.width gives {m.input.height}x{m.input.width} "
+                            f"images but {GENERATOR_FILE} takes {_hw(images[2:])} (input 'images')")
     c = shapes["features"][1]
     if _static(c) not in (None, m.embed_dim):
-        raise ModelDirError(f"{path}: embed_dim gives {m.embed_dim} channels but {GENERATOR_FILE} outputs {c} "
-                            "(output 'features')")
+        raise ModelDirError(f"{path}: embed_dim gives {m.embed_dim} channels but {GENERATOR_FILE} outputs "
+                            f"{c} (output 'features')")
     for out in GENERATOR_OUTPUTS:
         k = _per_camera(shapes[out][0], images[0])
         if k is not None and k != m.num_gaussians_per_camera:
             fh, fw = m.feature_hw
-            raise ModelDirError(f"{path}: feature_hw {fh}x{fw} gives {m.num_gaussians_per_camera} gaussians per "
-                                f"camera but {GENERATOR_FILE} outputs {k if k >= 0 else shapes[out][0]} per camera "
-                                f"(output {out!r})")
+            got = k if k >= 0 else shapes[out][0]
+            raise ModelDirError(f"{path}: feature_hw {fh}x{fw} gives {m.num_gaussians_per_camera} gaussians "
+                                f"per camera but {GENERATOR_FILE} outputs {got} per camera (output {out!r})")
 
 
 def _check_head_sizes(path: Path, m: Manifest, shapes: dict[str, list]) -> None:

@@ -80,14 +80,16 @@ class BagMessage:
 
 
 def tf_static(cams, stamp: int, ego_frame: str = DEFAULT_EGO_FRAME) -> dict:
-    """The /tf_static message: `ego_frame` -> each camera's optical frame (calib.json's camera-to-ego pose)."""
+    """The /tf_static message: `ego_frame` -> each camera's optical frame (calib.json's camera-to-ego
+    pose)."""
     return {"transforms": [{"header": _header(stamp, ego_frame), "child_frame_id": optical_frame(c.name),
                             "transform": {"translation": dict(zip("xyz", map(float, c.translation))),
                                           "rotation": ros2.quat_ours_to_ros(c.rotation)}} for c in cams]}
 
 
-def rig_messages(scene: SceneDir, frame_ids: Sequence[str], *, raw: bool = False, start_ns: int = DEFAULT_START_NS,
-                 period_ns: int = DEFAULT_PERIOD_NS, ego_frame: str = DEFAULT_EGO_FRAME) -> Iterator[BagMessage]:
+def rig_messages(scene: SceneDir, frame_ids: Sequence[str], *, raw: bool = False,
+                 start_ns: int = DEFAULT_START_NS, period_ns: int = DEFAULT_PERIOD_NS,
+                 ego_frame: str = DEFAULT_EGO_FRAME) -> Iterator[BagMessage]:
     """A bag's messages in log-time order: /tf_static, then per frame (frame k of `frame_ids` at
     `start_ns + k * period_ns`) per camera its CameraInfo and its image. Each image is checked as the
     scene dir's reader checks it (size, decodable) the first time its (frame id, camera) comes."""
@@ -98,7 +100,8 @@ def rig_messages(scene: SceneDir, frame_ids: Sequence[str], *, raw: bool = False
         stamp = start_ns + k * period_ns
         for cam in cams:
             head = _header(stamp, optical_frame(cam.name))
-            yield BagMessage(stamp, info_topic(cam.name), ros2.CAMERA_INFO, _camera_info(cam, head), k, cam.name)
+            info = _camera_info(cam, head)
+            yield BagMessage(stamp, info_topic(cam.name), ros2.CAMERA_INFO, info, k, cam.name)
             if raw:
                 img = scene.load_image(fid, cam)
                 msg = {"header": head, "height": img.shape[0], "width": img.shape[1], "encoding": "bgr8",
@@ -156,9 +159,10 @@ def scene_to_bag(scene_dir: str | os.PathLike, out: str | os.PathLike, *, raw: b
         raise UserError(f"compression {compression!r}: choose zstd, lz4 or none")
     with ros2.atomic_file(out) as f:
         w = Writer(f, compression=kinds[compression])
-        messages = rig_messages(scene, ids, raw=raw, start_ns=start_ns, period_ns=period_ns, ego_frame=ego_frame)
-        write_messages(w, messages, on_frame=on_frame,
-                       schemas=(ros2.CAMERA_INFO, ros2.IMAGE if raw else ros2.COMPRESSED_IMAGE, ros2.TF_MESSAGE))
+        messages = rig_messages(scene, ids, raw=raw, start_ns=start_ns, period_ns=period_ns,
+                                ego_frame=ego_frame)
+        image = ros2.IMAGE if raw else ros2.COMPRESSED_IMAGE
+        write_messages(w, messages, on_frame=on_frame, schemas=(ros2.CAMERA_INFO, image, ros2.TF_MESSAGE))
         w.add_metadata("gaussianbev", {"source": str(scene.root.resolve()), "frames": ",".join(ids)})
         w.finish()
     return BagSummary(out, len(ids), len(scene.calib.cameras), out.stat().st_size)
