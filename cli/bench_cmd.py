@@ -19,7 +19,7 @@ import typer
 from gaussianbev.runtime.engine.options import DEFAULTS
 from gaussianbev.runtime.errors import UserError
 
-from .options import Engine, Model, Precision, Provider, Splat, Threads
+from .options import Engine, Model, Precision, Provider, Splat, Threads, model_dir_for
 
 
 def _export_random(preset: str, root: Path, console) -> tuple[Path, Path]:
@@ -40,6 +40,7 @@ def _synthetic_frame(path: Path) -> str:
 
 
 def bench(
+    ctx: typer.Context,
     model: Model = None,
     precision: Precision = DEFAULTS["precision"],
     preset: Annotated[str | None, typer.Option("--preset", help="paper or tiny: export a random-weight model of it "
@@ -72,7 +73,7 @@ def bench(
     """Time the runtime per stage (decode .. postprocess), optionally against torch eager."""
     from rich.console import Console
 
-    from gaussianbev.runtime.engine.options import check_choice, resolve_model_dir
+    from gaussianbev.runtime.engine.options import check_choice
     from gaussianbev.runtime.evaluation import bench as rb
 
     from .bench_print import pipeline_line, print_pipeline, print_splat, splat_line
@@ -104,8 +105,8 @@ def bench(
                 console.print("torch bf16 autocast not timed: bfloat16 is not native on this CPU (emulated, it ran "
                               "8x slower than float32 in training here); --torch-bf16 times it anyway",
                               highlight=False)
-        if model is None and preset is None:
-            model = resolve_model_dir(None, precision)
+        if preset is None:
+            model = model_dir_for(ctx, model, precision)
         rep = _bench_pipeline(console, rb, command, model, preset, ckpt, scene_dir, loop, threads, splat, provider,
                               spin, compare_torch, torch_bf16, engine)
         print_pipeline(console, rep)

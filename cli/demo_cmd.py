@@ -35,6 +35,7 @@ def register(app: typer.Typer) -> None:
 
 
 def demo(
+    ctx: typer.Context,
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the scene dir and the PNGs.")] = Path("gbev_demo"),
     frames: Annotated[int, typer.Option("--frames", "-n", min=1, help="Synthetic frames to generate and segment.")] = 4,
     seed: Annotated[int, typer.Option("--seed", "-s", help="Seed of the synthetic frames.")] = DEMO_SEED,
@@ -50,24 +51,24 @@ def demo(
     from rich.table import Table
 
     from gaussianbev.data.synth import SynthParams, generate_scene_dir
-    from gaussianbev.runtime.engine.options import check_choice, resolve_model_dir
+    from gaussianbev.runtime.engine.options import check_choice
     from gaussianbev.runtime.engine.pipeline import Pipeline
     from gaussianbev.runtime.errors import UserError
     from gaussianbev.runtime.evaluation.evaluator import Evaluator, frames_with_gt
     from gaussianbev.runtime.staging import preflight
     from gaussianbev.runtime.text import plural
 
-    from .options import progress_bar
+    from .options import model_dir_for, progress_bar
 
     console = Console()
-    check_choice("precision", precision)
     check_choice("engine", engine)
+    model_dir = model_dir_for(ctx, model, precision)  # a --precision that disagrees with --model: before any write
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: exists and is not a directory (give a folder for the demo)")
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise UserError(f"{out}: exists and is not empty (pass --overwrite to replace the demo there)")
     preflight(out / "scene", frames * (3 << 20), "the demo")  # a read-only or full disk before any work
-    pipe = Pipeline.open(resolve_model_dir(model, precision), threads=threads, splat=splat, engine=engine)
+    pipe = Pipeline.open(model_dir, threads=threads, splat=splat, engine=engine)
     scene_dir = out / "scene"
     with console.status(f"generating {plural(frames, 'synthetic frame')} (seed {seed})"):
         # ground truth drawn directly on the model's grid: exact, no crop or resampling

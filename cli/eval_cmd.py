@@ -18,7 +18,16 @@ from gaussianbev.runtime.errors import UserError, install_hint
 from gaussianbev.runtime.geometry.bev_grid import check_threshold
 from gaussianbev.runtime.text import plural
 
-from .options import PRECISION_DEFAULT, SPLAT_DEFAULT, Model, NuscenesVersion, Precision, Splat, Threads
+from .options import (
+    PRECISION_DEFAULT,
+    SPLAT_DEFAULT,
+    Model,
+    NuscenesVersion,
+    Precision,
+    Splat,
+    Threads,
+    model_dir_for,
+)
 
 TORCH_MISSING = "gbev eval --ckpt needs torch: " + install_hint("train")
 
@@ -51,6 +60,7 @@ def _json_safe(x):
 
 # Keyword-only, so that the required --data can keep its place in the help after --ckpt and --model.
 def eval_(
+    ctx: typer.Context,
     *,
     ckpt: Annotated[Path | None, typer.Option("--ckpt",
         help="Training checkpoint (.pt) written by `gbev train` (torch path).")] = None,
@@ -80,10 +90,7 @@ def eval_(
         if str(data).startswith("nuscenes:"):
             raise UserError("the runtime path reads scene dirs: convert with `gbev nuscenes-to-scene-dir`, "
                             "or evaluate the checkpoint with --ckpt")
-        from gaussianbev.runtime.engine.options import check_choice, resolve_model_dir
-
-        check_choice("precision", precision)
-        _eval_runtime(resolve_model_dir(model, precision), data, min_visibility, threshold, splat, threads, json_out)
+        _eval_runtime(model_dir_for(ctx, model, precision), data, min_visibility, threshold, splat, threads, json_out)
         return
     try:
         import torch  # noqa: F401

@@ -15,7 +15,7 @@ import typer
 
 from gaussianbev.runtime.engine.options import DEFAULTS
 
-from .options import Model, Precision, Provider, Splat, Threads
+from .options import Model, Precision, Provider, Splat, Threads, precision_given
 
 
 def infer(
@@ -97,8 +97,7 @@ def infer(
                              save_npz=save_npz, decode_workers=decode_workers, verify_inputs=verify_inputs)
     source = _source(scene_dir, bag, cameras, sync_tolerance, ego_frame, ignore_distortion)
     # given on the command line (not typer's default): then it is a claim about --model, checked against it
-    given = getattr(ctx.get_parameter_source("precision"), "name", "DEFAULT") != "DEFAULT"
-    run = BatchRun(source, out, model, settings, precision=precision if given else None, frame_range=frames,
+    run = BatchRun(source, out, model, settings, precision=precision if precision_given(ctx) else None, frame_range=frames,
                    overwrite=overwrite, ray=RayOptions(ray_address, workers, threads_per_worker or 1) if ray else None,
                    rerun=rerun)
     with run:  # holds the output's lock; planned: run.todo is what is left to compute

@@ -118,3 +118,19 @@ def progress_bar(*columns, console=None, disable: bool = False, **kwargs):
 
     console = console or Console()
     return Progress(*columns, console=console, transient=True, disable=disable or not console.is_terminal, **kwargs)
+
+
+def precision_given(ctx: typer.Context) -> bool:
+    """Whether --precision was typed (not typer's default): then, beside --model, it is a claim about the model."""
+    return getattr(ctx.get_parameter_source("precision"), "name", "DEFAULT") != "DEFAULT"
+
+
+def model_dir_for(ctx: typer.Context, model: Path | None, precision: str) -> Path:
+    """The model dir a verb runs: --model, refused when a typed --precision disagrees with its graphs; without
+    --model, the shipped model of --precision."""
+    from gaussianbev.runtime.engine.options import check_choice, check_model_precision, resolve_model_dir
+
+    check_choice("precision", precision)
+    if model is not None and precision_given(ctx):
+        check_model_precision(Path(model), precision)
+    return resolve_model_dir(model, precision)

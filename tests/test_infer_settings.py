@@ -118,6 +118,23 @@ def test_model_with_a_precision_that_disagrees_is_refused(tmp_path, write_scene,
         options.check_model_precision(tmp_path, "float32")
 
 
+@pytest.mark.parametrize("verb", [
+    ["eval", "--data", "{scene}"],
+    ["bench", "--scene-dir", "{scene}", "--iters", "1", "--warmup", "0"],
+    ["demo", "--out", "{tmp}/demo", "--frames", "1"],
+])
+def test_every_verb_refuses_a_model_with_a_precision_that_disagrees(tmp_path, write_scene, run_cli, verb):
+    """Not infer alone: eval, bench and demo let --model win silently over a typed --precision."""
+    write_scene(tmp_path / "scene", 1)  # refused before any frame is read
+    int8 = DEFAULT_MODEL_DIRS["int8"]
+    args = [a.format(scene=tmp_path / "scene", tmp=tmp_path) for a in verb]
+    code, _, err = run_cli(args + ["--model", int8, "--precision", "float32", "--threads", "1"])
+    assert code == 2 and err.strip() == (
+        f"error: --precision float32 disagrees with the model {int8}, whose graphs are int8 "
+        f"({int8 / 'manifest.json'}); leave out --precision (a model dir runs as it is), or give a float32 model")
+    assert not (tmp_path / "demo").exists()
+
+
 def _same_size_same_mtime(path) -> None:
     """Other bytes in `path`, its size and mtime as they were (what `cp -p` of another same-size file gives)."""
     st = path.stat()
