@@ -46,7 +46,8 @@ def bench(
     preset: Annotated[str | None, typer.Option("--preset", help="paper or tiny: export a random-weight model of it "
                                                "first.")] = None,
     ckpt: Annotated[Path | None, typer.Option("--ckpt", help="Checkpoint of --model for --compare-torch "
-                                              "(default: the export's source checkpoint, beside or inside the model dir).")] = None,
+                                              "(default: the export's source checkpoint, beside or inside the "
+                                              "model dir).")] = None,
     scene_dir: Annotated[Path | None, typer.Option("--scene-dir", help="Frames to run (default: one synthetic "
                                                    "frame).")] = None,
     warmup: Annotated[int, typer.Option("--warmup", help="Unmeasured iterations first.")] = 2,

@@ -21,7 +21,8 @@ def print_pipeline(console, rep: dict) -> None:
     from rich.table import Table
 
     m, st = rep["model"], rep["settings"]
-    weights = "RANDOM weights (timing is real; masks are meaningless)" if m["weights"] == "random" else f"weights: {m['weights']}"
+    weights = ("RANDOM weights (timing is real; masks are meaningless)" if m["weights"] == "random"
+               else f"weights: {m['weights']}")
     table = Table(title=f"gbev bench: {m['preset']} preset, {weights}", title_justify="left")
     for col in ("stage", "min ms", "p50 ms", "p90 ms", "p99 ms", "mean ms", "share"):
         table.add_column(col, justify="left" if col == "stage" else "right")
@@ -44,7 +45,8 @@ def print_pipeline(console, rep: dict) -> None:
     rows = [
         ("model", f"{m['dir']} ({m['preset']}, weights {m['weights']})"),
         ("precision", precision_text(m)),
-        ("input", f"{m['cameras']} cameras {m['camera_wh'][0]}x{m['camera_wh'][1]} -> network {m['input_hw'][1]}x{m['input_hw'][0]}"),
+        ("input", f"{m['cameras']} cameras {m['camera_wh'][0]}x{m['camera_wh'][1]} -> network "
+                  f"{m['input_hw'][1]}x{m['input_hw'][0]}"),
         ("gaussians", (f"{m['gaussians']:,} (C = {m['embed_dim']}), BeV {m['bev_hw'][0]}x{m['bev_hw'][1]}, "
                        f"{rep['splat_stats'].get('pairs_composited', 0):,} pairs composited")),
         ("provider", ", ".join(st["providers"]) + (f" (engine {st['engine']})" if st.get("engine") else "")),
@@ -90,7 +92,8 @@ def splat_report_lines(rep: dict) -> list[str]:
     mach = rep["machine"]
     prose = (f"R = {rep['matmul_gflops']:.1f} GFLOP/s for {t} thread(s) ({rep['matmul_gflops_per_core']:.1f} per "
              f"thread), measured now: the larger of NumPy float32 matmul on {rep['matmul_threads']} BLAS thread(s) "
-             f"({rep['matmul_gflops_measured']:.1f}) and {t} x the 1-thread rate ({rep['matmul_gflops_1_thread']:.1f}). "
+             f"({rep['matmul_gflops_measured']:.1f}) and {t} x the 1-thread rate "
+             f"({rep['matmul_gflops_1_thread']:.1f}). "
              f"{mach['cpu']}, {mach['physical_cores']} physical cores, load avg {mach['load_avg_1_5_15']}.")
     if rep["matmul_contended"]:
         prose += (f" Note: multi-threaded BLAS ran under half the 1-thread rate per thread (busy cores), so R is {t} x "

@@ -36,7 +36,8 @@ def register(app: typer.Typer) -> None:
 
 def demo(
     ctx: typer.Context,
-    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the scene dir and the PNGs.")] = Path("gbev_demo"),
+    out: Annotated[Path, typer.Option("--out", "-o",
+                                      help="Folder for the scene dir and the PNGs.")] = Path("gbev_demo"),
     frames: Annotated[int, typer.Option("--frames", "-n", min=1, help="Synthetic frames to generate and segment.")] = 4,
     seed: Annotated[int, typer.Option("--seed", "-s", help="Seed of the synthetic frames.")] = DEMO_SEED,
     model: Model = None,
@@ -81,7 +82,8 @@ def demo(
         for fr in pipe.stream(source, with_gt=True, keep_images=True):
             gt = ev.add(fr)
             compute += fr.timings.compute
-            fr.result.save_png(out / f"{source.refs[fr.index].frame_id}.png", fr.images, gt, title=f"frame {fr.frame_id}")
+            fr.result.save_png(out / f"{source.refs[fr.index].frame_id}.png", fr.images, gt,
+                               title=f"frame {fr.frame_id}")
             progress.advance(task)
 
     iou = ev.acc.iou()

@@ -135,7 +135,8 @@ def _eval_runtime(model: Path | None, data: Path, min_visibility: int, threshold
         res = evaluate_pipeline(pipe, source, min_visibility, threshold, progress=lambda n: p.advance(task, n))
     res.update({"data": str(data), "model": str(pipe.model_dir), "preset": pipe.manifest.config.get("name")})
     vis = f", visibility >= {min_visibility}" if min_visibility > 1 else ""
-    print_iou_table(res, f"{pipe.model_dir} on {data} ({plural(res['frames'], 'frame')}, threshold {threshold}{vis}, runtime)")
+    print_iou_table(res, f"{pipe.model_dir} on {data} ({plural(res['frames'], 'frame')}, "
+                         f"threshold {threshold}{vis}, runtime)")
     if json_out is not None:
         atomic_write_bytes(json_out, (json.dumps(_json_safe(res), indent=2) + "\n").encode())
 

@@ -15,7 +15,8 @@ TORCH_MISSING = "gbev export needs torch: " + install_hint("train")
 
 # Boolean flags get metavar="": typer's rich help would otherwise give them a <bool> type column.
 def export(
-    ckpt: Annotated[Path | None, typer.Option("--ckpt", help="Training checkpoint (.pt) written by `gbev train`.")] = None,
+    ckpt: Annotated[Path | None, typer.Option("--ckpt",
+                                              help="Training checkpoint (.pt) written by `gbev train`.")] = None,
     model: Annotated[Path | None, typer.Option("--model", "-m", help="An existing model dir to add model.onnx to "
                                                "(with --single-graph; torch-free, needs the graph extra).")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o",
@@ -53,8 +54,8 @@ def export(
 
     console = Console(stderr=True)
     with console.status("exporting") as status:
-        report = export_checkpoint(ckpt, out if out is not None else default_out(ckpt), opset=opset, force=force, single_graph=single_graph,
-                                   log=lambda msg: status.update(msg))
+        report = export_checkpoint(ckpt, out if out is not None else default_out(ckpt), opset=opset, force=force,
+                                   single_graph=single_graph, log=lambda msg: status.update(msg))
     gen = report.parity["generator"]
     worst_gen = max(d["max_abs_diff"] for per_n in gen.values() for d in per_n.values())
     worst_head = max(d["max_abs_diff"] for d in report.parity["head"].values())
@@ -75,7 +76,8 @@ def inside_package(path: Path) -> bool:
 
     real = path.resolve()
     roots = {Path(m.__file__).resolve().parent for m in (gaussianbev, gaussianbev.runtime)}
-    return any(real.is_relative_to(r) for r in roots) or any(p in ("site-packages", "dist-packages") for p in real.parts)
+    return (any(real.is_relative_to(r) for r in roots)
+            or any(p in ("site-packages", "dist-packages") for p in real.parts))
 
 
 def default_out(ckpt: Path) -> Path:

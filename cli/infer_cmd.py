@@ -47,7 +47,8 @@ def infer(
     frames: Annotated[str | None, typer.Option("--frame-range", help="Frames A:B by index in sorted frame-id order; "
                                                "under a root of many scene dirs, within each scene dir "
                                                "(0:10 = the first 10 frames of every scene).")] = None,
-    save_npz: Annotated[bool, typer.Option("--save-npz", metavar="", help="Also write probabilities and masks as .npz.")] = False,
+    save_npz: Annotated[bool, typer.Option("--save-npz", metavar="",
+                                           help="Also write probabilities and masks as .npz.")] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", metavar="", help="Recompute frames whose outputs exist. "
                                             "Without it, frames whose files exist, decode and were made by the same "
                                             "model and settings are skipped, and outputs made by other settings are "
@@ -59,7 +60,8 @@ def infer(
     provider: Provider = DEFAULTS["provider"],
     threads: Threads = None,
     splat: Splat = DEFAULTS["splat"],
-    mosaic: Annotated[bool, typer.Option("--mosaic/--no-mosaic", metavar="", help="Put the camera mosaic beside the BeV map.")] = True,
+    mosaic: Annotated[bool, typer.Option("--mosaic/--no-mosaic", metavar="",
+                                         help="Put the camera mosaic beside the BeV map.")] = True,
     threshold: Annotated[float, typer.Option("--threshold", help="Probability at which a cell counts as the "
                                              "class.")] = DEFAULTS["threshold"],
     decode_workers: Annotated[int, typer.Option("--decode-workers", min=0, help="Threads decoding upcoming frames "
@@ -73,7 +75,8 @@ def infer(
     workers: Annotated[int | None, typer.Option("--ray-workers", min=1, help="Ray actors, each with its own model "
                                                 "(default: the cluster's CPUs / --threads-per-worker).")] = None,
     threads_per_worker: Annotated[int | None, typer.Option("--threads-per-worker", min=1, help="CPUs each Ray actor "
-                                                           "reserves and ONNX Runtime threads it runs (default 1).")] = None,
+                                                           "reserves and ONNX Runtime threads it runs "
+                                                           "(default 1).")] = None,
 ) -> None:
     """Predict BeV vehicle / pedestrian / drivable-area / lane-boundary maps for a scene dir or a root of many."""
     from rich.console import Console
@@ -97,9 +100,9 @@ def infer(
                              save_npz=save_npz, decode_workers=decode_workers, verify_inputs=verify_inputs)
     source = _source(scene_dir, bag, cameras, sync_tolerance, ego_frame, ignore_distortion)
     # given on the command line (not typer's default): then it is a claim about --model, checked against it
-    run = BatchRun(source, out, model, settings, precision=precision if precision_given(ctx) else None, frame_range=frames,
-                   overwrite=overwrite, ray=RayOptions(ray_address, workers, threads_per_worker or 1) if ray else None,
-                   rerun=rerun)
+    run = BatchRun(source, out, model, settings, precision=precision if precision_given(ctx) else None,
+                   frame_range=frames, overwrite=overwrite,
+                   ray=RayOptions(ray_address, workers, threads_per_worker or 1) if ray else None, rerun=rerun)
     with run:  # holds the output's lock; planned: run.todo is what is left to compute
         with progress_bar(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                           console=Console(stderr=True), disable=len(run.todo) <= 1) as progress:

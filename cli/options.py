@@ -2,21 +2,25 @@
 
 | flag | meaning | verbs |
 |---|---|---|
-| `--model`, `-m` | exported model directory (default: the shipped model of `--precision`) | infer, eval, bench, demo, quantize |
-| `--precision` | which shipped default model runs without `--model`: float32 or int8 (given with `--model`, infer refuses one that disagrees with the model's graphs) | infer, eval, bench, demo |
+| `--model`, `-m` | exported model dir (default: `--precision`'s shipped model) | infer, eval, bench, demo, quantize |
+| `--precision` | the shipped default model to run without `--model`: float32 or int8 | infer, eval, bench, demo |
 | `--out`, `-o` | what the verb writes | synth, train, export, infer, demo, quantize |
 | `--overwrite` | replace / recompute existing outputs (was `--force` in export and quantize) | all that write |
 | `--frames`, `-n` | a number of frames | synth, demo, quantize |
 | `--frame-range` | frames `A:B` by index (was `--frames` in infer) | infer |
-| `--threads` | ONNX Runtime and splatter threads (>= 1; default: the physical cores) | infer, eval, bench, demo, quantize |
+| `--threads` | ONNX Runtime and splatter threads (>= 1; default: physical cores) | infer, eval, bench, demo, quantize |
 | `--splat` | BeV splatter backend | infer, eval, bench, demo, quantize |
 | `--provider` | ONNX Runtime execution provider | infer, bench |
 | `--workers` | worker processes (loading or generating data) | synth, train, eval |
 | `--ray-workers` | Ray actors (was `--workers` in infer) | infer |
-| `--nuscenes-version` | nuScenes version of `--data nuscenes:/root` (was `--version` in train / eval) | train, eval, nuscenes-to-scene-dir |
+| `--nuscenes-version` | nuScenes version of `--data nuscenes:/root` | train, eval, nuscenes-to-scene-dir |
 
-`gbev --version` is the program's version. Old spellings stay for a release as hidden aliases
-(`ALIASES`): they work, and print one `deprecated:` line naming the new flag.
+Typed beside `--model`, `--precision` is a claim about that model: infer, eval, bench and demo
+refuse one that disagrees with the model's graphs.
+
+`gbev --version` is the program's version (`--nuscenes-version` was `--version` in train and eval).
+Old spellings stay for a release as hidden aliases (`ALIASES`): they work, and print one
+`deprecated:` line naming the new flag.
 """
 
 from __future__ import annotations

@@ -91,9 +91,9 @@ def quantize(
     with console.status("quantizing") as status:
         rep = qz.quantize_model(model, calib_data, out, frames=frames, graphs=qz.parse_graphs(graphs), method=method,
                                 keep_float=keep, op_types=None if op_types is None else
-                                (() if op_types.strip().lower() == "all" else qz.parse_list(op_types)), val_data=val_data,
-                                val_frames=val_frames, threads=threads, splat=splat, force=force, compact=compact,
-                                reduce_range=reduce_range, log=lambda s: status.update(s))
+                                (() if op_types.strip().lower() == "all" else qz.parse_list(op_types)),
+                                val_data=val_data, val_frames=val_frames, threads=threads, splat=splat, force=force,
+                                compact=compact, reduce_range=reduce_range, log=lambda s: status.update(s))
     for line in qz.describe(rep):
         console.print(line, highlight=False)
 

@@ -49,7 +49,8 @@ def train(
     backbone_weights: Annotated[Path | None, typer.Option("--backbone-weights",
         help="torchvision state dict (.pth) to initialise the image backbone.")] = None,
     init: Annotated[Path | None, typer.Option("--init",
-        help="Checkpoint whose model weights (and learned loss weights) start this run (fine-tuning; same architecture, --bev-fine-skip may be added).")] = None,
+        help="Checkpoint whose model weights (and learned loss weights) start this run (fine-tuning; same "
+             "architecture, --bev-fine-skip may be added).")] = None,
     pos_weight: Annotated[str | None, typer.Option("--pos-weight",
         help="BCE positive weight: one number, or one per class (vehicle,pedestrian,drivable,lane); "
              "default: the preset's.")] = None,
@@ -120,9 +121,9 @@ def train(
              "model use the decoded depth (gaussian lift, one gaussian per pixel). 0 = off.")] = 0,
     autocast: Annotated[str, typer.Option("--autocast",
         help="Mixed precision of the training forward (was --precision, the runtime's word for which exported "
-             "model runs): auto (bf16 where the CPU or GPU has native bfloat16, else fp32), fp32, bf16 (autocast: convs "
-             "and matmuls in bfloat16) or fp16 (CUDA, with a gradient scaler). Decoding, rasterizer and "
-             "losses stay float32.")] = "auto",
+             "model runs): auto (bf16 where the CPU or GPU has native bfloat16, else fp32), fp32, bf16 "
+             "(autocast: convs and matmuls in bfloat16) or fp16 (CUDA, with a gradient scaler). Decoding, "
+             "rasterizer and losses stay float32.")] = "auto",
     progress: Annotated[bool, typer.Option("--progress/--no-progress", metavar="",
         help="Show a progress bar.")] = True,
     version: Annotated[str, typer.Option("--nuscenes-version",

@@ -75,7 +75,8 @@ def frame_inputs(scene: Path, frame_id: str, rule: dict) -> dict[str, np.ndarray
     calib = json.loads((scene / "calib.json").read_text())
     images, ks, poses = [], [], []
     for cam in calib["cameras"]:
-        path = next(p for p in (scene / cam["name"]).glob(f"{frame_id}.*") if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+        path = next(p for p in (scene / cam["name"]).glob(f"{frame_id}.*")
+                    if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
         x, k = preprocess(cv2.imread(str(path), cv2.IMREAD_COLOR), cam["K"], rule)
         images.append(x)
         ks.append(k)
