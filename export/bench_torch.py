@@ -49,8 +49,8 @@ def export_random_preset(preset: str, root: str | os.PathLike, log=lambda msg: N
     model = build_model(cfg).eval()
     ckpt = root / f"{preset}-random.pt"
     save_checkpoint(ckpt, model.state_dict(), cfg, weights="random")
-    report = export_model(model, cfg, root / f"{preset}-random_onnx", source={"checkpoint": ckpt.name, "weights": "random"},
-                          log=log)
+    report = export_model(model, cfg, root / f"{preset}-random_onnx",
+                          source={"checkpoint": ckpt.name, "weights": "random"}, log=log)
     return RandomExport(ckpt, report.out_dir)
 
 

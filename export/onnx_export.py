@@ -96,7 +96,8 @@ def sample_inputs(cfg: ModelConfig, n_cameras: int, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
     # Low-frequency content (upsampled noise) looks more like images to a CNN than white noise.
     coarse = torch.randn(n_cameras, 3, max(1, cfg.input_h // 8), max(1, cfg.input_w // 8), generator=g)
-    images = torch.nn.functional.interpolate(coarse, size=(cfg.input_h, cfg.input_w), mode="bilinear", align_corners=False)
+    images = torch.nn.functional.interpolate(coarse, size=(cfg.input_h, cfg.input_w), mode="bilinear",
+                                             align_corners=False)
     images = images + 0.1 * torch.randn(images.shape, generator=g)
     k = torch.tensor(np.stack([c.K for c in cams]), dtype=torch.float32)
     cam2ego = torch.tensor(np.stack([c.cam2ego for c in cams]), dtype=torch.float32)
@@ -105,7 +106,8 @@ def sample_inputs(cfg: ModelConfig, n_cameras: int, seed: int = 0):
 
 def _quiet_export(*args, **kwargs):
     """torch.onnx.export without its chatter (torchvision op-registration warnings, deprecations)."""
-    loggers = [logging.getLogger(n) for n in ("torch.onnx", "torch.onnx._internal.exporter._registration", "torch.export")]
+    loggers = [logging.getLogger(n)
+               for n in ("torch.onnx", "torch.onnx._internal.exporter._registration", "torch.export")]
     levels = [lg.level for lg in loggers]
     for lg in loggers:
         lg.setLevel(logging.ERROR)
@@ -189,7 +191,8 @@ def export_model(model, cfg: ModelConfig, out_dir: str | os.PathLike, opset: int
     if not MIN_OPSET <= opset <= MAX_OPSET:
         raise ExportError(f"--opset {opset} is not supported (choose {MIN_OPSET}..{MAX_OPSET})")
     if out_dir.exists() and not force:
-        raise OutputExistsError("force", f"{out_dir}: already exists (pass {{name}} to replace it)", python="force=True")
+        raise OutputExistsError("force", f"{out_dir}: already exists (pass {{name}} to replace it)",
+                                python="force=True")
     if out_dir.exists() and not out_dir.is_dir():
         raise ExportError(f"{out_dir}: exists and is not a directory")
     if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / MANIFEST_NAME).is_file():
@@ -238,7 +241,8 @@ def export_model(model, cfg: ModelConfig, out_dir: str | os.PathLike, opset: int
         with torch.no_grad():
             for n_cam in CHECK_CAMERAS:
                 x, kk, tt = (images, k, cam2ego) if n_cam == TRACE_CAMERAS else sample_inputs(cfg, n_cam, seed=n_cam)
-                ours = _run_named(gen_sess, GENERATOR_OUTPUTS, {"images": x.numpy(), "K": kk.numpy(), "cam2ego": tt.numpy()})
+                ours = _run_named(gen_sess, GENERATOR_OUTPUTS,
+                                  {"images": x.numpy(), "K": kk.numpy(), "cam2ego": tt.numpy()})
                 ref = model.generator(x, kk, tt)[0]._asdict()  # the torch names, not the export tuple's order
                 diffs = _max_diffs(ours, ref, GENERATOR_OUTPUTS)
                 _check_tolerance(f"{GENERATOR_FILE} ({n_cam} cameras)", diffs)
@@ -293,7 +297,8 @@ def export_checkpoint(ckpt: str | os.PathLike, out_dir: str | os.PathLike | None
                           "gbev export needs a gaussian-lift model")
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(ckpt)
     if out_dir.exists() and not force:  # refuse before spending time on the export
-        raise OutputExistsError("force", f"{out_dir}: already exists (pass {{name}} to replace it)", python="force=True")
+        raise OutputExistsError("force", f"{out_dir}: already exists (pass {{name}} to replace it)",
+                                python="force=True")
     preflight(out_dir, 0, "the model dir")  # the room is checked once the model's size is known
     source = {"checkpoint": ckpt.name, "sha256": sha256_file(ckpt)}  # `gbev bench --compare-torch` loads only it
     if "step" in rest and isinstance(rest["step"], int):

@@ -449,7 +449,8 @@ def _quiet_logger(name: str):
 
 def quantize_graph(src: str | os.PathLike, dst: str | os.PathLike, graph: str, feeds: list[dict[str, np.ndarray]],
                    method: str = DEFAULT_METHOD, keep_float: Sequence[str] = (),
-                   op_types: Sequence[str] | None = None, reduce_range: bool = DEFAULT_REDUCE_RANGE) -> GraphQuantization:
+                   op_types: Sequence[str] | None = None,
+                   reduce_range: bool = DEFAULT_REDUCE_RANGE) -> GraphQuantization:
     """QDQ-quantize one ONNX graph (per-channel INT8 weights, 7-bit with `reduce_range`, UINT8 activations)
     calibrated on `feeds`."""
     import onnx
@@ -575,8 +576,9 @@ def quantize_model(model: str | os.PathLike | None, calib_data: str | os.PathLik
     """Quantize the float graphs of a model dir into a new model dir `out` (see the module docstring).
 
     keep_float: group selectors left float (None = DEFAULT_KEEP_FLOAT); op_types: the op types to
-    quantize, `Conv` or `head.Conv` (None = DEFAULT_OP_TYPES; () = all ONNX Runtime quantizes). With `val_data` (scene dirs with ground truth) the
-    float and the quantized model are both evaluated there and the IoUs go into the manifest.
+    quantize, `Conv` or `head.Conv` (None = DEFAULT_OP_TYPES; () = all ONNX Runtime quantizes). With
+    `val_data` (scene dirs with ground truth) the float and the quantized model are both evaluated
+    there and the IoUs go into the manifest.
     `compact` rewrites the quantized graphs with `compact_graph` (smaller files, same numbers).
     `reduce_range` quantizes weights to 7 bits (exact on CPUs without VNNI too; DEFAULT_REDUCE_RANGE).
     """
@@ -700,7 +702,8 @@ def validate(float_pipe, quant_pipe, val_data: str | os.PathLike, frames: int | 
             **({"scene_meta": scene_meta} if scene_meta else {}),
             "threshold": float(quant_pipe.threshold), "min_visibility": 0, "iou_float": res["float"],
             "iou_quantized": res["quantized"], "iou_drop": drop, "compute_ms_p50": ms,
-            "cpu": {"model": cpu_features.cpu_model(), "exact_int8_dot": cpu_features.exact_int8_dot()},  # the kernels the IoUs ran on
+            # the kernels the IoUs ran on
+            "cpu": {"model": cpu_features.cpu_model(), "exact_int8_dot": cpu_features.exact_int8_dot()},
             "note": "compute = end to end minus decode, median over the frames, measured while validating"}
 
 

@@ -45,7 +45,8 @@ def export_random_in_child(preset: str, root: str | Path, status=None) -> tuple[
     from contextlib import nullcontext
 
     t0 = time.perf_counter()
-    shown = status(f"exporting a randomly initialised '{preset}' model (no checkpoint needed)") if status else nullcontext()
+    shown = (status(f"exporting a randomly initialised '{preset}' model (no checkpoint needed)") if status
+             else nullcontext())
     with shown, ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
         ckpt, model_dir = pool.submit(_export_in_child, preset, str(root)).result()
     return Path(ckpt), Path(model_dir), time.perf_counter() - t0
