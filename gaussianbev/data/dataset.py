@@ -50,7 +50,8 @@ class Augmentation:
     yaw_deg: float = 5.0  # BeV rotation in [-yaw, yaw]
     translate_m: float = 1.5  # BeV translation in [-t, t] along x and y
     flip_prob: float = 0.5  # mirror the rig and the BeV left <-> right
-    # Rig augmentation (rig_augment.py, issue 40), off by default; per camera, uniform in +-range:
+    # Rig augmentation (rig_augment.py: other rigs than the recorded one), off by default; per camera, uniform
+    # in +-range:
     turn_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # yaw, pitch, roll; the image is warped (exact)
     shift_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # x, y, z (height) of the pose only (calibration noise)
     focal: float = 0.0  # focal length x (1 +- focal), on top of `scale`: the image is resized with it (exact)
@@ -138,7 +139,8 @@ def flip_image_k(image: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return np.ascontiguousarray(image[:, ::-1]), k
 
 
-def feature_rays(plan: ResizeCrop, flip: bool, feature_hw: tuple[int, int], stride: int) -> tuple[np.ndarray, np.ndarray]:
+def feature_rays(plan: ResizeCrop, flip: bool, feature_hw: tuple[int, int],
+                 stride: int) -> tuple[np.ndarray, np.ndarray]:
     """Source-image coordinates (u (W_F,), v (H_F,)) of the ray each feature pixel sees: the input pixel
     centre (stride c + stride/2, stride r + stride/2) mapped back through the flip and the resize/crop."""
     hf, wf = feature_hw
@@ -166,7 +168,8 @@ def depth_objects(depth: np.ndarray, u_src: np.ndarray, v_src: np.ndarray, K: np
         x, y, z0, length, width, height, yaw = box
         dx, dy = pts[0] - x, pts[1] - y
         cy, sy = np.cos(yaw), np.sin(yaw)
-        inside = ((np.abs(cy * dx + sy * dy) <= length / 2 + margin) & (np.abs(-sy * dx + cy * dy) <= width / 2 + margin)
+        inside = ((np.abs(cy * dx + sy * dy) <= length / 2 + margin)
+                  & (np.abs(-sy * dx + cy * dy) <= width / 2 + margin)
                   & (pts[2] >= z0 - margin) & (pts[2] <= z0 + height + margin))
         out[r[inside], c[inside]] = int(cls)
     return out
@@ -250,7 +253,8 @@ class SceneDataset:
     """
 
     def __init__(self, path: str | os.PathLike, input_hw: tuple[int, int], grid: BevGrid,
-                 augment: Augmentation | None = None, min_visibility: int = 0, seed: int = 0, stride: int = FEATURE_STRIDE,
+                 augment: Augmentation | None = None, min_visibility: int = 0, seed: int = 0,
+                 stride: int = FEATURE_STRIDE,
                  nuscenes_version: str = "v1.0-trainval", nuscenes_split: str | None = None,
                  frame_cache: str | os.PathLike | None = None):
         self.input_hw = (int(input_hw[0]), int(input_hw[1]))

@@ -64,7 +64,8 @@ class CachedFrames:
     def _open(self) -> tuple[np.memmap, np.memmap]:
         """The maps of this process (reopened after a fork: a DataLoader worker maps the file itself)."""
         if self._maps is None or self._maps[0] != os.getpid():
-            pixels = np.memmap(self.root / "pixels.u8", dtype=np.uint8, mode="r+", shape=(max(int(self.offsets[-1]), 1),))
+            pixels = np.memmap(self.root / "pixels.u8", dtype=np.uint8, mode="r+",
+                               shape=(max(int(self.offsets[-1]), 1),))
             filled = np.memmap(self.root / "filled.u8", dtype=np.uint8, mode="r+", shape=(max(len(self.shapes), 1),))
             self._maps = (os.getpid(), pixels, filled)
         return self._maps[1], self._maps[2]

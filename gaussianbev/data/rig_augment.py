@@ -1,4 +1,4 @@
-"""Rig augmentation (issue 40): train on cameras turned, moved, refocused and dropped, so that a model
+"""Rig augmentation: train on cameras turned, moved, refocused and dropped, so that a model
 meets other rigs than the one its frames were recorded with. Off by default (the shipped recipe).
 
 What each part does to a sample, and how exact it is:

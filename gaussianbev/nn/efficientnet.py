@@ -124,7 +124,8 @@ class MBConv(nn.Module):
 class EfficientNet(nn.Module):
     """EfficientNet feature extractor returning (stride-8, stride-16) maps."""
 
-    def __init__(self, variant: str = "efficientnet_b0", full: bool = False, stochastic_depth_prob: float = 0.2) -> None:
+    def __init__(self, variant: str = "efficientnet_b0", full: bool = False,
+                 stochastic_depth_prob: float = 0.2) -> None:
         super().__init__()
         if variant not in VARIANTS:
             raise ValueError(f"unknown EfficientNet variant '{variant}' (choose from {', '.join(VARIANTS)})")

@@ -200,9 +200,12 @@ class GaussianGenerator(nn.Module):
         # depth_init "ground": small output weights, so the start is the flat-world depth itself
         self.disparity_head = GaussianHead(c_f, hid, kk, bias=spread,
                                            weight_gain=0.1 if cfg.depth_init == "ground" else 1.0)
-        self.offset_head = GaussianHead(c_f, hid, 3 * kk, bias=(0.0,) * 3 * kk, weight_gain=0.1) if cfg.offset_head else None
+        self.offset_head = (
+            GaussianHead(c_f, hid, 3 * kk, bias=(0.0,) * 3 * kk, weight_gain=0.1) if cfg.offset_head else None
+        )
         self.rotation_head = (
-            GaussianHead(c_f, hid, 4 * kk, bias=(1.0, 0.0, 0.0, 0.0) * kk, weight_gain=0.1) if cfg.rotation_head else None
+            GaussianHead(c_f, hid, 4 * kk, bias=(1.0, 0.0, 0.0, 0.0) * kk, weight_gain=0.1)
+            if cfg.rotation_head else None
         )
         if cfg.scale_mode == "pixel":  # start at one pixel footprint: lo + (hi - lo) sigmoid(b) = 1
             lo, hi = self.scale_range

@@ -40,7 +40,8 @@ def evaluate_model(model: torch.nn.Module, dataset: SceneDataset, batch_size: in
     try:
         for batch in loader:
             extra = {"true_depth": batch["depth"].to(device)} if true_depth else {}  # TrainOptions.true_depth
-            out = model(batch["images"].to(device), batch["intrinsics"].to(device), batch["cam2ego"].to(device), **extra)
+            out = model(batch["images"].to(device), batch["intrinsics"].to(device), batch["cam2ego"].to(device),
+                        **extra)
             acc.update(out["seg"].float().cpu().numpy(), batch["masks"].numpy(), batch["valid"].numpy(), logits=True)
             if progress is not None:
                 progress(len(batch["index"]))

@@ -74,7 +74,7 @@ class Run:
         torch.manual_seed(opts.seed)
         torch.use_deterministic_algorithms(True, warn_only=True)
         # Deterministic mode also NaN-fills every new tensor (a debugging aid for reads of uninitialised
-        # memory): 4 % of a CPU step's time (issue 29's profile), and the weights are the same without it.
+        # memory): 4 % of a CPU step's time in a profile of training, and the weights are the same without it.
         torch.utils.deterministic.fill_uninitialized_memory = False
         self.opts, self.cfg, self.info, self.out = opts, cfg, info, Path(opts.out)
         self.data = build_data(opts, cfg, info)

@@ -218,7 +218,8 @@ class NuScenesFrames:
             img = decode_image(path)
             size = self._cams[token]["_size"]
             if (img.shape[1], img.shape[0]) != size:
-                raise UserError(f"{path}: image is {img.shape[1]}x{img.shape[0]} but sample_data says {size[0]}x{size[1]}")
+                raise UserError(f"{path}: image is {img.shape[1]}x{img.shape[0]} but sample_data says "
+                                f"{size[0]}x{size[1]}")
             plan = self._plan(size)
             if plan.scale_x != 1 or plan.scale_y != 1:
                 img, _ = apply_resize_crop(img, np.eye(3), plan)

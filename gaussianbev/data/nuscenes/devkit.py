@@ -57,7 +57,8 @@ def open_nuscenes(dataroot: str | os.PathLike, version: str):
     try:
         return NuScenes(version=version, dataroot=str(root), verbose=False)
     except (AssertionError, KeyError, json.JSONDecodeError) as e:
-        raise UserError(f"{root / version}: the nuScenes devkit cannot load this version ({type(e).__name__}: {e})") from None
+        raise UserError(f"{root / version}: the nuScenes devkit cannot load this version "
+                        f"({type(e).__name__}: {e})") from None
 
 
 def map_expansion_path(dataroot: str | os.PathLike, location: str) -> Path:

@@ -120,6 +120,7 @@ class MapLayers:
         if self._line_tree is not None:
             segs = []
             for i in self._line_tree.query(patch, predicate="intersects"):
-                segs.extend(self._to_ego(p.coords, affine) for p in _parts(self.lines[i].intersection(patch), "LineString"))
+                segs.extend(self._to_ego(p.coords, affine)
+                            for p in _parts(self.lines[i].intersection(patch), "LineString"))
             dividers = line_cells(grid, [s for s in segs if len(s) >= 2])
         return drivable.astype(np.uint8) * 255, dividers.astype(np.uint8) * 255

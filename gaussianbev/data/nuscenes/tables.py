@@ -67,7 +67,8 @@ def record_pose(record: dict) -> np.ndarray:
 
 def pose_fields(pose: np.ndarray) -> dict:
     """The translation / rotation fields of a record for a 4x4 pose."""
-    return {"translation": [float(v) for v in pose[:3, 3]], "rotation": [float(v) for v in matrix_to_quat(pose[:3, :3])]}
+    return {"translation": [float(v) for v in pose[:3, 3]],
+            "rotation": [float(v) for v in matrix_to_quat(pose[:3, :3])]}
 
 
 def yaw_of(rotation: np.ndarray) -> float:

@@ -136,7 +136,8 @@ def _write_dataset(out: Path, frames: list, cameras: list[Camera], scenes: list[
     sensors = {}
     for ch in CAMERA_CHANNELS + (LIDAR_CHANNEL,):
         sensors[ch] = make_token("sensor", ch)
-        t["sensor"].append({"token": sensors[ch], "channel": ch, "modality": "lidar" if ch == LIDAR_CHANNEL else "camera"})
+        t["sensor"].append({"token": sensors[ch], "channel": ch,
+                            "modality": "lidar" if ch == LIDAR_CHANNEL else "camera"})
     categories = {}
     for name in sorted(set(CATEGORY.values())):
         categories[name] = make_token("category", name)

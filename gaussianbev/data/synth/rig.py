@@ -75,7 +75,7 @@ def make_rig(width: int = DEFAULT_WIDTH, height: int = DEFAULT_HEIGHT, specs=RIG
 
 
 MIN_IMAGE_SIDE = 16
-JITTER_SHIFT_M = 0.10  # what re-mounting, or another car of the same model, does to a camera (issue 40)
+JITTER_SHIFT_M = 0.10  # what re-mounting, or another car of the same model, does to a camera
 JITTER_ROT_DEG = 3.0
 _COVERAGE_SAMPLES = 33  # rays per image side for the "does it see the grid" check
 _COVERAGE_FAR = 1000.0  # metres: ground beyond this is sky to the renderer (renderer.FAR)
@@ -133,11 +133,13 @@ class Rig:
             raise UserError(f"{self.source}: camera name {dup[0]} is used twice (names must be unique)")
         sizes = sorted({(c.width, c.height) for c in self.cameras})
         if len(sizes) > 1:
-            raise UserError(f"{self.source}: cameras have different image sizes {', '.join(f'{w}x{h}' for w, h in sizes)}; "
+            raise UserError(f"{self.source}: cameras have different image sizes "
+                            f"{', '.join(f'{w}x{h}' for w, h in sizes)}; "
                             f"a scene dir's depth ground truth is one (N, h, w) array, so a rig has one size")
         w, h = sizes[0]
         if w < MIN_IMAGE_SIDE or h < MIN_IMAGE_SIDE:
-            raise UserError(f"{self.source}: image size {w}x{h} is too small (at least {MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE})")
+            raise UserError(f"{self.source}: image size {w}x{h} is too small "
+                            f"(at least {MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE})")
         for cam in self.cameras:
             if not cam.translation[2] > 0:
                 raise UserError(f"{self.source}: camera {cam.name} is at height {cam.translation[2]:g} m, "

@@ -1,6 +1,6 @@
 """Named rigs beside the default: the cameras a user is likely to bring instead of nuScenes' six.
 
-Why these: each one changes one thing users of other BeV deployments ask about (issue 40) - the camera
+Why these: each one changes one thing users of other BeV deployments ask about - the camera
 count and coverage, the mount, the lens, the sensor - so the transfer table of docs/rigs.md can say
 which change costs what. All are exact pinholes (no lens distortion), square pixels, principal point
 at the image centre. `gbev synth --list-rigs` prints them; `resolve_rig` also reads rig files.

@@ -10,8 +10,8 @@ Two rasterisers, on purpose:
 - `fill_polys` / `draw_lines`: fixed-point cv2 drawing (anti-aliased for the camera textures,
   ground.py). Their exact pixels depend on the OpenCV version; they only paint images.
 - `polygon_cells` / `region_cells` / `line_cells` / `inner_ring`: NumPy only, an exact rule at cell centres. The
-  ground truth (here and in nuscenes.map_layers) and the world layout (where objects may stand) use these, so neither depends on
-  OpenCV. The rule, in cell units (cell (i, j) centred at (u, v) = (j + 0.5, i + 0.5)): the cell's
+  ground truth (here and in nuscenes.map_layers) and the world layout (where objects may stand) use these, so
+  neither depends on OpenCV. The rule, in cell units (cell (i, j) centred at (u, v) = (j + 0.5, i + 0.5)): the cell's
   *diamond* is the closed square with corners at the midpoints of its sides,
   {p : |p_u - u| + |p_v - v| <= 1/2}. A cell is covered by a polygon iff the closed polygon meets
   its diamond (its centre is inside, even-odd rule, or an edge passes within L1 distance 1/2 of the
@@ -153,11 +153,13 @@ def fill_polys(mask: np.ndarray, grid: BevGrid, polys, value: int = 255, aa: boo
     return mask
 
 
-def draw_lines(mask: np.ndarray, grid: BevGrid, lines, width_m: float, value: int = 255, aa: bool = False) -> np.ndarray:
+def draw_lines(mask: np.ndarray, grid: BevGrid, lines, width_m: float, value: int = 255,
+               aa: bool = False) -> np.ndarray:
     """Polylines `width_m` wide (at least one pixel)."""
     if lines:
         thick = max(1, round(width_m / grid.resolution))
-        cv2.polylines(mask, [to_cv(grid, p) for p in lines], False, value, thick, cv2.LINE_AA if aa else cv2.LINE_8, SHIFT)
+        cv2.polylines(mask, [to_cv(grid, p) for p in lines], False, value, thick,
+                      cv2.LINE_AA if aa else cv2.LINE_8, SHIFT)
     return mask
 
 

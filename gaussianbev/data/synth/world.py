@@ -35,7 +35,8 @@ VEHICLE_TYPES = {  # (length, width, height) ranges in metres, and how often eac
     "truck": (((6.5, 10.0), (2.3, 2.55), (2.8, 3.8)), 0.12),
     "bus": (((10.0, 12.5), (2.5, 2.6), (3.0, 3.4)), 0.08),
 }
-CAR_COLORS = np.array([  # BGR in [0, 1]: white, black, greys, silver, red, blue, dark blue, green, yellow, orange, beige
+# BGR in [0, 1]: white, black, greys, silver, red, blue, dark blue, green, yellow, orange, beige
+CAR_COLORS = np.array([
     (0.92, 0.92, 0.92), (0.08, 0.08, 0.09), (0.35, 0.35, 0.36), (0.6, 0.6, 0.62), (0.75, 0.76, 0.78),
     (0.12, 0.12, 0.7), (0.7, 0.35, 0.12), (0.35, 0.15, 0.08), (0.2, 0.45, 0.15), (0.1, 0.75, 0.85),
     (0.1, 0.45, 0.9), (0.55, 0.7, 0.8),
@@ -332,7 +333,8 @@ def _place_statics(rng, roads, occ: Occupancy, reserved: np.ndarray, drivable: n
                 setback = edge + road.sidewalk + rng.uniform(0.5, 8.0) + depth / 2
                 c = road.points[i] + side * setback * n[i]
                 yaw = float(np.arctan2(t[i, 1], t[i, 0]))
-                b = make_building(c[0], c[1], yaw, length, depth, height, np.array(facade[int(rng.integers(len(facade)))]) * rng.uniform(0.85, 1.15))
+                b = make_building(c[0], c[1], yaw, length, depth, height,
+                                  np.array(facade[int(rng.integers(len(facade)))]) * rng.uniform(0.85, 1.15))
                 fp = b.footprint(0.3)
                 if not occ.overlaps(fp, reserved) and not occ.overlaps(fp):
                     occ.mark(fp)
@@ -394,7 +396,8 @@ def random_world(rng: np.random.Generator, n_cameras: int = 6) -> World:
             right = np.array([d[i, 1], -d[i, 0]])
             c += right * rng.uniform(0.4, 0.9)
         c += np.array([-d[i, 1], d[i, 0]]) * rng.normal(0, 0.15)
-        v = make_vehicle(kind, c[0], c[1], yaw, size, CAR_COLORS[int(rng.integers(len(CAR_COLORS)))] * rng.uniform(0.85, 1.1))
+        v = make_vehicle(kind, c[0], c[1], yaw, size,
+                         CAR_COLORS[int(rng.integers(len(CAR_COLORS)))] * rng.uniform(0.85, 1.1))
         fp = v.footprint(0.4)
         if occ.overlaps(fp) or not occ.inside(v.footprint(-0.3), drivable):
             continue
