@@ -11,10 +11,13 @@ from __future__ import annotations
 import importlib
 
 _PUBLIC = {
-    "Pipeline": ".engine.pipeline", "BevResult": ".engine.result", "FrameResult": ".engine.result", "Timings": ".engine.result",
-    "FrameSource": ".scene.frames", "SceneFrames": ".scene.frames", "SceneDir": ".scene.scene_format", "Calib": ".scene.scene_format",
+    "Pipeline": ".engine.pipeline", "BevResult": ".engine.result", "FrameResult": ".engine.result",
+    "Timings": ".engine.result",
+    "FrameSource": ".scene.frames", "SceneFrames": ".scene.frames", "SceneDir": ".scene.scene_format",
+    "Calib": ".scene.scene_format",
     "BevGrid": ".geometry.bev_grid", "UserError": ".errors", "ParameterError": ".errors", "CHOICES": ".engine.options",
-    "default_model_dir": ".engine.options", "BatchRun": ".outputs.batch", "RayOptions": ".outputs.batch", "run_batch": ".outputs.batch",
+    "default_model_dir": ".engine.options", "BatchRun": ".outputs.batch", "RayOptions": ".outputs.batch",
+    "run_batch": ".outputs.batch",
     "InferSettings": ".engine.settings",
 }
 __all__ = sorted(_PUBLIC)

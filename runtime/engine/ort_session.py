@@ -118,7 +118,8 @@ def physical_cores() -> int:
     for cpu in cpus:
         topo = Path(f"/sys/devices/system/cpu/cpu{cpu}/topology")
         try:
-            cores.add((topo.joinpath("physical_package_id").read_text().strip(), topo.joinpath("core_id").read_text().strip()))
+            cores.add((topo.joinpath("physical_package_id").read_text().strip(),
+                       topo.joinpath("core_id").read_text().strip()))
         except OSError:
             return max(1, len(cpus))
     return max(1, len(cores))
@@ -153,7 +154,8 @@ def check_threads(threads, param: str = "threads") -> int | None:
     cores = logical_cores()
     if count > THREADS_CAP * cores:
         raise ParameterError(param, f"{{name}} {count} is over {THREADS_CAP}x the {cores} logical cores here (at "
-                                    f"most {THREADS_CAP * cores}; the default is the {physical_cores()} physical cores)")
+                                    f"most {THREADS_CAP * cores}; the default is the {physical_cores()} physical "
+                                   "cores)")
     if count > cores and count not in _warned_threads:
         _warned_threads.add(count)
         warn(f"{count} threads on {cores} logical cores: the threads contend and each frame runs slower (the "
@@ -169,7 +171,8 @@ def resolve_providers(provider: str = "cpu") -> list[str]:
     elif provider in PROVIDER_NAMES:
         chosen = provider
     else:
-        raise UnknownProviderError("provider", f"unknown provider {provider!r} ({{name}}: choose from {', '.join(PROVIDER_CHOICES)})")
+        raise UnknownProviderError("provider", f"unknown provider {provider!r} ({{name}}: choose from "
+                                               f"{', '.join(PROVIDER_CHOICES)})")
     name = PROVIDER_NAMES[chosen]
     if name not in available:
         hint = "install onnxruntime-gpu (with CUDA/cuDNN, and TensorRT for tensorrt)" if chosen != "cpu" else ""
@@ -322,7 +325,8 @@ def record_engine_cache(cache: str | os.PathLike) -> None:
     try:
         for name, st in sorted(_engine_files(cache).items()):
             prev = old.get(name)
-            if prev and prev.get("size") == st.st_size and prev.get("mtime_ns") == st.st_mtime_ns and prev.get("sha256"):
+            if (prev and prev.get("size") == st.st_size and prev.get("mtime_ns") == st.st_mtime_ns
+                    and prev.get("sha256")):
                 digest = prev["sha256"]
             else:
                 digest = _sha256_file(cache / name)

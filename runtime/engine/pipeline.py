@@ -196,7 +196,8 @@ class Pipeline:
                             "generator, splat and head in one call); open the pipeline with splat numpy or numba")
 
     def gaussians(self, images: np.ndarray, k: np.ndarray, cam2ego: np.ndarray) -> dict[str, np.ndarray]:
-        """generator.onnx on float32 inputs: the gaussians (positions, scales, rotations, opacities, features) by name."""
+        """generator.onnx on float32 inputs: the gaussians (positions, scales, rotations, opacities, features) by
+        name."""
         self._three_piece("the generator")
         out = self.generator.run(list(GENERATOR_OUTPUTS), {"images": images, "K": k, "cam2ego": cam2ego})
         return dict(zip(GENERATOR_OUTPUTS, out))
@@ -234,7 +235,8 @@ class Pipeline:
             x = rig.prepare(images)
         return self._infer(x, rig.k, rig.cam2ego, t, rig.names)
 
-    def run_arrays(self, images: np.ndarray, k: np.ndarray, cam2ego: np.ndarray, timings: Timings | None = None) -> BevResult:
+    def run_arrays(self, images: np.ndarray, k: np.ndarray, cam2ego: np.ndarray,
+                   timings: Timings | None = None) -> BevResult:
         """Already preprocessed input: images (N,3,H,W) normalized float32, K (N,3,3), cam2ego (N,4,4)."""
         n = images.shape[0]
         if images.shape[1:] != (3,) + self.input_hw or k.shape != (n, 3, 3) or cam2ego.shape != (n, 4, 4):
@@ -247,7 +249,8 @@ class Pipeline:
 
     def single_graph_logits(self, images: np.ndarray, k: np.ndarray, cam2ego: np.ndarray) -> tuple[dict, SplatStats]:
         """model.onnx on float32 inputs (splat 'graph'): the head's logits by name and the splat's stats."""
-        seg, center, offset, counts = self.single.run(list(MODEL_OUTPUTS), {"images": images, "K": k, "cam2ego": cam2ego})
+        seg, center, offset, counts = self.single.run(list(MODEL_OUTPUTS),
+                                                      {"images": images, "K": k, "cam2ego": cam2ego})
         stats = SplatStats(**{f: int(c) for f, c in zip(STAT_FIELDS, counts)})
         return {"seg": seg[0], "center": center[0], "offset": offset[0]}, stats
 
@@ -282,8 +285,9 @@ class Pipeline:
             )
         return result
 
-    def stream(self, source: str | os.PathLike | SceneDir | FrameSource, frames: str | slice | Iterable[int] | None = None,
-               workers: int = 2, ahead: int = 2, with_gt: bool = False, keep_images: bool = False) -> Iterator[FrameResult]:
+    def stream(self, source: str | os.PathLike | SceneDir | FrameSource,
+               frames: str | slice | Iterable[int] | None = None, workers: int = 2, ahead: int = 2,
+               with_gt: bool = False, keep_images: bool = False) -> Iterator[FrameResult]:
         """Run frames of `source` (a scene dir path, a folder of scene dirs, a SceneDir or a FrameSource) in order.
 
         frames: None (all), `A:B` text or a slice over the frame order, or indices (any iterable, an

@@ -70,7 +70,9 @@ class RunRecord:
 
     def differences(self, other: RunRecord) -> list[str]:
         """`field old (now new)` for every field where `other` (what made a file) differs from this run."""
-        return [_input_difference(a, b) if k == "input" else "a different model" if k == "model" else f"{k} {a} (now {b})"
+        return [_input_difference(a, b) if k == "input"
+                else "a different model" if k == "model"
+                else f"{k} {a} (now {b})"
                 for k, a, b in self.differing(other)]
 
 

@@ -43,7 +43,8 @@ class RigInput:
                 got = f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray) else type(img).__name__
                 raise UserError(f"camera {name}: expected a BGR uint8 (H, W, 3) image, got {got}")
             if img.shape[:2] != (h, w):
-                raise UserError(f"camera {name}: image is {img.shape[1]}x{img.shape[0]} but the calibration says {w}x{h}")
+                raise UserError(f"camera {name}: image is {img.shape[1]}x{img.shape[0]} but the calibration "
+                                f"says {w}x{h}")
 
     def prepare(self, images: list[np.ndarray]) -> np.ndarray:
         """Network input (N, 3, H, W) float32 of one frame (ImageNet-normalised RGB)."""

@@ -135,6 +135,7 @@ def outside(calib: Calib, input_hw: tuple[int, int], env: dict) -> list[str]:
            lambda c: (fa * tol["focal_rel"], fb * tol["focal_rel"]), " px", 0)
     # the horizon's row moves by f tan(pitch): the pitch tolerance in pixels, plus the principal-point jitter
     ranged("principal-point row in the network input", "cy_px",
-           lambda c: (c["focal_px"] * math.tan(math.radians(tol["pitch_deg"])) + tol["principal_rel"] * input_hw[0],) * 2,
+           lambda c: (c["focal_px"] * math.tan(math.radians(tol["pitch_deg"]))
+                      + tol["principal_rel"] * input_hw[0],) * 2,
            " px", 0)
     return out

@@ -100,7 +100,8 @@ def compose(model_dir: str | os.PathLike, manifest: Manifest | None = None) -> b
     for m in (gen, head, splat):
         m.ir_version = max(gen.ir_version, head.ir_version, splat.ir_version)
         del m.opset_import[:]
-        m.opset_import.extend(onnx.helper.make_opsetid("" if d == "ai.onnx" else d, v) for d, v in sorted(opsets.items()))
+        m.opset_import.extend(onnx.helper.make_opsetid("" if d == "ai.onnx" else d, v)
+                              for d, v in sorted(opsets.items()))
     try:
         merged = oc.merge_models(gen, splat, io_map=[(n, n) for n in GENERATOR_OUTPUTS])
         merged = oc.merge_models(merged, head, io_map=[("bev", "bev")], outputs=list(MODEL_OUTPUTS))
@@ -115,7 +116,8 @@ def compose(model_dir: str | os.PathLike, manifest: Manifest | None = None) -> b
     merged.producer_name = "gaussianbev"
     props = {META_FORMAT: FORMAT, META_SPLAT: onnx_graph.GRAPH_VERSION,
              META_INPUT: json.dumps(manifest.input.to_dict(), sort_keys=True),
-             META_GRID: json.dumps(manifest.bev_grid.to_dict(), sort_keys=True), "gaussianbev.classes": ",".join(manifest.classes),
+             META_GRID: json.dumps(manifest.bev_grid.to_dict(), sort_keys=True),
+             "gaussianbev.classes": ",".join(manifest.classes),
              **{key: manifest.files[f] for f, key in META_SOURCES.items()}}
     del merged.metadata_props[:]
     onnx.helper.set_model_props(merged, props)
@@ -272,7 +274,8 @@ def check_session(path: Path, manifest: Manifest, session) -> None:
     except ValueError:
         grid = None
     if grid != manifest.bev_grid.to_dict():
-        raise ModelDirError(f"{path}: renders the BeV grid {grid}, but {MANIFEST_NAME} says {manifest.bev_grid.to_dict()}")
+        raise ModelDirError(f"{path}: renders the BeV grid {grid}, but {MANIFEST_NAME} says "
+                            f"{manifest.bev_grid.to_dict()}")
     images = next((a for a in session.get_inputs() if a.name == "images"), None)
     hw = [d for d in (images.shape[2:] if images is not None and images.shape else []) if isinstance(d, int)]
     if hw and hw != [manifest.input.height, manifest.input.width]:

@@ -100,7 +100,8 @@ LABEL_COLOR = (200, 200, 200)
 LABEL_SCALE = 0.4
 
 
-def grid_label_positions(grid: BevGrid, scale: int, step: float, shape: tuple[int, int]) -> list[tuple[str, tuple[int, int]]]:
+def grid_label_positions(grid: BevGrid, scale: int, step: float,
+                         shape: tuple[int, int]) -> list[tuple[str, tuple[int, int]]]:
     """(text, bottom-left origin) of each metre label: forward distance x at the right edge, above its line;
     lateral y (`L` / `R`) in the top row, centred on its line. A label is drawn when it fits inside the
     map, so a grid symmetric about the ego car gets symmetric labels (`20 m L` ... `20 m R`)."""
@@ -286,7 +287,8 @@ SHORT_NAMES = {"vehicle": "veh", "pedestrian": "ped", "drivable_area": "drv", "l
 
 
 def frame_iou_text(pred: np.ndarray, gt: np.ndarray, classes: tuple[str, ...] = CLASSES) -> str:
-    """This frame's IoU per class in percent (`-` where neither shows the class), e.g. `veh 45% ped - drv 88% lane 30%`."""
+    """This frame's IoU per class in percent (`-` where neither shows the class), e.g.
+    `veh 45% ped - drv 88% lane 30%`."""
     parts = []
     for i, name in enumerate(classes):
         p, g = pred[i].astype(bool), gt[i] > 0

@@ -251,7 +251,8 @@ def splat_bench(backends: list[str], loop: Loop, seed: int = 0, rate_seconds: fl
         out["backends"][name] = {
             "time": t, "cpu": tc, "pairs": int(pairs), "bound_ms": bound * 1e3, "ratio_p50": t["p50"] / (bound * 1e3),
             "cpu_ratio_p50": tc["p50"] / (bound_seconds(pairs, c, rate1) * 1e3),
-            "target_ratio": SPLAT_TARGETS.get(name), "met": t["p50"] / (bound * 1e3) <= SPLAT_TARGETS.get(name, float("inf")),
+            "target_ratio": SPLAT_TARGETS.get(name),
+            "met": t["p50"] / (bound * 1e3) <= SPLAT_TARGETS.get(name, float("inf")),
         }
     return out
 
@@ -281,14 +282,17 @@ def pipeline_bench_report(pipe: Pipeline, scene: SceneDir, loop: Loop, command: 
         **base_report(command),
         "kind": "pipeline",
         "model": {"dir": str(pipe.model_dir), "preset": m.config.get("name", "?"), "weights": weights,
-                  "input_hw": list(pipe.input_hw), "cameras": len(scene.calib.cameras), "camera_wh": [cam.width, cam.height],
+                  "input_hw": list(pipe.input_hw), "cameras": len(scene.calib.cameras),
+                 "camera_wh": [cam.width, cam.height],
                   "gaussians": res.num_gaussians, "embed_dim": m.embed_dim, "bev_hw": list(m.bev_grid.shape),
                   "backbone": m.config.get("backbone"), "precision": m.precisions},
-        "settings": {"provider": pipe.session_config.provider, "providers": list(pipe.providers), "threads": pipe.threads,
+        "settings": {"provider": pipe.session_config.provider, "providers": list(pipe.providers),
+                     "threads": pipe.threads,
                      "engine": getattr(pipe, "engine", "onnxruntime"),
                      "splat_threads": splat_threads, "splat": pipe.splat_backend,
                      "allow_spinning": pipe.session_config.allow_spinning, "warmup": loop.warmup, "iters": loop.iters,
-                     "duration": loop.duration, "decode": "images read from disk and decoded every iteration (page-cached reads)",
+                     "duration": loop.duration,
+                     "decode": "images read from disk and decoded every iteration (page-cached reads)",
                      "scene": scene_label or str(scene.root), "frames": len(scene.frame_ids)},
         **pipeline_report(samples),
         "splat_stats": res.splat_stats,
@@ -307,7 +311,8 @@ def splat_bench_report(backends: list[str], loop: Loop, command: list[str], seed
     n_threads = check_threads(threads) or physical_cores()
     splat_threads = set_splat_threads("numba", n_threads) if "numba" in backends else None
     rep = {**base_report(command), "kind": "splat-only",
-           "settings": {"warmup": loop.warmup, "iters": loop.iters, "duration": loop.duration, "splat_threads": splat_threads},
+           "settings": {"warmup": loop.warmup, "iters": loop.iters, "duration": loop.duration,
+                        "splat_threads": splat_threads},
            **splat_bench(backends, loop, seed=seed, threads=n_threads)}
     rep["peak_rss_mib"] = peak_rss_mib()
     return rep

@@ -180,7 +180,8 @@ class BatchRun:
 
     def _frames(self) -> Iterator[FrameResult]:
         if self._lock is None:
-            raise RuntimeError("iterate a BatchRun inside `with run:` (it holds the output's lock and plans the frames)")
+            raise RuntimeError("iterate a BatchRun inside `with run:` (it holds the output's lock and plans the "
+                               "frames)")
         results, stop = self._results()
         try:
             for fr in results:

@@ -75,8 +75,10 @@ class OutputPlan:
                 raise UserError(f"{self.out}: gbev infer writes PNG files (and .npz beside them): give a .png "
                                 "path for one frame, or a directory")
             if self.out.exists() and not self.out.is_dir():
-                raise UserError(f"{self.out}: exists and is not a directory (give a directory, or a .png path for one frame)")
-            self._files = {f: [self.out / f"{f}.png"] + ([self.out / f"{f}.npz"] if save_npz else []) for f in frame_ids}
+                raise UserError(f"{self.out}: exists and is not a directory (give a directory, or a .png path for "
+                                "one frame)")
+            self._files = {f: [self.out / f"{f}.png"] + ([self.out / f"{f}.npz"] if save_npz else [])
+                           for f in frame_ids}
 
     def files(self, frame_id: str) -> list[Path]:
         """The files a frame's run writes, PNG first."""
@@ -400,7 +402,8 @@ class RunSummary:
     def line(self, redo: str = "overwrite=True redoes them") -> str:
         """`N frames in S s (F frames/s); compute ...; K skipped (outputs exist; <redo>); J failed: ids`."""
         elapsed = self.elapsed
-        text = f"{plural(self.done, 'frame')} in {elapsed:.2f} s ({self.done / elapsed if elapsed > 0 else 0.0:.2f} frames/s)"
+        text = (f"{plural(self.done, 'frame')} in {elapsed:.2f} s "
+                f"({self.done / elapsed if elapsed > 0 else 0.0:.2f} frames/s)")
         if self.done:
             compute = self.totals.compute / self.done
             text += f"; compute {compute * 1e3:.0f} ms/frame ({1.0 / compute if compute > 0 else 0.0:.2f} frames/s)"

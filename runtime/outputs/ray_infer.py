@@ -372,7 +372,8 @@ def run_frames(ray, tasks: list[FrameTask], model_dir: str | os.PathLike, settin
     if workers is None:
         workers = max(1, int(cpus // threads))
     elif started_here and workers * threads > cpus:
-        raise ParameterError("workers", f"{{name}} {workers} x {threads} thread(s) per worker needs {workers * threads} "
+        raise ParameterError("workers", f"{{name}} {workers} x {threads} thread(s) per worker needs "
+                                        f"{workers * threads} "
                                         f"CPUs; the local Ray instance has {cpus:g}")
     _quiet_ray_data()
     model = ray.put(model_bytes(model_dir))

@@ -198,7 +198,8 @@ class BagFrames:
         if not (0 < w <= MAX_IMAGE_SIDE and 0 < h <= MAX_IMAGE_SIDE):
             raise BagError(f"{where}: image size {w}x{h} is not usable")
         if max(int(info.binning_x), 1) != 1 or max(int(info.binning_y), 1) != 1:
-            raise BagError(f"{where}: binning {info.binning_x}x{info.binning_y} is not supported (give full-resolution images)")
+            raise BagError(f"{where}: binning {info.binning_x}x{info.binning_y} is not supported "
+                           "(give full-resolution images)")
         rectified = "image_rect" in cam.image_topic
         k = np.array(info.p, dtype=np.float64).reshape(3, 4)[:, :3] if rectified else np.asarray(info.k, np.float64)
         d = np.asarray(info.d, dtype=np.float64)
@@ -248,7 +249,8 @@ class BagFrames:
             for offset, cid, log_time in sorted(entries):
                 fixed = self._pread(base + offset, _MESSAGE_FIXED + (12 if cid in heads_only else 0))
                 size = struct.unpack_from("<Q", fixed, 1)[0] - (_MESSAGE_FIXED - 9)
-                lead = fixed[_MESSAGE_FIXED:] if cid in heads_only else self._pread(base + offset + _MESSAGE_FIXED, size)
+                lead = (fixed[_MESSAGE_FIXED:] if cid in heads_only
+                        else self._pread(base + offset + _MESSAGE_FIXED, size))
                 yield cid, log_time, offset, (lead, size)
             return
         records = self._chunk_records(k)
@@ -401,11 +403,13 @@ class BagFrames:
         if self._type(cid) in (ros2.COMPRESSED_IMAGE, "sensor_msgs/CompressedImage"):
             img = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR) if len(msg.data) else None
             if img is None:
-                raise BagError(f"{where}: compressed image ({msg.format or 'no format'}) does not decode (corrupt or unsupported)")
+                raise BagError(f"{where}: compressed image ({msg.format or 'no format'}) does not decode "
+                               "(corrupt or unsupported)")
         else:
             img = _raw_image(msg, where)
         if img.shape[:2] != (cam.height, cam.width):
-            raise BagError(f"{where}: image is {img.shape[1]}x{img.shape[0]} but its CameraInfo says {cam.width}x{cam.height}")
+            raise BagError(f"{where}: image is {img.shape[1]}x{img.shape[0]} but its CameraInfo says "
+                           f"{cam.width}x{cam.height}")
         return img
 
     def load_gt(self, i: int) -> dict[str, np.ndarray]:
@@ -474,7 +478,8 @@ class _Tf:
         out = {}
         for cam in cameras:
             if not cam.frame:
-                raise BagError(f"{self.bag.path}: {cam.info_topic}: header.frame_id is empty (TF cannot place the camera)")
+                raise BagError(f"{self.bag.path}: {cam.info_topic}: header.frame_id is empty "
+                               "(TF cannot place the camera)")
             pose = self._pose(cam.frame)
             if pose is None and not self._dynamic_read:
                 self._dynamic_read = True
@@ -482,7 +487,8 @@ class _Tf:
                 pose = self._pose(cam.frame)
             if pose is None:
                 raise BagError(f"{self.bag.path}: {cam.image_topic}: no TF from {self.bag.ego_frame} to its frame "
-                               f"{cam.frame!r} in /tf_static or /tf (frames: {', '.join(sorted(self.frames)) or 'none'}; "
+                               f"{cam.frame!r} in /tf_static or /tf "
+                               f"(frames: {', '.join(sorted(self.frames)) or 'none'}; "
                                "--ego-frame names the ego frame)")
             out[cam.name] = pose
         return out
@@ -540,7 +546,8 @@ def _bag_file(path: Path) -> Path:
     with open(path, "rb") as f:
         head = f.read(16)
     if head.startswith(ros2.SQLITE_MAGIC[:15]):
-        raise BagError(f"{path}: a rosbag2 SQLite bag; convert it to MCAP first (`ros2 bag convert`, or rosbags-convert)")
+        raise BagError(f"{path}: a rosbag2 SQLite bag; convert it to MCAP first "
+                       "(`ros2 bag convert`, or rosbags-convert)")
     if not head.startswith(ros2.MCAP_MAGIC):
         raise BagError(f"{path}: not an MCAP file (no MCAP magic at its start)")
     return path

@@ -276,13 +276,15 @@ def open_source(source: str | os.PathLike | SceneDir | FrameSource, require_gt: 
         src = (SceneFrames.of_scene(source, require_gt) if isinstance(source, SceneDir) else
                SceneFrames(source, require_gt=require_gt, strict=strict, skip_bad=True))
         if require_gt and not src.refs and any(s.frame_ids for s in src.scenes):
-            where = src.scenes[0].root if len(src.scenes) == 1 else f"any of the {len(src.scenes)} scene dirs of {src.root}"
+            where = (src.scenes[0].root if len(src.scenes) == 1
+                     else f"any of the {len(src.scenes)} scene dirs of {src.root}")
             raise ParameterError("with_gt", f"{{name}}: no frame of {where} has ground truth (gt/<frame>.npz)",
                                  python="with_gt=True")
         return src
     if isinstance(source, FrameSource):
         return source
-    raise ParameterError("source", f"{{name}} must be a scene dir path, a SceneDir or a FrameSource, got {type(source).__name__}")
+    raise ParameterError("source", f"{{name}} must be a scene dir path, a SceneDir or a FrameSource, "
+                                   f"got {type(source).__name__}")
 
 
 def parse_frames(text: str | None, n: int, param: str = "frames") -> slice:

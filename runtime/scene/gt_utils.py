@@ -79,7 +79,8 @@ def valid_mask(gt_on_grid: dict[str, np.ndarray], min_visibility: int, where: st
     valid = np.broadcast_to(inside[None], (len(CLASSES),) + inside.shape).copy()
     if min_visibility > 1:
         if "visibility" not in gt_on_grid:
-            raise ParameterError("min_visibility", f"{where}: no 'visibility' map, needed for {{name}} {min_visibility}")
+            raise ParameterError("min_visibility",
+                                 f"{where}: no 'visibility' map, needed for {{name}} {min_visibility}")
         valid &= visibility_valid_mask(gt_on_grid["visibility"], min_visibility)
     return valid
 
@@ -116,7 +117,8 @@ def warp_gt(gt: dict[str, np.ndarray], dst: BevGrid, motion: np.ndarray | None =
         return crop_gt(gt, dst, where)
     src = gt_grid(gt)
     if abs(src.resolution - dst.resolution) > 1e-9:
-        raise UserError(f"{where}: ground-truth resolution {src.resolution} m differs from the model's {dst.resolution} m")
+        raise UserError(f"{where}: ground-truth resolution {src.resolution} m differs from the model's "
+                        f"{dst.resolution} m")
     xs, ys = dst.cell_centers()
     xx, yy = np.meshgrid(xs, ys, indexing="ij")
     inv = np.linalg.inv(motion)

@@ -316,7 +316,8 @@ class SceneDir:
         self.incomplete = {f: m for f, m in self.incomplete.items() if m}
         if strict and self.incomplete:
             f = sorted(self.incomplete)[0]
-            raise SceneFormatError(f"{self.root / self.incomplete[f][0] / f}.*: frame {f} has no {self.incomplete[f][0]} image")
+            raise SceneFormatError(f"{self.root / self.incomplete[f][0] / f}.*: frame {f} has no "
+                                   f"{self.incomplete[f][0]} image")
 
     def _warn_unlisted_cameras(self) -> None:
         """A folder of images beside the listed cameras is most likely a camera calib.json dropped."""
@@ -338,7 +339,8 @@ class SceneDir:
         try:
             return self._files[frame_id][camera]
         except KeyError:
-            raise SceneFormatError(f"{self.root / camera / frame_id}.*: frame {frame_id} has no {camera} image") from None
+            raise SceneFormatError(f"{self.root / camera / frame_id}.*: frame {frame_id} has no {camera} "
+                                   "image") from None
 
     def load_image(self, frame_id: str, camera: Camera) -> np.ndarray:
         path = self.image_path(frame_id, camera.name)
@@ -375,7 +377,8 @@ class SceneDir:
                 st = os.stat(path) if path is not None else None
             except OSError:
                 st = None
-            parts.append(f"{cam}:{path.name if path else '-'}:{st.st_size if st else -1}:{st.st_mtime_ns if st else -1}")
+            parts.append(f"{cam}:{path.name if path else '-'}:{st.st_size if st else -1}:"
+                         f"{st.st_mtime_ns if st else -1}")
         return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:32]
 
     def input_bytes_digest(self, frame_id: str) -> str:

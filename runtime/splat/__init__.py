@@ -57,7 +57,8 @@ def load_compiled(name: str, load: Callable[[], T]) -> T | None:
 
 def _check(name: str) -> None:
     if name not in SPLAT_CHOICES:
-        raise ParameterError("splat", f"unknown splatter backend {name!r} ({{name}}: choose numpy, numba, graph or auto)")
+        raise ParameterError("splat", f"unknown splatter backend {name!r} "
+                                      "({name}: choose numpy, numba, graph or auto)")
 
 
 def select_splatter(name: str = "auto") -> tuple[str, Splatter]:
@@ -107,5 +108,5 @@ def set_splat_threads(backend: str, threads: int) -> int | None:
     return numba.get_num_threads()
 
 
-__all__ = ["SPLAT_BACKENDS", "SPLAT_CHOICES", "SplatStats", "Splatter", "get_splatter", "load_compiled", "numba_available", "onnx_available",
-           "resolve_splat", "select_splatter", "set_splat_threads"]
+__all__ = ["SPLAT_BACKENDS", "SPLAT_CHOICES", "SplatStats", "Splatter", "get_splatter", "load_compiled",
+           "numba_available", "onnx_available", "resolve_splat", "select_splatter", "set_splat_threads"]

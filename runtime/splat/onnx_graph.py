@@ -227,7 +227,8 @@ def build_splat_model(grid: BevGrid, channels: int, tile: int = TILE, chunk_tile
     starts = b.op("CumSum", counts, i64(0), exclusive=1)
     slot = b.sub(b.op("Range", i64(0), b.op("Squeeze", b.op("Shape", hit_tile)), i64(1)), b.take(starts, hit_tile))
     k_max = b.op("ReduceMax", b.op("Concat", counts, i64([0]), axis=0), keepdims=1)
-    lists = b.op("ScatterND", b.op("Expand", b.op("Cast", n_listed, to=I64), b.op("Concat", i64([n_tiles]), k_max, axis=0)),
+    lists = b.op("ScatterND",
+                 b.op("Expand", b.op("Cast", n_listed, to=I64), b.op("Concat", i64([n_tiles]), k_max, axis=0)),
                  b.op("Concat", b.op("Unsqueeze", hit_tile, i64([1])), b.op("Unsqueeze", slot, i64([1])), axis=1),
                  hit_rank)  # (tiles, K_max) ranks, padded with L
     counts_sorted, tiles_sorted = b.op("TopK", counts, i64([n_tiles]), n_out=2, largest=1, sorted=1)
@@ -237,7 +238,8 @@ def build_splat_model(grid: BevGrid, channels: int, tile: int = TILE, chunk_tile
     fill = np.full(chunk_tiles, n_tiles, np.int64)
     tiles_sorted = b.op("Concat", tiles_sorted, i64(fill), axis=0)
     counts_sorted = b.op("Concat", counts_sorted, i64(np.zeros(chunk_tiles, np.int64)), axis=0)
-    lists = b.op("Concat", lists, b.op("Expand", b.op("Cast", n_listed, to=I64), b.op("Concat", i64([1]), k_max, axis=0)),
+    lists = b.op("Concat", lists,
+                 b.op("Expand", b.op("Cast", n_listed, to=I64), b.op("Concat", i64([1]), k_max, axis=0)),
                  axis=0)
 
     # -- composite: chunks of tiles with similar list length, each padded to its own longest list ------

@@ -183,7 +183,8 @@ def _main(argv: Iterator[str]) -> None:
     rate = bound_rate(threads=n_threads)["rate"]
     for name in ["numpy"] + (["numba"] if numba_available() else []):
         r = benchmark(name, rate=rate, threads=n_threads)
-        print(f"{name:6s} {n_threads} thread(s): median {r['time_s'] * 1e3:7.1f} ms  min {r['time_min_s'] * 1e3:7.1f} ms  "
+        print(f"{name:6s} {n_threads} thread(s): median {r['time_s'] * 1e3:7.1f} ms  "
+              f"min {r['time_min_s'] * 1e3:7.1f} ms  "
               f"CPU {r['cpu_s'] * 1e3:7.1f} ms  P {r['pairs']:,}  R {r['rate_flops'] / 1e9:6.1f} GFLOP/s "
               f"({r['rate_flops_per_core'] / 1e9:.1f} per thread)  bound {r['bound_s'] * 1e3:.2f} ms  "
               f"time/bound {r['ratio']:.1f}")
