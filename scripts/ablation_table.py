@@ -86,7 +86,8 @@ def tables(rows: dict[str, list[dict]]) -> str:
         for name, runs in rows.items():
             cells = [_cell([r["iou"][vis][c] for r in runs]) for c in classes]
             out.append(f"| {name} | {len(runs)} | {runs[0]['step']} | " + " | ".join(cells)
-                       + f" | {statistics.median(r['sec_per_step'] for r in runs):.2f} | {runs[0]['params'] / 1e6:.2f} M |")
+                       + f" | {statistics.median(r['sec_per_step'] for r in runs):.2f} | "
+                       f"{runs[0]['params'] / 1e6:.2f} M |")
         out.append("")
     return "\n".join(out)
 
@@ -161,7 +162,8 @@ def main() -> None:
         if (keep is None or m.group(1) in keep) and (args.seed is None or int(m.group(2)) == args.seed):
             finished[run.name] = (m.group(1), run)
     if not finished:
-        raise SystemExit(f"{args.runs}: no finished runs named ROW-seedS" + (f" among rows {args.rows}" if keep else ""))
+        raise SystemExit(f"{args.runs}: no finished runs named ROW-seedS"
+                         + (f" among rows {args.rows}" if keep else ""))
     if args.curves:
         print(curves({name: run for name, (_, run) in finished.items()}, args.curves.split(",")))
         return

@@ -1,4 +1,4 @@
-"""Peak RSS of `gbev infer --bag` over a long bag (issue 41: "a 10 GB bag must not be read into memory").
+"""Peak RSS of `gbev infer --bag` over a long bag (a 10 GB bag must not be read into memory).
 
 Makes a bag of N frames (default 2,000) of the synthetic world's six 400x225 cameras (8 scenes cycled; JPEG
 CompressedImage, CameraInfo per image, /tf_static; zstd chunks), then runs the batch in this process:

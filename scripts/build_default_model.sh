@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Regenerate the synthetic data, train the default model v2 (issue 31) in stages and ship it
-# (runtime/default_model/ + docs/model-card.md). The lift is issue 26's: the gaussian lift with its depth
+# Regenerate the synthetic data, train the default model v2 in stages and ship it
+# (runtime/default_model/ + docs/model-card.md). The lift: the gaussian lift with its depth
 # started on the ground plane and its footprints tied to the pixel (--depth-init ground --scale-mode pixel,
 # docs/ablation.md); the projection lift has no export, so the shipped model is a gaussian one.
 #   stage 1: 4000 steps from scratch, one-cycle peak lr 1e-3, pedestrian BCE weight 10 (the preset's): the
@@ -27,7 +27,7 @@ STAGE1_FROM="${STAGE1_FROM:-}"
 # next stage starts only when the one before has finished. To continue a build, run the same command again;
 # to start over, remove $WORK/v2-stage*.
 STOP_AFTER="${STOP_AFTER:-}"
-# issue 26's lift as ModelConfig fields, stated once: the stages get it as gbev train flags (field depth_init is
+# the lift above as ModelConfig fields, stated once: the stages get it as gbev train flags (field depth_init is
 # flag --depth-init) and adopt_run.py checks an adopted run's config_overrides against it
 LIFT_CONFIG='{"depth_init": "ground", "scale_mode": "pixel"}'
 read -ra LIFT <<< "$(python -c 'import json, sys

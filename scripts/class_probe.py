@@ -103,7 +103,8 @@ def probe(ckpt: str, data: str, cls: int, frames: int, bands: list[tuple[float, 
             off[k].append(p[valid & ~gt].mean().item())
             for acc in accs[k]:
                 acc.update(p[:, None].numpy(), gt[:, None].numpy(), valid[:, None].numpy())
-    return [{"band": band, "frames": n, "cells": cells[k], "p_on_class": float(np.mean(on[k])) if on[k] else float("nan"),
+    return [{"band": band, "frames": n, "cells": cells[k],
+             "p_on_class": float(np.mean(on[k])) if on[k] else float("nan"),
              "p_elsewhere": float(np.mean(off[k])),
              "iou": {t: acc.result()["iou"][CLASSES[cls]] for t, acc in zip(THRESHOLDS, accs[k])}}
             for k, band in enumerate(bands)]
@@ -212,7 +213,8 @@ def main() -> None:
             r = errors(ckpt, args.data, CLASSES.index(args.cls), args.frames, args.errors)
             tp, fp, fn = r["tp"], r["fp"], r["fn"]
             missed = r["objects"] - r["hit"] - r["one_off"]
-            print(f"| {ckpt} | {100 * tp / max(tp + fp + fn, 1):.1f} | {tp + fp} / {tp + fn} | {tp / max(tp + fp, 1):.2f} | "
+            print(f"| {ckpt} | {100 * tp / max(tp + fp + fn, 1):.1f} | {tp + fp} / {tp + fn} | "
+                  f"{tp / max(tp + fp, 1):.2f} | "
                   f"{tp / max(tp + fn, 1):.2f} | {r['hit']} / {r['one_off']} / {missed} | {r['blobs']} | "
                   f"{r['blob_cells'] / max(r['blobs'], 1):.1f} |", flush=True)
         return
@@ -224,7 +226,8 @@ def main() -> None:
     for ckpt in args.ckpts:
         for r in probe(ckpt, args.data, CLASSES.index(args.cls), args.frames, bands):
             band = r["band"]
-            print(f"| {ckpt} | {band[0]:g}-{band[1]:g} | {r['cells']} | {r['p_on_class']:.4f} | {r['p_elsewhere']:.5f} | "
+            print(f"| {ckpt} | {band[0]:g}-{band[1]:g} | {r['cells']} | {r['p_on_class']:.4f} | "
+                  f"{r['p_elsewhere']:.5f} | "
                   + " | ".join(f"{v:.1f}" for v in r["iou"].values()) + " |", flush=True)
 
 

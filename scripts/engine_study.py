@@ -98,9 +98,11 @@ def main() -> None:
             want = np.asarray(list(ref[graph].values())[0]).reshape(-1) if graph == "generator" else \
                 ref[graph]["seg"].reshape(-1)
             diff = float(np.max(np.abs(first - want))) if first.shape == want.shape else None
-            rows[graph][name] = {"ms_p50": 1e3 * float(np.median(times[name])), "ms_min": 1e3 * float(np.min(times[name])),
+            rows[graph][name] = {"ms_p50": 1e3 * float(np.median(times[name])),
+                                 "ms_min": 1e3 * float(np.min(times[name])),
                                  "max_abs_diff_first_output": diff}
-            print(f"{graph:9s} {name:22s} p50 {rows[graph][name]['ms_p50']:8.1f} ms  min {rows[graph][name]['ms_min']:8.1f}"
+            print(f"{graph:9s} {name:22s} p50 {rows[graph][name]['ms_p50']:8.1f} ms  "
+                  f"min {rows[graph][name]['ms_min']:8.1f}"
                   f"  |d first output| {diff}", file=sys.stderr, flush=True)
     print("| graph | engine / precision | p50 ms | min ms | vs ORT float32 (p50) |")
     print("|---|---|---:|---:|---:|")

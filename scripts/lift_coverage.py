@@ -1,6 +1,7 @@
 """Where the gaussian lift puts its mass: the share of BeV cells that receive any, gaussian centres per
 cell and footprint size by ring of distance from the ego car, at initialisation or for a checkpoint.
-docs/ablation.md ("Levers") quotes it: the cold start and the thin far field of issue 26 in numbers.
+docs/ablation.md ("Levers") quotes it: the cold start and the thin far field of the paper's gaussian lift
+in numbers.
 
     python scripts/lift_coverage.py --data VAL [--frames 10] [--ckpt CKPT | --preset tiny
         [--depth-init ground] [--scale-mode pixel] [--gaussians-per-pixel K] [--seed 0]]

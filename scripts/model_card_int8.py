@@ -51,7 +51,8 @@ def render(int8_dir: Path, float_dir: Path) -> str:
     ms = val["compute_ms_p50"]
     sizes, float_sizes = _size_mb(int8_dir), _size_mb(float_dir)
     int8_total, both = sum(sizes.values()), sum(sizes.values()) + sum(float_sizes.values())
-    graphs = ", ".join(f"{name.removesuffix('.onnx')} {mb:.1f} MB" for name, mb in sizes.items() if name.endswith(".onnx"))
+    graphs = ", ".join(f"{name.removesuffix('.onnx')} {mb:.1f} MB"
+                       for name, mb in sizes.items() if name.endswith(".onnx"))
     kept = ", ".join(f"`{k}`" for k in q["keep_float"])
     meta = cal["scene_meta"]
     only = [o.split(".", 1) for o in q.get("op_types") or []]
@@ -62,7 +63,8 @@ def render(int8_dir: Path, float_dir: Path) -> str:
     return f"""{HEADING} (`runtime/default_model_int8/`)
 
 The float model above quantized by `gbev quantize` (ONNX Runtime static INT8, {q['quant_format']}, per-channel
-{'INT8' if q['weight_type'] == 'QInt8' else q['weight_type']} weights{rr}, {q['activation_type'].removeprefix('Q').upper()} activations; `bash scripts/build_default_model_int8.sh`
+{'INT8' if q['weight_type'] == 'QInt8' else q['weight_type']} weights{rr}, \
+{q['activation_type'].removeprefix('Q').upper()} activations; `bash scripts/build_default_model_int8.sh`
 rebuilds it, torch-free, and writes this section from its manifest). Its `manifest.json` records all of
 this under `precision` and `quantization`, including the frame-list sha256s of both splits. `gbev infer`,
 `eval`, `bench` and `demo` run it with `--precision int8` (the float model by default), or `--model

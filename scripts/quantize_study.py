@@ -46,9 +46,11 @@ def configs(groups: dict[str, list[str]]) -> list[dict]:
         {"name": "G -decode -out", "graphs": ["generator"], "keep": DECODE},
         {"name": "G -decode -out -silu", "graphs": ["generator"], "keep": DECODE + ["generator.silu"]},
         {"name": "G -decode -out -se", "graphs": ["generator"], "keep": DECODE + ["generator.se"]},
-        {"name": "G -decode -out -silu -se", "graphs": ["generator"], "keep": DECODE + ["generator.silu", "generator.se"]},
+        {"name": "G -decode -out -silu -se", "graphs": ["generator"],
+         "keep": DECODE + ["generator.silu", "generator.se"]},
         {"name": "G Conv only -decode -out", "graphs": ["generator"], "keep": DECODE, "op_types": ["Conv"]},
-        {"name": "G Conv+SiLU -decode -out", "graphs": ["generator"], "keep": DECODE, "op_types": ["Conv", "Sigmoid", "Mul"]},
+        {"name": "G Conv+SiLU -decode -out", "graphs": ["generator"], "keep": DECODE,
+         "op_types": ["Conv", "Sigmoid", "Mul"]},
         {"name": "G Conv+SiLU+Add -decode -out", "graphs": ["generator"], "keep": DECODE,
          "op_types": ["Conv", "Sigmoid", "Mul", "Add"]},
     ]
@@ -63,7 +65,8 @@ def configs(groups: dict[str, list[str]]) -> list[dict]:
     c += [{"name": f"H only {b.split('.', 1)[1]}", "graphs": ["head"], "keep": alone(head_blocks, b, ["head.out"])}
           for b in head_blocks]
     for method in qz.METHODS:
-        c.append({"name": f"both default {method}", "graphs": ["generator", "head"], "keep": list(qz.DEFAULT_KEEP_FLOAT),
+        c.append({"name": f"both default {method}", "graphs": ["generator", "head"],
+                  "keep": list(qz.DEFAULT_KEEP_FLOAT),
                   "method": method, "op_types": list(qz.DEFAULT_OP_TYPES) or None})
     return c
 
@@ -128,7 +131,8 @@ def main() -> None:
         if args.json:
             from gaussianbev.runtime.evaluation.bench import machine_info
 
-            args.json.write_text(json.dumps({"command": sys.argv, "float_iou": float_iou, "rows": rows, "groups": groups,
+            args.json.write_text(json.dumps({"command": sys.argv, "float_iou": float_iou, "rows": rows,
+                                             "groups": groups,
                                              "calibration": calib.record(), "threads": args.threads,
                                              "machine": machine_info(), "seconds": time.perf_counter() - t0},
                                             indent=1) + "\n")
@@ -142,7 +146,8 @@ def main() -> None:
             try:
                 for g, f in qz.GRAPHS.items():
                     if g in c["graphs"]:
-                        feed_list = qz.per_camera(calib.generator_feeds) if g == "generator" else [{"bev": b} for b in calib.bev]
+                        feed_list = (qz.per_camera(calib.generator_feeds) if g == "generator"
+                                     else [{"bev": b} for b in calib.bev])
                         r = qz.quantize_graph(src / f, d / f, g, feed_list, method, c["keep"], c.get("op_types"))
                         rec[g] = r.record()
                     else:
@@ -165,12 +170,14 @@ def main() -> None:
             row = {**c, "method": method, "iou": iou, "drop": {k: float_iou[k] - iou[k] for k in iou},
                    "times": times, "quantize": rec}
             rows.append(row)
-            tm = "; ".join(f"{g} {t['float']['wall_ms']:.1f} -> {t['int8']['wall_ms']:.1f} ms" for g, t in times.items())
+            tm = "; ".join(f"{g} {t['float']['wall_ms']:.1f} -> {t['int8']['wall_ms']:.1f} ms"
+                           for g, t in times.items())
             qs = "+".join(f"{v['seconds']:.0f}" for v in rec.values())
             print(f"{c['name']}: drop veh {row['drop']['vehicle']:.2f} driv {row['drop']['drivable_area']:.2f} "
                   f"lane {row['drop']['lane_boundary']:.2f}; {tm}; quantized in {qs} s", file=sys.stderr, flush=True)
             save()
-    print("| configuration | graph ms float -> int8 (wall, speedup; CPU speedup) | vehicle | drivable | lane | drop (v / d / l) |")
+    print("| configuration | graph ms float -> int8 (wall, speedup; CPU speedup) | vehicle | drivable | lane "
+          "| drop (v / d / l) |")
     print("|---|---|---:|---:|---:|---|")
     print(f"| float | - | {float_iou['vehicle']:.2f} | {float_iou['drivable_area']:.2f} | "
           f"{float_iou['lane_boundary']:.2f} | - |")
@@ -182,7 +189,8 @@ def main() -> None:
                        f"{t['speedup_cpu']:.2f}x)" for g, t in r["times"].items())
         i, dr = r["iou"], r["drop"]
         print(f"| {r['name']} ({r['method']}) | {tm} | {i['vehicle']:.2f} | {i['drivable_area']:.2f} | "
-              f"{i['lane_boundary']:.2f} | {dr['vehicle']:+.2f} / {dr['drivable_area']:+.2f} / {dr['lane_boundary']:+.2f} |")
+              f"{i['lane_boundary']:.2f} | {dr['vehicle']:+.2f} / {dr['drivable_area']:+.2f} / "
+              f"{dr['lane_boundary']:+.2f} |")
     save()
 
 

@@ -59,7 +59,8 @@ def main() -> None:
                     continue
                 d = Path(tmp) / f"{graph}{n}.onnx"
                 f = qz.per_camera(calib.generator_feeds) if graph == "generator" else [{"bev": b} for b in calib.bev]
-                qz.quantize_graph(src / file, d, graph, f, c.get("method", qz.DEFAULT_METHOD), c["keep"], c.get("op_types"))
+                qz.quantize_graph(src / file, d, graph, f, c.get("method", qz.DEFAULT_METHOD), c["keep"],
+                                  c.get("op_types"))
                 paths[name] = d
             if len(paths) == 1:
                 continue
@@ -77,7 +78,8 @@ def main() -> None:
             out[graph] = {}
             for k in sess:
                 w, c = float(np.median(wall[k])), float(np.median(cpu[k]))
-                out[graph][k] = {"wall_ms_p50": 1e3 * w, "cpu_ms_p50": 1e3 * c, "wall_ms_min": 1e3 * float(np.min(wall[k])),
+                out[graph][k] = {"wall_ms_p50": 1e3 * w, "cpu_ms_p50": 1e3 * c,
+                                 "wall_ms_min": 1e3 * float(np.min(wall[k])),
                                  "speedup_wall": float(base_w / w), "speedup_cpu": float(base_c / c)}
                 print(f"| {graph} | {k} | {1e3 * w:.1f} | {1e3 * float(np.min(wall[k])):.1f} | {base_w / w:.2f}x | "
                       f"{1e3 * c:.1f} | {base_c / c:.2f}x |", flush=True)

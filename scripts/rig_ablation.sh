@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Which rig augmentation buys what (issue 40, part 3): fine-tune the shipped model with and without each
+# Which rig augmentation buys what: fine-tune the shipped model with and without each
 # augmentation, from the same init, on the same data, for the same steps, and measure every variant on
 # every rig of docs/rigs.md (the validation splits of scripts/rig_transfer.py, torch evaluation of last.pt).
 #   init:     runtime/default_model/model.pt (the shipped weights; its loss weights start at 0, for all alike)

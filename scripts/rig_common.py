@@ -87,7 +87,8 @@ def evaluate(target: Path, data: Path, out_json: Path, threads: int = 1) -> tupl
     cmd = ["gbev", "eval", flag, str(target), "--data", str(data), "--json", str(out_json)]
     if flag == "--model":
         cmd += ["--threads", str(threads)]
-    stamp = {"target": str(target), "sha256": file_sha256(target if flag == "--ckpt" else Path(target) / "manifest.json"),
+    stamp = {"target": str(target),
+             "sha256": file_sha256(target if flag == "--ckpt" else Path(target) / "manifest.json"),
              "calib_sha256": file_sha256(Path(data) / "calib.json")}
     stamp_file = out_json.with_suffix(".stamp.json")
     if out_json.is_file() and stamp_file.is_file() and json.loads(stamp_file.read_text()) == stamp:
@@ -141,7 +142,8 @@ def table(rows: list[dict], label: str) -> str:
     base = {r[label]: r["iou"] for r in rows if r["rig"] == BASELINE}
     for r in rows:
         b = base.get(r[label], {})
-        lines.append(f"| {r[label]} | {r['rig']} | {r['cameras']} | " + " | ".join(_fmt(r["iou"].get(c)) for c in CLASSES)
+        lines.append(f"| {r[label]} | {r['rig']} | {r['cameras']} | "
+                     + " | ".join(_fmt(r["iou"].get(c)) for c in CLASSES)
                      + " | " + " | ".join(_delta(r["iou"].get(c), b.get(c)) for c in CLASSES) + " |")
     return "\n".join(lines)
 

@@ -32,7 +32,8 @@ REPO = Path(__file__).resolve().parent.parent
 DEST = REPO / "runtime" / "default_model"
 CARD = REPO / "docs" / "model-card.md"
 ABLATION = REPO / "docs" / "ablation.json"
-# issue 31's bar for the default model v2: validation split, all objects, threshold 0.5
+# The bar the default model v2 is measured against: validation split, all objects, threshold 0.5 (the card
+# names where it was set, TARGETS_FROM)
 TARGETS = {"vehicle": 50.0, "pedestrian": 12.0, "drivable_area": 90.0, "lane_boundary": 45.0}
 TARGETS_FROM = "issue 31"
 # The lift's settings the card names (ModelConfig fields; docs/ablation.md, "Levers on the gaussian lift")
@@ -78,7 +79,8 @@ def _stages(runs: list[Path]) -> tuple[list[dict], list[dict], float]:
             for s in unrecorded:
                 s.info = {**s.info, "machine": f"{machine}{threads} (docs/ablation.json and the run's "
                                                "options; its log predates segment records)"}
-        segments = [{"steps": [s.first_step, s.last_step], "machine": s.machine, "wall_seconds": round(s.wall_seconds, 1),
+        segments = [{"steps": [s.first_step, s.last_step], "machine": s.machine,
+                     "wall_seconds": round(s.wall_seconds, 1),
                      **{k: s.info[k] for k in ("device", "threads", "simd", "native_bf16", "started_utc")
                         if k in s.info}, "autocast": autocast_of(s.info), "summary": s.describe()}
                     for s in log.segments]
@@ -199,7 +201,8 @@ def _stage_line(i: int, st: dict) -> str:
         start += f" (adopted, not retrained: the finished run `{st['adopted_from']}`, same recipe)"
     return (f"  - stage {i}: {st['steps']} steps {start}, AdamW one-cycle peak lr {st['lr']}, BCE positive "
             f"weights {st.get('pos_weight') or 2.13}, autocast {_autocast(st)}, {st['wall_seconds'] / 60:.0f} min"
-            + "".join(f"\n    - {g['summary']}" for g in st.get("segments", [])) + _segments_note(st.get("segments", [])))
+            + "".join(f"\n    - {g['summary']}" for g in st.get("segments", []))
+            + _segments_note(st.get("segments", [])))
 
 
 def _segments_note(segments: list[dict]) -> str:
@@ -265,7 +268,8 @@ reproduces the ONNX files from it). The same card is stored in `manifest.json` u
   ({d['val']['frames']} frames, a seed training never saw).
 - Training: {t['steps']} steps, batch {t['batch_size']}, AdamW one-cycle peak lr {lr}, seed
   {t['seed']}, {threads}, autocast {_autocast(t)} (`gbev train --autocast`),
-  BCE positive weights {t.get('pos_weight') or 2.13}{' (last stage)' if staged else ''} (vehicle, pedestrian, drivable area, lane boundary),
+  BCE positive weights {t.get('pos_weight') or 2.13}{' (last stage)' if staged else ''} \
+(vehicle, pedestrian, drivable area, lane boundary),
   {t['wall_seconds'] / 60:.0f} min wall time (summed over the logged windows) on {t['machine']}.{stage_lines}
 - Reproduce from scratch: `{card['reproduce']}`.
 

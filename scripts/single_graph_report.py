@@ -1,4 +1,4 @@
-"""Exactness, IoU, latency and memory of the single-graph model.onnx against the three-piece pipeline (issue 39).
+"""Exactness, IoU, latency and memory of the single-graph model.onnx against the three-piece pipeline.
 
     python scripts/single_graph_report.py [--out docs/single_graph.json] [--repeats 20] [--skip-paper]
 

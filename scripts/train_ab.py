@@ -4,7 +4,8 @@ the same share of a busy machine), from each run's metrics.jsonl `sec_per_step` 
     git worktree add /tmp/old fdc98b2        # the commit to compare with, then a package tree for PYTHONPATH:
     mkdir -p /tmp/oldpkg && cp -r /tmp/old/gaussianbev /tmp/oldpkg/ && for d in runtime export cli; do
         ln -sfn /tmp/old/$d /tmp/oldpkg/gaussianbev/$d; done
-    python scripts/train_ab.py --old-path /tmp/oldpkg --data DIR [--steps 30] [--rounds 3] [--threads 2] [-- extra new flags]
+    python scripts/train_ab.py --old-path /tmp/oldpkg --data DIR [--steps 30] [--rounds 3] [--threads 2] \\
+        [-- extra new flags]
 
 Run it from a directory without a `gaussianbev/` folder (the current directory comes first on sys.path).
 Prints the median sec/step of each side over all its logged windows, and old / new.

@@ -11,8 +11,8 @@ autocast fp32 | bf16 | fp16 (CUDA); layout nhwc (channels-last, the default) | n
 encoder NHWC, BeV side NCHW); compositing
 auto | torch | numba; AdamW loop (the default) | foreach | fused; `cache` (decoded frames from a
 memory-mapped uint8 cache, `--frame-cache`); `compile` (torch.compile, inductor, of the image encoder
-and the BeV head: the parts without the rasterizer's custom autograd). Prints medians of the whole step (data included) and of
-its compute (forward + backward + optimizer), and the ratios to the first run.
+and the BeV head: the parts without the rasterizer's custom autograd). Prints medians of the whole step (data included)
+and of its compute (forward + backward + optimizer), and the ratios to the first run.
 """
 
 from __future__ import annotations
