@@ -192,7 +192,8 @@ def exported(tmp_path_factory) -> Exported:
 
 @pytest.fixture
 def run_cli(capsys):
-    """`run_cli(args)`: `gbev ARGS` through `cli.main.main` (UserError -> exit 2); returns (exit code, stdout, stderr)."""
+    """`run_cli(args)`: `gbev ARGS` through `cli.main.main` (UserError -> exit 2); returns (exit code, stdout,
+    stderr)."""
 
     def run(args: list) -> tuple[int, str, str]:
         from gaussianbev.cli.main import main

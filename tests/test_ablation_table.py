@@ -142,7 +142,8 @@ def test_a_build_adopts_a_finished_run_only_with_the_stages_recipe(tmp_path):
     (src / "metrics.jsonl").write_text(final)
     res = adopt(tmp_path / "stage1", {**expect, "config_overrides": {"depth_init": "ground"}})
     assert res.returncode == 1 and not (tmp_path / "stage1").exists()
-    assert "trained with config_overrides = {'depth_init': 'ground', 'scale_mode': 'pixel'}, the stage needs" in res.stderr
+    assert ("trained with config_overrides = {'depth_init': 'ground', 'scale_mode': 'pixel'}, "
+            "the stage needs") in res.stderr
     res = adopt(tmp_path / "stage1", expect)  # threads differ: they do not change the model
     assert res.returncode == 0, res.stderr
     assert (tmp_path / "stage1" / "last.pt").read_bytes() == b"weights"

@@ -25,7 +25,7 @@ def test_api_examples_run_without_torch(tmp_path, run_blocked):
     body = "import os\nos.chdir(__import__('sys').argv[1])\n" + "\n".join(blocks[1:])
     proc = run_blocked(body, str(tmp_path))
     assert proc.returncode == 0, proc.stderr
-    again = run_blocked(body, str(tmp_path))  # safe to rerun where it ran before (issue 27, item 4)
+    again = run_blocked(body, str(tmp_path))  # safe to rerun where it ran before
     assert again.returncode == 0, again.stderr
     out = proc.stdout
     assert re.search(r"BeV \(4, 100, 100\) on 0.5 m cells; \d+ drivable cells", out), out
@@ -39,7 +39,7 @@ def test_api_examples_run_without_torch(tmp_path, run_blocked):
 
 
 def test_library_errors_name_the_python_parameter(tmp_path, run_cli):
-    """A library user reads `overwrite=True`, the CLI user `--overwrite` (issue 27, item 4)."""
+    """A library user reads `overwrite=True`, the CLI user `--overwrite`."""
     from gaussianbev.data.synth import generate_scene_dir
     from gaussianbev.runtime.errors import ParameterError
 

@@ -1,4 +1,4 @@
-"""Pipeline's API edges (issue 42, item 21): each bad value is a ParameterError naming the parameter, never a
+"""Pipeline's API edges: each bad value is a ParameterError naming the parameter, never a
 pybind TypeError, an AttributeError, a silently truncated index or an empty stream."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""ROS 2 bags (MCAP) in (issue 41): `gbev scene-to-bag`, `gbev infer --bag`, the round trip scene dir -> bag ->
+"""ROS 2 bags (MCAP) in: `gbev scene-to-bag`, `gbev infer --bag`, the round trip scene dir -> bag ->
 infer, camera sets and their sync, and each bad bag's one-line error. The shipped default model on 96x54
 images (no torch needed)."""
 

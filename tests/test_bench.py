@@ -68,7 +68,8 @@ def test_bench_json_has_every_field(scene, tmp_path, exported, run_cli):
     # the stages are disjoint parts of an iteration's wall time
     assert sum(rep["stages"][s]["mean"] for s in STAGES) <= rep["e2e"]["mean"] * 1.001
     assert rep["compute"]["mean"] == pytest.approx(rep["e2e"]["mean"] - rep["stages"]["decode"]["mean"], rel=1e-9)
-    assert rep["fps"] == pytest.approx(1e3 / rep["e2e"]["mean"]) and rep["fps_p50"] == pytest.approx(1e3 / rep["e2e"]["p50"])
+    assert (rep["fps"] == pytest.approx(1e3 / rep["e2e"]["mean"])
+            and rep["fps_p50"] == pytest.approx(1e3 / rep["e2e"]["p50"]))
     assert rep["iterations"] == 3 and rep["peak_rss_mib"] > 10
     m = rep["model"]
     assert m["preset"] == "tiny" and m["weights"] == "checkpoint" and m["input_hw"] == [32, 64]
@@ -113,7 +114,8 @@ def test_splat_only_bound(tmp_path, run_cli):
     assert code == 0, err
     rep = json.loads(out.read_text())
     assert rep["kind"] == "splat-only"
-    assert rep["workload"] == {"seed": 0, "gaussians": 10_080, "channels": 128, "bev_hw": [200, 200], "resolution_m": 0.5}
+    assert rep["workload"] == {"seed": 0, "gaussians": 10_080, "channels": 128, "bev_hw": [200, 200],
+                               "resolution_m": 0.5}
     b = rep["backends"]["numpy"]
     assert list(rep["backends"]) == ["numpy"] and b["pairs"] > 100_000
     assert b["bound_ms"] == pytest.approx(2 * b["pairs"] * 128 / (rep["matmul_gflops"] * 1e9) * 1e3)
@@ -122,7 +124,7 @@ def test_splat_only_bound(tmp_path, run_cli):
 
 
 def test_splat_only_fits_80_columns_and_prints_no_missed_target(tmp_path, run_cli, monkeypatch):
-    """Issue 42, item 3: at 80 columns the 10-column table was cut to `back…`, `1,29…`, `MISS…`; a ratio above
+    """At 80 columns the 10-column table was cut to `back…`, `1,29…`, `MISS…`; a ratio above
     its target read like a failure. Now rows of numbers that fit, the targets in the JSON only."""
     import re
 
@@ -168,7 +170,7 @@ def test_compare_torch_needs_the_checkpoint(scene, tmp_path, exported, run_cli):
 
 
 def test_compare_torch_loads_only_a_checkpoint_a_manifest_sha256_covers(scene, tmp_path, exported, run_cli):
-    """Issue 42, item 19: with 40 bytes of model.pt flipped, --compare-torch loaded it silently and timed torch
+    """With 40 bytes of model.pt flipped, --compare-torch loaded it silently and timed torch
     on it (loading a checkpoint unpickles it). Its sha256 is recorded at export (`versions.source.sha256`)."""
     from gaussianbev.runtime.engine.manifest import read_manifest, sha256_file
     from gaussianbev.runtime.errors import ParameterError
@@ -255,8 +257,8 @@ def test_bench_runs_without_torch(scene, tmp_path, exported, run_blocked):
 
 def test_compare_torch_times_bf16_autocast_too(scene, tmp_path, exported, run_cli):
     out = tmp_path / "bf16.json"
-    code, text, err = run_cli(["bench", "--model", exported.model_dir, "--scene-dir", scene, "--iters", 3, "--warmup", 1,
-                               "--splat", "numpy", "--compare-torch", "--torch-bf16", "--json", out])
+    code, text, err = run_cli(["bench", "--model", exported.model_dir, "--scene-dir", scene, "--iters", 3,
+                               "--warmup", 1, "--splat", "numpy", "--compare-torch", "--torch-bf16", "--json", out])
     assert code == 0, err
     rep = json.loads(out.read_text())
     t, b = rep["torch"], rep["torch_bf16"]
@@ -297,7 +299,8 @@ def test_bench_prints_the_precision_of_each_graph(scene, tmp_path, exported, run
     pytest.importorskip("onnx")
     from gaussianbev.export.quantize import quantize_model
 
-    q = quantize_model(exported.model_dir, scene, tmp_path / "head_int8", frames=1, graphs=["head"], splat="numpy").out_dir
+    q = quantize_model(exported.model_dir, scene, tmp_path / "head_int8", frames=1, graphs=["head"],
+                       splat="numpy").out_dir
     out = tmp_path / "q.json"
     code, text, err = run_cli(["bench", "--model", q, "--scene-dir", scene, "--iters", 1, "--warmup", 0,
                                "--splat", "numpy", "--json", out])
@@ -309,8 +312,8 @@ def test_bench_prints_the_precision_of_each_graph(scene, tmp_path, exported, run
 def test_bench_engine_openvino_is_recorded(scene, tmp_path, exported, run_cli):
     pytest.importorskip("openvino", reason="the OpenVINO engine is the openvino extra")
     out = tmp_path / "ov.json"
-    code, text, err = run_cli(["bench", "--model", exported.model_dir, "--scene-dir", scene, "--iters", 1, "--warmup", 0,
-                               "--splat", "numpy", "--engine", "openvino", "--json", out])
+    code, text, err = run_cli(["bench", "--model", exported.model_dir, "--scene-dir", scene, "--iters", 1,
+                               "--warmup", 0, "--splat", "numpy", "--engine", "openvino", "--json", out])
     assert code == 0, err
     rep = json.loads(out.read_text())
     assert rep["settings"]["engine"] == "openvino" and rep["settings"]["providers"][0].startswith("OpenVINO")

@@ -1,6 +1,6 @@
-"""One flag per meaning across the verbs, shared help texts, old spellings as hidden aliases (issue 27, item 5),
-the same --precision selection in every verb that runs the default model (item 7), no "1 frames" and no
-leading blank line (item 9)."""
+"""One flag per meaning across the verbs, shared help texts, old spellings as hidden aliases,
+the same --precision selection in every verb that runs the default model, no "1 frames" and no
+leading blank line."""
 
 from __future__ import annotations
 
@@ -106,7 +106,7 @@ def test_synth_and_infer_output_starts_with_its_line(tmp_path, exported, run_cli
                                         ("eval", ["--version", "v1.0-mini", "--nuscenes-version", "v1.0-mini"]),
                                         ("export", ["--force", "--overwrite"])])
 def test_old_and_new_spelling_of_one_flag_together_are_refused(verb, args, run_cli):
-    """Issue 42, item 17: the last of the two won silently."""
+    """Given both, the last of the two won silently; now they are refused."""
     old = next(a.partition("=")[0] for a in args if a.partition("=")[0] in ALIASES[verb])
     new = ALIASES[verb][old]
     with pytest.raises(UserError, match=f"^{old} is the old spelling of {new}: give {new} alone$"):
@@ -118,14 +118,14 @@ def test_old_and_new_spelling_of_one_flag_together_are_refused(verb, args, run_c
 
 @pytest.mark.parametrize("verb", ["infer", "eval", "bench", "demo", "quantize"])
 def test_threads_zero_is_the_runtimes_one_line(verb, run_cli, tmp_path):
-    """Issue 42, item 8: docs/api.md promises `--threads must be >= 1, got 0`, not typer's box; nothing runs."""
+    """docs/api.md promises `--threads must be >= 1, got 0`, not typer's box; nothing runs."""
     code, out, err = run_cli([verb, "--threads", "0", *(["--splat-only"] if verb == "bench" else [])])
     assert code == 2 and err == "error: --threads must be >= 1, got 0\n", err
     assert not list(tmp_path.iterdir())
 
 
 def test_threads_above_the_logical_cores_warn_and_far_above_are_refused(run_cli, monkeypatch):
-    """Issue 42, item 15: `--threads 4096` on 2 cores took 30 s a frame, silently."""
+    """`--threads 4096` on 2 cores took 30 s a frame, silently."""
     from gaussianbev.runtime.engine import ort_session
 
     monkeypatch.setattr(ort_session, "logical_cores", lambda: 2)
@@ -141,7 +141,7 @@ def test_threads_above_the_logical_cores_warn_and_far_above_are_refused(run_cli,
 
 
 def test_quantize_method_help_default_and_performance_doc_agree(run_cli, monkeypatch):
-    """Issue 42, item 5: the help said "default: the configuration measured best" of a default (minmax) that
+    """The help said "default: the configuration measured best" of a default (minmax) that
     docs/performance.md measures 0.1 points below percentile, the method the shipped INT8 model uses."""
     import re
     from pathlib import Path

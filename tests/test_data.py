@@ -199,7 +199,8 @@ def test_augmented_poses_and_ground_truth_stay_aligned_with_pixels(toy_scene):
                 img = _denorm(s["images"][n])
                 for aligned in (True, False):
                     c2e = s["cam2ego"][n] if aligned else ds.source.scenes[0].calib.cam2ego()[n]
-                    uv, z = project_points(s["intrinsics"][n].astype(np.float64), invert_pose(c2e.astype(np.float64)), pts)
+                    uv, z = project_points(s["intrinsics"][n].astype(np.float64),
+                                           invert_pose(c2e.astype(np.float64)), pts)
                     ok = (z > 0.5) & (uv[:, 0] >= 0) & (uv[:, 0] < 96) & (uv[:, 1] >= 0) & (uv[:, 1] < 48)
                     px = img[uv[ok, 1].astype(int), uv[ok, 0].astype(int)]
                     hits[aligned].extend(np.abs(px - COLORS["vehicle"]).max(axis=1) < 60)

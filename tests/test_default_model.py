@@ -32,7 +32,8 @@ def test_manifest_verifies_and_carries_the_model_card():
 
 
 def test_shipped_files_stay_small():
-    sizes = {p.name: p.stat().st_size for p in MODEL.iterdir() if not p.name.startswith(".") and "ort-opt" not in p.name}
+    sizes = {p.name: p.stat().st_size for p in MODEL.iterdir()
+             if not p.name.startswith(".") and "ort-opt" not in p.name}
     assert {"generator.onnx", "head.onnx", "manifest.json", "model.pt"} <= set(sizes)
     assert sum(sizes.values()) < 20e6, sizes
 

@@ -1,5 +1,5 @@
-"""Every shell and Python block of every docs page runs as written, or says beside it why it cannot (issue 42,
-item 1; issue 27, item 2 began it with the README's and performance.md's `gbev` lines).
+"""Every shell and Python block of every docs page runs as written, or says beside it why it cannot (this
+began with the README's and performance.md's `gbev` lines).
 
 The pages run in one scratch folder, in the order a user would follow them (`CHAIN`), so each uses what the
 ones before it made: training.md synthesises `data/` and trains `runs/tiny` (a few steps), deployment.md exports

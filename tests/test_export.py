@@ -196,7 +196,8 @@ def test_parity_matches_outputs_by_name_and_graph_names_are_checked():
         onnx_export._max_diffs({"x": a}, ref, ("x", "y"))
     onnx_export._check_graph_names("head.onnx", Sess(["bev"], ["seg", "center", "offset"]), ("bev",),
                                    ("seg", "center", "offset"))
-    with pytest.raises(ExportError, match=r"^head\.onnx: the exported graph's outputs are \['seg', 'offset', 'center'\], "
+    with pytest.raises(ExportError, match=r"^head\.onnx: the exported graph's outputs are "
+                                          r"\['seg', 'offset', 'center'\], "
                                           r"the runtime expects \['seg', 'center', 'offset'\]$"):
         onnx_export._check_graph_names("head.onnx", Sess(["bev"], ["seg", "offset", "center"]), ("bev",),
                                        ("seg", "center", "offset"))
@@ -204,7 +205,7 @@ def test_parity_matches_outputs_by_name_and_graph_names_are_checked():
 
 def test_export_default_out_is_beside_the_checkpoint_unless_that_is_inside_a_package(tmp_path, monkeypatch, exported,
                                                                                      run_cli):
-    """Issue 42, item 2: `gbev export --ckpt runtime/default_model/model.pt` wrote into the shipped model's folder
+    """`gbev export --ckpt runtime/default_model/model.pt` wrote into the shipped model's folder
     (site-packages in an install); it goes to the current directory, a run's checkpoint still gets its dir beside."""
     import shutil
 

@@ -1,4 +1,4 @@
-"""What the writers leave on disk (issue 12, "Files it leaves").
+"""What the writers leave on disk.
 
 - Modes: a model dir / scene dir and everything in it get what a plain mkdir / open gives under the
   umask (tempfile.mkdtemp's 0700 made an exported model unreadable to the service meant to run it).
@@ -130,7 +130,8 @@ def test_next_run_removes_a_dead_owners_staging_dir_and_keeps_a_live_ones(tmp_pa
         me = staging._owner_record("scene", "partial")
         legacy = _fake_staging(tmp_path, ".scene.partial-abc123", None)  # pre-marker versions: undecidable
         elsewhere = _fake_staging(tmp_path, ".scene.partial-host.tmp", dict(me, host="another-host", pid=1))
-        reused = _fake_staging(tmp_path, ".scene.partial-reused.tmp", dict(me, start_ticks=(me["start_ticks"] or 0) + 1))
+        reused = _fake_staging(tmp_path, ".scene.partial-reused.tmp",
+                               dict(me, start_ticks=(me["start_ticks"] or 0) + 1))
         running = _fake_staging(tmp_path, ".scene.partial-alive.tmp", me)  # this process, alive, same start
         other_target = _fake_staging(tmp_path, ".scene.b.partial-x.tmp", dict(me, target="scene.b", pid=dead.pid))
 

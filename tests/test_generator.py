@@ -260,7 +260,8 @@ def test_ablations_remove_heads_and_their_parameters():
     names = {n for n, _ in bare.named_parameters()}
     assert not any(n.startswith(("rotation_head", "offset_head")) for n in names)
     diff = sum(p.numel() for p in full.parameters()) - sum(p.numel() for p in bare.parameters())
-    expect = sum(p.numel() for p in full.rotation_head.parameters()) + sum(p.numel() for p in full.offset_head.parameters())
+    expect = (sum(p.numel() for p in full.rotation_head.parameters())
+              + sum(p.numel() for p in full.offset_head.parameters()))
     assert diff == expect > 0
     # identity allocentric rotation: q_w = q_R q_ray, so the gaussians' z axes follow their rays
     bare.eval()
@@ -313,7 +314,7 @@ def test_generator_exports_to_onnx_with_runtime_parity(tmp_path, levers):
         np.testing.assert_allclose(o, r.numpy(), atol=2e-4, rtol=1e-4)
 
 
-# ---------------------------------------------------------------- the lift's levers (ModelConfig.depth_init, scale_mode)
+# ------------------------------------------------------- the lift's levers (ModelConfig.depth_init, scale_mode)
 
 def _zero_output(head) -> None:
     """The head's last conv outputs exactly 0: the prior alone decides."""

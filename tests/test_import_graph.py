@@ -17,7 +17,8 @@ PKG = "gaussianbev.runtime"
 # import name -> source folder (pyproject's package-dir)
 ROOTS = {"gaussianbev.runtime": RUNTIME, "gaussianbev.export": REPO / "export", "gaussianbev.cli": REPO / "cli",
          "gaussianbev": WING}
-BASE = {"errors", "text", "version", "fileio", "staging", "user_cache", "cpu_features", "__init__"}  # any part may import these
+# any part may import these
+BASE = {"errors", "text", "version", "fileio", "staging", "user_cache", "cpu_features", "__init__"}
 # folder -> the other folders it may import (besides itself and the base modules)
 MAY_IMPORT = {
     "base": set(),

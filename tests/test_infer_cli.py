@@ -29,8 +29,8 @@ def model_dir(exported):
 
 def test_single_frame_png_and_npz_match_the_pipeline(scene, model_dir, tmp_path, run_cli):
     out = tmp_path / "bev.png"
-    code, stdout, err = run_cli(["infer", "--scene-dir", scene, "--out", out, "--model", model_dir, "--frame-range", "1:2",
-                                 "--save-npz", "--splat", "numpy"])
+    code, stdout, err = run_cli(["infer", "--scene-dir", scene, "--out", out, "--model", model_dir,
+                                 "--frame-range", "1:2", "--save-npz", "--splat", "numpy"])
     assert code == 0, err
     assert stdout.startswith("1 frame in ") and "frames/s" in stdout
     img = cv2.imread(str(out))
@@ -162,7 +162,8 @@ def test_root_of_scene_dirs_writes_by_relative_path_and_reruns(scene_root, model
     code, stdout, err = run_cli(args)
     assert code == 0, err
     assert stdout.startswith("7 frames in ") and "frames/s" in stdout
-    want = [f"{rel}/00000{i}.{e}" for rel, n in (("a", 3), ("b/x", 2), ("b/y", 2)) for i in range(n) for e in ("npz", "png")]
+    want = [f"{rel}/00000{i}.{e}" for rel, n in (("a", 3), ("b/x", 2), ("b/y", 2))
+            for i in range(n) for e in ("npz", "png")]
     assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()) == sorted(want)
     pipe = Pipeline(model_dir, splat="numpy")
     for rel in ("a", "b/y"):  # each scene's frames are that scene's own results
@@ -178,12 +179,13 @@ def test_root_of_scene_dirs_writes_by_relative_path_and_reruns(scene_root, model
 def test_root_of_scene_dirs_frames_select_within_each_scene_and_bad_frames(scene_root, model_dir, tmp_path, run_cli,
                                                                             write_scene):
     out = tmp_path / "out"
-    code, stdout, err = run_cli(["infer", "--scene-dir", scene_root, "--out", out, "--model", model_dir, "--frame-range", "1:",
-                                 "--splat", "numpy", "--no-mosaic"])
+    code, stdout, err = run_cli(["infer", "--scene-dir", scene_root, "--out", out, "--model", model_dir,
+                                 "--frame-range", "1:", "--splat", "numpy", "--no-mosaic"])
     assert code == 0, err
     assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*.png")) == [
         "a/000001.png", "a/000002.png", "b/x/000001.png", "b/y/000001.png"]
-    code, _, err = run_cli(["infer", "--scene-dir", scene_root, "--out", out, "--model", model_dir, "--frame-range", "5:"])
+    code, _, err = run_cli(["infer", "--scene-dir", scene_root, "--out", out, "--model", model_dir,
+                            "--frame-range", "5:"])
     assert code == 2 and "--frame-range 5:: selects no frame in any of the 3 scene dirs under" in err
 
     root = tmp_path / "root"  # a bad image in one scene of a root: that frame fails, the others are written

@@ -78,7 +78,8 @@ def test_without_mosaic_the_truth_panel_is_still_drawn(scene_with_gt, exported, 
     assert code == 0, err
     pipe = Pipeline.open(exported.model_dir, threads=1, splat="numpy")
     fr = next(iter(pipe.stream(scene_with_gt, frames=[0])))
-    want = fr.result.render(None, crop_gt(read_gt(scene_with_gt / "gt" / "000000.npz"), pipe.grid), title="frame 000000")
+    want = fr.result.render(None, crop_gt(read_gt(scene_with_gt / "gt" / "000000.npz"), pipe.grid),
+                            title="frame 000000")
     assert np.array_equal(cv2.imread(str(tmp_path / "out" / "000000.png")), want)
 
 
@@ -109,7 +110,8 @@ def test_ground_truth_on_another_grid_is_left_out_with_one_warning(scene_with_gt
     code, stdout, err = run_cli(_infer(scene_with_gt, tmp_path / "out", exported.model_dir, "--frame-range", "0:2"))
     assert code == 0 and stdout.startswith("2 frames in "), err
     lines = [ln for ln in err.splitlines() if "truth panel" in ln]
-    assert len(lines) == 1 and lines[0].startswith(f"warning: {scene_with_gt / 'gt' / '000000.npz'}: the model's BeV grid")
+    assert len(lines) == 1 and lines[0].startswith(f"warning: {scene_with_gt / 'gt' / '000000.npz'}: "
+                                                   "the model's BeV grid")
     assert lines[0].endswith(f"the pictures of {scene_with_gt} are drawn without a truth panel")
     want = _demo_pictures_without_gt(scene_with_gt, exported.model_dir)
     assert np.array_equal(cv2.imread(str(tmp_path / "out" / "000001.png")), want)

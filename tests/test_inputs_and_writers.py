@@ -1,4 +1,4 @@
-"""Issue 28: outputs that know their inputs, an API that sees what the CLI sees, every writer staged.
+"""Outputs that know their inputs, an API that sees what the CLI sees, every writer staged.
 
 - a rerun skips a frame only when its outputs were made from the same scene dir, frame and files
   (calib.json bytes, image names / sizes / mtimes); a second run into a running one's output is refused;
@@ -296,7 +296,7 @@ def test_synth_on_a_read_only_or_full_disk_or_a_file(tmp_path, run_cli, read_onl
 
 
 def test_synth_refuses_a_disk_too_small_before_any_frame(tmp_path, run_cli, monkeypatch):
-    """Issue 42, item 18: onto a disk too small synth did all the work and failed at the end (10 s lost)."""
+    """Onto a disk too small synth did all the work and failed at the end (10 s lost)."""
     from gaussianbev.data.synth import generate
     from gaussianbev.runtime import staging
 
@@ -339,7 +339,8 @@ def test_export_checks_its_output_before_exporting(exported, tmp_path, run_cli, 
     code, _, err = run_cli(["export", "--ckpt", exported.ckpt, "--out", ro / "m"])
     one_line_error(code, err, f"{ro}: cannot write the model dir there (Read-only file system)")
     (tmp_path / "f").write_text("x")
-    code, _, err = run_cli(["export", "--ckpt", exported.ckpt, "--out", tmp_path / "f", replace_flag(run_cli, "export")])
+    code, _, err = run_cli(["export", "--ckpt", exported.ckpt, "--out", tmp_path / "f",
+                            replace_flag(run_cli, "export")])
     one_line_error(code, err, "exists and is not a directory")
     from gaussianbev.runtime import staging
 

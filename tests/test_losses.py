@@ -76,8 +76,8 @@ def test_total_is_eq9_with_uncertainty_weights_and_gradients_reach_them():
     crit = GaussianBeVLoss(early_supervision=True, depth_supervision=True, lambda_depth=0.7)
     total, logs = crit(out, batch)
     # zero log-variances: sem = 10 bce + 0.5 ctr + 0.5 off
-    assert logs["sem"] == pytest.approx(BCE_FACTOR * logs["sem_bce"] + 0.5 * logs["sem_center"] + 0.5 * logs["sem_offset"],
-                                        rel=1e-5)
+    assert logs["sem"] == pytest.approx(BCE_FACTOR * logs["sem_bce"] + 0.5 * logs["sem_center"]
+                                        + 0.5 * logs["sem_offset"], rel=1e-5)
     assert logs["total"] == pytest.approx(logs["sem"] + logs["early"] + 0.7 * logs["depth"], rel=1e-5)
     total.backward()
     params = dict(crit.named_parameters())

@@ -29,7 +29,8 @@ def rig(b: int, n: int, pitch: float = 0.3) -> tuple[torch.Tensor, torch.Tensor]
     f = 0.6 * W
     k = torch.tensor([[f, 0.0, W / 2], [0.0, f, H / 2], [0.0, 0.0, 1.0]]).expand(b, n, 3, 3).contiguous()
     t = torch.stack([
-        torch.tensor(geo.pose_matrix([1.0, 0.0, 1.5], geo.matrix_to_quat(geo.camera_rotation(2 * math.pi * i / n, pitch))),
+        torch.tensor(geo.pose_matrix([1.0, 0.0, 1.5],
+                                     geo.matrix_to_quat(geo.camera_rotation(2 * math.pi * i / n, pitch))),
                      dtype=torch.float32)
         for i in range(n)
     ]).expand(b, n, 4, 4).contiguous()

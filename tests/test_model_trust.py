@@ -1,4 +1,4 @@
-"""Every artefact the runtime loads is verified before it is trusted (issue 12, "silent wrong output").
+"""Every artefact the runtime loads is verified before it is trusted (no silent wrong output).
 
 - A saved optimized graph (`*.ort-opt.onnx`, in the user cache dir: never beside the model) whose bytes no
   longer match the sha256 in its key file is regenerated (or, when it cannot be rewritten, the source
@@ -105,7 +105,8 @@ def test_flipped_optimized_graph_in_the_user_cache_is_regenerated(model, arrays,
     msgs = trust_warnings(caplog)
     assert len(msgs) == 1 and msgs[0].startswith(f"{cached}: ") and "rewriting it" in msgs[0], msgs
     assert "\n" not in msgs[0]
-    assert json.loads(cached.with_suffix(".json").read_text())["sha256"] == hashlib.sha256(cached.read_bytes()).hexdigest()
+    assert (json.loads(cached.with_suffix(".json").read_text())["sha256"]
+            == hashlib.sha256(cached.read_bytes()).hexdigest())
 
 
 def test_flipped_optimized_graph_that_cannot_be_rewritten_runs_the_source_graph_and_warns_once(

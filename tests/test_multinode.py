@@ -33,7 +33,8 @@ SCRIPT = textwrap.dedent("""
     from gaussianbev.training.run import train
     summary = train(TrainOptions(**json.loads(sys.argv[1])))
     with open(os.path.join(sys.argv[2], "summary%s.json" % os.environ["RANK"]), "w") as f:
-        json.dump(dict(summary, group_rank=os.environ["GROUP_RANK"], restarts=os.environ["TORCHELASTIC_RESTART_COUNT"]), f)
+        json.dump(dict(summary, group_rank=os.environ["GROUP_RANK"],
+                       restarts=os.environ["TORCHELASTIC_RESTART_COUNT"]), f)
 """)
 
 

@@ -57,7 +57,8 @@ def test_infer_warns_once_and_runs_the_outer_scene(tmp_path, write_scene, export
     args = ["--model", exported.model_dir, "--splat", "numpy", "--threads", "1"]
     code, stdout, err = run_cli(["infer", "--scene-dir", outer, "--out", tmp_path / "o", *args])
     assert code == 0 and stdout.startswith("2 frames in "), err
-    assert [ln for ln in err.splitlines() if "inside scene dir" in ln] == [f"warning: {_warning(outer / 'rerun', outer)}"]
+    assert ([ln for ln in err.splitlines() if "inside scene dir" in ln]
+            == [f"warning: {_warning(outer / 'rerun', outer)}"])
     assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["000000.png", "000001.png"]
     code, _, err = run_cli(["infer", "--scene-dir", tmp_path, "--out", tmp_path / "r", *args])  # a root holding it
     assert code == 0 and f"warning: {_warning(outer / 'rerun', outer)}" in err.splitlines(), err

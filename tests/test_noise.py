@@ -1,4 +1,4 @@
-"""Noise before errors (issue 42, item 20): one line per problem, ours; nothing a library prints on its own.
+"""Noise before errors: one line per problem, ours; nothing a library prints on its own.
 
 - torch's 2-line `UserWarning: Detected pickle protocol 4` (with its source line) before our refusal of a
   malicious checkpoint;

@@ -176,7 +176,8 @@ def test_boxes_match_the_devkits_box_transform(frames, dataset):
     nusc = NuScenes(version=VERSION, dataroot=str(dataset[0]), verbose=False)
     for i in (0, 2):
         s = frames.samples[i]
-        pose = nusc.get("ego_pose", nusc.get("sample_data", nusc.get("sample", s.token)["data"]["LIDAR_TOP"])["ego_pose_token"])
+        pose = nusc.get("ego_pose",
+                        nusc.get("sample_data", nusc.get("sample", s.token)["data"]["LIDAR_TOP"])["ego_pose_token"])
         mine = frames.boxes(i)
         for k, token in enumerate(s.ann_tokens):
             box = nusc.get_box(token)
@@ -245,7 +246,7 @@ def test_map_layers_match_the_devkits_map_geometry(frames, dataset):
 
 
 def test_map_ground_truth_draws_nothing_with_opencv(frames, dataset, monkeypatch):
-    """Drivable area, dividers and road edges come from the NumPy cell rule alone (issue 12): with
+    """Drivable area, dividers and road edges come from the NumPy cell rule alone: with
     cv2's drawing and morphology calls made to fail, a fresh adapter gives the same lane masks."""
     want = [frames.load_gt(i)["masks"] for i in range(len(frames))]
 
@@ -286,7 +287,8 @@ def test_clear_errors(dataset, tmp_path, monkeypatch):
     assert len(NuScenesFrames(copy, VERSION, "train")) == 2  # scenes elsewhere need no singapore map
     for name in ("nuscenes", "nuscenes.nuscenes"):  # as if the devkit were not installed
         monkeypatch.setitem(sys.modules, name, None)
-    with pytest.raises(UserError, match=r"needs nuscenes-devkit.*install the nuscenes extra: pip install -e '\.\[nuscenes\]'"):
+    with pytest.raises(UserError, match=r"needs nuscenes-devkit.*install the nuscenes extra: "
+                                        r"pip install -e '\.\[nuscenes\]'"):
         NuScenesFrames(root, VERSION)
 
 
@@ -328,8 +330,8 @@ def test_cli_converts_and_reports_errors(dataset, tmp_path):
 
     runner = CliRunner()
     out = tmp_path / "cli"
-    r = runner.invoke(app, ["nuscenes-to-scene-dir", "--dataroot", f"nuscenes:{dataset[0]}", "--nuscenes-version", VERSION,
-                            "--split", "val", "--out", str(out), "--no-depth"])
+    r = runner.invoke(app, ["nuscenes-to-scene-dir", "--dataroot", f"nuscenes:{dataset[0]}",
+                            "--nuscenes-version", VERSION, "--split", "val", "--out", str(out), "--no-depth"])
     assert r.exit_code == 0, r.output
     assert "wrote 1 sample as 1 scene dir under" in r.output and len(SceneDir(out / "synth-0001")) == 1
     r = runner.invoke(app, ["nuscenes-to-scene-dir", "--dataroot", str(tmp_path / "missing"), "--out", str(out)])

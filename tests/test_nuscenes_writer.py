@@ -1,4 +1,4 @@
-"""docs/nuscenes.md's synthetic-writer demo (issue 42, item 7): one command, one line when it cannot run, and no
+"""docs/nuscenes.md's synthetic-writer demo: one command, one line when it cannot run, and no
 partial dataset left behind (it left 16 entries and a traceback without the nuscenes extra)."""
 
 from __future__ import annotations

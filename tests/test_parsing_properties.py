@@ -1,4 +1,4 @@
-"""Property-based tests (issue 12): random calib.json and manifest.json contents never give a traceback.
+"""Property-based tests: random calib.json and manifest.json contents never give a traceback.
 
 The property, for `read_calib(path)` and `read_manifest(model_dir)`: the parser either returns a valid
 object or raises the project's UserError subclass (SceneFormatError / ModelDirError) whose message is
@@ -185,7 +185,7 @@ def _check_valid_calib(calib: Calib, path: Path) -> None:
         assert grid.height >= 1 and grid.width >= 1
     assert isinstance(calib.meta, dict)
     # What the runtime computes once per calibration, in float32 without a warning: K and the translations
-    # are bounded to what the geometry can mean (issue 42, item 13).
+    # are bounded to what the geometry can mean.
     assert np.abs(calib.intrinsics()).max() <= scene_format.MAX_PIXELS
     assert np.abs(np.stack([c.translation for c in calib.cameras])).max() <= scene_format.MAX_TRANSLATION_M
     with warnings.catch_warnings():
@@ -360,8 +360,7 @@ def _expect_scene_error(tmp_path, data, pattern: str) -> None:
     # was accepted (and later an OverflowError in RigInput.build for widths beyond the float range)
     ("width", 10**400, r"camera CAM width/height must be integers in 1\.\.1048576, got 1000.*\.\.\.x3"),
     ("height", MAX_IMAGE_SIDE + 1, r"width/height must be integers in 1\.\.1048576, got 4x1048577"),
-    # were accepted, then overflowed the float32 cast (a numpy RuntimeWarning, the camera contributed nothing;
-    # issue 42, item 13)
+    # were accepted, then overflowed the float32 cast (a numpy RuntimeWarning, the camera contributed nothing)
     ("K", [[1e300, 0, 0], [0, 1e300, 0], [0, 0, 1]],
      r"camera CAM K has an entry of 1e\+300 px; focal lengths and principal points are under 1e\+06 px$"),
     ("K", [[500, 0, 2e6], [0, 500, 1], [0, 0, 1]], r"camera CAM K has an entry of 2e\+06 px"),

@@ -28,7 +28,8 @@ from gaussianbev.runtime.errors import UserError  # noqa: E402
 from gaussianbev.runtime.geometry.preprocess import prepare_frame  # noqa: E402
 from gaussianbev.runtime.scene.scene_format import Calib  # noqa: E402
 
-NO_NUMBA = pytest.mark.skipif(importlib.util.find_spec("numba") is None, reason="numba not installed (gaussianbev[fast])")
+NO_NUMBA = pytest.mark.skipif(importlib.util.find_spec("numba") is None,
+                              reason="numba not installed (gaussianbev[fast])")
 
 
 @pytest.fixture(scope="module", params=["numpy", pytest.param("numba", marks=NO_NUMBA)])
@@ -80,7 +81,8 @@ def test_splatter_matches_torch_rasterizer_on_generator_output(setup, rig, smoot
     g["scales"] = g["scales"] * 4.0
     g["opacities"] = np.clip(g["opacities"] * 1.6, 0, 1)
     ours, stats = pipe.splat(g)
-    ref = rasterize_bev(*(torch.from_numpy(g[n]) for n in ("positions", "scales", "rotations", "opacities", "features")),
+    ref = rasterize_bev(*(torch.from_numpy(g[n])
+                          for n in ("positions", "scales", "rotations", "opacities", "features")),
                         cfg.bev).numpy()
     assert ours.shape == ref.shape == (8, 20, 20)
     assert np.abs(ref).max() > 0.1 and (np.abs(ref).sum(0) > 0).mean() > 0.3  # a real, well-covered map
@@ -172,7 +174,8 @@ def test_providers_and_session_options(exported):
     import onnxruntime as ort
 
     if "CUDAExecutionProvider" not in ort.get_available_providers():
-        with pytest.raises(ProviderError, match=r"^execution provider 'cuda' \(CUDAExecutionProvider\) is not available"):
+        with pytest.raises(ProviderError,
+                           match=r"^execution provider 'cuda' \(CUDAExecutionProvider\) is not available"):
             resolve_providers("cuda")
     with pytest.raises(ProviderError, match="unknown provider 'tpu'"):
         resolve_providers("tpu")
@@ -224,7 +227,7 @@ def test_manifest_roundtrip_reads_what_export_wrote(exported):
 
 
 def test_threads_reach_the_compiled_splatter_in_every_thread_that_runs_frames(exported, rig):
-    """`threads` is numba's thread count too (issue 27, item 3): numba's count is per calling thread, so the
+    """`threads` is numba's thread count too: numba's count is per calling thread, so the
     pipeline sets it in the thread that opens it and in any other thread that runs its frames."""
     numba = pytest.importorskip("numba")
     if numba.config.NUMBA_NUM_THREADS < 2:

@@ -52,7 +52,8 @@ def test_bf16_autocast_keeps_decoding_rasterizer_and_depthwise_convs_float32(toy
     seen = {}
     for name, m in model.named_modules():
         if isinstance(m, (DepthwiseConv2d, torch.nn.Conv2d)):
-            m.register_forward_hook(lambda mod, i, o, name=name: seen.setdefault(type(mod).__name__, set()).add(o.dtype))
+            m.register_forward_hook(
+                lambda mod, i, o, name=name: seen.setdefault(type(mod).__name__, set()).add(o.dtype))
     b = _batch(toy, cfg)
     with autocast("bf16", "cpu"):
         out = model(b["images"], b["intrinsics"], b["cam2ego"])
@@ -70,7 +71,8 @@ def test_bf16_step_matches_fp32_loss_and_gradients_as_closely_as_input_noise(toy
 
     cfg = _small_cfg()
     b = _batch(toy, cfg)
-    noisy = dict(b, images=b["images"] * (1 + 4e-3 * torch.randn(b["images"].shape, generator=torch.Generator().manual_seed(5))))
+    noisy = dict(b, images=b["images"] * (1 + 4e-3 * torch.randn(b["images"].shape,
+                                                                 generator=torch.Generator().manual_seed(5))))
     results = {}
     for name, prec, batch in (("fp32", "fp32", b), ("bf16", "bf16", b), ("noise", "fp32", noisy)):
         torch.manual_seed(0)
@@ -186,8 +188,8 @@ def test_bf16_cli_run_trains_and_records_its_precision(toy, tmp_path, run_cli):
     out = tmp_path / "bf16"
     over = []
     code, _, err = run_cli(["train", "--data", str(toy[0]), "--out", str(out), "--steps", "2", "--batch-size", "2",
-                            "--threads", "1", "--no-progress", "--autocast", "bf16", "--input-size", "48x96", "--bev-range", "8",
-                            *over])
+                            "--threads", "1", "--no-progress", "--autocast", "bf16", "--input-size", "48x96",
+                            "--bev-range", "8", *over])
     assert code == 0, err
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["train"]["autocast"] == "bf16"

@@ -155,7 +155,8 @@ def test_the_sparse_lift_equals_grid_sample_values_and_gradients():
 def test_config_lift_choices_and_loss_depth_rule(tiny_config):
     cfg = tiny_config().with_(lift="projection")
     assert ModelConfig.from_dict(cfg.to_dict()) == cfg
-    assert ModelConfig.from_dict({k: v for k, v in cfg.to_dict().items() if not k.startswith("lift")}).lift == "gaussian"
+    assert ModelConfig.from_dict({k: v for k, v in cfg.to_dict().items()
+                                  if not k.startswith("lift")}).lift == "gaussian"
     with pytest.raises(ValueError, match=r"unknown lift 'nope' \(choose from gaussian, projection\)"):
         cfg.with_(lift="nope")
     assert cfg.depth_supervision  # the preset's; the loss turns it off for the projection lift
@@ -178,12 +179,14 @@ def test_projection_model_outputs_and_gradients(tiny_config):
         "early_seg": (b, 4, hb, wb), "early_center": (b, 1, hb, wb), "early_offset": (b, 2, hb, wb)}
     masks = (torch.rand(b, 4, hb, wb) > 0.7).float()
     batch = {"masks": masks, "valid": torch.ones(b, 4, hb, wb), "center": torch.rand(b, 1, hb, wb),
-             "offset": torch.randn(b, 2, hb, wb), "has_instance": torch.ones(b), "depth": torch.rand(b, n, H // 8, W // 8)}
+             "offset": torch.randn(b, 2, hb, wb), "has_instance": torch.ones(b),
+             "depth": torch.rand(b, n, H // 8, W // 8)}
     loss, logs = GaussianBeVLoss.from_config(cfg)(out, batch)
     assert "depth" not in logs and math.isfinite(logs["total"])
     loss.backward()
     first_conv = next(m for m in model.backbone.modules() if isinstance(m, torch.nn.Conv2d))
-    for name, grad in (("backbone conv", first_conv.weight.grad), ("height collapse", model.lift.collapse[0].weight.grad)):
+    for name, grad in (("backbone conv", first_conv.weight.grad),
+                       ("height collapse", model.lift.collapse[0].weight.grad)):
         assert grad is not None and torch.isfinite(grad).all() and grad.abs().sum() > 0, name
     # bfloat16 autocast: the geometry and the sampling stay float32, the outputs finite
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):

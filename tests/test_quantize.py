@@ -64,7 +64,7 @@ def quantized(tmp_path_factory, exported, frames):
     out = tmp_path_factory.mktemp("q") / "tiny_int8"
     rep = qz.quantize_model(exported.model_dir, frames / "calib", out, frames=3, val_data=frames / "val",
                             threads=2, splat="numpy")
-    # the dir as written holds the model only: no optimized-graph caches of this machine (issue 28); the
+    # the dir as written holds the model only: no optimized-graph caches of this machine; the
     # source dir lists a model.onnx, so the quantized one gets its own, composed from the INT8 graphs
     assert sorted(p.name for p in out.iterdir()) == ["generator.onnx", "head.onnx", "manifest.json", "model.onnx"]
     return rep
@@ -248,7 +248,8 @@ def test_node_groups_of_the_exported_graphs(exported):
     for g in ("generator.backbone.features.0", "generator.neck", "generator.decode", "generator.out", "generator.silu",
               "generator.se", "generator.disparity_head.out"):
         assert g in gen, gen
-    for g in ("head.encoder.stem", "head.encoder.layer1", "head.encoder.up2", "head.heads.segmentation.out", "head.out"):
+    for g in ("head.encoder.stem", "head.encoder.layer1", "head.encoder.up2", "head.heads.segmentation.out",
+              "head.out"):
         assert g in head, head
     groups = qz.node_groups(onnx.load(str(exported.model_dir / "head.onnx")), "head")
     assert len(qz.select_nodes(groups, ["head.out"])) == 3  # the three heads' last convs
@@ -275,8 +276,8 @@ def test_openvino_engine_runs_the_same_model(exported, quantized, frames):
     d = np.abs(ov.run(images, scene.calib).probs - ref)
     assert d.max() <= MAX_PROB_DIFF and d.mean() <= MEAN_PROB_DIFF, (d.max(), d.mean())  # bf16 on AMX, f32 elsewhere
     # the INT8 QDQ dir too (OpenVINO reads QDQ graphs)
-    d = np.abs(Pipeline.open(quantized.out_dir, threads=2, splat="numpy", engine="openvino").run(images, scene.calib).probs
-               - ref)
+    d = np.abs(Pipeline.open(quantized.out_dir, threads=2, splat="numpy", engine="openvino")
+               .run(images, scene.calib).probs - ref)
     assert d.max() <= 2 * MAX_PROB_DIFF, d.max()
 
 

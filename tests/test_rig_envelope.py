@@ -1,4 +1,4 @@
-"""The training rig envelope (issue 40, part 5): what the shipped model saw, the rigs outside it, one warning."""
+"""The training rig envelope: what the shipped model saw, the rigs outside it, one warning."""
 
 from __future__ import annotations
 

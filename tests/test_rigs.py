@@ -1,4 +1,4 @@
-"""Rigs as data (issue 40): presets, rig files, jitter, one-line errors for bad rigs, and a 5-camera scene
+"""Rigs as data: presets, rig files, jitter, one-line errors for bad rigs, and a 5-camera scene
 that renders the same world as nuscenes6 and runs through the shipped model end to end."""
 
 from __future__ import annotations
@@ -164,7 +164,7 @@ def test_cli_default_rig_by_name_writes_the_files_of_no_rig(tmp_path, run_cli):
 
 
 def test_shipped_model_runs_end_to_end_on_a_five_camera_scene(tmp_path, run_cli):
-    """The runtime takes any camera count: the default model on front5 frames (issue 40's done-when)."""
+    """The runtime takes any camera count: the default model on front5 frames."""
     code, _, err = run_cli(["synth", "--rig", "front5", "--out", tmp_path / "s", "--frames", "1", "--seed", "1000",
                             "--grid-extent", "25"])
     assert code == 0, err

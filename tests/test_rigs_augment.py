@@ -1,4 +1,4 @@
-"""Rig augmentation geometry (issue 40, gaussianbev/rig_augment.py): turned cameras stay rotations and
+"""Rig augmentation geometry (gaussianbev/data/rig_augment.py): turned cameras stay rotations and
 see what their warped images show, refocused cameras keep K consistent with the resized image, depth
 targets follow the turned rays, camera dropout leaves the ground truth alone, and the default recipe's
 samples are the ones it drew before rig augmentation existed."""

@@ -1,4 +1,4 @@
-"""Results where robotics users look (issue 41): `gbev infer ... --out results.mcap` (Foxglove Grid, picture,
+"""Results where robotics users look: `gbev infer ... --out results.mcap` (Foxglove Grid, picture,
 TF) read back with the mcap reader, `--rerun out.rrd` read back with the Rerun SDK, and what a failed or
 refused run leaves. The shipped default model on 96x54 images (no torch needed)."""
 

@@ -1,4 +1,4 @@
-"""Scene discovery under a root (issue 42 item 10): a symlink loop or an unreadable entry skips that entry
+"""Scene discovery under a root: a symlink loop or an unreadable entry skips that entry
 alone, with one warning naming it; the other scene dirs of its folder are found."""
 
 from __future__ import annotations

@@ -32,8 +32,8 @@ def _calib(names=("CAM_A", "CAM_B"), w=8, h=6) -> Calib:
 
 def test_frame_ids_are_spelled_once():
     assert [frame_id(i) for i in (0, 7, 123456)] == ["000000", "000007", "123456"]
-    spelled = sorted(str(p.relative_to(REPO)) for root in ("gaussianbev", "runtime") for p in (REPO / root).rglob("*.py")
-                     if re.search(r":06d\}", p.read_text()))
+    spelled = sorted(str(p.relative_to(REPO)) for root in ("gaussianbev", "runtime")
+                     for p in (REPO / root).rglob("*.py") if re.search(r":06d\}", p.read_text()))
     assert spelled == ["runtime/scene/scene_format.py"]
 
 

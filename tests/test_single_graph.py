@@ -1,4 +1,4 @@
-"""The splat as a standard-op ONNX graph and the single-graph model.onnx (issue 39): parity with the NumPy
+"""The splat as a standard-op ONNX graph and the single-graph model.onnx: parity with the NumPy
 and numba splatters, the composed model against the three-piece pipeline, the manifest's trust checks,
 the CLI, and model.onnx run from outside this package (a plain ONNX Runtime script, Node.js)."""
 
@@ -252,7 +252,8 @@ def test_model_onnx_runs_from_a_script_that_imports_nothing_of_gaussianbev(tmp_p
     path = Pipeline.open(None, splat="graph", threads=1).model_file
     out = tmp_path / "probs.npz"
     block = "import sys; sys.modules['gaussianbev'] = None\n"  # any import of the package fails
-    code = block + f"import runpy; sys.argv = ['run_model.py', {str(path)!r}, {str(scene_dir)!r}, '000000', {str(out)!r}]\n" \
+    code = block + f"import runpy; sys.argv = ['run_model.py', {str(path)!r}, {str(scene_dir)!r}, '000000', " \
+        f"{str(out)!r}]\n" \
         + f"runpy.run_path({str(ROOT / 'examples/ort_python/run_model.py')!r}, run_name='__main__')"
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr

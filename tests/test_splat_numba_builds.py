@@ -1,4 +1,4 @@
-"""The numba splatter's two compositing builds (issue 30, item 4): the vector-IR build and the plain-numba
+"""The numba splatter's two compositing builds: the vector-IR build and the plain-numba
 build give the same maps bit for bit, and a failing IR build falls back to the plain one with one warning."""
 
 from __future__ import annotations

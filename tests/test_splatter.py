@@ -194,7 +194,7 @@ def test_numba_cache_dir_is_a_user_cache_even_if_numba_was_imported_first(tmp_pa
 @needs_numba
 @pytest.mark.parametrize("temp", ["usable", "unusable"])
 def test_a_cache_that_cannot_be_written_never_puts_numba_files_in_the_package(tmp_path, temp):
-    """Issue 42, item 14: with the user cache read-only numba fell back to runtime/splat/__pycache__ (18 files,
+    """With the user cache read-only numba fell back to runtime/splat/__pycache__ (18 files,
     and a 12 s recompile each run). It goes to a private temp dir, or runs uncached where there is none."""
     from gaussianbev.runtime.splat import numba_backend
 

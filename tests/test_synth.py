@@ -65,7 +65,8 @@ def test_same_seed_same_bytes_any_worker_count(tmp_path):
 
 
 def test_scene_dir_is_readable_with_every_gt_array(tmp_path):
-    generate_scene_dir(tmp_path / "s", 1, seed=1, params=SynthParams(width=96, height=54, grid=BevGrid(-20, 20, -20, 20, 0.5)))
+    generate_scene_dir(tmp_path / "s", 1, seed=1,
+                       params=SynthParams(width=96, height=54, grid=BevGrid(-20, 20, -20, 20, 0.5)))
     scene = SceneDir(tmp_path / "s")
     assert scene.calib.names == list(CAMERA_NAMES)
     assert scene.frame_ids == ["000000"]

@@ -272,10 +272,10 @@ def test_lift_lever_flags_refuse_unknown_values_in_one_line(tmp_path, args, matc
 
 def test_lift_lever_flags_reach_the_run_config(toy, tmp_path):
     run = tmp_path / "run"
-    res = CliRunner().invoke(app, ["train", "--data", str(toy[0]), "--out", str(run), "--steps", "1", "--batch-size", "1",
-                                   "--input-size", "32x64", "--bev-range", "6", "--depth-init", "ground",
-                                   "--scale-mode", "pixel", "--gaussians-per-pixel", "2", "--head-hidden", "8",
-                                   "--no-progress", "--threads", "1"])
+    res = CliRunner().invoke(app, ["train", "--data", str(toy[0]), "--out", str(run), "--steps", "1",
+                                   "--batch-size", "1", "--input-size", "32x64", "--bev-range", "6",
+                                   "--depth-init", "ground", "--scale-mode", "pixel", "--gaussians-per-pixel", "2",
+                                   "--head-hidden", "8", "--no-progress", "--threads", "1"])
     assert res.exit_code == 0, res.output
     model = json.loads((run / "config.json").read_text())["model"]
     assert (model["depth_init"], model["scale_mode"], model["gaussians_per_pixel"], model["head_hidden"]) == (

@@ -1,5 +1,5 @@
 """`gbev train` without validation data writes last.pt only: a best.pt identical to it would claim a selection
-that never happened (issue 27, item 9)."""
+that never happened."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Caches live in the user cache dir, never in the installed package or a model dir (issue 27, item 1).
+"""Caches live in the user cache dir, never in the installed package or a model dir.
 
 ONNX Runtime's optimized graphs (`*.ort-opt.onnx` / `.json`) once landed beside the ONNX files, i.e.
 in `site-packages/gaussianbev/runtime/default_model*/`: a wheel built from a used checkout carried
@@ -75,7 +75,7 @@ def test_package_data_names_the_model_files_and_no_cache():
 @pytest.mark.parametrize("where", ["graph", "temp_file", "key_file"])
 def test_a_cache_write_without_room_warns_once_and_runs_without_the_cache(where, tmp_path, monkeypatch, write_scene,
                                                                           run_cli):
-    """Issue 42, item 11: on a full cache disk ORT's failed write of the optimized graph came back as
+    """On a full cache disk ORT's failed write of the optimized graph came back as
     `generator.onnx: ONNX Runtime cannot load this model (... INVALID_PROTOBUF ...)`, exit 2. The disk is full
     here through /dev/full (ORT's own write fails as on a full disk) or an ENOSPC from the temp file calls."""
     import errno

@@ -103,7 +103,7 @@ def test_side_by_side_pads_and_titles():
     assert side_by_side([a, b]).shape == (50, 30 + 6 + 40, 3)  # no titles: no title bar
 
 
-# -- issue 27, item 6: titles, the model in the picture, symmetric legible metre labels ----------------
+# -- titles, the model in the picture, symmetric legible metre labels ----------------
 SHIPPED = BevGrid(-25.0, 25.0, -25.0, 25.0, 0.5)  # the default model's grid
 
 
@@ -141,7 +141,8 @@ def test_result_picture_titles_and_names_the_model(monkeypatch):
     captions = []
     real_caption = visualize.caption_strip
     monkeypatch.setattr(visualize, "side_by_side", spy)
-    monkeypatch.setattr(visualize, "caption_strip", lambda w, text, **kw: captions.append(text) or real_caption(w, text))
+    monkeypatch.setattr(visualize, "caption_strip",
+                        lambda w, text, **kw: captions.append(text) or real_caption(w, text))
     probs = np.zeros((4, *GRID.shape), np.float32)
     pic = visualize.render_frame(probs, GRID, 0.5, gt_masks=np.zeros((4, *GRID.shape), np.uint8),
                                  title="frame scene/000000", model="default_model_int8 (int8)")
@@ -150,7 +151,7 @@ def test_result_picture_titles_and_names_the_model(monkeypatch):
     assert pic.shape[1] == real([colorize_bev(probs, GRID, scale=visualize.bev_scale(GRID))] * 2).shape[1]
 
 
-# -- issue 42, item 9: preview labels that ran together, IoU without `%`, faint grid lines -------------------
+# -- preview labels that ran together, IoU without `%`, faint grid lines -------------------
 def _label_boxes(grid, scale):
     import cv2
 
