@@ -31,7 +31,32 @@ import os
 import stat
 import tempfile
 
+import numpy as np
+
+from ..errors import warn
+from ..geometry.bev_grid import BevGrid, ego_to_pixel
 from ..user_cache import user_cache_dir
+from .contract import (
+    ALPHA_MAX,
+    ALPHA_MIN,
+    COL_CON_A,
+    COL_CON_B,
+    COL_CON_C,
+    COL_OPACITY,
+    COL_POWER_FLOOR,
+    COL_RADIUS,
+    COL_U,
+    COL_V,
+    EIG_FLOOR,
+    EXP_LO,
+    LOWPASS,
+    RADIUS_SIGMAS,
+    RECORD_COLS,
+    T_MIN,
+    SplatStats,
+    as_inputs,
+    output_buffer,
+)
 
 
 def _default_cache_dir() -> str:
@@ -78,36 +103,14 @@ if CACHE:
 # Takes effect only if this process has not started an OpenMP runtime yet; a user setting wins.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-import numba
-import numpy as np
-from numba import njit, prange
+# NUMBA_CACHE_DIR and OMP_WAIT_POLICY must be set before numba is imported: so numba is imported
+# only here, below the code that sets them (E402 on these two lines).
+import numba  # noqa: E402
+from numba import njit, prange  # noqa: E402
 
 if CACHE and numba.config.CACHE_DIR != CACHE_DIR:  # numba was imported before this module (or with an unusable
     numba.config.CACHE_DIR = CACHE_DIR  # NUMBA_CACHE_DIR): it reads the setting per function, at decoration
 
-from ..errors import warn
-from ..geometry.bev_grid import BevGrid, ego_to_pixel
-from .contract import (
-    ALPHA_MAX,
-    ALPHA_MIN,
-    COL_CON_A,
-    COL_CON_B,
-    COL_CON_C,
-    COL_OPACITY,
-    COL_POWER_FLOOR,
-    COL_RADIUS,
-    COL_U,
-    COL_V,
-    EIG_FLOOR,
-    EXP_LO,
-    LOWPASS,
-    RADIUS_SIGMAS,
-    RECORD_COLS,
-    T_MIN,
-    SplatStats,
-    as_inputs,
-    output_buffer,
-)
 
 TILE = 16  # tile side in cells; a tile row is one vector of LANES cells
 LANES = TILE
