@@ -141,6 +141,7 @@ def test_depth_targets_follow_the_turned_rays(toy_scene):
 
 
 def test_camera_dropout_keeps_one_count_per_batch_and_the_ground_truth(toy_scene):
+    pytest.importorskip("torch", reason="collating a batch needs torch (the train extra)")
     full = SceneDataset(toy_scene, (48, 96), MODEL_GRID, Augmentation(), seed=4)
     drop = SceneDataset(toy_scene, (48, 96), MODEL_GRID, replace(Augmentation(), min_cameras=2), seed=4)
     counts = set()
