@@ -6,8 +6,9 @@
 #   data:     the default model's training split (default rig, seed 1, 800 frames: build_default_model.sh's)
 #   recipe:   the shipped model's second stage (lift flags, pedestrian weight 30), STEPS steps at peak lr LR
 #   variants: control (no rig augmentation), all, and each part alone: dropout, extrinsic, intrinsic
-# Resumable: a finished variant is kept (and evaluated once), a stopped one resumes from its last.pt bit for
-# bit; run the same command again to continue. Results: docs/rigs.json ("ablation") and docs/rigs.md.
+# Resumable: a finished variant is kept (and evaluated once; one whose records are in docs/rigs.json is kept
+# even when its run dir is gone), a stopped one resumes from its last.pt bit for bit; run the same command
+# again to continue. Results: docs/rigs.json ("ablation") and docs/rigs.md.
 #   nohup bash scripts/rig_ablation.sh > build/rig_ablation.log 2>&1 &
 # STEPS, LR, THREADS (torch threads, 1: the machine is shared), VARIANTS (a subset, in order), STOP_AFTER.
 set -euo pipefail
@@ -49,6 +50,10 @@ python scripts/rig_transfer.py --model "$INIT" --label "shipped (model.pt)" --se
 for v in $VARIANTS; do
   out="$WORK/runs/$v"
   read -ra extra <<< "$(flags "$v")"
+  if [ ! -d "$out" ] && python scripts/rig_common.py recorded "$v" "${extra[*]}"; then
+    echo "== $v: measured on every rig in docs/rigs.json, its run dir gone: kept, not trained again"
+    continue
+  fi
   if ! finished "$out"; then
     start=--overwrite stop=()
     [ -f "$out/last.pt" ] && start=--resume

@@ -124,6 +124,15 @@ def save_record(section: str, key: dict, record: dict) -> None:
     RECORDS.write_text(json.dumps(data, indent=2) + "\n")
 
 
+def recorded(variant: str, flags: str) -> bool:
+    """Whether the ablation records hold `variant`, trained with `flags`, on every rig the reference row has:
+    a finished variant whose run dir is gone (another machine, a fresh checkout) is not trained again."""
+    rows = load_records().get("ablation", [])
+    rigs = {r["rig"] for r in rows if r.get("steps") == 0}
+    mine = {r["rig"] for r in rows if r.get("variant") == variant and r.get("flags", "") == flags}
+    return bool(rigs) and rigs <= mine
+
+
 # ---- tables ------------------------------------------------------------------------------------------
 
 def _fmt(x) -> str:
@@ -169,5 +178,8 @@ if __name__ == "__main__":
         print(section_table(args[1]))
     elif args == ["write-doc"]:
         write_doc()
+    elif args[:1] == ["recorded"] and len(args) == 3:  # exit 0 when the variant is measured on every rig
+        sys.exit(0 if recorded(args[1], args[2]) else 1)
     else:
-        raise SystemExit("usage: python scripts/rig_common.py table transfer|ablation | write-doc")
+        raise SystemExit("usage: python scripts/rig_common.py table transfer|ablation | write-doc | "
+                         "recorded VARIANT FLAGS")
