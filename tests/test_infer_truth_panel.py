@@ -100,7 +100,7 @@ def test_ground_truth_added_changed_or_removed_makes_a_rerun_recompute(scene_wit
     assert run_cli(args + ["--overwrite"])[0] == 0
     write_gt(gt, _gt(BevGrid.from_array(read_gt(scene_with_gt / "gt" / "000001.npz")["grid"]), 3))
     code, _, err = run_cli(args)
-    assert code == 2 and "(gt/000000.npz added since)" in err
+    assert code == 2 and "(gt/000000.npz added since, or the output is from a gbev that drew no truth panel)" in err
 
 
 def test_ground_truth_on_another_grid_is_left_out_with_one_warning(scene_with_gt, exported, tmp_path, run_cli):

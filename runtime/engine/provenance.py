@@ -97,8 +97,12 @@ def _input_difference(old: dict | None, new: dict | None) -> str:
     if "bytes" in new and "bytes" not in old:
         return "no hash of its input's bytes (made without --verify-inputs)"
     if old.get("digest") == new.get("digest") and old.get("truth") != new.get("truth"):
-        return (f"other ground truth of frame {old.get('frame')} (gt/{old.get('frame')}.npz "
-                f"{'added' if not old.get('truth') else 'removed' if not new.get('truth') else 'changed'} since)")
+        gt = f"gt/{old.get('frame')}.npz"
+        if not old.get("truth"):  # an output of a gbev that drew no truth panel reads the same way
+            return (f"no ground truth of frame {old.get('frame')} ({gt} added since, or the output is from a gbev "
+                    "that drew no truth panel)")
+        return (f"other ground truth of frame {old.get('frame')} "
+                f"({gt} {'removed' if not new.get('truth') else 'changed'} since)")
     how = "bytes" if "bytes" in new else "size or mtime"
     return f"other contents of frame {old.get('frame')}'s images or calib.json (their {how} changed since)"
 
