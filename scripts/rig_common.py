@@ -12,6 +12,8 @@ Every number in docs/rigs.md comes from a record here; the tables are rewritten 
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import os
@@ -115,13 +117,24 @@ def load_records() -> dict:
     return json.loads(RECORDS.read_text()) if RECORDS.is_file() else {}
 
 
+@contextlib.contextmanager
+def records_lock():
+    """Two ablation processes (VARIANTS split over the cores) write the same records: one at a time."""
+    with open(RECORDS.with_name(RECORDS.name + ".lock"), "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        yield
+
+
 def save_record(section: str, key: dict, record: dict) -> None:
     """Replace (or add) the record of `section` whose fields in `key` match; the file stays sorted by insertion."""
-    data = load_records()
-    rows = [r for r in data.get(section, []) if any(r.get(k) != v for k, v in key.items())]
-    rows.append({**key, **record})
-    data[section] = rows
-    RECORDS.write_text(json.dumps(data, indent=2) + "\n")
+    with records_lock():
+        data = load_records()
+        rows = [r for r in data.get(section, []) if any(r.get(k) != v for k, v in key.items())]
+        rows.append({**key, **record})
+        data[section] = rows
+        tmp = RECORDS.with_name(RECORDS.name + ".tmp")
+        tmp.write_text(json.dumps(data, indent=2) + "\n")
+        tmp.replace(RECORDS)
 
 
 def recorded(variant: str, flags: str) -> bool:
@@ -165,11 +178,12 @@ def section_table(section: str) -> str:
 
 def write_doc(doc: Path = DOC) -> None:
     """Rewrite every `<!-- rigs:SECTION -->` ... `<!-- /rigs:SECTION -->` block of the doc from the records."""
-    text = doc.read_text()
-    for section in ("transfer", "ablation"):
-        pattern = re.compile(rf"(<!-- rigs:{section} -->\n).*?(<!-- /rigs:{section} -->)", re.S)
-        text = pattern.sub(lambda m, s=section: m.group(1) + section_table(s) + "\n" + m.group(2), text)
-    doc.write_text(text)
+    with records_lock():
+        text = doc.read_text()
+        for section in ("transfer", "ablation"):
+            pattern = re.compile(rf"(<!-- rigs:{section} -->\n).*?(<!-- /rigs:{section} -->)", re.S)
+            text = pattern.sub(lambda m, s=section: m.group(1) + section_table(s) + "\n" + m.group(2), text)
+        doc.write_text(text)
 
 
 if __name__ == "__main__":
