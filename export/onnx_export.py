@@ -303,6 +303,6 @@ def export_checkpoint(ckpt: str | os.PathLike, out_dir: str | os.PathLike | None
     source = {"checkpoint": ckpt.name, "sha256": sha256_file(ckpt)}  # `gbev bench --compare-torch` loads only it
     if "step" in rest and isinstance(rest["step"], int):
         source["step"] = rest["step"]
-    rig = training_rig(rest.get("train_options"), (cfg.input_h, cfg.input_w), log)
+    rig = training_rig(rest.get("train_options"), (cfg.input_h, cfg.input_w), log, grid=cfg.bev)
     return export_model(model, cfg, out_dir, opset=opset, force=force, source=source, log=log,
                         single_graph=single_graph, training_rig=rig)

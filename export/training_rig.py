@@ -13,6 +13,7 @@ from pathlib import Path
 
 from gaussianbev.runtime.engine.rig_envelope import envelope
 from gaussianbev.runtime.errors import UserError
+from gaussianbev.runtime.geometry.bev_grid import BevGrid
 from gaussianbev.runtime.scene.frames import find_scene_dirs_recursive
 from gaussianbev.runtime.scene.scene_format import read_calib
 
@@ -29,8 +30,10 @@ def augmentation_ranges(train_options: dict) -> dict:
             for k, v in dataclasses.asdict(dataclasses.replace(base, **rig)).items()}
 
 
-def training_rig(train_options: dict | None, input_hw: tuple[int, int], log=lambda msg: None) -> dict | None:
-    """The envelope of the rigs under `train_options["data"]`, or None (with a note to `log`) when unknown."""
+def training_rig(train_options: dict | None, input_hw: tuple[int, int], log=lambda msg: None,
+                 grid: BevGrid | None = None) -> dict | None:
+    """The envelope of the rigs under `train_options["data"]` (with their coverage of the model's `grid`),
+    or None (with a note to `log`) when unknown."""
     if not train_options or not train_options.get("data"):
         return None
     data = str(train_options["data"])
@@ -46,4 +49,5 @@ def training_rig(train_options: dict | None, input_hw: tuple[int, int], log=lamb
     if not calibs:
         log(f"no training rig envelope: the training data {root} is not readable here")
         return None
-    return envelope(calibs, input_hw, augmentation_ranges(train_options), source=f"{root} ({len(calibs)} calib.json)")
+    return envelope(calibs, input_hw, augmentation_ranges(train_options), source=f"{root} ({len(calibs)} calib.json)",
+                    grid=grid)

@@ -37,12 +37,14 @@ def main() -> None:
             generate_scene_dir(data, frames=1, seed=1)
         for d in dirs:
             m = read_manifest(d)
-            rig = training_rig({"data": str(data), "augment": True}, (m.input.height, m.input.width))
+            rig = training_rig({"data": str(data), "augment": True}, (m.input.height, m.input.width),
+                               grid=m.bev_grid)
             rig["source"] = ("gbev synth train split (seed 1, the default nuscenes6 rig at 400x225), recipe "
                              "augmentation (gbev train defaults, no rig augmentation)")
             m.model_card = {**m.model_card, "training_rig": rig}
             write_manifest(d, m)
-            print(f"{d}: training rig of {rig['cameras']} cameras, heights {rig['height_m']}, focal {rig['focal_px']}")
+            print(f"{d}: training rig of {rig['cameras']} cameras, heights {rig['height_m']}, focal {rig['focal_px']}, "
+                  f"{100 * rig['covered']:.1f} % of the grid covered")
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ variant on every rig) must be measured on the same frames, by the same command, 
 Every number in docs/rigs.md comes from a record here; the tables are rewritten between markers
 (`<!-- rigs:NAME -->` ... `<!-- /rigs:NAME -->`), never by hand.
 
-    python scripts/rig_common.py table transfer     # print a table from docs/rigs.json
+    python scripts/rig_common.py table transfer     # (or ablation, coverage) print a table from docs/rigs.json
     python scripts/rig_common.py write-doc          # rewrite docs/rigs.md's tables from docs/rigs.json
 """
 
@@ -126,12 +126,18 @@ def records_lock():
 
 
 def save_record(section: str, key: dict, record: dict) -> None:
-    """Replace (or add) the record of `section` whose fields in `key` match; the file stays sorted by insertion."""
+    """Replace the record of `section` whose fields in `key` match, where it stands, or add it at the end."""
     with records_lock():
         data = load_records()
-        rows = [r for r in data.get(section, []) if any(r.get(k) != v for k, v in key.items())]
-        rows.append({**key, **record})
-        data[section] = rows
+        rows = data.setdefault(section, [])
+        new = {**key, **record}
+        at = [i for i, r in enumerate(rows) if all(r.get(k) == v for k, v in key.items())]
+        if at:
+            rows[at[0]] = new
+            for i in reversed(at[1:]):
+                del rows[i]
+        else:
+            rows.append(new)
         tmp = RECORDS.with_name(RECORDS.name + ".tmp")
         tmp.write_text(json.dumps(data, indent=2) + "\n")
         tmp.replace(RECORDS)
@@ -170,17 +176,32 @@ def table(rows: list[dict], label: str) -> str:
     return "\n".join(lines)
 
 
+def coverage_table(rows: list[dict]) -> str:
+    """Markdown of scripts/rig_coverage.py's records: each class's change against nuscenes6 over every cell,
+    then over the rig's covered cells only (nuscenes6 scored on the same cells)."""
+    head = "| model | rig | covered | " + " | ".join(f"d {SHORT[c]} all / covered" for c in CLASSES) + " |"
+    lines = [head, "|" + "---|" * (3 + len(CLASSES))]
+    for r in rows:
+        cells = [f"{_delta(r['iou'].get(c), r['baseline_iou'].get(c))} / "
+                 f"{_delta(r['iou_covered'].get(c), r['baseline_iou_covered'].get(c))}" for c in CLASSES]
+        lines.append(f"| {r['model']} | {r['rig']} | {100 * r['covered_fraction']:.0f} % | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def section_table(section: str) -> str:
     rows = load_records().get(section, [])
-    label = "model" if section == "transfer" else "variant"
-    return table(rows, label) if rows else "(no records yet)"
+    if not rows:
+        return "(no records yet)"
+    if section == "coverage":
+        return coverage_table(rows)
+    return table(rows, "model" if section == "transfer" else "variant")
 
 
 def write_doc(doc: Path = DOC) -> None:
     """Rewrite every `<!-- rigs:SECTION -->` ... `<!-- /rigs:SECTION -->` block of the doc from the records."""
     with records_lock():
         text = doc.read_text()
-        for section in ("transfer", "ablation"):
+        for section in ("transfer", "ablation", "coverage"):
             pattern = re.compile(rf"(<!-- rigs:{section} -->\n).*?(<!-- /rigs:{section} -->)", re.S)
             text = pattern.sub(lambda m, s=section: m.group(1) + section_table(s) + "\n" + m.group(2), text)
         doc.write_text(text)

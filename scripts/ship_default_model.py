@@ -176,7 +176,8 @@ def main() -> None:
         "weights": "float16-rounded in model.pt; ONNX exported from those weights",
         "reproduce": args.command,
     }
-    rig = training_rig({**opts, "data": str(args.train_data)}, (shipped_cfg["input_h"], shipped_cfg["input_w"]))
+    rig = training_rig({**opts, "data": str(args.train_data)}, (shipped_cfg["input_h"], shipped_cfg["input_w"]),
+                       grid=read_manifest(model_dir).bev_grid)
     if rig:  # what `gbev infer` warns beyond (runtime/engine/rig_envelope.py)
         card["training_rig"] = rig
 

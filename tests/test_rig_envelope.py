@@ -5,11 +5,13 @@ from __future__ import annotations
 import dataclasses
 import warnings
 
+import numpy as np
 import pytest
 
 from gaussianbev.runtime.engine.pipeline import Pipeline
-from gaussianbev.runtime.engine.rig_envelope import envelope, outside
+from gaussianbev.runtime.engine.rig_envelope import envelope, ground_coverage, outside
 from gaussianbev.runtime.errors import GbevWarning
+from gaussianbev.runtime.geometry.bev_grid import BevGrid
 from gaussianbev.runtime.scene.scene_format import Calib
 
 presets = pytest.importorskip("gaussianbev.data.synth.rig_presets")
@@ -66,6 +68,7 @@ def test_the_shipped_model_warns_once_on_a_rig_it_never_saw():
         pipe.rig(calib_of("front5"))  # another Calib object of the same rig: the same line, shown once
     lines = [str(w.message) for w in caught if issubclass(w.category, GbevWarning)]
     assert len(lines) == 1 and lines[0].startswith("default_model (float32) was not trained for this rig: 5 cameras")
+    assert "its cameras see 89 % of the BeV ground (the training rig 98 %)" in lines[0]
     assert "\n" not in lines[0]
 
 
@@ -79,3 +82,44 @@ def test_export_records_the_rig_of_the_training_data(tmp_path, write_scene):
     assert outside(calib_of("nuscenes6"), HW, rig) == []  # the same poses at another image size, 16:9
     assert training_rig({"data": str(tmp_path / "missing")}, HW) is None
     assert training_rig({"data": "nuscenes:/data"}, HW) is None and training_rig(None, HW) is None
+
+
+def test_ground_coverage_is_the_cameras_field_of_view():
+    """One forward camera, 90 deg wide: the ground ahead inside +-45 deg is covered, beside and behind it not."""
+    grid = BevGrid(-20.0, 20.0, -20.0, 20.0, 1.0)
+    rig = presets.preset_rig("nuscenes6")
+    front = next(c for c in rig.cameras if c.name == "CAM_FRONT")
+    w = front.width
+    k = np.array([[w / 2, 0, w / 2], [0, w / 2, front.height / 2], [0, 0, 1]], dtype=np.float64)
+    cam = dataclasses.replace(front, K=k)
+    seen = ground_coverage(Calib(cameras=[cam]), HW, grid)
+    xs, ys = grid.cell_centers()
+
+    def at(x, y):
+        return seen[np.argmin(abs(xs - x)), np.argmin(abs(ys - y))]
+
+    x0, y0 = float(cam.translation[0]), float(cam.translation[1])
+    assert at(x0 + 15.5, y0 + 11.5) and at(x0 + 15.5, y0 - 11.5)  # 37 deg off the axis
+    assert not at(x0 + 10.5, y0 + 15.5) and not at(x0 + 10.5, y0 - 15.5)  # 56 deg
+    assert not at(x0 - 5.5, y0)  # behind it
+    assert seen.sum() < seen.size / 3
+
+
+def test_ground_no_camera_sees_is_named():
+    """front5 leaves the wedge behind the car unseen (88.6 % covered; vehicle IoU -8.1 over every cell,
+    -0.1 over its covered ones in docs/rigs.md); the re-mounts and the other 6-camera rigs stay within 2
+    points of nuscenes6's 97.8 %."""
+    from gaussianbev.data.dataset import Augmentation
+
+    grid = BevGrid(-25.0, 25.0, -25.0, 25.0, 0.5)  # the shipped model's
+    env = envelope([calib_of("nuscenes6")], HW, dataclasses.asdict(Augmentation()), grid=grid)
+    assert env["covered"] == pytest.approx(0.9776, abs=1e-4)
+    assert ground_coverage(calib_of("front5"), HW, grid).mean() == pytest.approx(0.886, abs=1e-3)
+    text = "; ".join(outside(calib_of("front5"), HW, env, grid))
+    assert "its cameras see 89 % of the BeV ground (the training rig 98 %)" in text, text
+    for seed in range(8):
+        assert outside(calib_of("nuscenes6", seed), HW, env, grid) == [], seed
+    for name in ("high6", "wide4", "lowres6"):
+        assert "BeV ground" not in "; ".join(outside(calib_of(name), HW, env, grid)), name
+    assert "BeV ground" not in "; ".join(outside(calib_of("front5"), HW, {k: v for k, v in env.items()
+                                                                           if k != "covered"}, grid))

@@ -177,7 +177,7 @@ class Pipeline:
         if not isinstance(env, dict) or env.get("format") != rig_envelope.FORMAT:
             return
         try:
-            diffs = rig_envelope.outside(calib, self.input_hw, env)
+            diffs = rig_envelope.outside(calib, self.input_hw, env, self.grid)
         except (KeyError, TypeError, ValueError, IndexError):
             log.debug("%s: unreadable model_card.training_rig", self.model_dir / MANIFEST_NAME)
             return

@@ -21,6 +21,7 @@ import math
 
 import numpy as np
 
+from ..geometry.bev_grid import BevGrid
 from ..geometry.preprocess import plan_resize_crop
 from ..scene.scene_format import Calib
 
@@ -28,6 +29,29 @@ FORMAT = "gaussianbev-training-rig/1"
 HEIGHT_TOL_M = 0.10  # the re-mount measured harmless (docs/rigs.md, "nuscenes6+jitter")
 ANGLE_TOL_DEG = 3.0
 FOCAL_TOL = 0.02  # the resize's rounding only: no focal change was measured harmless
+# BeV ground no camera sees, in points of the grid beyond the training rig's: eight re-mounts of nuscenes6
+# (the harmless +-10 cm / +-3 deg) cover 97.5-98.0 % of the shipped grid against nuscenes6's 97.8 %; front5
+# (no rear camera) covers 88.6 % and loses 8.1 vehicle IoU, nearly all of it there (docs/rigs.md, "Coverage")
+COVERAGE_TOL = 0.02
+
+
+def ground_coverage(calib: Calib, input_hw: tuple[int, int], grid: BevGrid) -> np.ndarray:
+    """(H, W) bool: BeV cells whose ground point (cell centre, z = 0) projects, in front of a camera, into
+    its network input (the runtime's resize / crop). No model finds anything on ground no camera sees."""
+    xs, ys = grid.cell_centers()
+    x, y = np.meshgrid(xs, ys, indexing="ij")
+    ground = np.stack([x, y, np.zeros_like(x), np.ones_like(x)]).reshape(4, -1)  # ego frame, homogeneous
+    seen = np.zeros(ground.shape[1], dtype=bool)
+    h, w = input_hw
+    for cam in calib.cameras:
+        k = plan_resize_crop((cam.width, cam.height), input_hw).adjust_k(cam.K)
+        p = (np.asarray(k, np.float64) @ (np.linalg.inv(cam.cam2ego) @ ground)[:3])  # OpenCV axes: z forward
+        z = p[2]
+        front = z > 1e-6
+        u = np.where(front, p[0] / np.where(front, z, 1.0), -1.0)
+        v = np.where(front, p[1] / np.where(front, z, 1.0), -1.0)
+        seen |= front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    return seen.reshape(grid.shape)
 
 
 def camera_summaries(calib: Calib, input_hw: tuple[int, int], scale: float = 1.0, crop_y: float = 1.0) -> list[dict]:
@@ -48,10 +72,12 @@ def camera_summaries(calib: Calib, input_hw: tuple[int, int], scale: float = 1.0
     return out
 
 
-def envelope(calibs: list[Calib], input_hw: tuple[int, int], augment: dict | None = None, source: str = "") -> dict:
+def envelope(calibs: list[Calib], input_hw: tuple[int, int], augment: dict | None = None, source: str = "",
+             grid: BevGrid | None = None) -> dict:
     """The envelope of training rigs `calibs` under the training augmentation `augment` (its ranges:
     scale, crop_y, yaw_deg (BeV rotation), flip_prob, turn_deg (yaw, pitch, roll), shift_m (x, y, z),
-    focal, principal, min_cameras; absent = not used)."""
+    focal, principal, min_cameras; absent = not used); with the model's `grid`, also the least share of
+    it a training rig's cameras see (`ground_coverage`, all cameras: dropout hides ground, not the truth)."""
     aug = dict(augment or {})
     scales = tuple(aug.get("scale") or (1.0, 1.0))
     crops = tuple(aug.get("crop_y") or (1.0, 1.0))
@@ -69,7 +95,7 @@ def envelope(calibs: list[Calib], input_hw: tuple[int, int], augment: dict | Non
     def span(values):
         return [float(min(values)), float(max(values))]
 
-    return {
+    env = {
         "format": FORMAT, "source": source, "input_hw": list(input_hw),
         "cameras": [int(aug.get("min_cameras") or counts[0]), counts[-1]],
         "yaws_deg": sorted(((y + 180.0) % 360.0) - 180.0 for y in yaws),
@@ -83,15 +109,19 @@ def envelope(calibs: list[Calib], input_hw: tuple[int, int], augment: dict | Non
                       "principal_rel": float(aug.get("principal") or 0.0)},
         "augment": aug,
     }
+    if grid is not None:
+        env["covered"] = float(min(ground_coverage(c, input_hw, grid).mean() for c in calibs))
+    return env
 
 
 def _yaw_gap(yaw: float, yaws: list[float]) -> float:
     return min(abs((yaw - y + 180.0) % 360.0 - 180.0) for y in yaws)
 
 
-def outside(calib: Calib, input_hw: tuple[int, int], env: dict) -> list[str]:
+def outside(calib: Calib, input_hw: tuple[int, int], env: dict, grid: BevGrid | None = None) -> list[str]:
     """How `calib` (under the runtime's resize / crop) leaves the envelope `env`: one phrase per kind of
-    difference, naming the cameras (empty: inside)."""
+    difference, naming the cameras (empty: inside). With the model's `grid` and an envelope that records
+    its coverage, also ground of the grid no camera sees beyond what the training rig left unseen."""
     tol = env["tolerance"]
     cams = camera_summaries(calib, input_hw)
     n = len(cams)
@@ -138,4 +168,9 @@ def outside(calib: Calib, input_hw: tuple[int, int], env: dict) -> list[str]:
            lambda c: (c["focal_px"] * math.tan(math.radians(tol["pitch_deg"]))
                       + tol["principal_rel"] * input_hw[0],) * 2,
            " px", 0)
+    if grid is not None and env.get("covered") is not None:
+        covered = float(ground_coverage(calib, input_hw, grid).mean())
+        if covered < env["covered"] - COVERAGE_TOL:
+            out.append(f"its cameras see {100 * covered:.0f} % of the BeV ground (the training rig "
+                       f"{100 * env['covered']:.0f} %): nothing is found where no camera looks")
     return out
