@@ -8,6 +8,10 @@
 #            adopts that finished run instead of training it again (scripts/adopt_run.py checks the recipe);
 #   stage 2: 6000 steps fine-tuning from stage 1's last.pt (weights and learned loss weights), peak lr
 #            5e-4, pedestrian weight 30 (docs/training.md, "Pedestrians").
+#   stage 3: 1500 steps fine-tuning from stage 2's weights as v2 shipped them (float16, no loss weights), peak
+#            lr 2e-4, with the rig augmentation that paid in docs/rigs.md's ablation (focal +-20 %, principal
+#            point +-15 %): the ablation's `intrinsic` row, so STAGE3_FROM=build/rig_ablation/runs/intrinsic
+#            adopts that finished run (its init was runtime/default_model/model.pt of v2: those very weights).
 # Every stage passes the lift flags: `gbev train --init` refuses a checkpoint whose gaussians decode otherwise.
 # PRECISION=auto (the default) takes bf16 only where it is native and fp32 elsewhere: on an AVX2-only CPU
 # emulated bf16 is ~8x slower than fp32 (docs/training.md). STEPS1 / STEPS2 shorten a trial, THREADS sets
@@ -22,6 +26,9 @@ STEPS1="${STEPS1:-4000}"
 STEPS2="${STEPS2:-6000}"
 THREADS="${THREADS:-2}"
 STAGE1_FROM="${STAGE1_FROM:-}"
+STAGE3_FROM="${STAGE3_FROM:-}"
+STEPS3="${STEPS3:-1500}"
+RIG_AUGMENT=(--rig-focal 0.2 --rig-principal 0.15)  # docs/rigs.md: what paid; turns, shifts and dropout did not
 # Resumable, stage by stage: a stage whose metrics.jsonl ends at its schedule's last step is kept, one stopped
 # part-way (a session ended, or STOP_AFTER=N stopped it at step N) resumes from its last.pt bit for bit, and the
 # next stage starts only when the one before has finished. To continue a build, run the same command again;
@@ -59,4 +66,15 @@ if [ -n "$STAGE1_FROM" ] && [ ! -e "$S1" ]; then
 fi
 stage "$S1" --steps "$STEPS1" --lr 1e-3
 stage "$S2" --steps "$STEPS2" --lr 5e-4 --init "$S1/last.pt" --pos-weight 2.13,30,2.13,2.13
-python scripts/ship_default_model.py --run "$S1" --run "$S2" --train-data "$WORK/train" --val-data "$WORK/val"
+S3="$WORK/v2-stage3"
+W2="$WORK/v2-stage2-weights.pt"  # what v2 shipped as model.pt, and the rig ablation started from
+[ -f "$W2" ] || python scripts/ship_default_model.py --slim "$S2" "$W2"
+if [ -n "$STAGE3_FROM" ] && [ ! -e "$S3" ]; then
+  python scripts/adopt_run.py "$STAGE3_FROM" "$S3" --expect "{\"preset\": \"tiny\", \"steps\": $STEPS3,
+    \"batch_size\": 2, \"lr\": 0.0002, \"seed\": 0, \"augment\": true, \"data\": \"$WORK/train\",
+    \"rig_augment\": {\"focal\": 0.2, \"principal\": 0.15}, \"config_overrides\": {\"depth_init\": \"ground\",
+    \"scale_mode\": \"pixel\", \"pos_weight\": [2.13, 30.0, 2.13, 2.13]}}"
+fi
+stage "$S3" --steps "$STEPS3" --lr 2e-4 --init "$W2" --pos-weight 2.13,30,2.13,2.13 "${RIG_AUGMENT[@]}"
+python scripts/ship_default_model.py --run "$S1" --run "$S2" --run "$S3" --train-data "$WORK/train" \
+  --val-data "$WORK/val"

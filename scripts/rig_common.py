@@ -101,6 +101,14 @@ def evaluate(target: Path, data: Path, out_json: Path, threads: int = 1) -> tupl
     return json.loads(out_json.read_text()), cmd
 
 
+def model_files(target: Path) -> dict:
+    """What was measured: a model dir's graph sha256s (its manifest's `files`), or a checkpoint's sha256."""
+    target = Path(target)
+    if target.suffix == ".pt":
+        return {target.name: file_sha256(target)}
+    return dict(json.loads((target / "manifest.json").read_text())["files"])
+
+
 def cameras_of(data: Path) -> int:
     return len(json.loads((Path(data) / "calib.json").read_text())["cameras"])
 

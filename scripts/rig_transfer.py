@@ -39,6 +39,7 @@ def main() -> None:
     target = Path(args.model)
     label = args.label or str(target)
     host = rc.machine()
+    model_files = rc.model_files(target)
     for rig, flags in rc.eval_rigs(args.probes):
         data = args.work / "val" / f"{rig}-seed{args.seed}-{args.frames}"
         synth = rc.render_split(data, flags, args.frames, args.seed, args.workers)
@@ -47,7 +48,7 @@ def main() -> None:
         rc.save_record(args.section, {key: label, "rig": rig},
                        {"cameras": rc.cameras_of(data), "frames": res["frames"], "seed": args.seed,
                         "iou": res["iou"], "machine": host, "synth": rc.sh(synth),
-                        "eval": rc.sh(cmd), **extra})
+                        "eval": rc.sh(cmd), "model_files": model_files, **extra})
         print(f"{rig}: " + ", ".join(f"{rc.SHORT[c]} {res['iou'][c]:.1f}" for c in rc.CLASSES), flush=True)
     print(rc.section_table(args.section))
     if rc.DOC.is_file():

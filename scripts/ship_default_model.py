@@ -8,10 +8,13 @@ with and without the visibility filter, on a validation split whose seed trainin
 
 A model trained in stages (a run, then fine-tuning runs started with `--init` from the one before)
 gives one `--run` per stage, in order: the card lists every stage and joins their validation curves;
-the last stage's weights are shipped. The INT8 section is added by scripts/model_card_int8.py (run by
-scripts/build_default_model_int8.sh), since the INT8 model is rebuilt after this one.
+the last stage's weights are shipped. `--prior-card MANIFEST` takes the first stages from a shipped
+model's card instead (their run dirs gone, their record kept): the `--run`s are the stages after them.
+The INT8 section is added by scripts/model_card_int8.py (run by scripts/build_default_model_int8.sh),
+since the INT8 model is rebuilt after this one.
 
-Usage: python scripts/ship_default_model.py --run RUN_DIR [--run RUN_DIR ...] --train-data DIR --val-data DIR
+Usage: python scripts/ship_default_model.py [--prior-card MANIFEST] --run RUN_DIR [--run RUN_DIR ...]
+           --train-data DIR --val-data DIR
 """
 
 from __future__ import annotations
@@ -57,14 +60,19 @@ def _meta(scene: Path) -> dict:
     return json.loads((scene / "calib.json").read_text()).get("meta", {})
 
 
-def _stages(runs: list[Path]) -> tuple[list[dict], list[dict], float]:
+def _stages(runs: list[Path], prior: dict | None = None) -> tuple[list[dict], list[dict], float]:
     """Each stage's options, steps and segments (machine, autocast mode, wall time of each start or resume),
-    the validation history on one step axis, the summed wall time."""
+    the validation history on one step axis, the summed wall time; after the stages of a `prior` card's
+    training record, when given."""
     from gaussianbev.training.checkpoint import load_checkpoint
     from gaussianbev.training.run_log import UNRECORDED, autocast_of, read_run_log
 
     stages, history, offset, wall = [], [], 0, 0.0
-    for i, run in enumerate(runs):
+    if prior:
+        stages, history = list(prior["stages"]), list(prior["val_history"])
+        offset, wall = sum(st["steps"] for st in stages), float(prior["wall_seconds"])
+    first = len(stages)
+    for i, run in enumerate(runs, start=first):
         _, _, rest = load_checkpoint(run / "last.pt")
         opts, steps = rest.get("train_options", {}), int(rest["step"])
         cfg = json.loads((run / "config.json").read_text())
@@ -87,6 +95,7 @@ def _stages(runs: list[Path]) -> tuple[list[dict], list[dict], float]:
         stages.append({"run": str(run), "steps": steps, "lr": opts.get("lr"), "batch_size": opts.get("batch_size"),
                        "seed": opts.get("seed"), "threads": opts.get("threads"),
                        "autocast": _autocast(opts), "init": opts.get("init"),
+                       "rig_augment": opts.get("rig_augment") or {},
                        "pos_weight": (cfg.get("model") or cfg).get("pos_weight"),
                        "wall_seconds": round(log.wall_seconds, 1), "segments": segments,
                        "adopted_from": adopted})
@@ -116,12 +125,24 @@ def _fmt(v: float) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--run", type=Path, action="append", required=True,
+    ap.add_argument("--run", type=Path, action="append", default=[],
                     help="a gbev train run dir; repeat for the stages of a staged run, in order")
-    ap.add_argument("--train-data", type=Path, required=True)
-    ap.add_argument("--val-data", type=Path, required=True)
+    ap.add_argument("--train-data", type=Path)
+    ap.add_argument("--val-data", type=Path)
     ap.add_argument("--command", default="bash scripts/build_default_model.sh")
+    ap.add_argument("--slim", nargs=2, type=Path, metavar=("RUN", "OUT"), default=None,
+                    help="only write RUN's last weights as they ship (float16, no loss weights) to OUT")
+    ap.add_argument("--prior-card", type=Path, default=None,
+                    help="a shipped manifest.json whose card's stages come before the --run stages")
     args = ap.parse_args()
+    if args.slim:
+        slim_checkpoint(*args.slim)
+        return
+    if not (args.run and args.train_data and args.val_data):
+        ap.error("--run, --train-data and --val-data are needed to ship")
+    prior = None
+    if args.prior_card:  # read now: shipping replaces the dir it may live in
+        prior = json.loads(args.prior_card.read_text())["model_card"]["training"]
 
     from gaussianbev.export.onnx_export import export_checkpoint
     from gaussianbev.export.training_rig import training_rig
@@ -151,7 +172,7 @@ def main() -> None:
                     for v in (0, 2) for c in results["torch_vis0"]["iou"]
                     if not math.isnan(results[f"torch_vis{v}"]["iou"][c]))
 
-    stages, history, wall = _stages(args.run)
+    stages, history, wall = _stages(args.run, prior)
     tm, vm = _meta(args.train_data), _meta(args.val_data)
     opts = info["train_options"]
     shipped_cfg = json.loads((model_dir / "manifest.json").read_text())["config"]
@@ -197,7 +218,13 @@ def main() -> None:
 
 
 def _stage_line(i: int, st: dict) -> str:
-    start = "from scratch" if not st.get("init") else f"`--init` from stage {i - 1}'s last.pt"
+    init = st.get("init")
+    start = "from scratch" if not init else f"`--init` from stage {i - 1}'s last.pt"
+    if init and not init.endswith("last.pt"):  # the shipped weights of the stages before: float16, no loss weights
+        start = f"`--init` from stage {i - 1}'s shipped weights (`{init}`: float16, its learned loss weights not in it)"
+    rig = st.get("rig_augment") or {}
+    if rig:
+        start += ", rig augmentation " + ", ".join(f"{k} {v}" for k, v in rig.items()) + " (docs/rigs.md)"
     if st.get("adopted_from"):
         start += f" (adopted, not retrained: the finished run `{st['adopted_from']}`, same recipe)"
     return (f"  - stage {i}: {st['steps']} steps {start}, AdamW one-cycle peak lr {st['lr']}, BCE positive "

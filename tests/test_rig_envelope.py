@@ -123,3 +123,16 @@ def test_ground_no_camera_sees_is_named():
         assert "BeV ground" not in "; ".join(outside(calib_of(name), HW, env, grid)), name
     assert "BeV ground" not in "; ".join(outside(calib_of("front5"), HW, {k: v for k, v in env.items()
                                                                            if k != "covered"}, grid))
+
+
+def test_focal_and_principal_jitter_do_not_widen_the_envelope():
+    """The fine-tune with focal +-20 % and principal point +-15 % still lost 14.7 (wide4) and 8.7 (lowres6)
+    vehicle IoU against its nuscenes6 (docs/rigs.md): those rigs stay outside for a model trained so."""
+    from gaussianbev.data.dataset import Augmentation
+
+    aug = dataclasses.asdict(dataclasses.replace(Augmentation(), focal=0.2, principal=0.15))
+    env = envelope([calib_of("nuscenes6")], HW, aug)
+    assert "focal length in the network input 69 px" in "; ".join(outside(calib_of("wide4"), HW, env))
+    assert "principal-point row in the network input 22 px" in "; ".join(outside(calib_of("lowres6"), HW, env))
+    for seed in range(8):
+        assert outside(calib_of("nuscenes6", seed), HW, env) == [], seed

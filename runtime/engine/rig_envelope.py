@@ -10,7 +10,7 @@ and roll of its optical axis, focal length and principal-point row in network-in
 envelope (`model_card.training_rig` of a manifest, written at export from the training data's
 calib.json files and the training augmentation) keeps their ranges, widened by what the augmentation
 showed the model (random image scale and crop placement, the BeV rotation and flip, rig turns,
-shifts, focal and principal-point jitter, camera dropout). The tolerance beyond that is the re-mount
+shifts, camera dropout; not focal or principal-point jitter, measured not to make those rigs harmless). The tolerance beyond that is the re-mount
 docs/rigs.md measured as harmless (every camera moved up to +-10 cm and turned up to +-3 deg: -0.5 to
 -1.7 vehicle IoU); everything past it was measured to cost 3 points or more, or was not measured.
 """
@@ -105,8 +105,10 @@ def envelope(calibs: list[Calib], input_hw: tuple[int, int], augment: dict | Non
         "tolerance": {"height_m": HEIGHT_TOL_M + abs(shift[2]),
                       "yaw_deg": ANGLE_TOL_DEG + float(aug.get("yaw_deg") or 0.0) + abs(turn[0]),
                       "pitch_deg": ANGLE_TOL_DEG + abs(turn[1]), "roll_deg": ANGLE_TOL_DEG + abs(turn[2]),
-                      "focal_rel": FOCAL_TOL + float(aug.get("focal") or 0.0),
-                      "principal_rel": float(aug.get("principal") or 0.0)},
+                      # focal and principal-point jitter do not widen it: the model fine-tuned with focal +-20 %
+                      # and principal point +-15 % still loses 14.7 vehicle IoU on wide4's 69 px focal length
+                      # and 8.7 on lowres6's horizon row, both inside those ranges (docs/rigs.md, the ablation)
+                      "focal_rel": FOCAL_TOL, "principal_rel": 0.0},
         "augment": aug,
     }
     if grid is not None:
