@@ -16,6 +16,7 @@
 # PRECISION=auto (the default) takes bf16 only where it is native and fp32 elsewhere: on an AVX2-only CPU
 # emulated bf16 is ~8x slower than fp32 (docs/training.md). STEPS1 / STEPS2 shorten a trial, THREADS sets
 # torch's threads (2).
+# Then the card's rig table (docs/rigs.md's rigs, scripts/model_card_rigs.py), run here last.
 # Then rebuild its INT8 twin (and the card's INT8 section): bash scripts/build_default_model_int8.sh
 # Needs the training extras: pip install torch==2.13.0 && pip install -e ".[train,fast]"
 set -euo pipefail
@@ -78,3 +79,6 @@ fi
 stage "$S3" --steps "$STEPS3" --lr 2e-4 --init "$W2" --pos-weight 2.13,30,2.13,2.13 "${RIG_AUGMENT[@]}"
 python scripts/ship_default_model.py --run "$S1" --run "$S2" --run "$S3" --train-data "$WORK/train" \
   --val-data "$WORK/val"
+# the card's per-rig table: the shipped model on every rig of docs/rigs.md (splits under build/rigs/)
+python scripts/rig_transfer.py
+python scripts/model_card_rigs.py

@@ -2,7 +2,8 @@
 # Which rig augmentation buys what: fine-tune the shipped model with and without each
 # augmentation, from the same init, on the same data, for the same steps, and measure every variant on
 # every rig of docs/rigs.md (the validation splits of scripts/rig_transfer.py, torch evaluation of last.pt).
-#   init:     runtime/default_model/model.pt (the shipped weights; its loss weights start at 0, for all alike)
+#   init:     default model v2's weights (its runtime/default_model/model.pt, the model shipped when the ablation
+#             ran, taken from git: V2_COMMIT; its loss weights start at 0, for all alike)
 #   data:     the default model's training split (default rig, seed 1, 800 frames: build_default_model.sh's)
 #   recipe:   the shipped model's second stage (lift flags, pedestrian weight 30), STEPS steps at peak lr LR
 #   variants: control (no rig augmentation), all, and each part alone: dropout, extrinsic, intrinsic
@@ -20,7 +21,10 @@ LR="${LR:-2e-4}"
 THREADS="${THREADS:-1}"
 STOP_AFTER="${STOP_AFTER:-}"
 VARIANTS="${VARIANTS:-control all dropout extrinsic intrinsic}"
-INIT=runtime/default_model/model.pt
+V2_COMMIT=6448e08  # the commit that shipped v2; its intrinsic row became v3's third stage (docs/rigs.md)
+INIT="${INIT:-$WORK/v2-model.pt}"
+mkdir -p "$WORK"
+[ -f "$INIT" ] || git show "$V2_COMMIT:runtime/default_model/model.pt" > "$INIT"
 export OMP_NUM_THREADS="$THREADS" MKL_NUM_THREADS="$THREADS"
 # Ranges from the transfer table (docs/rigs.md): turns past the jittered rig's +-3 deg and high6's +4-5 deg of
 # extra pitch; shifts of the jitter's 10 cm (pose only: high6's +0.5 m cannot be shown to the images); focal
@@ -45,7 +49,7 @@ COMMON=(--data "$DATA" --preset tiny --batch-size 2 --threads "$THREADS" --worke
   --pos-weight 2.13,30,2.13,2.13 --init "$INIT" --no-progress)
 finished() { python scripts/run_finished.py "$1"; }
 # the shipped weights through the same (torch) evaluation, the reference row of the table
-python scripts/rig_transfer.py --model "$INIT" --label "shipped (model.pt)" --section ablation \
+python scripts/rig_transfer.py --model "$INIT" --label "v2 (model.pt)" --section ablation \
   --extra '{"steps": 0, "flags": "", "init": null}'
 for v in $VARIANTS; do
   out="$WORK/runs/$v"

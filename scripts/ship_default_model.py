@@ -221,7 +221,8 @@ def _stage_line(i: int, st: dict) -> str:
     init = st.get("init")
     start = "from scratch" if not init else f"`--init` from stage {i - 1}'s last.pt"
     if init and not init.endswith("last.pt"):  # the shipped weights of the stages before: float16, no loss weights
-        start = f"`--init` from stage {i - 1}'s shipped weights (`{init}`: float16, its learned loss weights not in it)"
+        start = (f"`--init` from stage {i - 1}'s weights as they shipped (`{init}` when it ran: float16, its learned "
+                 "loss weights not in it)")
     rig = st.get("rig_augment") or {}
     if rig:
         start += ", rig augmentation " + ", ".join(f"{k} {v}" for k, v in rig.items()) + " (docs/rigs.md)"
