@@ -10,9 +10,10 @@ and roll of its optical axis, focal length and principal-point row in network-in
 envelope (`model_card.training_rig` of a manifest, written at export from the training data's
 calib.json files and the training augmentation) keeps their ranges, widened by what the augmentation
 showed the model (random image scale and crop placement, the BeV rotation and flip, rig turns,
-shifts, camera dropout; not focal or principal-point jitter, measured not to make those rigs harmless). The tolerance beyond that is the re-mount
-docs/rigs.md measured as harmless (every camera moved up to +-10 cm and turned up to +-3 deg: -0.5 to
--1.7 vehicle IoU); everything past it was measured to cost 3 points or more, or was not measured.
+shifts, camera dropout; not focal or principal-point jitter, measured not to make those rigs
+harmless). The tolerance beyond that is the re-mount docs/rigs.md measured as harmless (every camera
+moved up to +-10 cm and turned up to +-3 deg: -0.5 to -1.7 vehicle IoU); everything past it was
+measured to cost 3 points or more, or was not measured.
 """
 
 from __future__ import annotations
