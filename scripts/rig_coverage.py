@@ -28,25 +28,30 @@ import rig_common as rc
 
 from gaussianbev.runtime.engine.pipeline import Pipeline
 from gaussianbev.runtime.engine.rig_envelope import ground_coverage
-from gaussianbev.runtime.evaluation.evaluator import frames_with_gt
+from gaussianbev.runtime.evaluation.evaluator import Evaluator, frames_with_gt
 from gaussianbev.runtime.evaluation.metrics import IoUAccumulator
-from gaussianbev.runtime.scene.gt_utils import crop_gt, valid_mask
+from gaussianbev.runtime.scene.gt_utils import valid_mask
 from gaussianbev.runtime.scene.scene_format import read_calib
 
 
-def iou_pair(pipeline: Pipeline, data: Path, covered: np.ndarray) -> tuple[dict, dict, int]:
-    """IoU over every cell and over the covered cells of `data`, all objects; and the frame count."""
+def scored_frames(pipeline: Pipeline, data: Path) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(probabilities, ground-truth masks, valid pixels) of every frame of `data` on the model grid, all
+    objects: run once per split, then scored under any mask."""
     source = frames_with_gt(data)
-    every, inside = IoUAccumulator(threshold=pipeline.threshold), IoUAccumulator(threshold=pipeline.threshold)
+    ev = Evaluator(source, pipeline.grid)
+    out = []
     for fr in pipeline.stream(source, with_gt=True, workers=1):
-        if not fr.ok:
-            raise SystemExit(f"{data}: frame {fr.frame_id}: {fr.error}")
-        where = source.gt_where(fr.index)
-        gt = crop_gt(fr.gt, pipeline.grid, where)
-        valid = valid_mask(gt, 0, where)
-        every.update(fr.result.probs, gt["masks"], valid)
-        inside.update(fr.result.probs, gt["masks"], valid & covered[None])
-    return every.iou(), inside.iou(), every.frames
+        gt = ev.add(fr)  # a failed frame is a one-line UserError
+        out.append((fr.result.probs, gt["masks"], valid_mask(gt, 0, source.gt_where(fr.index))))
+    return out
+
+
+def iou(frames, threshold: float, covered: np.ndarray | None = None) -> dict:
+    """IoU per class of `scored_frames` output, over every valid cell or only the `covered` ones."""
+    acc = IoUAccumulator(threshold=threshold)
+    for probs, masks, valid in frames:
+        acc.update(probs, masks, valid if covered is None else valid & covered[None])
+    return acc.iou()
 
 
 def main() -> None:
@@ -66,11 +71,14 @@ def main() -> None:
         if r not in rigs:
             raise SystemExit(f"{r}: not a rig of scripts/rig_common.py (one of {', '.join(rigs)})")
         rc.render_split(data, rigs[r])
+    t = pipeline.threshold
+    base = scored_frames(pipeline, split[rc.BASELINE])  # once, scored under each rig's coverage
     for r in args.rigs:
         covered = ground_coverage(read_calib(split[r] / "calib.json"), pipeline.input_hw, pipeline.grid)
-        every, inside, frames = iou_pair(pipeline, split[r], covered)
-        base_every, base_inside, _ = iou_pair(pipeline, split[rc.BASELINE], covered)
-        record = {"covered_fraction": float(covered.mean()), "frames": frames, "iou": every,
+        mine = base if r == rc.BASELINE else scored_frames(pipeline, split[r])
+        every, inside = iou(mine, t), iou(mine, t, covered)
+        base_every, base_inside = iou(base, t), iou(base, t, covered)
+        record = {"covered_fraction": float(covered.mean()), "frames": len(mine), "iou": every,
                   "iou_covered": inside, "baseline_iou": base_every, "baseline_iou_covered": base_inside,
                   "machine": rc.machine(),
                   "command": f"python scripts/rig_coverage.py --model {args.model} --rigs {r}"}
