@@ -12,7 +12,6 @@ and replaces an earlier rig section. Torch-free.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -60,7 +59,7 @@ def main() -> None:
     args = ap.parse_args()
     records = rc.load_records().get("transfer", [])
     rows = [r for r in records if r.get("model") == MODEL]
-    files = dict(json.loads((args.model / "manifest.json").read_text())["files"])
+    files = rc.model_files(args.model)
     stale = [r["rig"] for r in rows if r.get("model_files") != files]
     if not rows or stale:
         sys.exit(f"{rc.RECORDS}: no transfer records of {args.model}'s graphs"
