@@ -254,7 +254,9 @@ def export_model(model, cfg: ModelConfig, out_dir: str | os.PathLike, opset: int
         del gen_sess, head_sess
 
         manifest = Manifest(
-            input=InputSpec(height=cfg.input_h, width=cfg.input_w),
+            # the training rig's principal row: the runtime keeps other sensor shapes' horizon there
+            input=InputSpec(height=cfg.input_h, width=cfg.input_w,
+                            principal_row=(training_rig or {}).get("principal_row_px")),
             bev_grid=cfg.bev,
             embed_dim=cfg.embed_dim,
             feature_hw=tuple(cfg.feature_hw),

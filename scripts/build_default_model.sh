@@ -80,5 +80,5 @@ stage "$S3" --steps "$STEPS3" --lr 2e-4 --init "$W2" --pos-weight 2.13,30,2.13,2
 python scripts/ship_default_model.py --run "$S1" --run "$S2" --run "$S3" --train-data "$WORK/train" \
   --val-data "$WORK/val"
 # the card's per-rig table: the shipped model on every rig of docs/rigs.md (splits under build/rigs/)
-python scripts/rig_transfer.py
+python scripts/rig_transfer.py --probes
 python scripts/model_card_rigs.py

@@ -74,7 +74,8 @@ def main() -> None:
     t = pipeline.threshold
     base = scored_frames(pipeline, split[rc.BASELINE])  # once, scored under each rig's coverage
     for r in args.rigs:
-        covered = ground_coverage(read_calib(split[r] / "calib.json"), pipeline.input_hw, pipeline.grid)
+        covered = ground_coverage(read_calib(split[r] / "calib.json"), pipeline.input_hw, pipeline.grid,
+                                   pipeline.manifest.input.principal_row)
         mine = base if r == rc.BASELINE else scored_frames(pipeline, split[r])
         every, inside = iou(mine, t), iou(mine, t, covered)
         base_every, base_inside = iou(base, t), iou(base, t, covered)

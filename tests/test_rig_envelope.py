@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from gaussianbev.runtime.scene.scene_format import Calib
 
 presets = pytest.importorskip("gaussianbev.data.synth.rig_presets")
 HW = (112, 240)
+DOCS_RIGS = Path(__file__).resolve().parent.parent / "docs" / "rigs"
 
 
 def calib_of(name: str, jitter: int | None = None) -> Calib:
@@ -79,7 +81,10 @@ def test_export_records_the_rig_of_the_training_data(tmp_path, write_scene):
     write_scene(tmp_path / "data" / "a", 1)
     rig = training_rig({"data": str(tmp_path / "data"), "augment": False}, HW)
     assert rig["cameras"] == [6, 6] and "1 calib.json" in rig["source"]
-    assert outside(calib_of("nuscenes6"), HW, rig) == []  # the same poses at another image size, 16:9
+    # the same poses on 96x54 images, 16:9: only their resolution differs, and the principal row is the same
+    assert outside(calib_of("nuscenes6"), HW, rig) == [
+        "image resize to the network input 0.60x on all 6 cameras (trained 2.50 to 2.50x)"]
+    assert rig["principal_row_px"] == 44.5
     assert training_rig({"data": str(tmp_path / "missing")}, HW) is None
     assert training_rig({"data": "nuscenes:/data"}, HW) is None and training_rig(None, HW) is None
 
@@ -136,3 +141,28 @@ def test_focal_and_principal_jitter_do_not_widen_the_envelope():
     assert "principal-point row in the network input 22 px" in "; ".join(outside(calib_of("lowres6"), HW, env))
     for seed in range(8):
         assert outside(calib_of("nuscenes6", seed), HW, env) == [], seed
+
+
+def test_the_principal_row_crop_takes_the_aspect_off_and_the_resolution_stays():
+    """Under the shipped model's principal row (44.5), 4:3 sensors keep the horizon where training had it:
+    400x300 is inside (51.0 vehicle against nuscenes6's 51.5), lowres6 is outside only for its resolution
+    (enlarged 1.07x: -4.1), and 800x450 (shrunk 0.30x: -1.4 / -1.7) is named too (docs/rigs.md)."""
+    from gaussianbev.data.dataset import Augmentation
+
+    env = envelope([calib_of("nuscenes6")], HW, dataclasses.asdict(Augmentation()))
+    row = env["principal_row_px"]
+    assert row == 44.5 and env["resize"] == pytest.approx([0.542, 0.658], abs=1e-3)  # 0.6x, scaled 0.9-1.1
+    rigs = {name: presets.resolve_rig(str(DOCS_RIGS / f"{name}.json"))
+            for name in ("nuscenes6-400x300", "nuscenes6-800x450")}
+
+    def calib(name):
+        return Calib(cameras=list(rigs[name].cameras)) if name in rigs else calib_of(name)
+
+    assert outside(calib("nuscenes6-400x300"), HW, env, principal_row=row) == []
+    assert "principal-point row" in "; ".join(outside(calib("nuscenes6-400x300"), HW, env))  # the bottom-rows crop
+    assert outside(calib_of("lowres6"), HW, env, principal_row=row) == [
+        "image resize to the network input 1.07x on all 6 cameras (trained 0.54 to 0.66x)"]
+    assert "image resize to the network input 0.30x" in "; ".join(outside(calib("nuscenes6-800x450"), HW, env,
+                                                                           principal_row=row))
+    for seed in range(8):
+        assert outside(calib_of("nuscenes6", seed), HW, env, principal_row=row) == [], seed

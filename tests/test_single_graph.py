@@ -240,15 +240,19 @@ def test_infer_splat_graph_records_the_backend(tmp_path, run_cli, write_scene, e
         assert json.loads(str(z["run"]))["splat"] == "graph"
 
 
-def _frame_inputs(tmp_path):
-    from gaussianbev.data.synth import generate_scene_dir
+def _frame_inputs(tmp_path, rig: str | None = None):
+    from gaussianbev.data.synth import SynthParams, generate_scene_dir
+    from gaussianbev.data.synth.rig_presets import preset_rig
 
-    generate_scene_dir(tmp_path / "scene", frames=1, seed=1000)
+    params = SynthParams(rig=preset_rig(rig)) if rig else SynthParams()
+    generate_scene_dir(tmp_path / "scene", frames=1, seed=1000, params=params)
     return tmp_path / "scene"
 
 
-def test_model_onnx_runs_from_a_script_that_imports_nothing_of_gaussianbev(tmp_path):
-    scene_dir = _frame_inputs(tmp_path)
+# lowres6's 4:3 sensors: the crop that puts the principal point on the manifest's principal_row, not crop_y
+@pytest.mark.parametrize("rig", [None, "lowres6"])
+def test_model_onnx_runs_from_a_script_that_imports_nothing_of_gaussianbev(tmp_path, rig):
+    scene_dir = _frame_inputs(tmp_path, rig)
     path = Pipeline.open(None, splat="graph", threads=1).model_file
     out = tmp_path / "probs.npz"
     block = "import sys; sys.modules['gaussianbev'] = None\n"  # any import of the package fails

@@ -2,9 +2,9 @@
 
 What a C++ or other-language integration has to reproduce, written out in ~100 lines: read a scene
 dir (calib.json + one image per camera), apply the preprocessing the model dir's manifest.json
-documents (`input`: resize to cover, crop, RGB, ImageNet mean / std; K adjusted to match), build
-cam2ego from each camera's translation and (w, x, y, z) quaternion, run model.onnx, and write the
-class probabilities (sigmoid of `seg`).
+documents (`input`: resize to cover, crop at crop_y or with the principal point on principal_row, RGB,
+ImageNet mean / std; K adjusted to match), build cam2ego from each camera's translation and (w, x, y, z)
+quaternion, run model.onnx, and write the class probabilities (sigmoid of `seg`).
 
     python examples/ort_python/run_model.py MODEL_DIR_OR_MODEL_ONNX SCENE_DIR FRAME_ID OUT.npz
 
@@ -15,6 +15,7 @@ A model.onnx on its own works too: it carries the same preprocessing rule in its
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -33,18 +34,22 @@ def load_rule(model: Path) -> tuple[Path, dict]:
     return model, json.loads(meta.custom_metadata_map["gaussianbev.input"])
 
 
-def plan(src_w: int, src_h: int, rule: dict) -> tuple[int, int, int, int]:
-    """Resize to cover the network input, then crop at (crop_x, crop_y): (resized w, h, left, top)."""
+def plan(src_w: int, src_h: int, cy: float, rule: dict) -> tuple[int, int, int, int]:
+    """Resize to cover the network input, then crop at (crop_x, crop_y): (resized w, h, left, top). With
+    `principal_row` in the rule, the crop's top instead puts the principal point (row cy) on that row."""
     out_h, out_w = rule["height"], rule["width"]
     scale = max(out_h / src_h, out_w / src_w)
     rw, rh = max(1, int(round(src_w * scale))), max(1, int(round(src_h * scale)))
-    return rw, rh, int(round((rw - out_w) * rule["crop_x"])), int(round((rh - out_h) * rule["crop_y"]))
+    top = int(round((rh - out_h) * rule["crop_y"]))
+    if rule.get("principal_row") is not None:  # rounded half up, inside the resized image
+        top = min(max(math.floor(cy * rh / src_h - rule["principal_row"] + 0.5), 0), max(rh - out_h, 0))
+    return rw, rh, int(round((rw - out_w) * rule["crop_x"])), top
 
 
 def preprocess(image_bgr: np.ndarray, k: np.ndarray, rule: dict) -> tuple[np.ndarray, np.ndarray]:
     """(3, H, W) float32 network input and its 3x3 K (pixel j spans [j, j+1), so K scales with the size)."""
     h, w = image_bgr.shape[:2]
-    rw, rh, left, top = plan(w, h, rule)
+    rw, rh, left, top = plan(w, h, float(k[1][2]), rule)
     img = cv2.resize(image_bgr, (rw, rh), interpolation=cv2.INTER_LINEAR) if (rw, rh) != (w, h) else image_bgr
     out = np.zeros((rule["height"], rule["width"], 3), np.uint8)
     x0, y0, x1, y1 = max(left, 0), max(top, 0), min(left + rule["width"], rw), min(top + rule["height"], rh)

@@ -83,21 +83,30 @@ class InputSpec:
     channel_order: str = "RGB"
     layout: str = "NCHW"
     dtype: str = "float32"
+    # the network-input row the vertical crop puts each camera's principal point on, instead of crop_y
+    # (`preprocess.plan_camera`): the training rig's own row, so other sensor shapes see the horizon where
+    # training did. None (manifests before it, or no training rig known at export): crop_y alone
+    principal_row: float | None = None
 
     def to_dict(self) -> dict:
-        return {
+        d = {
             "height": self.height, "width": self.width, "resize": self.resize, "crop_x": self.crop_x,
             "crop_y": self.crop_y, "mean": list(self.mean), "std": list(self.std),
             "channel_order": self.channel_order, "layout": self.layout, "dtype": self.dtype,
         }
+        if self.principal_row is not None:
+            d["principal_row"] = self.principal_row
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> InputSpec:
+        row = d.get("principal_row")
         return cls(
             height=int(d["height"]), width=int(d["width"]), resize=str(d["resize"]),
             crop_x=float(d["crop_x"]), crop_y=float(d["crop_y"]),
             mean=tuple(float(v) for v in d["mean"]), std=tuple(float(v) for v in d["std"]),
             channel_order=str(d["channel_order"]), layout=str(d["layout"]), dtype=str(d["dtype"]),
+            principal_row=None if row is None else float(row),
         )
 
     def runtime_mismatch(self) -> str | None:
@@ -152,6 +161,9 @@ class Manifest:
         for name, v in sizes.items():
             if v < 1:
                 return f"{name} must be a positive integer, got {v}"
+        row = inp.principal_row
+        if row is not None and not (math.isfinite(row) and 0 <= row <= inp.height):
+            return f"input.principal_row must be a row of the {inp.height}-row network input, got {row}"
         return None
 
     def graph_precision(self, graph: str) -> str:

@@ -166,7 +166,7 @@ class Pipeline:
     def rig(self, calib: Calib) -> RigInput:
         """The per-calibration input plan, built once and reused while frames keep the same `Calib`."""
         if self._rig is None or self._rig[0] is not calib:
-            self._rig = (calib, RigInput.build(calib, self.input_hw))
+            self._rig = (calib, RigInput.build(calib, self.input_hw, self.manifest.input.principal_row))
             self._check_rig(calib)
         return self._rig[1]
 
@@ -177,7 +177,7 @@ class Pipeline:
         if not isinstance(env, dict) or env.get("format") != rig_envelope.FORMAT:
             return
         try:
-            diffs = rig_envelope.outside(calib, self.input_hw, env, self.grid)
+            diffs = rig_envelope.outside(calib, self.input_hw, env, self.grid, self.manifest.input.principal_row)
         except (KeyError, TypeError, ValueError, IndexError):
             log.debug("%s: unreadable model_card.training_rig", self.model_dir / MANIFEST_NAME)
             return

@@ -12,13 +12,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import UserError
-from ..geometry.preprocess import ResizeCrop, normalize_bgr, plan_resize_crop, resize_crop_image
+from ..geometry.preprocess import ResizeCrop, normalize_bgr, plan_camera, resize_crop_image
 from ..scene.scene_format import Calib
 
 
 @dataclass(frozen=True)
 class RigInput:
-    """The deterministic runtime rule (`preprocess.plan_resize_crop` defaults) applied to one calibration."""
+    """The deterministic runtime rule (`preprocess.plan_camera`: a model dir's `input.principal_row`, or the
+    bottom-rows crop without one) applied to one calibration."""
 
     names: tuple[str, ...]
     sizes: tuple[tuple[int, int], ...]  # (width, height) of each camera's images
@@ -28,9 +29,10 @@ class RigInput:
     input_hw: tuple[int, int]
 
     @classmethod
-    def build(cls, calib: Calib, input_hw: tuple[int, int]) -> RigInput:
+    def build(cls, calib: Calib, input_hw: tuple[int, int], principal_row: float | None = None) -> RigInput:
         sizes = tuple((c.width, c.height) for c in calib.cameras)
-        plans = tuple(plan_resize_crop(wh, input_hw) for wh in sizes)
+        plans = tuple(plan_camera(wh, float(c.K[1][2]), input_hw, principal_row)
+                      for wh, c in zip(sizes, calib.cameras))
         k = np.stack([p.adjust_k(c.K) for p, c in zip(plans, calib.cameras)]).astype(np.float32)
         return cls(tuple(calib.names), sizes, plans, k, calib.cam2ego().astype(np.float32), tuple(input_hw))
 

@@ -23,7 +23,7 @@ import math
 import numpy as np
 
 from ..geometry.bev_grid import BevGrid
-from ..geometry.preprocess import plan_resize_crop
+from ..geometry.preprocess import ResizeCrop, plan_camera, plan_resize_crop
 from ..scene.scene_format import Calib
 
 FORMAT = "gaussianbev-training-rig/1"
@@ -36,16 +36,26 @@ FOCAL_TOL = 0.02  # the resize's rounding only: no focal change was measured har
 COVERAGE_TOL = 0.02
 
 
-def ground_coverage(calib: Calib, input_hw: tuple[int, int], grid: BevGrid) -> np.ndarray:
+def _plan(cam, input_hw: tuple[int, int], principal_row: float | None, scale: float = 1.0,
+          crop_y: float = 1.0) -> ResizeCrop:
+    """The runtime's plan of one camera (`plan_camera`), or with `principal_row` None a training plan."""
+    if principal_row is not None:
+        return plan_camera((cam.width, cam.height), float(cam.K[1][2]), input_hw, principal_row)
+    return plan_resize_crop((cam.width, cam.height), input_hw, scale=scale, crop_y=crop_y)
+
+
+def ground_coverage(calib: Calib, input_hw: tuple[int, int], grid: BevGrid,
+                    principal_row: float | None = None) -> np.ndarray:
     """(H, W) bool: BeV cells whose ground point (cell centre, z = 0) projects, in front of a camera, into
-    its network input (the runtime's resize / crop). No model finds anything on ground no camera sees."""
+    its network input (the runtime's resize / crop under the model's `principal_row`). No model finds
+    anything on ground no camera sees."""
     xs, ys = grid.cell_centers()
     x, y = np.meshgrid(xs, ys, indexing="ij")
     ground = np.stack([x, y, np.zeros_like(x), np.ones_like(x)]).reshape(4, -1)  # ego frame, homogeneous
     seen = np.zeros(ground.shape[1], dtype=bool)
     h, w = input_hw
     for cam in calib.cameras:
-        k = plan_resize_crop((cam.width, cam.height), input_hw).adjust_k(cam.K)
+        k = _plan(cam, input_hw, principal_row).adjust_k(cam.K)
         p = (np.asarray(k, np.float64) @ (np.linalg.inv(cam.cam2ego) @ ground)[:3])  # OpenCV axes: z forward
         z = p[2]
         front = z > 1e-6
@@ -55,12 +65,15 @@ def ground_coverage(calib: Calib, input_hw: tuple[int, int], grid: BevGrid) -> n
     return seen.reshape(grid.shape)
 
 
-def camera_summaries(calib: Calib, input_hw: tuple[int, int], scale: float = 1.0, crop_y: float = 1.0) -> list[dict]:
-    """Per camera, what the network sees of its geometry (degrees, metres, network-input pixels) under the
-    resize / crop of `plan_resize_crop(scale, crop_y)` (the runtime's rule: 1, 1)."""
+def camera_summaries(calib: Calib, input_hw: tuple[int, int], scale: float = 1.0, crop_y: float = 1.0,
+                     principal_row: float | None = None) -> list[dict]:
+    """Per camera, what the network sees of its geometry (degrees, metres, network-input pixels, and the
+    image's resize factor) under the resize / crop of `plan_resize_crop(scale, crop_y)` (training), or,
+    given a model's `principal_row`, the runtime's (`plan_camera`)."""
     out = []
     for cam in calib.cameras:
-        k = plan_resize_crop((cam.width, cam.height), input_hw, scale=scale, crop_y=crop_y).adjust_k(cam.K)
+        plan = _plan(cam, input_hw, principal_row, scale, crop_y)
+        k = plan.adjust_k(cam.K)
         r = np.asarray(cam.rotation_matrix, dtype=np.float64)
         x_axis, axis = r[:, 0], r[:, 2]  # the image's right and the optical axis, in the ego frame (z up)
         out.append({
@@ -68,7 +81,7 @@ def camera_summaries(calib: Calib, input_hw: tuple[int, int], scale: float = 1.0
             "yaw_deg": math.degrees(math.atan2(axis[1], axis[0])),  # left positive
             "pitch_deg": math.degrees(math.asin(max(-1.0, min(1.0, -axis[2])))),  # down positive
             "roll_deg": math.degrees(math.asin(max(-1.0, min(1.0, -x_axis[2])))),  # right side down positive
-            "focal_px": float(k[0, 0]), "cy_px": float(k[1, 2]),
+            "focal_px": float(k[0, 0]), "cy_px": float(k[1, 2]), "resize": float(plan.scale_y),
         })
     return out
 
@@ -103,6 +116,9 @@ def envelope(calibs: list[Calib], input_hw: tuple[int, int], augment: dict | Non
         "height_m": span([c["height_m"] for c in cams]), "pitch_deg": span([c["pitch_deg"] for c in cams]),
         "roll_deg": span(rolls), "focal_px": span([c["focal_px"] for c in seen]),
         "cy_px": span([c["cy_px"] for c in seen]),
+        # the row a model dir's `input.principal_row` keeps every camera's principal point on (`plan_camera`)
+        "principal_row_px": float(np.median([c["cy_px"] for c in cams])),
+        "resize": span([c["resize"] for c in seen]),
         "tolerance": {"height_m": HEIGHT_TOL_M + abs(shift[2]),
                       "yaw_deg": ANGLE_TOL_DEG + float(aug.get("yaw_deg") or 0.0) + abs(turn[0]),
                       "pitch_deg": ANGLE_TOL_DEG + abs(turn[1]), "roll_deg": ANGLE_TOL_DEG + abs(turn[2]),
@@ -121,12 +137,14 @@ def _yaw_gap(yaw: float, yaws: list[float]) -> float:
     return min(abs((yaw - y + 180.0) % 360.0 - 180.0) for y in yaws)
 
 
-def outside(calib: Calib, input_hw: tuple[int, int], env: dict, grid: BevGrid | None = None) -> list[str]:
-    """How `calib` (under the runtime's resize / crop) leaves the envelope `env`: one phrase per kind of
-    difference, naming the cameras (empty: inside). With the model's `grid` and an envelope that records
-    its coverage, also ground of the grid no camera sees beyond what the training rig left unseen."""
+def outside(calib: Calib, input_hw: tuple[int, int], env: dict, grid: BevGrid | None = None,
+            principal_row: float | None = None) -> list[str]:
+    """How `calib` (under the runtime's resize / crop with the model's `principal_row`) leaves the envelope
+    `env`: one phrase per kind of difference, naming the cameras (empty: inside). With the model's `grid`
+    and an envelope that records its coverage, also ground of the grid no camera sees beyond what the
+    training rig left unseen."""
     tol = env["tolerance"]
-    cams = camera_summaries(calib, input_hw)
+    cams = camera_summaries(calib, input_hw, principal_row=principal_row)
     n = len(cams)
     out = []
     lo, hi = env["cameras"]
@@ -171,8 +189,13 @@ def outside(calib: Calib, input_hw: tuple[int, int], env: dict, grid: BevGrid | 
            lambda c: (c["focal_px"] * math.tan(math.radians(tol["pitch_deg"]))
                       + tol["principal_rel"] * input_hw[0],) * 2,
            " px", 0)
+    if env.get("resize"):  # envelopes written before it have none
+        # the image's own resolution: lowres6's 224x168 enlarged 1.07x lost 4.1 vehicle IoU with its principal
+        # row matched, 800x450 shrunk 0.30x lost 1.4 / 1.7 (vehicle / drivable), training shrank 0.54-0.66x
+        lo, hi = env["resize"]
+        ranged("image resize to the network input", "resize", lambda c: (lo * FOCAL_TOL, hi * FOCAL_TOL), "x", 2)
     if grid is not None and env.get("covered") is not None:
-        covered = float(ground_coverage(calib, input_hw, grid).mean())
+        covered = float(ground_coverage(calib, input_hw, grid, principal_row).mean())
         if covered < env["covered"] - COVERAGE_TOL:
             out.append(f"its cameras see {100 * covered:.0f} % of the BeV ground (the training rig "
                        f"{100 * env['covered']:.0f} %): nothing is found where no camera looks")

@@ -8,7 +8,8 @@ resize scales K's rows by the actual size ratio and a crop subtracts its offset 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -64,6 +65,24 @@ def plan_resize_crop(
     left = int(round((rw - out_w) * crop_x))
     top = int(round((rh - out_h) * crop_y))
     return ResizeCrop(rw, rh, left, top, out_w, out_h, src_w, src_h)
+
+
+def plan_camera(src_wh: tuple[int, int], cy: float, out_hw: tuple[int, int],
+                principal_row: float | None = None) -> ResizeCrop:
+    """The runtime's plan for one camera whose principal point is at row `cy` of its image.
+
+    Without `principal_row`: `plan_resize_crop`'s defaults (cover, centre, keep the bottom rows). With it
+    (a model dir's `input.principal_row`): the same resize, and the window placed vertically so the
+    principal point lands on that row of the network input (rounded half up, kept inside the image). Why:
+    on 4:3 sensors the bottom-rows crop put the horizon 22 rows from the top, against 38-56 in training,
+    and lost 8.7 vehicle IoU; matched, 4.1, of which the rest is their resolution (docs/rigs.md). A camera
+    of the training rig's shape, whose principal row that is, gets the bottom-rows crop exactly.
+    """
+    plan = plan_resize_crop(src_wh, out_hw)
+    if principal_row is None:
+        return plan
+    top = math.floor(cy * plan.scale_y - principal_row + 0.5)
+    return replace(plan, crop_top=min(max(top, 0), max(plan.resized_h - plan.out_h, 0)))
 
 
 def apply_resize_crop(image: np.ndarray, k: np.ndarray, plan: ResizeCrop) -> tuple[np.ndarray, np.ndarray]:
