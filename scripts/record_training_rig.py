@@ -1,20 +1,21 @@
-"""Write the training rig envelope (runtime/engine/rig_envelope.py) into a shipped model dir's model card.
+"""Write the training rig envelope (runtime/engine/rig_envelope.py) and principal row into shipped model dirs.
 
     python scripts/record_training_rig.py [--train-data build/default_model/train] [--dir runtime/default_model ...]
 
-For a model dir shipped before the envelope existed: the card's own training data (the train split's
-calib.json, rendered by `gbev synth` as the model card names it) and the recipe's augmentation (the
-defaults: `gbev train` without rig augmentation, as every shipped stage ran). `ship_default_model.py`
-records it itself on a rebuild. The ONNX files are untouched; the manifest is rewritten with its sha256s.
+For a model dir shipped before a field of the envelope (`model_card.training_rig`) or `input.principal_row`
+existed, as `gbev export` would write them today: the card's own training data (the train split's
+calib.json, rendered by `gbev synth` as the model card names it) under the augmentation the manifest's
+envelope already records (v3: the recipe's, with focal and principal-point jitter), or, for a manifest with
+no envelope yet, the recipe's defaults without rig augmentation (as v2's stages ran). `ship_default_model.py`
+records both itself on a rebuild. The ONNX files are untouched; the manifest is rewritten with its sha256s.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import tempfile
 from pathlib import Path
-
-ROOT = Path(__file__).resolve().parent.parent
 
 
 def main() -> None:
@@ -24,27 +25,39 @@ def main() -> None:
     ap.add_argument("--dir", type=Path, action="append",
                     default=None, help="model dirs to update (default: both shipped ones)")
     args = ap.parse_args()
-    from gaussianbev.data.synth import generate_scene_dir
-    from gaussianbev.export.training_rig import training_rig
     from gaussianbev.runtime.engine.manifest import read_manifest, write_manifest
     from gaussianbev.runtime.engine.options import DEFAULT_MODEL_DIRS
+    from gaussianbev.runtime.engine.rig_envelope import FORMAT, envelope
+    from gaussianbev.runtime.scene.scene_format import read_calib
 
     dirs = args.dir or list(DEFAULT_MODEL_DIRS.values())
     with tempfile.TemporaryDirectory() as tmp:
         data = args.train_data
         if data is None:  # the train split's rig: `gbev synth --seed 1` writes one calib.json for all frames
+            from gaussianbev.data.synth import generate_scene_dir
+
             data = Path(tmp) / "train"
             generate_scene_dir(data, frames=1, seed=1)
+        calibs = [read_calib(data / "calib.json")]
         for d in dirs:
             m = read_manifest(d)
-            rig = training_rig({"data": str(data), "augment": True}, (m.input.height, m.input.width),
-                               grid=m.bev_grid)
-            rig["source"] = ("gbev synth train split (seed 1, the default nuscenes6 rig at 400x225), recipe "
-                             "augmentation (gbev train defaults, no rig augmentation)")
+            hw = (m.input.height, m.input.width)
+            old = m.model_card.get("training_rig")
+            if isinstance(old, dict) and old.get("format") == FORMAT:
+                rig = envelope(calibs, hw, old["augment"], source=old["source"], grid=m.bev_grid)
+            else:
+                from gaussianbev.export.training_rig import training_rig
+
+                rig = training_rig({"data": str(data), "augment": True}, hw, grid=m.bev_grid)
+                rig["source"] = ("gbev synth train split (seed 1, the default nuscenes6 rig at 400x225), recipe "
+                                 "augmentation (gbev train defaults, no rig augmentation)")
             m.model_card = {**m.model_card, "training_rig": rig}
+            m.input = dataclasses.replace(m.input, principal_row=rig["principal_row_px"])
             write_manifest(d, m)
+            read_manifest(d, verify=True)
             print(f"{d}: training rig of {rig['cameras']} cameras, heights {rig['height_m']}, focal {rig['focal_px']}, "
-                  f"{100 * rig['covered']:.1f} % of the grid covered")
+                  f"{100 * rig['covered']:.1f} % of the grid covered, principal row {rig['principal_row_px']:g}, "
+                  f"images resized {rig['resize'][0]:.2f}x to {rig['resize'][1]:.2f}x")
 
 
 if __name__ == "__main__":
