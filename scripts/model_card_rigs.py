@@ -40,13 +40,15 @@ def render(rows: list[dict], before: dict[str, dict]) -> str:
     machine = ", ".join(sorted({r["machine"] for r in rows}))
     return f"""{HEADING}
 
-The model on every rig of docs/rigs.md: the presets of `gbev synth --list-rigs` and nuscenes6 re-mounted
-(every camera moved up to +-10 cm and turned up to +-3 deg, three seeds), each rendering the same held-out
-world (seed {rows[0]['seed']}, {rows[0]['frames']} frames), all objects, threshold 0.5, the runtime path
-(`python scripts/rig_transfer.py`; {machine}). "d" is the change against nuscenes6 on the same frames;
-"before" is the model this one replaced (v2 without its third, rig-augmented stage). 24 frames are few:
-read differences under ~1.5 points as noise. Where the losses come from, and what no model can recover
-(front5 sees 89 % of the grid), is in docs/rigs.md.
+The model on every rig of docs/rigs.md: the presets of `gbev synth --list-rigs`, nuscenes6 re-mounted
+(every camera moved up to +-10 cm and turned up to +-3 deg, three seeds) and the probe rigs of docs/rigs/
+(nuscenes6's cameras on other sensors), each rendering the same held-out world (seed {rows[0]['seed']},
+{rows[0]['frames']} frames), all objects, threshold 0.5, the runtime path (`python scripts/rig_transfer.py
+--probes`; {machine}), whose crop keeps every camera's principal point on the training rig's row
+(`input.principal_row`). "d" is the change against nuscenes6 on the same frames; "before" is the model
+this one replaced (v2 without its third, rig-augmented stage), measured with the bottom-rows crop it
+shipped with. 24 frames are few: read differences under ~1.5 points as noise. Where the losses come from,
+and what no model can recover (front5 sees 89 % of the grid), is in docs/rigs.md.
 
 {chr(10).join(lines)}
 """
