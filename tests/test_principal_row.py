@@ -90,3 +90,31 @@ def test_the_shipped_models_keep_the_training_rigs_row():
         m = read_manifest(d, verify=False)
         assert m.input.principal_row == m.model_card["training_rig"]["principal_row_px"] == ROW, d
         assert dataclasses.replace(m.input, principal_row=None) == InputSpec(112, 240)
+
+
+def test_export_writes_the_training_rigs_row_and_the_runtime_crops_on_it(tmp_path, tiny_config, random_model,
+                                                                         write_scene):
+    """A checkpoint whose training data is here: its model dir's input carries the row of its training
+    cameras (write_scene's 96x54 at the tiny 32x64 input: 14), and the pipeline plans a 4:3 camera's crop on it."""
+    pytest.importorskip("torch", reason="the export side needs the train extra")
+    from gaussianbev.export.onnx_export import export_checkpoint
+    from gaussianbev.runtime.engine.pipeline import Pipeline
+    from gaussianbev.training.checkpoint import save_checkpoint
+
+    write_scene(tmp_path / "data" / "a", 1)
+    ckpt = tmp_path / "run.pt"
+    cfg = tiny_config()
+    save_checkpoint(ckpt, random_model(cfg).state_dict(), cfg, step=1,
+                    train_options={"data": str(tmp_path / "data"), "augment": True})
+    out = export_checkpoint(ckpt, tmp_path / "model", single_graph=False).out_dir
+    m = read_manifest(out)
+    hw = (cfg.input_h, cfg.input_w)
+    assert m.input.principal_row == m.model_card["training_rig"]["principal_row_px"]
+    assert m.input.principal_row == plan_resize_crop((96, 54), hw).adjust_k(k_of(96, 54))[1, 2] == 14.0
+    pipe = Pipeline.open(out, splat="numpy", threads=1)
+    cam = Camera(name="A", width=224, height=168, K=k_of(224, 168), translation=np.zeros(3),
+                 rotation=np.array([0.5, -0.5, 0.5, -0.5]))
+    with pytest.warns(Warning):  # a 4:3 sensor at another resolution: outside its envelope
+        rig = pipe.rig(Calib(cameras=[cam]))
+    assert rig.plans[0] == plan_camera((224, 168), 84.0, hw, m.input.principal_row)
+    assert abs(rig.k[0, 1, 2] - m.input.principal_row) <= 0.5
