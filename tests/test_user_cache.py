@@ -113,7 +113,8 @@ def test_a_cache_write_without_room_warns_once_and_runs_without_the_cache(where,
                               "numpy", "--threads", "1"])
     assert code == 0, err
     assert (tmp_path / "bev" / "000000.png").is_file()
-    lines = err.strip().splitlines()
+    # the fixture's 96x54 images also get the rig warning (enlarged 2.50x, docs/rigs.md): not this test's line
+    lines = [ln for ln in err.strip().splitlines() if "was not trained for this rig" not in ln]
     assert len(lines) == 1 and lines[0].startswith("warning: ") and "cannot load" not in err, err
     assert lines[0].endswith("cannot save optimized graphs in the user cache (No space left on device); running "
                              "without the cache (set XDG_CACHE_HOME to a writable place with room to use one)"), err
