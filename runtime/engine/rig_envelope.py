@@ -6,7 +6,8 @@ geometry leaves what training saw (docs/rigs.md: a van's mount -3.2 vehicle IoU,
 find out from the masks.
 
 Each camera is summarised as the network sees it, after the resize / crop: mount height, yaw, pitch
-and roll of its optical axis, focal length and principal-point row in network-input pixels. The
+and roll of its optical axis, focal length and principal-point row in network-input pixels, and the
+factor its images are resized by (their resolution against training's). The
 envelope (`model_card.training_rig` of a manifest, written at export from the training data's
 calib.json files and the training augmentation) keeps their ranges, widened by what the augmentation
 showed the model (random image scale and crop placement, the BeV rotation and flip, rig turns,
