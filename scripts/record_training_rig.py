@@ -25,7 +25,7 @@ def main() -> None:
     ap.add_argument("--dir", type=Path, action="append",
                     default=None, help="model dirs to update (default: both shipped ones)")
     args = ap.parse_args()
-    from gaussianbev.runtime.engine.manifest import read_manifest, write_manifest
+    from gaussianbev.runtime.engine.manifest import MODEL_FILE, read_manifest, write_manifest
     from gaussianbev.runtime.engine.options import DEFAULT_MODEL_DIRS
     from gaussianbev.runtime.engine.rig_envelope import FORMAT, envelope
     from gaussianbev.runtime.scene.scene_format import read_calib
@@ -54,6 +54,10 @@ def main() -> None:
             m.model_card = {**m.model_card, "training_rig": rig}
             m.input = dataclasses.replace(m.input, principal_row=rig["principal_row_px"])
             write_manifest(d, m)
+            if MODEL_FILE in m.files:  # its metadata carries the input rule too: composed again from the new one
+                from gaussianbev.runtime.engine.single_graph import add_to_dir
+
+                add_to_dir(d)
             read_manifest(d, verify=True)
             print(f"{d}: training rig of {rig['cameras']} cameras, heights {rig['height_m']}, focal {rig['focal_px']}, "
                   f"{100 * rig['covered']:.1f} % of the grid covered, principal row {rig['principal_row_px']:g}, "

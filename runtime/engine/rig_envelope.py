@@ -24,7 +24,7 @@ import math
 import numpy as np
 
 from ..geometry.bev_grid import BevGrid
-from ..geometry.preprocess import ResizeCrop, plan_camera, plan_resize_crop
+from ..geometry.preprocess import plan_camera, plan_resize_crop
 from ..scene.scene_format import Calib
 
 FORMAT = "gaussianbev-training-rig/1"
@@ -35,14 +35,6 @@ FOCAL_TOL = 0.02  # the resize's rounding only: no focal change was measured har
 # (the harmless +-10 cm / +-3 deg) cover 97.5-98.0 % of the shipped grid against nuscenes6's 97.8 %; front5
 # (no rear camera) covers 88.6 % and loses 8.1 vehicle IoU, nearly all of it there (docs/rigs.md, "Coverage")
 COVERAGE_TOL = 0.02
-
-
-def _plan(cam, input_hw: tuple[int, int], principal_row: float | None, scale: float = 1.0,
-          crop_y: float = 1.0) -> ResizeCrop:
-    """The runtime's plan of one camera (`plan_camera`), or with `principal_row` None a training plan."""
-    if principal_row is not None:
-        return plan_camera((cam.width, cam.height), float(cam.K[1][2]), input_hw, principal_row)
-    return plan_resize_crop((cam.width, cam.height), input_hw, scale=scale, crop_y=crop_y)
 
 
 def ground_coverage(calib: Calib, input_hw: tuple[int, int], grid: BevGrid,
@@ -56,7 +48,7 @@ def ground_coverage(calib: Calib, input_hw: tuple[int, int], grid: BevGrid,
     seen = np.zeros(ground.shape[1], dtype=bool)
     h, w = input_hw
     for cam in calib.cameras:
-        k = _plan(cam, input_hw, principal_row).adjust_k(cam.K)
+        k = plan_camera((cam.width, cam.height), float(cam.K[1][2]), input_hw, principal_row).adjust_k(cam.K)
         p = (np.asarray(k, np.float64) @ (np.linalg.inv(cam.cam2ego) @ ground)[:3])  # OpenCV axes: z forward
         z = p[2]
         front = z > 1e-6
@@ -73,7 +65,9 @@ def camera_summaries(calib: Calib, input_hw: tuple[int, int], scale: float = 1.0
     given a model's `principal_row`, the runtime's (`plan_camera`)."""
     out = []
     for cam in calib.cameras:
-        plan = _plan(cam, input_hw, principal_row, scale, crop_y)
+        wh = (cam.width, cam.height)
+        plan = (plan_resize_crop(wh, input_hw, scale=scale, crop_y=crop_y) if principal_row is None
+                else plan_camera(wh, float(cam.K[1][2]), input_hw, principal_row))
         k = plan.adjust_k(cam.K)
         r = np.asarray(cam.rotation_matrix, dtype=np.float64)
         x_axis, axis = r[:, 0], r[:, 2]  # the image's right and the optical axis, in the ego frame (z up)
@@ -193,8 +187,8 @@ def outside(calib: Calib, input_hw: tuple[int, int], env: dict, grid: BevGrid | 
     if env.get("resize"):  # envelopes written before it have none
         # the image's own resolution: lowres6's 224x168 enlarged 1.07x lost 4.1 vehicle IoU with its principal
         # row matched, 800x450 shrunk 0.30x lost 1.4 / 1.7 (vehicle / drivable), training shrank 0.54-0.66x
-        lo, hi = env["resize"]
-        ranged("image resize to the network input", "resize", lambda c: (lo * FOCAL_TOL, hi * FOCAL_TOL), "x", 2)
+        ra, rb = env["resize"]
+        ranged("image resize to the network input", "resize", lambda c: (ra * FOCAL_TOL, rb * FOCAL_TOL), "x", 2)
     if grid is not None and env.get("covered") is not None:
         covered = float(ground_coverage(calib, input_hw, grid, principal_row).mean())
         if covered < env["covered"] - COVERAGE_TOL:
